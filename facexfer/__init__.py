@@ -1,0 +1,22 @@
+"""facexfer: give any 3D face mesh a full set of facial expressions, automatically.
+
+The pipeline follows Xiang, Ju, Holt and Shang, "Facial Expression Transferring
+with a Deformable Model": landmark detection, an elastic deformable fit of a
+generic face onto the individual, deformation transfer of every expression,
+and interpolation onto the individual's own mesh.
+"""
+
+from .errors import (DownloadError, FacexferError, MeshError, MeshFileError, ModelDataError, ModelFileError,
+                     NotPositiveDefiniteError, SolverError)
+from .generic import GenericModel
+from .io import read_mesh, write_mesh
+from .mesh import Mesh, validate_mesh
+from .solver import CholeskySolver, solve_spd
+
+__version__ = "0.1.0.dev0"
+
+__all__ = [
+    "Mesh", "validate_mesh", "read_mesh", "write_mesh", "GenericModel", "CholeskySolver", "solve_spd",
+    "FacexferError", "MeshError", "MeshFileError", "ModelFileError", "ModelDataError", "SolverError",
+    "NotPositiveDefiniteError", "DownloadError",
+]

@@ -1,0 +1,224 @@
+"""The generic face model: a neutral mesh, its expressions and its landmarks, saved as one .npz."""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._files import atomic_path
+from .errors import ModelDataError, ModelFileError
+from .mesh import Mesh
+
+__all__ = ["GenericModel", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex"]
+
+#: Version of the .npz layout written by :meth:`GenericModel.save`.
+FORMAT_VERSION = 1
+_MARKER = "facexfer_generic_model"
+
+#: The landmarks that define the eye width ``w_eye``: (outer, inner) per eye.
+EYE_CORNERS = (("eye_outer_r", "eye_inner_r"), ("eye_inner_l", "eye_outer_l"))
+
+
+def landmark_at_vertex(mesh: Mesh, vertex: int) -> tuple[int, np.ndarray]:
+    """(face, barycentric) that places a landmark exactly on ``vertex``.
+
+    The face is the lowest-numbered one incident to the vertex; the barycentric
+    coordinates are one-hot on the vertex's corner.
+    """
+    rows, corners = np.nonzero(mesh.F == vertex)
+    if len(rows) == 0:
+        raise ModelDataError(f"landmark vertex {vertex} belongs to no face of the mesh "
+                             f"({mesh.n_vertices} vertices)")
+    k = int(np.argmin(rows))
+    bary = np.zeros(3)
+    bary[corners[k]] = 1.0
+    return int(rows[k]), bary
+
+
+def _as_expressions(expressions, n: int) -> dict[str, np.ndarray]:
+    out = {}
+    for name, X in dict(expressions).items():
+        if not isinstance(name, str) or not name:
+            raise ModelDataError(f"expression names must be non-empty strings; got {name!r}")
+        X = np.asarray(X, dtype=np.float64)
+        if X.shape != (n, 3):
+            raise ModelDataError(f"expression {name!r} must have shape ({n}, 3) like the neutral; got {X.shape}")
+        if not np.isfinite(X).all():
+            raise ModelDataError(f"expression {name!r} has NaN or inf coordinates")
+        X = np.ascontiguousarray(X)
+        X.flags.writeable = False
+        out[name] = X
+    return out
+
+
+@dataclass(eq=False)
+class GenericModel:
+    """A generic face: neutral mesh, expressions (same vertex order) and landmarks.
+
+    Parameters
+    ----------
+    neutral : Mesh
+        The neutral face, n vertices.
+    expressions : dict of str -> (n, 3) ndarray
+        Absolute vertex positions of each expression, in order.
+    landmark_names : list of str
+        k landmark names; must include the four eye corners of :data:`EYE_CORNERS`.
+    landmark_faces : (k,) ndarray of int64
+        Triangle of the neutral that holds each landmark.
+    landmark_bary : (k, 3) ndarray of float64
+        Barycentric coordinates of each landmark in its triangle (rows sum to 1).
+    source_index : (n,) ndarray of int64, optional
+        Index of each vertex in the model it was cut from (default: identity).
+    metadata : dict, optional
+        JSON-serialisable facts: source, region, license.
+    cache : dict of str -> ndarray, optional
+        Precomputed per-landmark data that later stages store with the model
+        (for example geodesic neighbourhoods); saved and loaded with it.
+    """
+
+    neutral: Mesh
+    expressions: dict
+    landmark_names: list
+    landmark_faces: np.ndarray
+    landmark_bary: np.ndarray
+    source_index: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+    cache: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.neutral, Mesh):
+            raise ModelDataError(f"neutral must be a facexfer.Mesh; got {type(self.neutral).__name__}")
+        n = self.neutral.n_vertices
+        self.expressions = _as_expressions(self.expressions, n)
+        self.landmark_names = [str(s) for s in self.landmark_names]
+        k = len(self.landmark_names)
+        if len(set(self.landmark_names)) != k:
+            raise ModelDataError(f"landmark names must be unique; got {self.landmark_names}")
+        self.landmark_faces = np.asarray(self.landmark_faces, dtype=np.int64).reshape(-1)
+        self.landmark_bary = np.asarray(self.landmark_bary, dtype=np.float64)
+        if self.landmark_faces.shape != (k,) or self.landmark_bary.shape != (k, 3):
+            raise ModelDataError(f"{k} landmark names need landmark_faces of shape ({k},) and landmark_bary "
+                                 f"of shape ({k}, 3); got {self.landmark_faces.shape} and {self.landmark_bary.shape}")
+        if k and (self.landmark_faces.min() < 0 or self.landmark_faces.max() >= self.neutral.n_faces):
+            raise ModelDataError(f"landmark_faces must index the neutral's {self.neutral.n_faces} faces; "
+                                 f"got range {self.landmark_faces.min()}..{self.landmark_faces.max()}")
+        if k and (not np.allclose(self.landmark_bary.sum(axis=1), 1.0) or (self.landmark_bary < -1e-9).any()):
+            raise ModelDataError("landmark_bary rows must be non-negative and sum to 1")
+        missing = [nm for pair in EYE_CORNERS for nm in pair if nm not in self.landmark_names]
+        if missing:
+            raise ModelDataError(f"the landmarks must include the eye corners that define w_eye; missing: "
+                                 f"{', '.join(missing)}")
+        if self.source_index is None:
+            self.source_index = np.arange(n, dtype=np.int64)
+        self.source_index = np.asarray(self.source_index, dtype=np.int64)
+        if self.source_index.shape != (n,):
+            raise ModelDataError(f"source_index must have shape ({n},); got {self.source_index.shape}")
+        self.metadata = dict(self.metadata)
+        self.cache = {str(key): np.asarray(val) for key, val in dict(self.cache).items()}
+
+    def __repr__(self) -> str:
+        return (f"GenericModel(n_vertices={self.neutral.n_vertices}, n_faces={self.neutral.n_faces}, "
+                f"expressions={len(self.expressions)}, landmarks={len(self.landmark_names)}, "
+                f"w_eye={self.w_eye:.4g})")
+
+    # -- landmarks -------------------------------------------------------
+    @property
+    def expression_names(self) -> list[str]:
+        return list(self.expressions)
+
+    def landmark_positions(self, V=None) -> np.ndarray:
+        """Landmark positions (k, 3) on the neutral, or on ``V`` (n, 3) of the same topology."""
+        V = self.neutral.V if V is None else np.asarray(V, dtype=np.float64)
+        corners = V[self.neutral.F[self.landmark_faces]]  # (k, 3 corners, 3 coords)
+        return np.einsum("kc,kcd->kd", self.landmark_bary, corners)
+
+    def landmark_index(self, name: str) -> int:
+        try:
+            return self.landmark_names.index(name)
+        except ValueError:
+            raise KeyError(f"no landmark {name!r}; landmarks are {', '.join(self.landmark_names)}") from None
+
+    @property
+    def w_eye(self) -> float:
+        """Mean eye width (outer to inner corner) of the neutral: facexfer's unit of length."""
+        P = self.landmark_positions()
+        widths = [np.linalg.norm(P[self.landmark_index(a)] - P[self.landmark_index(b)]) for a, b in EYE_CORNERS]
+        return float(np.mean(widths))
+
+    # -- persistence -----------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model to one uncompressed, versioned ``.npz`` (atomically)."""
+        path = Path(path)
+        names = self.expression_names
+        n = self.neutral.n_vertices
+        stack = np.stack([self.expressions[k] for k in names]) if names else np.zeros((0, n, 3))
+        arrays = {
+            _MARKER: np.array(FORMAT_VERSION),
+            "V": self.neutral.V, "F": self.neutral.F,
+            "expression_names": np.array(names, dtype=np.str_),
+            "expressions": stack,
+            "landmark_names": np.array(self.landmark_names, dtype=np.str_),
+            "landmark_faces": self.landmark_faces, "landmark_bary": self.landmark_bary,
+            "source_index": self.source_index,
+            "metadata": np.array(json.dumps(self.metadata, sort_keys=True)),
+        }
+        for key, val in self.cache.items():
+            arrays["cache/" + key] = val
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "GenericModel":
+        """Read a model written by :meth:`save`.
+
+        Raises
+        ------
+        ModelFileError
+            Missing file, not a facexfer model, truncated or corrupt, or a
+            format version this facexfer does not read.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise ModelFileError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {key: z[key] for key in z.files}
+        except (zipfile.BadZipFile, EOFError, ValueError, OSError) as exc:
+            raise ModelFileError(f"{path}: not a readable facexfer model (.npz archive truncated, corrupt or "
+                                 f"of another kind: {exc})") from None
+        if _MARKER not in arrays:
+            raise ModelFileError(f"{path}: not a facexfer generic model (no '{_MARKER}' entry); "
+                                 f"build one with `facexfer ict build`")
+        version = int(arrays[_MARKER])
+        if version != FORMAT_VERSION:
+            age = "older" if version < FORMAT_VERSION else "newer"
+            raise ModelFileError(f"{path}: generic-model format version {version} is {age} than the version "
+                                 f"this facexfer reads ({FORMAT_VERSION}); rebuild it with `facexfer ict build`")
+        required = ["V", "F", "expression_names", "expressions", "landmark_names", "landmark_faces",
+                    "landmark_bary", "source_index", "metadata"]
+        absent = [key for key in required if key not in arrays]
+        if absent:
+            raise ModelFileError(f"{path}: missing entries {', '.join(absent)} (truncated or damaged file)")
+        names = [str(s) for s in arrays["expression_names"]]
+        stack = arrays["expressions"]
+        if stack.shape[0] != len(names):
+            raise ModelFileError(f"{path}: {len(names)} expression names but {stack.shape[0]} expression arrays")
+        try:
+            return cls(
+                neutral=Mesh(arrays["V"], arrays["F"]),
+                expressions=dict(zip(names, stack)),
+                landmark_names=[str(s) for s in arrays["landmark_names"]],
+                landmark_faces=arrays["landmark_faces"],
+                landmark_bary=arrays["landmark_bary"],
+                source_index=arrays["source_index"],
+                metadata=json.loads(str(arrays["metadata"])),
+                cache={key[len("cache/"):]: val for key, val in arrays.items() if key.startswith("cache/")},
+            )
+        except (ModelDataError, ValueError) as exc:
+            raise ModelFileError(f"{path}: inconsistent contents: {exc}") from None

@@ -1,0 +1,183 @@
+"""Mesh files in and out, through meshio: OBJ, PLY, STL, OFF, each optionally gzip-compressed.
+
+Vertex order is kept exactly as in the file (it is the correspondence), with
+one exception that the format forces: STL stores every triangle's corners
+separately and has no vertex list, so meshio merges bit-identical corners in
+order of first appearance. Polygons are triangulated as fans; face order is
+kept within each run of equal-sized polygons.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import os
+import tempfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from ._files import atomic_path
+from .errors import MeshFileError
+from .mesh import Mesh, validate_mesh
+
+__all__ = ["read_mesh", "write_mesh", "MESH_FORMATS"]
+
+#: File suffix -> meshio format name.
+MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
+_SURFACE_CELLS = {"triangle", "quad", "polygon"}
+
+
+def _format_of(path: Path) -> tuple[str, bool]:
+    """The meshio format for ``path`` and whether it is gzip-compressed."""
+    suffixes = [s.lower() for s in path.suffixes]
+    compressed = bool(suffixes) and suffixes[-1] == ".gz"
+    if compressed:
+        suffixes = suffixes[:-1]
+    suffix = suffixes[-1] if suffixes else ""
+    if suffix not in MESH_FORMATS:
+        known = ", ".join(MESH_FORMATS)
+        got = f"'{suffix}'" if suffix else "no suffix"
+        raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}, "
+                            f"optionally followed by .gz")
+    return MESH_FORMATS[suffix], compressed
+
+
+def _triangulate(cells, source: str) -> np.ndarray:
+    blocks = []
+    found = []
+    for block in cells:
+        found.append(block.type)
+        if block.type not in _SURFACE_CELLS:
+            continue
+        data = np.asarray(block.data, dtype=np.int64)
+        k = data.shape[1]
+        # fan (0, i, i+1): a quad (0,1,2,3) becomes (0,1,2), (0,2,3)
+        fan = np.stack([np.stack([data[:, 0], data[:, i], data[:, i + 1]], axis=1) for i in range(1, k - 1)],
+                       axis=1)
+        blocks.append(fan.reshape(-1, 3))
+    if not blocks:
+        kinds = ", ".join(sorted(set(found))) or "none"
+        raise MeshFileError(f"{source}: holds no surface faces (cell types found: {kinds}); "
+                            f"expected triangles or polygons")
+    return np.concatenate(blocks)
+
+
+def _read_obj_text(text: str):
+    import meshio
+
+    # Texture coordinates and normals are not needed, and meshio refuses files
+    # whose vt count differs from the v count (ICT-FaceKit's do), so drop them.
+    kept = "".join(line for line in text.splitlines(True) if not line.startswith(("vt", "vn")))
+    return meshio.read(io.StringIO(kept), file_format="obj")
+
+
+def _read_raw(path: Path) -> bytes:
+    if not path.exists():
+        raise MeshFileError(f"{path}: no such file")
+    if path.is_dir():
+        raise MeshFileError(f"{path}: is a folder, not a mesh file")
+    try:
+        return path.read_bytes()
+    except OSError as exc:
+        raise MeshFileError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+
+
+def _decompress(raw: bytes, path: Path) -> bytes:
+    try:
+        return gzip.decompress(raw)
+    except (OSError, EOFError, zlib.error) as exc:
+        raise MeshFileError(f"{path}: not a valid gzip file ({exc})") from None
+
+
+def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
+    import meshio
+
+    if fmt == "obj":
+        return _read_obj_text(data.decode("utf-8", errors="replace"))
+    if not compressed:
+        return meshio.read(path, file_format=fmt)
+    # meshio's binary readers want a real file: unpack beside nothing, in a temp folder.
+    with tempfile.TemporaryDirectory(prefix="facexfer-") as tmp:
+        inner = Path(tmp) / f"mesh.{fmt}"
+        inner.write_bytes(data)
+        return meshio.read(inner, file_format=fmt)
+
+
+def read_mesh(path: str | os.PathLike) -> Mesh:
+    """Read a triangle mesh from an OBJ, PLY, STL or OFF file (optionally ``.gz``).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file. Its suffix chooses the format (``.obj``, ``.ply``, ``.stl``,
+        ``.off``, each optionally followed by ``.gz``).
+
+    Returns
+    -------
+    Mesh
+        ``V`` (n, 3) float64 in the file's vertex order, ``F`` (m, 3) int64 with
+        polygons triangulated.
+
+    Raises
+    ------
+    MeshFileError
+        The file is missing, unreadable, of an unknown format, not valid gzip,
+        malformed for its format, or holds no surface faces.
+    MeshError
+        The contents are not a valid triangle mesh (see :func:`validate_mesh`).
+    """
+    path = Path(path)
+    fmt, compressed = _format_of(path)
+    raw = _read_raw(path)
+    data = _decompress(raw, path) if compressed else raw
+    try:
+        m = _meshio_read(data, fmt, path, compressed)
+    except MeshFileError:
+        raise
+    except Exception as exc:  # meshio's parsers raise many types; all mean "malformed"
+        raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {exc}") from None
+    F = _triangulate(m.cells, str(path))
+    V, F = validate_mesh(m.points, F, source=str(path))
+    return Mesh(V, F)
+
+
+def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
+    """Write a mesh atomically; the suffix chooses the format.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    path : str or path-like
+        ``.obj``, ``.ply`` (binary), ``.stl`` (binary) or ``.off``, optionally
+        followed by ``.gz``. OBJ and PLY keep ``V`` and ``F`` bit for bit; STL
+        stores float32.
+
+    Returns
+    -------
+    Path
+        The path written. On failure nothing is left at ``path``.
+    """
+    import meshio
+
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
+    path = Path(path)
+    fmt, compressed = _format_of(path)
+    F = mesh.F
+    if fmt == "ply" and mesh.n_vertices < 2**31:
+        F = F.astype(np.int32)  # PLY has no 64-bit integers; meshio would cast with a warning
+    m = meshio.Mesh(points=mesh.V, cells=[("triangle", F)])
+    kwargs = {"binary": True} if fmt in ("ply", "stl") else {}
+    with atomic_path(path) as tmp:
+        if compressed:
+            buf_path = tmp.with_name(tmp.name[: -len(".gz")])
+            try:
+                meshio.write(buf_path, m, file_format=fmt, **kwargs)
+                tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
+            finally:
+                buf_path.unlink(missing_ok=True)
+        else:
+            meshio.write(tmp, m, file_format=fmt, **kwargs)
+    return path

@@ -1,0 +1,199 @@
+"""The triangle mesh type and the one validator every mesh passes at the API boundary."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import MeshError
+
+__all__ = ["Mesh", "validate_mesh"]
+
+# A face whose doubled area is below this fraction of the squared bounding-box
+# diagonal has no usable normal or cotangent weights.
+_ZERO_AREA_RTOL = 1e-14
+
+
+def _fail(source: str | None, message: str) -> MeshError:
+    return MeshError(f"{source}: {message}" if source else message)
+
+
+def _asarray(X, what: str, source: str | None) -> np.ndarray:
+    try:
+        return np.asarray(X)
+    except (ValueError, TypeError) as exc:  # ragged nested lists
+        raise _fail(source, f"{what} could not be read as a rectangular array: {exc}") from None
+
+
+def _as_vertices(V, source: str | None) -> np.ndarray:
+    arr = _asarray(V, "V", source)
+    if arr.dtype.kind not in "fiu":  # rejects bool, complex, object, strings
+        raise _fail(source, f"V must be a real numeric array of shape (n, 3); got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise _fail(source, f"V must have shape (n, 3); got shape {arr.shape}")
+    return np.ascontiguousarray(arr, dtype=np.float64)
+
+
+def _as_faces(F, source: str | None) -> np.ndarray:
+    arr = _asarray(F, "F", source)
+    if arr.dtype.kind not in "iu":
+        raise _fail(source, f"F must be an integer array of shape (m, 3); got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise _fail(source, f"F must have shape (m, 3) (triangles); got shape {arr.shape}")
+    return np.ascontiguousarray(arr, dtype=np.int64)
+
+
+def _check_indices(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
+    if F.min() < 0:
+        f = int(np.argmax((F < 0).any(axis=1)))
+        raise _fail(source, f"F has negative vertex indices; first at face {f}: {F[f].tolist()}")
+    if F.max() >= len(V):
+        f = int(np.argmax((F >= len(V)).any(axis=1)))
+        raise _fail(source, f"F refers to vertex {int(F.max())} but the mesh has only {len(V)} vertices "
+                            f"(indices must be in 0..{len(V) - 1}); first at face {f}: {F[f].tolist()}")
+
+
+def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
+    if repeated.any():
+        f = int(np.argmax(repeated))
+        raise _fail(source, f"{int(repeated.sum())} degenerate faces repeat a vertex; "
+                            f"first at face {f}: {F[f].tolist()}")
+    e1 = V[F[:, 1]] - V[F[:, 0]]
+    e2 = V[F[:, 2]] - V[F[:, 0]]
+    double_area = np.linalg.norm(np.cross(e1, e2), axis=1)
+    diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
+    zero = double_area <= _ZERO_AREA_RTOL * diag2
+    if zero.any():
+        f = int(np.argmax(zero))
+        raise _fail(source, f"{int(zero.sum())} degenerate faces have zero area (collinear or coincident "
+                            f"corners); first at face {f}: {F[f].tolist()}")
+
+
+def _check_manifold_edges(F: np.ndarray, source: str | None) -> None:
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    bad = counts > 2
+    if bad.any():
+        e = uniq[np.argmax(bad)]
+        raise _fail(source, f"{int(bad.sum())} non-manifold edges are shared by more than two faces; "
+                            f"first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces")
+
+
+def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Check a triangle mesh and convert it to facexfer's dtypes.
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+        Vertex positions. Integer or float32 input is converted to float64.
+    F : (m, 3) array_like of int
+        Triangles as vertex indices into ``V``. Converted to int64.
+    source : str, optional
+        Name of the input (a file path or argument name), prefixed to messages.
+
+    Returns
+    -------
+    V : (n, 3) ndarray of float64, C-contiguous
+    F : (m, 3) ndarray of int64, C-contiguous
+
+    Raises
+    ------
+    MeshError
+        With a message naming the problem: wrong shape or dtype, no vertices,
+        no faces, non-finite coordinates, negative or out-of-range indices,
+        degenerate faces (a repeated vertex or zero area), non-manifold edges.
+        Nothing is repaired: vertex order is the correspondence.
+    """
+    V = _as_vertices(V, source)
+    F = _as_faces(F, source)
+    if len(V) == 0:
+        raise _fail(source, "mesh has no vertices (V has shape (0, 3))")
+    if len(F) == 0:
+        raise _fail(source, "mesh has no faces (F has shape (0, 3)); facexfer needs a triangle surface")
+    finite = np.isfinite(V).all(axis=1)
+    if not finite.all():
+        v = int(np.argmin(finite))
+        raise _fail(source, f"V has {int((~finite).sum())} vertices with NaN or inf coordinates; "
+                            f"first at vertex {v}: {V[v].tolist()}")
+    _check_indices(V, F, source)
+    _check_degenerate(V, F, source)
+    _check_manifold_edges(F, source)
+    return V, F
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """A validated triangle mesh.
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+        Vertex positions (stored as float64, read-only).
+    F : (m, 3) array_like of int
+        Triangle vertex indices (stored as int64, read-only).
+
+    Notes
+    -----
+    The arrays are copied and frozen, so a ``Mesh`` never changes after
+    construction and derived quantities can be cached on it. Use
+    :meth:`with_vertices` for the same topology with new positions.
+    """
+
+    V: np.ndarray
+    F: np.ndarray
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        V, F = validate_mesh(self.V, self.F)
+        V = V.copy() if V is self.V else V
+        F = F.copy() if F is self.F else F
+        V.flags.writeable = False
+        F.flags.writeable = False
+        object.__setattr__(self, "V", V)
+        object.__setattr__(self, "F", F)
+
+    def __repr__(self) -> str:
+        return f"Mesh(n_vertices={self.n_vertices}, n_faces={self.n_faces})"
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.V.shape[0])
+
+    @property
+    def n_faces(self) -> int:
+        return int(self.F.shape[0])
+
+    def with_vertices(self, V) -> "Mesh":
+        """The same triangles with new vertex positions ((n, 3), same n)."""
+        V = np.asarray(V)
+        if V.shape != self.V.shape:
+            raise MeshError(f"with_vertices: V must have shape {self.V.shape} like the mesh; got {V.shape}")
+        return Mesh(V, self.F)
+
+    def face_normals(self) -> np.ndarray:
+        """Unit normal of each face, (m, 3), right-handed in the vertex order."""
+        if "face_normals" not in self._cache:
+            n = np.cross(self.V[self.F[:, 1]] - self.V[self.F[:, 0]], self.V[self.F[:, 2]] - self.V[self.F[:, 0]])
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            n.flags.writeable = False
+            self._cache["face_normals"] = n
+        return self._cache["face_normals"]
+
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted unit vertex normals, (n, 3); zero for unreferenced vertices."""
+        if "vertex_normals" not in self._cache:
+            fn = np.cross(self.V[self.F[:, 1]] - self.V[self.F[:, 0]], self.V[self.F[:, 2]] - self.V[self.F[:, 0]])
+            vn = np.zeros_like(self.V)
+            for k in range(3):
+                np.add.at(vn, self.F[:, k], fn)
+            norm = np.linalg.norm(vn, axis=1, keepdims=True)
+            vn = np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+            vn.flags.writeable = False
+            self._cache["vertex_normals"] = vn
+        return self._cache["vertex_normals"]
+
+    def bounding_box_diagonal(self) -> float:
+        """Length of the axis-aligned bounding box diagonal."""
+        return float(np.linalg.norm(self.V.max(axis=0) - self.V.min(axis=0)))

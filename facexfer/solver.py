@@ -1,0 +1,171 @@
+"""Sparse symmetric positive-definite solves: CHOLMOD when present, SciPy otherwise.
+
+Every factorisation in facexfer goes through :class:`CholeskySolver`, so the
+backend is chosen, checked and named in one place. The symbolic analysis (fill
+reducing ordering) is done once per sparsity pattern; :meth:`CholeskySolver.refactor`
+redoes only the numeric part for a new matrix with the same pattern, which is
+what the annealed fit and the per-individual transfer need.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import NotPositiveDefiniteError, SolverError
+
+__all__ = ["CholeskySolver", "solve_spd", "default_backend", "BACKENDS"]
+
+BACKENDS = ("cholmod", "scipy")
+_warned_fallback = False
+
+
+def _cholmod():
+    """The ``sksparse.cholmod`` module, or None if it cannot be imported."""
+    try:
+        # `import sksparse` alone does not load the cholmod extension.
+        import sksparse.cholmod as cholmod
+    except ImportError:
+        return None
+    return cholmod
+
+
+def default_backend() -> str:
+    """``"cholmod"`` if scikit-sparse's CHOLMOD imports, else ``"scipy"``."""
+    return "cholmod" if _cholmod() is not None else "scipy"
+
+
+def _resolve_backend(backend: str) -> str:
+    global _warned_fallback
+    if backend not in ("auto",) + BACKENDS:
+        raise SolverError(f"backend must be one of 'auto', 'cholmod', 'scipy'; got {backend!r}")
+    if backend == "cholmod" and _cholmod() is None:
+        raise SolverError("backend 'cholmod' asked for, but sksparse.cholmod cannot be imported; "
+                          "install scikit-sparse (needs SuiteSparse, e.g. apt install libsuitesparse-dev)")
+    if backend == "auto":
+        backend = default_backend()
+        if backend == "scipy" and not _warned_fallback:
+            _warned_fallback = True
+            warnings.warn("sksparse.cholmod is not available; facexfer falls back to SciPy's SuperLU, "
+                          "which is several times slower. Install scikit-sparse for CHOLMOD.",
+                          RuntimeWarning, stacklevel=3)
+    return backend
+
+
+def _check_matrix(A, name: str) -> sp.csc_matrix:
+    if not sp.issparse(A):
+        raise SolverError(f"{name} must be a scipy.sparse matrix; got {type(A).__name__}")
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
+        raise SolverError(f"{name} must be square and non-empty; got shape {A.shape}")
+    A = sp.csc_matrix(A, dtype=np.float64)
+    A.sum_duplicates()
+    A.sort_indices()
+    if not np.isfinite(A.data).all():
+        raise SolverError(f"{name} has NaN or inf entries")
+    asym = abs(A - A.T)
+    scale = abs(A).max() if A.nnz else 0.0
+    if asym.nnz and asym.max() > 1e-10 * scale:
+        raise SolverError(f"{name} must be symmetric; max |A - A^T| = {asym.max():.3g} "
+                          f"(max |A| = {scale:.3g})")
+    return A
+
+
+class CholeskySolver:
+    """Factor a sparse symmetric positive-definite matrix once; solve many right-hand sides.
+
+    Parameters
+    ----------
+    A : (n, n) scipy.sparse matrix
+        Symmetric positive definite.
+    backend : {"auto", "cholmod", "scipy"}
+        ``"auto"`` uses CHOLMOD when ``sksparse.cholmod`` imports and otherwise
+        SciPy's SuperLU with a one-time warning.
+
+    Attributes
+    ----------
+    backend : str
+        The backend in use, ``"cholmod"`` or ``"scipy"``.
+    n : int
+        Size of the system.
+
+    Raises
+    ------
+    SolverError
+        ``A`` is not a square, finite, symmetric sparse matrix.
+    NotPositiveDefiniteError
+        ``A`` is symmetric but not positive definite.
+    """
+
+    def __init__(self, A, backend: str = "auto"):
+        self.backend = _resolve_backend(backend)
+        A = _check_matrix(A, "A")
+        self.n = A.shape[0]
+        self._pattern = (A.indptr.copy(), A.indices.copy())
+        self._factor = None
+        if self.backend == "cholmod":
+            cholmod = _cholmod()
+            # supernodal LL' stops at the first non-positive pivot; simplicial LDL' would not
+            self._factor = cholmod.analyze(A, mode="supernodal")
+        self._factorize(A)
+
+    def __repr__(self) -> str:
+        return f"CholeskySolver(n={self.n}, backend={self.backend!r})"
+
+    def _factorize(self, A: sp.csc_matrix) -> None:
+        if self.backend == "cholmod":
+            cholmod = _cholmod()
+            try:
+                self._factor.cholesky_inplace(A)
+            except cholmod.CholmodNotPositiveDefiniteError as exc:
+                raise NotPositiveDefiniteError(f"matrix ({self.n}x{self.n}) is not positive definite "
+                                               f"(CHOLMOD: {exc})") from None
+        else:
+            from scipy.sparse.linalg import splu
+
+            # symmetric mode, no pivoting: U's diagonal holds the pivots of
+            # symmetric elimination, all positive exactly when A is SPD
+            try:
+                lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                          options={"SymmetricMode": True})
+            except RuntimeError as exc:  # exactly singular
+                raise NotPositiveDefiniteError(f"matrix ({self.n}x{self.n}) is not positive definite "
+                                               f"(SuperLU: {exc})") from None
+            pivots = lu.U.diagonal()
+            if not (pivots > 0).all():
+                raise NotPositiveDefiniteError(f"matrix ({self.n}x{self.n}) is not positive definite "
+                                               f"(SuperLU pivot {pivots.min():.3g} <= 0)")
+            self._factor = lu
+
+    def refactor(self, A) -> "CholeskySolver":
+        """Numeric refactorisation for a new matrix with the same sparsity pattern.
+
+        Reuses the symbolic analysis. Returns ``self``.
+        """
+        A = _check_matrix(A, "A")
+        indptr, indices = self._pattern
+        if A.shape[0] != self.n or not (np.array_equal(A.indptr, indptr) and np.array_equal(A.indices, indices)):
+            raise SolverError("refactor needs a matrix with the same sparsity pattern as the one analysed; "
+                              "build a new CholeskySolver for a new pattern")
+        self._factorize(A)
+        return self
+
+    def solve(self, b) -> np.ndarray:
+        """Solve ``A x = b`` for ``b`` of shape (n,) or (n, k); returns the same shape."""
+        b = np.asarray(b, dtype=np.float64)
+        if b.ndim not in (1, 2) or b.shape[0] != self.n:
+            raise SolverError(f"right-hand side must have shape ({self.n},) or ({self.n}, k); got {b.shape}")
+        if not np.isfinite(b).all():
+            raise SolverError("right-hand side has NaN or inf entries")
+        if self.backend == "cholmod":
+            return np.asarray(self._factor(b)).reshape(b.shape)
+        return self._factor.solve(np.ascontiguousarray(b)).reshape(b.shape)
+
+
+def solve_spd(A, b, backend: str = "auto") -> np.ndarray:
+    """One-off solve of ``A x = b`` with ``A`` sparse symmetric positive definite.
+
+    See :class:`CholeskySolver` for parameters and errors.
+    """
+    return CholeskySolver(A, backend=backend).solve(b)

@@ -1,0 +1,163 @@
+import gzip
+
+import numpy as np
+import pytest
+
+import facexfer.io as fio
+from facexfer import Mesh, MeshError, MeshFileError, read_mesh, write_mesh
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".obj.gz", ".ply.gz", ".off.gz"])
+def test_round_trip_is_bit_exact(grid, tmp_path, suffix):
+    path = write_mesh(grid, tmp_path / f"m{suffix}")
+    back = read_mesh(path)
+    assert np.array_equal(back.V, grid.V) and back.V.dtype == np.float64
+    assert np.array_equal(back.F, grid.F) and back.F.dtype == np.int64
+
+
+@pytest.mark.parametrize("suffix", [".stl", ".stl.gz"])
+def test_stl_round_trip_keeps_triangles_in_float32(grid, tmp_path, suffix):
+    back = read_mesh(write_mesh(grid, tmp_path / f"m{suffix}"))
+    # STL has no vertex list: compare the triangles' corner positions
+    assert back.n_vertices == grid.n_vertices and back.n_faces == grid.n_faces
+    assert np.allclose(back.V[back.F], grid.V[grid.F].astype(np.float32), atol=0, rtol=1e-7)
+
+
+def test_gzip_file_is_really_compressed(grid, tmp_path):
+    path = write_mesh(grid, tmp_path / "m.obj.gz")
+    assert gzip.decompress(path.read_bytes()).startswith(b"# Created by meshio")
+
+
+def test_polygons_are_fan_triangulated(tmp_path):
+    path = tmp_path / "poly.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 2 0 0\nv 3 1 0\nv 2 2 0\n"
+                    "f 1 2 3 4\nf 2 5 6 7 3\n")
+    m = read_mesh(path)
+    assert m.F.tolist() == [[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 6], [1, 6, 2]]
+
+
+def test_obj_with_more_texture_coords_than_vertices(tmp_path):
+    # as in ICT-FaceKit: f v/vt with a separate vt list of another length
+    path = tmp_path / "uv.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nvt 1 1\nvn 0 0 1\n"
+                    "f 1/1/1 2/4/1 3/3/1\n")
+    m = read_mesh(path)
+    assert m.F.tolist() == [[0, 1, 2]] and m.n_vertices == 3
+
+
+def test_vertex_order_is_kept(tmp_path):
+    # vertex 0 is used last: nothing may reorder or drop it
+    path = tmp_path / "order.obj"
+    path.write_text("v 5 5 5\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 1\nf 2 3 4\nf 3 5 4\nf 5 1 4\n")
+    m = read_mesh(path)
+    assert m.V[0].tolist() == [5, 5, 5] and m.F.tolist() == [[1, 2, 3], [2, 4, 3], [4, 0, 3]]
+
+
+def test_ict_neutral_reads_and_round_trips(ict_dir, tmp_path):
+    m = read_mesh(ict_dir / "FaceXModel" / "generic_neutral_mesh.obj.gz")
+    assert m.n_vertices == 26719
+    assert m.n_faces == 2 * 25836 + 548  # PROVENANCE: 25,836 quads and 548 triangles
+    for suffix in (".obj", ".ply"):
+        back = read_mesh(write_mesh(m, tmp_path / f"n{suffix}"))
+        assert np.array_equal(back.V, m.V) and np.array_equal(back.F, m.F)
+
+
+def test_niosh_scans_read_in_millimetres(scans_dir):
+    for name in ("NIOSH_medium_20k.stl", "NIOSH_large_20k.stl"):
+        m = read_mesh(scans_dir / "niosh" / name)
+        assert 9000 < m.n_vertices < 11000 and m.n_faces == 2 * m.n_vertices - 4  # watertight sphere
+        assert 150 < np.ptp(m.V[:, 0]) < 250  # head width in mm
+
+
+# -- errors ---------------------------------------------------------------
+
+def test_missing_file(tmp_path):
+    with pytest.raises(MeshFileError, match=r"nope\.obj: no such file"):
+        read_mesh(tmp_path / "nope.obj")
+
+
+def test_folder_is_not_a_file(tmp_path):
+    (tmp_path / "d.obj").mkdir()
+    with pytest.raises(MeshFileError, match=r"d\.obj: is a folder, not a mesh file"):
+        read_mesh(tmp_path / "d.obj")
+
+
+def test_unreadable_file(tmp_path, monkeypatch):
+    path = tmp_path / "locked.obj"
+    path.write_text("v 0 0 0\n")
+
+    def deny(self):
+        raise PermissionError(13, "Permission denied")
+    monkeypatch.setattr(type(path), "read_bytes", deny)
+    with pytest.raises(MeshFileError, match=r"locked\.obj: cannot be read \(Permission denied\)"):
+        read_mesh(path)
+
+
+@pytest.mark.parametrize("name, got", [("m.xyz", "'.xyz'"), ("mesh", "no suffix"), ("m.gz", "no suffix")])
+def test_unknown_format(tmp_path, name, got):
+    with pytest.raises(MeshFileError, match=rf"unknown mesh format \({got}\); expected one of \.obj, \.ply, "
+                                            r"\.stl, \.off, optionally followed by \.gz"):
+        read_mesh(tmp_path / name)
+
+
+def test_bad_gzip(tmp_path):
+    path = tmp_path / "m.obj.gz"
+    path.write_bytes(b"this is not gzip")
+    with pytest.raises(MeshFileError, match=r"m\.obj\.gz: not a valid gzip file"):
+        read_mesh(path)
+
+
+def test_malformed_obj(tmp_path):
+    path = tmp_path / "bad.obj"
+    path.write_text("v 0 0 zero\nf 1 2 3\n")
+    with pytest.raises(MeshFileError, match=r"bad\.obj: could not be read as OBJ"):
+        read_mesh(path)
+
+
+def test_malformed_ply(tmp_path):
+    path = tmp_path / "bad.ply"
+    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n\x00")
+    with pytest.raises(MeshFileError, match=r"bad\.ply: could not be read as PLY"):
+        read_mesh(path)
+
+
+def test_file_without_faces(tmp_path):
+    path = tmp_path / "points.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    with pytest.raises(MeshFileError, match=r"points\.obj: holds no surface faces"):
+        read_mesh(path)
+
+
+def test_invalid_contents_name_the_file(tmp_path):
+    path = tmp_path / "range.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n")
+    with pytest.raises(MeshError, match=r"range\.obj: F refers to vertex 3 but the mesh has only 3 vertices"):
+        read_mesh(path)
+
+
+def test_write_needs_a_mesh(tmp_path):
+    with pytest.raises(TypeError, match="write_mesh expects a facexfer.Mesh; got ndarray"):
+        write_mesh(np.zeros((3, 3)), tmp_path / "x.obj")
+
+
+def test_write_unknown_format(grid, tmp_path):
+    with pytest.raises(MeshFileError, match="unknown mesh format"):
+        write_mesh(grid, tmp_path / "x.vtk")
+
+
+def test_failed_write_leaves_nothing_and_keeps_old_file(grid, tmp_path, monkeypatch):
+    import meshio
+
+    path = tmp_path / "out.obj"
+    path.write_text("old contents")
+
+    def broken(filename, *args, **kwargs):
+        with open(filename, "w") as f:
+            f.write("v 0 0")  # half a file, then failure
+        raise OSError("disk full")
+    monkeypatch.setattr(meshio, "write", broken)
+    for target in (path, tmp_path / "new.obj", tmp_path / "new.ply.gz"):
+        with pytest.raises(OSError, match="disk full"):
+            write_mesh(grid, target)
+    assert path.read_text() == "old contents"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.obj"]

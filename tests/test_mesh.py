@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from facexfer import Mesh, MeshError, validate_mesh
+
+TRI_V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+TRI_F = np.array([[0, 1, 2]])
+
+
+def test_converts_dtypes_once_and_copies():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=np.int32)
+    F = np.array([[0, 1, 2]], dtype=np.int32)
+    m = Mesh(V, F)
+    assert m.V.dtype == np.float64 and m.F.dtype == np.int64
+    assert m.V.flags.c_contiguous and m.F.flags.c_contiguous
+    V[0, 0] = 7  # the mesh owns its arrays
+    assert m.V[0, 0] == 0
+
+
+def test_arrays_are_frozen_and_input_left_writable():
+    V = TRI_V.copy()
+    m = Mesh(V, TRI_F)
+    assert V.flags.writeable
+    with pytest.raises(ValueError):
+        m.V[0, 0] = 1.0
+
+
+def test_fortran_order_input_becomes_c_order():
+    m = Mesh(np.asfortranarray(TRI_V), np.asfortranarray(TRI_F))
+    assert m.V.flags.c_contiguous and np.array_equal(m.V, TRI_V)
+
+
+def test_face_and_vertex_normals_hand_computed():
+    m = Mesh(TRI_V, TRI_F)
+    assert np.allclose(m.face_normals(), [[0, 0, 1]])
+    assert np.allclose(m.vertex_normals(), [[0, 0, 1]] * 3)
+    flipped = Mesh(TRI_V, TRI_F[:, ::-1])
+    assert np.allclose(flipped.face_normals(), [[0, 0, -1]])
+
+
+def test_with_vertices_keeps_faces_and_checks_shape():
+    m = Mesh(TRI_V, TRI_F)
+    m2 = m.with_vertices(2 * TRI_V)
+    assert np.array_equal(m2.F, m.F) and np.array_equal(m2.V, 2 * TRI_V)
+    with pytest.raises(MeshError, match=r"with_vertices: V must have shape \(3, 3\)"):
+        m.with_vertices(TRI_V[:2])
+
+
+def test_bounding_box_diagonal():
+    assert Mesh(TRI_V, TRI_F).bounding_box_diagonal() == pytest.approx(np.sqrt(2))
+
+
+@pytest.mark.parametrize("V, F, message", [
+    (TRI_V.astype(complex), TRI_F, r"V must be a real numeric array of shape \(n, 3\); got dtype complex128"),
+    (np.array([["a", "b", "c"]] * 3), TRI_F, r"V must be a real numeric array .* got dtype <U1"),
+    (TRI_V.astype(bool), TRI_F, r"got dtype bool"),
+    (TRI_V[:, :2], TRI_F, r"V must have shape \(n, 3\); got shape \(3, 2\)"),
+    ([[0, 0, 0], [1, 0], [0, 1, 0]], TRI_F, r"V could not be read as a rectangular array"),
+    (TRI_V, TRI_F.astype(float), r"F must be an integer array of shape \(m, 3\); got dtype float64"),
+    (TRI_V, np.array([[0, 1, 2, 0]]), r"F must have shape \(m, 3\) \(triangles\); got shape \(1, 4\)"),
+    (np.zeros((0, 3)), TRI_F, r"mesh has no vertices"),
+    (TRI_V, np.zeros((0, 3), dtype=int), r"mesh has no faces"),
+    (np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), TRI_F,
+     r"V has 1 vertices with NaN or inf coordinates; first at vertex 1"),
+    (np.array([[0, 0, 0], [1, 0, 0], [0, np.inf, 0]]), TRI_F, r"NaN or inf coordinates; first at vertex 2"),
+    (TRI_V, np.array([[0, -1, 2]]), r"F has negative vertex indices; first at face 0: \[0, -1, 2\]"),
+    (TRI_V, np.array([[0, 1, 3]]), r"F refers to vertex 3 but the mesh has only 3 vertices"),
+    (TRI_V, np.array([[0, 1, 1]]), r"1 degenerate faces repeat a vertex; first at face 0: \[0, 1, 1\]"),
+    (np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), TRI_F, r"1 degenerate faces have zero area"),
+])
+def test_validator_messages(V, F, message):
+    with pytest.raises(MeshError, match=message):
+        validate_mesh(V, F)
+
+
+def test_non_manifold_edge_named():
+    # three triangles share the edge (0, 1)
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
+    F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
+    with pytest.raises(MeshError, match=r"1 non-manifold edges .* first: edge \(0, 1\) in 3 faces"):
+        validate_mesh(V, F)
+
+
+def test_source_prefixes_message():
+    with pytest.raises(MeshError, match=r"^head\.obj: mesh has no faces"):
+        validate_mesh(TRI_V, np.zeros((0, 3), dtype=int), source="head.obj")
+
+
+def test_mesh_constructor_validates():
+    with pytest.raises(MeshError, match="repeat a vertex"):
+        Mesh(TRI_V, [[0, 0, 1]])
