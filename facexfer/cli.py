@@ -30,6 +30,12 @@ def _ict_fetch(args) -> int:
     return 0
 
 
+def _bench(args) -> int:
+    from .bench import run_cli
+
+    return run_cli(args)
+
+
 def _demo(args) -> int:
     from . import ict
 
@@ -61,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     fetch.add_argument("--no-identities", action="store_true", help="skip the 20 identity modes")
     fetch.add_argument("--base-url", default=None, help="serve the repository files from elsewhere")
     fetch.set_defaults(func=_ict_fetch)
+
+    bench = sub.add_parser("bench", help="the benchmark: accuracy and speed on individuals with known answers")
+    from .bench import build_parser as bench_parser
+    bench_parser(bench)
+    bench.set_defaults(func=_bench)
 
     demo = sub.add_parser("demo", help="the main job on the ICT model (local copy, else downloaded)")
     demo.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="output folder (out/demo)")

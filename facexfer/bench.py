@@ -1,0 +1,474 @@
+"""The benchmark: how good and how fast facexfer is, on individuals with known answers.
+
+``facexfer bench`` (or ``python -m facexfer.bench``) runs a fixed, seeded suite
+of individuals (:func:`suite`) through every stage that exists and through the
+baselines, and prints one table per stage: accuracy (in the individual's eye
+widths), seconds (median of repeats), peak memory and target size. Stages that
+are not built yet are reported as absent, never as zero.
+
+``--json FILE`` keeps every figure; ``--doc docs/benchmarks.md`` writes the
+benchmark page (and its scaling plot) from those figures, and
+``python -m facexfer.bench report FILE.json --doc docs/benchmarks.md`` rewrites
+the page from a saved run without running again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import sys
+import time
+import tracemalloc
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from . import baselines, metrics, synth
+from .geometry import fit_similarity
+from .transfer import DeformationTransfer, generic_anchors
+
+ABSENT = "absent"
+NARROW_FACE = np.arange(6706)  # ICT narrow face area: the part that carries the expressions
+WITHIN = 0.08                  # the paper's landmark bar: 8% of w_eye
+PAPER = {"seconds": "120-180 s per individual (2.2 GHz Core 2 Duo, ~3.8k vertices)",
+         "landmarks": "most landmark errors below 8% of w_eye"}
+
+
+# -- the suite ---------------------------------------------------------------
+
+def suite() -> list[synth.Spec]:
+    """The full benchmark suite: 35 individuals, every variation, each tagged with its row."""
+    S = synth.Spec
+    out = []
+    for i in range(4):
+        out.append(S(f"mild-{i}", seed=100 + i, sigma=0.7, row="identity sigma 0.7"))
+    for i in range(4):
+        out.append(S(f"moderate-{i}", seed=200 + i, sigma=1.3, row="identity sigma 1.3"))
+    for i in range(3):
+        out.append(S(f"strong-{i}", seed=300 + i, sigma=2.0, row="identity sigma 2 (strong)"))
+    for i, (name, a) in enumerate([("narrow", (0.88, 1.0, 1.0)), ("long", (1.0, 1.12, 1.0)),
+                                   ("child", (0.9, 0.85, 0.9))]):
+        out.append(S(f"aniso-{name}", seed=400 + i, sigma=1.0, anisotropy=a, row="anisotropic"))
+    for i in range(2):
+        out.append(S(f"face-{i}", seed=500 + i, region="face", row="face-only crop"))
+    for i in range(2):
+        out.append(S(f"decimated-{i}", seed=600 + i, remesh="decimate", vertices=2000, row="decimated ~2k"))
+    out.append(S("subdivided-45k", seed=700, remesh="subdivide", subdivisions=1, row="subdivided ~45k"))
+    out.append(S("subdivided-180k", seed=701, remesh="subdivide", subdivisions=2, row="subdivided ~180k"))
+    for i in range(2):
+        out.append(S(f"retri-{i}", seed=800 + i, remesh="retriangulate", vertices=20000, row="re-triangulated ~20k"))
+    for i in range(3):
+        out.append(S(f"rotated-{i}", seed=900 + i, rotation_deg=45.0, translation=(3.0, -2.0, 5.0),
+                     row="rotated 45 deg"))
+    for i in range(2):
+        out.append(S(f"mm-{i}", seed=1000 + i, unit="mm", rotation_deg=20.0, translation=(40.0, 1500.0, -80.0),
+                     row="millimetres"))
+    for i in range(2):
+        out.append(S(f"m-{i}", seed=1100 + i, unit="m", rotation_deg=20.0, translation=(0.3, 1.6, 0.1), row="metres"))
+    for i in range(2):
+        out.append(S(f"noisy-{i}", seed=1200 + i, noise=0.01, remesh="retriangulate", vertices=20000, row="noisy"))
+    for i in range(2):
+        out.append(S(f"holed-{i}", seed=1300 + i, holes=3, row="holes"))
+    for i in range(2):
+        out.append(S(f"ragged-{i}", seed=1400 + i, region="face", ragged=True, row="ragged face crop"))
+    return out
+
+
+def quick_suite() -> list[synth.Spec]:
+    """Five individuals that between them touch every kind of variation (the CI smoke test)."""
+    by_name = {s.name: s for s in suite()}
+    return [by_name["mild-0"], by_name["strong-0"], by_name["decimated-0"].with_(unit="mm", rotation_deg=30.0),
+            by_name["holed-0"].with_(noise=0.01, region="face"), by_name["retri-0"].with_(unit="m")]
+
+
+def scaling_suite() -> list[synth.Spec]:
+    """One individual at five sizes, about 3k to 180k vertices."""
+    base = synth.Spec("scale", seed=42, sigma=1.0, row="scaling")
+    return [base.with_(name="scale-3k", remesh="decimate", vertices=3000),
+            base.with_(name="scale-11k"),
+            base.with_(name="scale-20k", remesh="retriangulate", vertices=20000),
+            base.with_(name="scale-45k", remesh="subdivide", subdivisions=1),
+            base.with_(name="scale-180k", remesh="subdivide", subdivisions=2)]
+
+
+#: Individuals the (slow) peers run on; ours runs on them too, so the comparison is like for like.
+PEER_SUBSET = ("mild-0", "moderate-0", "strong-0", "decimated-0", "face-0", "holed-0")
+
+
+# -- measuring ---------------------------------------------------------------
+
+def measure(fn, repeats: int = 1, memory: bool = True):
+    """Run ``fn`` ``repeats`` times: (last result, median seconds, peak traced MB or None)."""
+    seconds = []
+    result = None
+    for _ in range(max(1, repeats)):
+        start = time.perf_counter()
+        result = fn()
+        seconds.append(time.perf_counter() - start)
+    peak = None
+    if memory:
+        tracemalloc.start()
+        try:
+            fn()
+            peak = tracemalloc.get_traced_memory()[1] / 1e6
+        finally:
+            tracemalloc.stop()
+    return result, statistics.median(seconds), peak
+
+
+def _locator(ind: synth.Individual, generic):
+    """ICT vertex -> (face, barycentric) of its true position on the target, None if not covered."""
+    index = {int(v): i for i, v in enumerate(generic.source_index)}
+
+    def locate(ict_vertex):
+        i = index.get(ict_vertex)
+        if i is None or not ind.covered[i]:
+            return None
+        return int(ind.generic_faces[i]), ind.generic_bary[i]
+    return locate
+
+
+def _generic_locator(generic):
+    from .generic import landmark_at_vertex
+
+    index = {int(v): i for i, v in enumerate(generic.source_index)}
+    return lambda v: landmark_at_vertex(generic.neutral, index[v]) if v in index else None
+
+
+def generic_reference(generic) -> dict:
+    """Functional figures of the generic's own expressions: what a transfer should reproduce."""
+    return metrics.functional_checks(generic.neutral.V, lambda n: generic.expressions[n], generic.neutral.F,
+                                     _generic_locator(generic), generic.w_eye)
+
+
+def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: int = 1) -> dict:
+    """Every figure for one individual."""
+    generic = source.generic
+    ind, synth_s, _ = measure(lambda: synth.make_individual(spec, source), memory=False)
+    rec = {"name": spec.name, "row": spec.row, "spec": asdict(spec), "n_vertices": ind.target.n_vertices,
+           "n_faces": ind.target.n_faces, "w_eye": ind.w_eye, "covered": int(ind.covered.sum()),
+           "seconds": {"synth": synth_s}, "memory_mb": {}}
+
+    # landmarks: the ideal-similarity start; the detector when it exists
+    ideal = baselines.ideal_similarity_landmarks(generic, ind.target, ind.landmarks)
+    err = metrics.landmark_errors(ideal, ind.landmarks, ind.w_eye)
+    rec["landmarks"] = {"ideal_similarity": {**metrics.summary(err, WITHIN), "per_landmark": err.tolist()},
+                        "first_pass": ABSENT, "refined": ABSENT}
+
+    # fit: where the landmark similarity alone puts the generic; the peers; ours when it exists
+    sim = fit_similarity(generic.landmark_positions(), ind.landmarks)
+    start = metrics.correspondence_errors(sim.apply(generic.neutral.V), ind.generic_positions, ind.covered,
+                                          ind.w_eye, NARROW_FACE)
+    rec["fit"] = {"similarity_only": metrics.summary(start), "ours_true_landmarks": ABSENT,
+                  "ours_detected_landmarks": ABSENT, "peers": {}}
+    for peer in peers:
+        if not baselines.peer_available(peer):
+            rec["fit"]["peers"][peer] = "not installed"
+            continue
+        V, secs, _ = measure(lambda: baselines.peer_fit(peer, generic.neutral.V, generic.neutral.F,
+                                                        generic.landmark_faces, generic.landmark_bary,
+                                                        ind.target, ind.landmarks, ind.w_eye), memory=False)
+        e = metrics.correspondence_errors(V, ind.generic_positions, ind.covered, ind.w_eye, NARROW_FACE)
+        rec["fit"]["peers"][peer] = {**metrics.summary(e), "seconds": secs}
+
+    # transfer: naive copying from the true-landmark alignment; the ICT composition's own checks
+    names = generic.expression_names
+    naive, secs, mem = measure(lambda: baselines.naive_transfer(generic, ind.target, ind.landmarks), repeats)
+    rec["seconds"]["naive_transfer"] = secs
+    rec["memory_mb"]["naive_transfer"] = mem
+    truth = {n: ind.expression_displacement(n) for n in names}
+    locate = _locator(ind, generic)
+    F = ind.target.F
+    rec["transfer"] = {
+        "naive": {"rel_l2": {n: metrics.relative_l2(naive[n], truth[n]) for n in names},
+                  "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + naive[n], F,
+                                                          locate, ind.w_eye)},
+        "ict_composition": {"functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + truth[n],
+                                                                    F, locate, ind.w_eye)},
+        "oracle": ABSENT, "pipeline": ABSENT,
+    }
+    rec["transfer"]["naive"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["naive"]["rel_l2"].values())))
+
+    # the oracle: deformation transfer onto the true individual, carried to the target by the true correspondence
+    def oracle():
+        true_fitted = ind.pose.apply(ind.individual)
+        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, true_fitted, anchors=generic_anchors(generic))
+        moved = dt.transfer([generic.expressions[n] for n in names])
+        return {n: ind.to_target(X - true_fitted) for n, X in zip(names, moved)}
+    orc, secs, mem = measure(oracle, repeats)
+    rec["seconds"]["oracle_transfer"] = secs
+    rec["memory_mb"]["oracle_transfer"] = mem
+    rec["transfer"]["oracle"] = {
+        "rel_l2": {n: metrics.relative_l2(orc[n], truth[n]) for n in names},
+        "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + orc[n], F, locate, ind.w_eye)}
+    rec["transfer"]["oracle"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["oracle"]["rel_l2"].values())))
+    return rec
+
+
+def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=(), repeats: int = 1,
+        log=print) -> dict:
+    results = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
+                           "processor": platform.processor() or platform.machine()},
+               "date": time.strftime("%Y-%m-%d"), "paper": PAPER, "within": WITHIN,
+               "generic": {"n_vertices": source.generic.neutral.n_vertices, "w_eye": source.generic.w_eye,
+                           "functional": generic_reference(source.generic)},
+               "individuals": [], "scaling": []}
+    for i, spec in enumerate(specs, 1):
+        use_peers = peers if spec.name in peer_subset else ()
+        start = time.perf_counter()
+        rec = run_individual(spec, source, use_peers, repeats)
+        results["individuals"].append(rec)
+        log(f"  [{i}/{len(specs)}] {spec.name}: {rec['n_vertices']} vertices, {time.perf_counter() - start:.1f} s")
+    for spec in scaling:
+        rec = run_individual(spec, source, (), repeats)
+        results["scaling"].append({"name": spec.name, "n_vertices": rec["n_vertices"], "seconds": rec["seconds"],
+                                   "memory_mb": rec["memory_mb"]})
+        log(f"  scaling {spec.name}: {rec['n_vertices']} vertices")
+    results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return results
+
+
+# -- reporting ---------------------------------------------------------------
+
+def _rows(results):
+    rows = {}
+    for rec in results["individuals"]:
+        rows.setdefault(rec["row"], []).append(rec)
+    return rows
+
+
+def _pct(x):
+    return "—" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def _num(x, fmt="{:.3f}"):
+    return "—" if x is None or (isinstance(x, float) and np.isnan(x)) else fmt.format(x)
+
+
+def _mean(values):
+    values = [v for v in values if v is not None and not (isinstance(v, float) and np.isnan(v))]
+    return float(np.mean(values)) if values else None
+
+
+def _status(recs, getter):
+    """Mean of a figure over records, or 'absent' if the stage is not built."""
+    values = [getter(r) for r in recs]
+    if any(v == ABSENT for v in values):
+        return ABSENT
+    return _mean(values)
+
+
+def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, header, rows) for each table; used for the terminal and for the docs page."""
+    rows = _rows(results)
+    out = []
+    out.append(("Targets", ["row", "individuals", "vertices", "covered generic vertices"],
+                [[row, str(len(recs)), f"{min(r['n_vertices'] for r in recs)}-{max(r['n_vertices'] for r in recs)}",
+                  f"{min(r['covered'] for r in recs)}-{max(r['covered'] for r in recs)}"] for row, recs in rows.items()]))
+
+    def lm(recs, key, field):
+        v = _status(recs, lambda r: r["landmarks"][key] if r["landmarks"][key] == ABSENT
+                    else r["landmarks"][key][field])
+        return v if v == ABSENT else (_pct(v))
+    out.append(("Landmarks (error in w_eye; within = share of landmarks within 8%)",
+                ["row", "ideal similarity: median", "within 8%", "first pass: median", "within 8%",
+                 "refined: median", "within 8%"],
+                [[row, lm(recs, "ideal_similarity", "median"), lm(recs, "ideal_similarity", "within"),
+                  lm(recs, "first_pass", "median"), lm(recs, "first_pass", "within"),
+                  lm(recs, "refined", "median"), lm(recs, "refined", "within")] for row, recs in rows.items()]))
+
+    def fit(recs, key):
+        v = _status(recs, lambda r: r["fit"][key] if r["fit"][key] == ABSENT else r["fit"][key]["mean"])
+        if v == ABSENT:
+            return ABSENT, ABSENT
+        return _pct(v), _pct(_mean([r["fit"][key]["p95"] for r in recs]))
+    body = []
+    for row, recs in rows.items():
+        body.append([row, *fit(recs, "similarity_only"), *fit(recs, "ours_true_landmarks"),
+                     *fit(recs, "ours_detected_landmarks")])
+    out.append(("Fit: correspondence over the narrow face (mean, p95 in w_eye)",
+                ["row", "similarity only: mean", "p95", "ours (true lm): mean", "p95", "ours (detected lm): mean",
+                 "p95"], body))
+
+    peer_rows = []
+    for rec in results["individuals"]:
+        for peer, fig in rec["fit"]["peers"].items():
+            if isinstance(fig, dict):
+                peer_rows.append([rec["name"], peer, _pct(fig["mean"]), _pct(fig["p95"]), _num(fig["seconds"], "{:.2f}")])
+            else:
+                peer_rows.append([rec["name"], peer, fig, "", ""])
+    if peer_rows:
+        out.append(("Fit: peers from the same true-landmark similarity (narrow face)",
+                    ["individual", "peer", "mean", "p95", "seconds"], peer_rows))
+
+    ref = results["generic"]["functional"]
+    body = []
+    for row, recs in rows.items():
+        naive_f = [r["transfer"]["naive"]["functional"] for r in recs]
+        ict_f = [r["transfer"]["ict_composition"]["functional"] for r in recs]
+        oracle_f = [r["transfer"]["oracle"]["functional"] for r in recs]
+
+        def eyelid(fs):
+            return _num(_mean([f.get("eyelid_ratio_L") for f in fs] + [f.get("eyelid_ratio_R") for f in fs]))
+
+        def jaw(fs):
+            return _num(_mean([f.get("jaw_opening") for f in fs]))
+        body.append([row, _pct(_mean([r["transfer"]["naive"]["mean_rel_l2"] for r in recs])),
+                     _pct(_mean([r["transfer"]["oracle"]["mean_rel_l2"] for r in recs])), ABSENT,
+                     eyelid(naive_f), eyelid(oracle_f), eyelid(ict_f), ABSENT,
+                     jaw(naive_f), jaw(oracle_f), jaw(ict_f), ABSENT])
+    out.append((f"Transfer: expression error (relative L2 of displacement against the ICT composition) and "
+                f"functional checks (generic: eyelid ratio {ref['eyelid_ratio_L']:.3f}/{ref['eyelid_ratio_R']:.3f}, "
+                f"jaw opening {ref['jaw_opening']:.2f} w_eye)",
+                ["row", "naive: error", "oracle: error", "pipeline: error", "naive: eyelid ratio",
+                 "oracle: eyelid ratio", "ICT composition: eyelid ratio", "pipeline: eyelid ratio",
+                 "naive: jaw", "oracle: jaw", "ICT composition: jaw", "pipeline: jaw"], body))
+
+    body = []
+    for row, recs in rows.items():
+        body.append([row, _num(_mean([r["seconds"]["synth"] for r in recs]), "{:.2f}"), ABSENT, ABSENT, ABSENT,
+                     _num(_mean([r["seconds"]["oracle_transfer"] for r in recs]), "{:.3f}"),
+                     _num(_mean([r["memory_mb"]["oracle_transfer"] for r in recs]), "{:.0f}"),
+                     _num(_mean([r["seconds"]["naive_transfer"] for r in recs]), "{:.3f}"),
+                     _num(_mean([r["memory_mb"]["naive_transfer"] for r in recs]), "{:.0f}")])
+    out.append(("Seconds per stage (median of repeats, mean over the row) and peak traced memory (MB)",
+                ["row", "make target", "landmarks", "fit", "pipeline transfer", "oracle transfer (53 expr.)",
+                 "oracle MB", "naive transfer", "naive MB"], body))
+
+    if results["scaling"]:
+        out.append(("Scaling: one individual at five sizes (seconds)",
+                    ["vertices", "make target", "landmarks", "fit", "pipeline transfer", "oracle transfer",
+                     "naive transfer"],
+                    [[str(s["n_vertices"]), _num(s["seconds"]["synth"], "{:.2f}"), ABSENT, ABSENT, ABSENT,
+                      _num(s["seconds"]["oracle_transfer"], "{:.3f}"),
+                      _num(s["seconds"]["naive_transfer"], "{:.3f}")] for s in results["scaling"]]))
+    return out
+
+
+def format_text(results) -> str:
+    lines = []
+    for title, header, body in tables(results):
+        widths = [max(len(str(x)) for x in col) for col in zip(header, *body)]
+        lines.append(title)
+        lines.append("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+        lines.append("  ".join("-" * w for w in widths))
+        lines += ["  ".join(str(c).ljust(w) for c, w in zip(row, widths)) for row in body]
+        lines.append("")
+    lines.append(f"peak process memory (RSS): {results['peak_rss_mb']:.0f} MB")
+    return "\n".join(lines)
+
+
+def format_markdown(results, plot_name: str | None = None) -> str:
+    out = ["# Benchmarks", "",
+           "Generated by `facexfer bench --json bench.json --doc docs/benchmarks.md` from the figures of one run; "
+           "do not edit by hand. Lengths are in units of each individual's eye width `w_eye`. Stages that are "
+           "not built yet are marked *absent*.", "",
+           f"Run on {results['date']}: Python {results['machine']['python']}, {results['machine']['platform']}, "
+           f"{len(results['individuals'])} individuals.", "",
+           "The paper's figures, for comparison: " + "; ".join(f"{k}: {v}" for k, v in results["paper"].items()) + ".",
+           ""]
+    for title, header, body in tables(results):
+        out += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        out += ["| " + " | ".join(str(c) for c in row) + " |" for row in body]
+        out.append("")
+    if plot_name:
+        out += [f"![seconds per stage against target size]({plot_name})", ""]
+    out.append(f"Peak process memory (RSS) over the whole run: {results['peak_rss_mb']:.0f} MB.")
+    return "\n".join(out) + "\n"
+
+
+def write_plot(results, path: Path) -> bool:
+    """Seconds per stage against vertex count, as a PNG (needs matplotlib)."""
+    try:
+        import matplotlib
+    except ImportError:
+        return False
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not results["scaling"]:
+        return False
+    n = [s["n_vertices"] for s in results["scaling"]]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    stages = sorted({k for s in results["scaling"] for k in s["seconds"]})
+    for stage in stages:
+        ax.loglog(n, [s["seconds"].get(stage) for s in results["scaling"]], "o-", label=stage)
+    ax.set_xlabel("target vertices")
+    ax.set_ylabel("seconds")
+    ax.set_title("facexfer: seconds per stage against target size")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def write_doc(results, doc: Path) -> None:
+    from ._files import atomic_path
+
+    plot = doc.with_name(doc.stem + "_scaling.png")
+    has_plot = write_plot(results, plot)
+    with atomic_path(doc) as tmp:
+        tmp.write_text(format_markdown(results, plot.name if has_plot else None))
+
+
+# -- command line --------------------------------------------------------------
+
+def build_parser(parser=None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="facexfer bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="5 individuals, no peers, no scaling (< 1 minute)")
+    parser.add_argument("--json", type=Path, default=None, help="write every figure to this JSON file")
+    parser.add_argument("--doc", type=Path, default=None, help="write the benchmark page (markdown + plot)")
+    parser.add_argument("--no-peers", action="store_true", help="skip MeshMonk and trimesh")
+    parser.add_argument("--repeats", type=int, default=None, help="timing repeats (default 3, quick 1)")
+    parser.add_argument("--only", default=None, help="comma-separated individual names")
+    parser.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder with identities")
+    return parser
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["report"]:
+        rp = argparse.ArgumentParser(prog="facexfer.bench report")
+        rp.add_argument("json", type=Path)
+        rp.add_argument("--doc", type=Path, required=True)
+        a = rp.parse_args(argv[1:])
+        write_doc(json.loads(a.json.read_text()), a.doc)
+        return 0
+    return run_cli(build_parser().parse_args(argv))
+
+
+def run_cli(args) -> int:
+    start = time.perf_counter()
+    print("facexfer bench: loading the ICT model and its identity modes", file=sys.stderr)
+    source = synth.Source.from_ict(args.ict_dir)
+    specs = quick_suite() if args.quick else suite()
+    if args.only:
+        wanted = set(args.only.split(","))
+        specs = [s for s in suite() + quick_suite() if s.name in wanted]
+        specs = list({s.name: s for s in specs}.values())
+    peers = () if (args.quick or args.no_peers) else baselines.PEERS
+    scaling = () if (args.quick or args.only) else scaling_suite()
+    repeats = args.repeats or (1 if args.quick else 3)
+    results = run(specs, source, peers=peers, scaling=scaling, repeats=repeats,
+                  log=lambda m: print(m, file=sys.stderr))
+    results["total_seconds"] = time.perf_counter() - start
+    print(format_text(results))
+    print(f"total: {results['total_seconds']:.1f} s")
+    if args.json:
+        from ._files import atomic_path
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps(results, indent=1, default=float))
+    if args.doc:
+        write_doc(results, args.doc)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""Small geometric building blocks shared by the stages: closest points, barycentrics, similarities."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesh import Mesh
+
+__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "barycentric",
+           "interpolate", "SurfacePoints"]
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x -> s R x + t, with R a rotation (det +1) and s > 0.
+
+    Attributes
+    ----------
+    s : float
+    R : (3, 3) ndarray
+    t : (3,) ndarray
+    """
+
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+
+    @classmethod
+    def identity(cls) -> "Similarity":
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+    def apply(self, X) -> np.ndarray:
+        """Transform points (…, 3)."""
+        return self.s * np.asarray(X) @ self.R.T + self.t
+
+    def apply_vectors(self, X) -> np.ndarray:
+        """Transform displacements (…, 3): scaled and rotated, not translated."""
+        return self.s * np.asarray(X) @ self.R.T
+
+    def inverse(self) -> "Similarity":
+        Rt = self.R.T
+        return Similarity(1.0 / self.s, Rt, -(Rt @ self.t) / self.s)
+
+    def then(self, other: "Similarity") -> "Similarity":
+        """The transform that applies ``self`` first, then ``other``."""
+        return Similarity(other.s * self.s, other.R @ self.R, other.s * (other.R @ self.t) + other.t)
+
+    def as_matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix."""
+        M = np.eye(4)
+        M[:3, :3] = self.s * self.R
+        M[:3, 3] = self.t
+        return M
+
+
+def rotation_matrix(axis, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` radians about ``axis`` (Rodrigues)."""
+    axis = np.asarray(axis, dtype=np.float64)
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
+
+
+def fit_similarity(src, dst, weights=None, scale: bool = True) -> Similarity:
+    """Least-squares similarity (Umeyama 1991) taking points ``src`` (k, 3) onto ``dst`` (k, 3).
+
+    Parameters
+    ----------
+    src, dst : (k, 3) array_like
+        Corresponding points, k >= 3 not collinear.
+    weights : (k,) array_like, optional
+        Non-negative weight per pair.
+    scale : bool
+        Estimate the scale; if False, s = 1 (rigid).
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / w.sum()
+    mu_s = w @ src
+    mu_d = w @ dst
+    A = src - mu_s
+    B = dst - mu_d
+    cov = (B * w[:, None]).T @ A
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt)) or 1.0])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (w @ (A * A).sum(axis=1))) if scale else 1.0
+    return Similarity(s, R, mu_d - s * (R @ mu_s))
+
+
+def barycentric(P, mesh: Mesh, faces) -> np.ndarray:
+    """Barycentric coordinates (k, 3) of points ``P`` (k, 3) in the given faces (k,) of ``mesh``.
+
+    Points off the plane of their face are projected onto it first.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    T = mesh.V[mesh.F[np.asarray(faces)]]
+    a, b, c = T[:, 0], T[:, 1], T[:, 2]
+    v0, v1, v2 = b - a, c - a, P - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    denom = d00 * d11 - d01 * d01
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    return np.column_stack([1.0 - v - w, v, w])
+
+
+def interpolate(values, F, faces, bary) -> np.ndarray:
+    """Values (n, d) at vertices, interpolated at (face, barycentric) points: (k, d)."""
+    values = np.asarray(values)
+    return np.einsum("kc,kcd->kd", bary, values[np.asarray(F)[faces]])
+
+
+@dataclass(frozen=True)
+class SurfacePoints:
+    """Points on a mesh surface given as (face, barycentric), with their positions and distances."""
+
+    faces: np.ndarray      # (k,) int64
+    bary: np.ndarray       # (k, 3) float64
+    points: np.ndarray     # (k, 3) float64
+    distance: np.ndarray   # (k,) float64, from the query point
+
+
+def closest_points(P, mesh: Mesh) -> SurfacePoints:
+    """Closest point on ``mesh`` to each query point ``P`` (k, 3), via libigl's AABB tree."""
+    import igl
+
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    sqd, faces, C = igl.point_mesh_squared_distance(P, mesh.V, mesh.F)
+    bary = np.clip(barycentric(C, mesh, faces), 0.0, 1.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return SurfacePoints(faces.astype(np.int64), bary, C, np.sqrt(np.maximum(sqd, 0.0)))

@@ -1,0 +1,121 @@
+"""Accuracy measures. Lengths are in units of the individual's eye width ``w_eye`` (the paper's unit)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import closest_points, interpolate
+from .mesh import Mesh
+
+__all__ = ["landmark_errors", "correspondence_errors", "summary", "fit_residual", "relative_l2",
+           "flipped_triangles", "degenerate_triangles", "gap", "functional_checks", "FUNCTIONAL_CHECKS"]
+
+#: Functional checks on ICT expressions: name -> (expression, ICT vertex a, ICT vertex b, kind).
+#: "ratio": gap in the expression over gap in the neutral; "opening": change of the distance, in w_eye;
+#: "distance": the distance in the expression, in w_eye.
+FUNCTIONAL_CHECKS = {
+    "eyelid_ratio_L": ("eyeBlink_L", 4161, 3768, "ratio"),      # upper lid over lower lid, left eye
+    "eyelid_ratio_R": ("eyeBlink_R", 1961, 1554, "ratio"),
+    "jaw_opening": ("jawOpen", 0, 5518, "opening"),             # upper lip to lower lip
+    "lip_distance_mouthClose": ("mouthClose", 0, 5518, "distance"),
+}
+
+
+def landmark_errors(predicted, true, w_eye: float) -> np.ndarray:
+    """Distance of each predicted landmark (k, 3) from the truth (k, 3), in w_eye: (k,)."""
+    return np.linalg.norm(np.asarray(predicted) - np.asarray(true), axis=1) / w_eye
+
+
+def correspondence_errors(fitted_V, true_positions, covered, w_eye: float, vertices=None) -> np.ndarray:
+    """Per-vertex distance of a fitted generic (n, 3) from the true positions (n, 3), in w_eye.
+
+    Only vertices that are covered (and in ``vertices``, if given) are returned.
+    """
+    mask = np.asarray(covered, dtype=bool).copy()
+    if vertices is not None:
+        sel = np.zeros_like(mask)
+        sel[vertices] = True
+        mask &= sel
+    return np.linalg.norm(np.asarray(fitted_V)[mask] - np.asarray(true_positions)[mask], axis=1) / w_eye
+
+
+def summary(errors, within: float = 0.08) -> dict:
+    """mean, median, p95, max and the fraction of errors at most ``within``."""
+    e = np.asarray(errors, dtype=np.float64)
+    if e.size == 0:
+        return {"mean": float("nan"), "median": float("nan"), "p95": float("nan"), "max": float("nan"),
+                "within": float("nan"), "n": 0}
+    return {"mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+            "max": float(e.max()), "within": float(np.mean(e <= within)), "n": int(e.size)}
+
+
+def fit_residual(fitted: Mesh, target: Mesh, w_eye: float, vertices=None) -> float:
+    """Mean distance from the fitted vertices (or ``vertices`` of them) to the target surface, in w_eye."""
+    P = fitted.V if vertices is None else fitted.V[vertices]
+    return float(closest_points(P, target).distance.mean() / w_eye)
+
+
+def relative_l2(predicted_displacement, true_displacement) -> float:
+    """||predicted - true|| / ||true|| over all vertices (Frobenius)."""
+    den = np.linalg.norm(true_displacement)
+    return float(np.linalg.norm(np.asarray(predicted_displacement) - true_displacement) / den) if den > 0 \
+        else float("nan")
+
+
+def flipped_triangles(mesh: Mesh, reference: Mesh) -> int:
+    """Faces whose normal points against the same face of ``reference`` (same topology)."""
+    return int(np.sum(np.einsum("ij,ij->i", _raw_normals(mesh.V, mesh.F), _raw_normals(reference.V, reference.F)) < 0))
+
+
+def degenerate_triangles(V, F, rtol: float = 1e-12) -> int:
+    """Faces of (V, F) whose doubled area is at most ``rtol`` times the squared bounding-box diagonal."""
+    V = np.asarray(V)
+    area = np.linalg.norm(_raw_normals(V, F), axis=1)
+    return int(np.sum(area <= rtol * np.sum(np.ptp(V, axis=0) ** 2)))
+
+
+def _raw_normals(V, F):
+    V = np.asarray(V)
+    F = np.asarray(F)
+    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+
+
+def gap(positions, F, a, b) -> float:
+    """Distance between two surface points ``a`` and ``b``, each (face, barycentric) on (positions, F)."""
+    pa = interpolate(positions, F, np.array([a[0]]), np.asarray([a[1]]))[0]
+    pb = interpolate(positions, F, np.array([b[0]]), np.asarray([b[1]]))[0]
+    return float(np.linalg.norm(pa - pb))
+
+
+def functional_checks(neutral, expression, F, locate, w_eye: float, checks=FUNCTIONAL_CHECKS) -> dict:
+    """The animator's checks (eyes close, jaw opens, lips meet) on any mesh.
+
+    Parameters
+    ----------
+    neutral : (n, 3) array
+        Neutral vertex positions.
+    expression : callable
+        ``expression(name) -> (n, 3)`` positions of that expression.
+    F : (m, 3) array
+        Triangles of the mesh.
+    locate : callable
+        ``locate(ict_vertex) -> (face, barycentric)`` on this mesh, or None where the mesh does not
+        carry that point (the check is then skipped).
+    w_eye : float
+        The individual's eye width.
+
+    Returns
+    -------
+    dict of str -> float
+        For each check in ``checks`` that can be measured.
+    """
+    out = {}
+    for key, (name, va, vb, kind) in checks.items():
+        a, b = locate(va), locate(vb)
+        if a is None or b is None:
+            continue
+        g_expr = gap(expression(name), F, a, b)
+        g_neutral = gap(neutral, F, a, b)
+        out[key] = (g_expr / g_neutral if kind == "ratio" else
+                    (g_expr - g_neutral) / w_eye if kind == "opening" else g_expr / w_eye)
+    return out

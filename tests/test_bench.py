@@ -1,0 +1,57 @@
+"""The benchmark runs (the CI smoke test), reports unbuilt stages as absent, and writes its page."""
+
+import json
+
+import numpy as np
+
+from facexfer import bench
+from facexfer.cli import main
+
+
+def test_suite_covers_every_variation():
+    specs = bench.suite()
+    assert len(specs) >= 30 and len({s.name for s in specs}) == len(specs)
+    assert max(s.sigma for s in specs) == 2.0
+    assert {s.remesh for s in specs} == {"none", "decimate", "subdivide", "retriangulate"}
+    assert {s.unit for s in specs} == {"mm", "cm", "m"} and {s.region for s in specs} == {"skin", "face"}
+    assert max(s.rotation_deg for s in specs) == 45.0
+    assert any(s.noise for s in specs) and any(s.holes for s in specs) and any(s.ragged for s in specs)
+    assert any(s.anisotropy != (1.0, 1.0, 1.0) for s in specs)
+    assert len(bench.quick_suite()) == 5 and len(bench.scaling_suite()) == 5
+    assert set(bench.PEER_SUBSET) <= {s.name for s in specs}
+
+
+def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--ict-dir", str(ict_dir), "--json", str(out),
+                 "--doc", str(tmp_path / "benchmarks.md")]) == 0
+    text = capsys.readouterr().out
+    for title in ("Targets", "Landmarks", "Fit", "Transfer", "Seconds per stage"):
+        assert title in text
+    results = json.loads(out.read_text())
+    recs = results["individuals"]
+    assert len(recs) == 5
+    for rec in recs:
+        # stages that are not built are "absent", never a number
+        for stage, key in (("landmarks", "first_pass"), ("fit", "ours_true_landmarks"), ("transfer", "pipeline")):
+            assert rec[stage][key] == "absent" or isinstance(rec[stage][key], dict)
+        ideal = rec["landmarks"]["ideal_similarity"]
+        assert 0 < ideal["median"] < 0.5 and len(ideal["per_landmark"]) == 20
+        assert rec["transfer"]["oracle"]["mean_rel_l2"] < rec["transfer"]["naive"]["mean_rel_l2"]
+        assert rec["seconds"]["synth"] > 0
+    ref = results["generic"]["functional"]
+    assert np.isclose(ref["eyelid_ratio_L"], 0.228, atol=1e-3)
+    page = (tmp_path / "benchmarks.md").read_text()
+    assert page.startswith("# Benchmarks") and "| row |" in page and "absent" in page
+
+
+def test_report_rewrites_the_page_from_json(tmp_path):
+    results = {"machine": {"python": "3.11", "platform": "test", "processor": "x"}, "date": "2026-01-01",
+               "paper": bench.PAPER, "within": 0.08, "peak_rss_mb": 1.0, "scaling": [],
+               "generic": {"n_vertices": 3, "w_eye": 1.0,
+                           "functional": {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2, "jaw_opening": 1.4}},
+               "individuals": []}
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(results))
+    assert bench.main(["report", str(path), "--doc", str(tmp_path / "b.md")]) == 0
+    assert "Run on 2026-01-01" in (tmp_path / "b.md").read_text()

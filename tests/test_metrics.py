@@ -1,0 +1,66 @@
+import numpy as np
+import pytest
+
+from facexfer import Mesh, metrics
+
+
+def test_landmark_errors_hand_computed():
+    e = metrics.landmark_errors([[0, 0, 0], [3, 4, 0]], [[0, 0, 1], [0, 0, 0]], w_eye=2.0)
+    assert np.allclose(e, [0.5, 2.5])
+
+
+def test_summary_hand_computed():
+    s = metrics.summary([0.01, 0.02, 0.03, 0.5], within=0.08)
+    assert s["mean"] == pytest.approx(0.14) and s["median"] == pytest.approx(0.025)
+    assert s["within"] == 0.75 and s["max"] == 0.5 and s["n"] == 4
+    assert np.isnan(metrics.summary([])["mean"])
+
+
+def test_correspondence_errors_respect_coverage_and_selection():
+    true = np.zeros((4, 3))
+    fitted = np.array([[1.0, 0, 0], [0, 2, 0], [0, 0, 3], [9, 9, 9]])
+    covered = np.array([True, True, True, False])
+    assert np.allclose(metrics.correspondence_errors(fitted, true, covered, 2.0), [0.5, 1.0, 1.5])
+    assert np.allclose(metrics.correspondence_errors(fitted, true, covered, 2.0, vertices=[1, 3]), [1.0])
+
+
+def test_relative_l2():
+    assert metrics.relative_l2(np.ones((2, 3)), np.ones((2, 3))) == 0.0
+    assert metrics.relative_l2(np.zeros((2, 3)), np.ones((2, 3))) == 1.0
+    assert metrics.relative_l2([[2.0, 0, 0]], [[1.0, 0, 0]]) == 1.0
+
+
+def test_fit_residual_of_a_lifted_plane():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    target = Mesh(V, F)
+    assert metrics.fit_residual(Mesh(V + [0, 0, 0.3], F), target, w_eye=0.5) == pytest.approx(0.6)
+
+
+def test_flipped_and_degenerate_triangles():
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    ref = Mesh(V, F)
+    folded = V.copy()
+    folded[3] = [-0.5, -0.5, 0.0]  # pulls vertex 3 across: face 1 turns over
+    assert metrics.flipped_triangles(Mesh(folded, F), ref) == 1
+    assert metrics.flipped_triangles(ref, ref) == 0
+    squashed = V.copy()
+    squashed[2] = [0.5, 0.0, 0.0]  # face 0 collapses onto a line
+    assert metrics.degenerate_triangles(squashed, F) == 1 and metrics.degenerate_triangles(V, F) == 0
+
+
+def test_functional_checks_on_the_ict_generic(ict_generic):
+    from facexfer.bench import generic_reference
+
+    ref = generic_reference(ict_generic)
+    # the figures quoted for the ICT generic: eyelid gap ratio 0.228 in eyeBlink, jaw opening 1.41 w_eye
+    assert ref["eyelid_ratio_L"] == pytest.approx(0.228, abs=5e-4)
+    assert ref["eyelid_ratio_R"] == pytest.approx(0.228, abs=5e-4)
+    assert ref["jaw_opening"] == pytest.approx(1.41, abs=5e-3)
+    # on the neutral itself every ratio is 1 and the opening 0
+    same = metrics.functional_checks(ict_generic.neutral.V, lambda n: ict_generic.neutral.V, ict_generic.neutral.F,
+                                     lambda v: (int(np.argmax((ict_generic.neutral.F == v).any(1))),
+                                                (ict_generic.neutral.F[np.argmax((ict_generic.neutral.F == v).any(1))] == v).astype(float)),
+                                     ict_generic.w_eye)
+    assert same["eyelid_ratio_L"] == pytest.approx(1.0) and same["jaw_opening"] == pytest.approx(0.0)

@@ -1,0 +1,59 @@
+"""Deformation transfer: identities and equivariance (the oracle of the benchmark stands on these)."""
+
+import numpy as np
+import pytest
+
+from facexfer import Mesh
+from facexfer.geometry import Similarity, rotation_matrix
+from facexfer.transfer import DeformationTransfer, generic_anchors, static_vertices, triangle_frames
+
+from conftest import grid_mesh
+
+
+def test_fourth_vertex_hand_computed():
+    V = np.array([[0.0, 0, 0], [2, 0, 0], [0, 2, 0]])
+    E = triangle_frames(V, np.array([[0, 1, 2]]))[0]
+    # v4 - v1 = n / sqrt(|n|) with n = (0, 0, 4): (0, 0, 2)
+    assert np.allclose(E, [[2, 0, 0], [0, 2, 0], [0, 0, 2]])
+
+
+def test_transfer_onto_the_source_reproduces_the_expression():
+    V, F = grid_mesh(8, 7)
+    X = V.copy()
+    X[20:30, 2] += 0.2 * np.sin(np.arange(10))  # a local "expression"
+    anchors = static_vertices(V, [X], 1e-12)
+    out = DeformationTransfer(V, F, V, anchors=anchors).transfer([X])[0]
+    assert np.abs(out - X).max() < 1e-9
+
+
+def test_ict_generic_onto_itself_reproduces_every_expression(ict_generic):
+    g = ict_generic
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=generic_anchors(g))
+    assert dt.solver.backend == "cholmod" and len(dt.anchors) > 100 and dt.anchors.min() >= 9409  # head and neck
+    out = dt.transfer(list(g.expressions.values()))
+    for (name, X), Y in zip(g.expressions.items(), out):
+        rel = np.linalg.norm(Y - X) / np.linalg.norm(X - g.neutral.V)
+        assert rel < 1e-6, name
+
+
+def test_similarity_of_the_target_moves_the_result_the_same_way(ict_generic):
+    g = ict_generic
+    names = ["jawOpen", "eyeBlink_L", "mouthSmile_R"]
+    sim = Similarity(7.3, rotation_matrix([0.3, -1.0, 0.2], np.radians(44.0)), np.array([12.0, -300.0, 5.0]))
+    fitted = g.neutral.V + 0.05 * np.sin(g.neutral.V)  # not the generic: a different shape
+    a = DeformationTransfer(g.neutral.V, g.neutral.F, fitted, anchors=generic_anchors(g))
+    b = DeformationTransfer(g.neutral.V, g.neutral.F, sim.apply(fitted), anchors=generic_anchors(g))
+    for Ya, Yb in zip(a.transfer([g.expressions[n] for n in names]), b.transfer([g.expressions[n] for n in names])):
+        assert np.abs(Yb - sim.apply(Ya)).max() < 1e-8 * sim.s * np.abs(fitted).max()
+
+
+def test_far_vertices_keep_their_place(ict_generic):
+    g = ict_generic
+    fitted = 1.1 * g.neutral.V
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, fitted, anchors=generic_anchors(g))
+    out = dt.transfer([g.expressions["jawOpen"]])[0]
+    anchors = generic_anchors(g)
+    assert np.array_equal(out[anchors], fitted[anchors]) or np.allclose(out[anchors], fitted[anchors], atol=1e-12)
+    moved = np.linalg.norm(g.expressions["jawOpen"] - g.neutral.V, axis=1)
+    still = moved < 1e-6
+    assert np.abs(out[still] - fitted[still]).max() < 1e-3 * g.w_eye  # no drift of what does not move
