@@ -41,8 +41,12 @@ PAPER = {"seconds": "120-180 s per individual (2.2 GHz Core 2 Duo, ~3.8k vertice
 # -- the suite ---------------------------------------------------------------
 
 def suite() -> list[synth.Spec]:
-    """The full benchmark suite: 35 individuals, every variation, each tagged with its row."""
-    S = synth.Spec
+    """The full benchmark suite: 35 individuals, every variation, each tagged with its row.
+
+    Every target is re-triangulated (about 20k vertices) unless its row is about topology: a target
+    that kept the generic's own tessellation would hand vertex-matching methods the answer.
+    """
+    S = lambda name, **kw: synth.Spec(name, **{"remesh": "retriangulate", "vertices": 20000, **kw})
     out = []
     for i in range(4):
         out.append(S(f"mild-{i}", seed=100 + i, sigma=0.7, row="identity sigma 0.7"))
@@ -57,10 +61,9 @@ def suite() -> list[synth.Spec]:
         out.append(S(f"face-{i}", seed=500 + i, region="face", row="face-only crop"))
     for i in range(2):
         out.append(S(f"decimated-{i}", seed=600 + i, remesh="decimate", vertices=2000, row="decimated ~2k"))
+    out.append(S("same-topology", seed=650, remesh="none", row="generic's own tessellation"))
     out.append(S("subdivided-45k", seed=700, remesh="subdivide", subdivisions=1, row="subdivided ~45k"))
     out.append(S("subdivided-180k", seed=701, remesh="subdivide", subdivisions=2, row="subdivided ~180k"))
-    for i in range(2):
-        out.append(S(f"retri-{i}", seed=800 + i, remesh="retriangulate", vertices=20000, row="re-triangulated ~20k"))
     for i in range(3):
         out.append(S(f"rotated-{i}", seed=900 + i, rotation_deg=45.0, translation=(3.0, -2.0, 5.0),
                      row="rotated 45 deg"))
@@ -70,7 +73,7 @@ def suite() -> list[synth.Spec]:
     for i in range(2):
         out.append(S(f"m-{i}", seed=1100 + i, unit="m", rotation_deg=20.0, translation=(0.3, 1.6, 0.1), row="metres"))
     for i in range(2):
-        out.append(S(f"noisy-{i}", seed=1200 + i, noise=0.01, remesh="retriangulate", vertices=20000, row="noisy"))
+        out.append(S(f"noisy-{i}", seed=1200 + i, noise=0.01, row="noisy"))
     for i in range(2):
         out.append(S(f"holed-{i}", seed=1300 + i, holes=3, row="holes"))
     for i in range(2):
@@ -82,7 +85,7 @@ def quick_suite() -> list[synth.Spec]:
     """Five individuals that between them touch every kind of variation (the CI smoke test)."""
     by_name = {s.name: s for s in suite()}
     return [by_name["mild-0"], by_name["strong-0"], by_name["decimated-0"].with_(unit="mm", rotation_deg=30.0),
-            by_name["holed-0"].with_(noise=0.01, region="face"), by_name["retri-0"].with_(unit="m")]
+            by_name["holed-0"].with_(noise=0.01, region="face"), by_name["rotated-0"].with_(unit="m")]
 
 
 def scaling_suite() -> list[synth.Spec]:

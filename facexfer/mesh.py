@@ -8,7 +8,7 @@ import numpy as np
 
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh"]
+__all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices"]
 
 # A face whose doubled area is below this fraction of the squared bounding-box
 # diagonal has no usable normal or cotangent weights.
@@ -71,9 +71,27 @@ def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
                             f"corners); first at face {f}: {F[f].tolist()}")
 
 
+def edge_counts(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges (e, 2) of triangles ``F`` (sorted pairs) and how many faces share each."""
+    F = np.asarray(F, dtype=np.int64)
+    a = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
+    b = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    n = int(hi.max()) + 1 if len(hi) else 1
+    keys, counts = np.unique(lo * n + hi, return_counts=True)  # 1-D keys: much faster than unique(axis=0)
+    return np.column_stack([keys // n, keys % n]), counts
+
+
+def boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
+    """Mask (n,) of vertices on an edge that only one face has."""
+    edges, counts = edge_counts(F)
+    mask = np.zeros(n, dtype=bool)
+    mask[edges[counts == 1].ravel()] = True
+    return mask
+
+
 def _check_manifold_edges(F: np.ndarray, source: str | None) -> None:
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    uniq, counts = edge_counts(F)
     bad = counts > 2
     if bad.any():
         e = uniq[np.argmax(bad)]

@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from .generic import EYE_CORNERS, GenericModel
 from .geometry import Similarity, closest_points, rotation_matrix
-from .mesh import Mesh
+from .mesh import Mesh, boundary_vertices
 
 __all__ = ["Spec", "Source", "Individual", "make_individual", "UNITS"]
 
@@ -259,9 +259,7 @@ def _ragged(F_t: np.ndarray, keep: np.ndarray, rng, protect: np.ndarray) -> np.n
     keep = keep.copy()
     for _ in range(3):
         F = F_t[keep]
-        edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-        uniq, inv, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-        on_boundary = (counts[inv.reshape(3, -1)] == 1).any(axis=0)
+        on_boundary = boundary_vertices(F, len(protect))[F].any(axis=1)
         drop = on_boundary & (rng.random(len(F)) < 0.5) & ~protect[F].any(axis=1)
         idx = np.flatnonzero(keep)
         keep[idx[drop]] = False
