@@ -12,10 +12,14 @@ from .generic import GenericModel
 from .io import read_mesh, write_mesh
 from .mesh import Mesh, validate_mesh
 from .solver import CholeskySolver, solve_spd
+from .landmarks import Landmarks, detect_landmarks
+from .deform import fit
+from .pipeline import TransferResult, transfer
 
 __version__ = "0.1.0.dev0"
 
 __all__ = [
+    "transfer", "TransferResult", "detect_landmarks", "Landmarks", "fit",
     "Mesh", "validate_mesh", "read_mesh", "write_mesh", "GenericModel", "CholeskySolver", "solve_spd",
     "FacexferError", "MeshError", "MeshFileError", "ModelFileError", "ModelDataError", "SolverError",
     "NotPositiveDefiniteError", "DownloadError",

@@ -29,6 +29,8 @@ import numpy as np
 
 from . import baselines, metrics, synth
 from .geometry import fit_similarity
+from .deform import fit
+from .pipeline import transfer
 from .transfer import DeformationTransfer, generic_anchors
 
 ABSENT = "absent"
@@ -209,7 +211,35 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
         "rel_l2": {n: metrics.relative_l2(orc[n], truth[n]) for n in names},
         "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + orc[n], F, locate, ind.w_eye)}
     rec["transfer"]["oracle"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["oracle"]["rel_l2"].values())))
+
+    # ours: the fit from the true landmarks (the fit's own quality) ...
+    fitted, secs, mem = measure(lambda: fit(generic, ind.target, ind.landmarks), repeats, memory=False)
+    rec["seconds"]["fit_true_landmarks"] = secs
+    rec["fit"]["ours_true_landmarks"] = _fit_figures(fitted, ind, generic, secs)
+    # ... and the whole pipeline, as users get it
+    result, secs, _ = measure(lambda: transfer(generic, ind.target), repeats, memory=False)
+    rec["seconds"]["pipeline"] = secs
+    for stage, t in result.timings.items():
+        rec["seconds"][stage] = t
+    for key, lm in (("first_pass", result.landmarks_first_pass), ("refined", result.landmarks)):
+        e = metrics.landmark_errors(lm.positions, ind.landmarks, ind.w_eye)
+        rec["landmarks"][key] = {**metrics.summary(e, WITHIN), "per_landmark": e.tolist(),
+                                 "low_confidence": lm.low_confidence, "residual": lm.residual}
+    rec["fit"]["ours_detected_landmarks"] = _fit_figures(result.fit, ind, generic, None)
+    pipe = {n: result.expressions[n] - ind.target.V for n in names}
+    rec["transfer"]["pipeline"] = {
+        "rel_l2": {n: metrics.relative_l2(pipe[n], truth[n]) for n in names},
+        "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + pipe[n], F, locate, ind.w_eye),
+        "flipped_or_degenerate": int(sum(metrics.degenerate_triangles(result.expressions[n], F) for n in names))}
+    rec["transfer"]["pipeline"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["pipeline"]["rel_l2"].values())))
     return rec
+
+
+def _fit_figures(fitted, ind, generic, seconds) -> dict:
+    e = metrics.correspondence_errors(fitted.mesh.V, ind.generic_positions, ind.covered, ind.w_eye, NARROW_FACE)
+    covered = NARROW_FACE[ind.covered[NARROW_FACE]]
+    return {**metrics.summary(e), "residual": metrics.fit_residual(fitted.mesh, ind.target, ind.w_eye, covered),
+            "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral), "seconds": seconds}
 
 
 def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=(), repeats: int = 1,
@@ -291,11 +321,14 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         return _pct(v), _pct(_mean([r["fit"][key]["p95"] for r in recs]))
     body = []
     for row, recs in rows.items():
+        ours = [r["fit"]["ours_true_landmarks"] for r in recs]
         body.append([row, *fit(recs, "similarity_only"), *fit(recs, "ours_true_landmarks"),
-                     *fit(recs, "ours_detected_landmarks")])
-    out.append(("Fit: correspondence over the narrow face (mean, p95 in w_eye)",
+                     *fit(recs, "ours_detected_landmarks"),
+                     _pct(_mean([o["residual"] for o in ours])) if ours[0] != ABSENT else ABSENT,
+                     str(max(o["flipped"] for o in ours)) if ours[0] != ABSENT else ABSENT])
+    out.append(("Fit: correspondence over the narrow face (mean, p95 in w_eye), residual, flipped triangles",
                 ["row", "similarity only: mean", "p95", "ours (true lm): mean", "p95", "ours (detected lm): mean",
-                 "p95"], body))
+                 "p95", "residual (true lm)", "flipped (max)"], body))
 
     peer_rows = []
     for rec in results["individuals"]:
@@ -314,6 +347,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         naive_f = [r["transfer"]["naive"]["functional"] for r in recs]
         ict_f = [r["transfer"]["ict_composition"]["functional"] for r in recs]
         oracle_f = [r["transfer"]["oracle"]["functional"] for r in recs]
+        pipe_f = [r["transfer"]["pipeline"]["functional"] for r in recs]
 
         def eyelid(fs):
             return _num(_mean([f.get("eyelid_ratio_L") for f in fs] + [f.get("eyelid_ratio_R") for f in fs]))
@@ -321,9 +355,10 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         def jaw(fs):
             return _num(_mean([f.get("jaw_opening") for f in fs]))
         body.append([row, _pct(_mean([r["transfer"]["naive"]["mean_rel_l2"] for r in recs])),
-                     _pct(_mean([r["transfer"]["oracle"]["mean_rel_l2"] for r in recs])), ABSENT,
-                     eyelid(naive_f), eyelid(oracle_f), eyelid(ict_f), ABSENT,
-                     jaw(naive_f), jaw(oracle_f), jaw(ict_f), ABSENT])
+                     _pct(_mean([r["transfer"]["oracle"]["mean_rel_l2"] for r in recs])),
+                     _pct(_mean([r["transfer"]["pipeline"]["mean_rel_l2"] for r in recs])),
+                     eyelid(naive_f), eyelid(oracle_f), eyelid(ict_f), eyelid(pipe_f),
+                     jaw(naive_f), jaw(oracle_f), jaw(ict_f), jaw(pipe_f)])
     out.append((f"Transfer: expression error (relative L2 of displacement against the ICT composition) and "
                 f"functional checks (generic: eyelid ratio {ref['eyelid_ratio_L']:.3f}/{ref['eyelid_ratio_R']:.3f}, "
                 f"jaw opening {ref['jaw_opening']:.2f} w_eye)",
@@ -333,22 +368,26 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
 
     body = []
     for row, recs in rows.items():
-        body.append([row, _num(_mean([r["seconds"]["synth"] for r in recs]), "{:.2f}"), ABSENT, ABSENT, ABSENT,
+        sec = lambda key: _num(_mean([r["seconds"].get(key) for r in recs]), "{:.2f}")
+        body.append([row, sec("synth"), sec("landmarks (first pass)"), sec("fit_true_landmarks"),
+                     sec("deformation transfer (53 expressions)"), sec("pipeline"),
                      _num(_mean([r["seconds"]["oracle_transfer"] for r in recs]), "{:.3f}"),
                      _num(_mean([r["memory_mb"]["oracle_transfer"] for r in recs]), "{:.0f}"),
                      _num(_mean([r["seconds"]["naive_transfer"] for r in recs]), "{:.3f}"),
                      _num(_mean([r["memory_mb"]["naive_transfer"] for r in recs]), "{:.0f}")])
     out.append(("Seconds per stage (median of repeats, mean over the row) and peak traced memory (MB)",
-                ["row", "make target", "landmarks", "fit", "pipeline transfer", "oracle transfer (53 expr.)",
-                 "oracle MB", "naive transfer", "naive MB"], body))
+                ["row", "make target", "landmarks (first pass)", "fit (10 solves)", "transfer (53 expr.)",
+                 "whole pipeline", "oracle transfer", "oracle MB", "naive transfer", "naive MB"], body))
 
     if results["scaling"]:
+        sec = lambda s, key: _num(s["seconds"].get(key), "{:.2f}")
         out.append(("Scaling: one individual at five sizes (seconds)",
-                    ["vertices", "make target", "landmarks", "fit", "pipeline transfer", "oracle transfer",
-                     "naive transfer"],
-                    [[str(s["n_vertices"]), _num(s["seconds"]["synth"], "{:.2f}"), ABSENT, ABSENT, ABSENT,
-                      _num(s["seconds"]["oracle_transfer"], "{:.3f}"),
-                      _num(s["seconds"]["naive_transfer"], "{:.3f}")] for s in results["scaling"]]))
+                    ["vertices", "landmarks (first pass)", "fit", "landmarks (refinement)", "refit", "transfer",
+                     "interpolation", "whole pipeline"],
+                    [[str(s["n_vertices"]), sec(s, "landmarks (first pass)"), sec(s, "fit"),
+                      sec(s, "landmarks (refinement pass)"), sec(s, "refit"),
+                      sec(s, "deformation transfer (53 expressions)"), sec(s, "interpolation"), sec(s, "pipeline")]
+                     for s in results["scaling"]]))
     return out
 
 
@@ -397,7 +436,9 @@ def write_plot(results, path: Path) -> bool:
         return False
     n = [s["n_vertices"] for s in results["scaling"]]
     fig, ax = plt.subplots(figsize=(6, 4))
-    stages = sorted({k for s in results["scaling"] for k in s["seconds"]})
+    stages = ["landmarks (first pass)", "fit", "landmarks (refinement pass)", "refit",
+              "deformation transfer (53 expressions)", "interpolation", "pipeline"]
+    stages = [k for k in stages if all(k in s["seconds"] for s in results["scaling"])]
     for stage in stages:
         ax.loglog(n, [s["seconds"].get(stage) for s in results["scaling"]], "o-", label=stage)
     ax.set_xlabel("target vertices")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from .errors import FacexferError
+from .generic import FORMAT_VERSION as FORMAT
 
 
 def _ict_build(args) -> int:
@@ -36,14 +37,77 @@ def _bench(args) -> int:
     return run_cli(args)
 
 
-def _demo(args) -> int:
+def _ict_generic(ict_dir=None, identities=False):
+    """The ICT skin generic, built once and cached beside the downloaded model."""
     from . import ict
+    from .generic import GenericModel
 
-    out = args.output
-    folder = ict.locate(args.ict_dir, progress=True)
+    folder = ict.locate(ict_dir, identities=identities, progress=True)
+    cached = ict.default_cache_dir() / "ict-facekit" / ict.COMMIT / f"generic-skin-v{FORMAT}.npz"
+    if ict_dir is None and cached.is_file():
+        try:
+            return GenericModel.load(cached), folder
+        except FacexferError:
+            pass  # rebuild below
     model = ict.load_generic(folder, progress=True)
-    model.save(out / "generic.npz")
-    print(f"wrote {out / 'generic.npz'}: {model!r}")
+    if ict_dir is None:
+        model.save(cached)
+    return model, folder
+
+
+def _load_generic(spec: str, ict_dir):
+    from .generic import GenericModel
+
+    if spec == "ict":
+        return _ict_generic(ict_dir)[0]
+    return GenericModel.load(spec)
+
+
+def _transfer(args) -> int:
+    import time
+
+    from .pipeline import transfer
+
+    start = time.perf_counter()
+    generic = _load_generic(args.generic, args.ict_dir)
+    names = args.expressions.split(",") if args.expressions else None
+    result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True)
+    out = result.save(args.output, format=args.format)
+    lm = result.landmarks
+    print(f"wrote {len(result.expressions)} expressions for {args.target} "
+          f"({result.target.n_vertices} vertices) to {out} in {time.perf_counter() - start:.1f} s"
+          + (f"; warning: {lm.reason}" if lm.low_confidence else ""))
+    return 0
+
+
+def _demo(args) -> int:
+    """The main job on a demo individual that facexfer makes itself from the ICT identity modes."""
+    import time
+
+    from . import ict, synth
+    from .io import write_mesh
+    from .pipeline import transfer
+
+    start = time.perf_counter()
+    out = args.output
+    generic, folder = _ict_generic(args.ict_dir, identities=True)
+    source = synth.Source(generic, ict.load_identity_modes(folder))
+    spec = synth.Spec("demo", seed=7, sigma=1.2, remesh="retriangulate", vertices=20000, rotation_deg=25.0,
+                      rotation_axis=(0.3, 1.0, 0.1), unit="mm", translation=(12.0, 1650.0, -40.0))
+    individual = synth.make_individual(spec, source)
+    out.mkdir(parents=True, exist_ok=True)
+    write_mesh(individual.target, out / "individual.obj")
+    result = transfer(generic, out / "individual.obj", progress=True)
+    result.save(out / "expressions", format="obj")
+    pictures = []
+    try:
+        from .render import render_result
+        pictures = render_result(result, out / "pictures")
+    except ImportError as exc:  # polyscope missing: the expressions are still there
+        print(f"facexfer: no pictures ({exc}); pip install polyscope", file=sys.stderr)
+    print(f"demo: individual {out / 'individual.obj'} ({individual.target.n_vertices} vertices, mm, rotated), "
+          f"{len(result.expressions)} expressions in {out / 'expressions'}, {len(pictures)} pictures in "
+          f"{out / 'pictures'}; {time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -72,6 +136,17 @@ def build_parser() -> argparse.ArgumentParser:
     from .bench import build_parser as bench_parser
     bench_parser(bench)
     bench.set_defaults(func=_bench)
+
+    tr = sub.add_parser("transfer", help="give a face mesh the generic's expressions")
+    tr.add_argument("generic", help="a generic-model .npz, or 'ict' for the ICT Face Model")
+    tr.add_argument("target", type=Path, help="the individual's neutral face (OBJ, PLY, STL, OFF, .gz)")
+    tr.add_argument("-o", "--output", type=Path, required=True, help="output folder (replaced atomically)")
+    tr.add_argument("--expressions", default=None, help="comma-separated names (default: all)")
+    tr.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "off", "glb"],
+                    help="per-expression mesh files (glb: only the glTF with morph targets)")
+    tr.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
+    tr.add_argument("--no-refine", action="store_true", help="skip the second landmark pass")
+    tr.set_defaults(func=_transfer)
 
     demo = sub.add_parser("demo", help="the main job on the ICT model (local copy, else downloaded)")
     demo.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="output folder (out/demo)")

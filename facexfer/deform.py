@@ -109,11 +109,11 @@ class Correspondence:
     Attributes
     ----------
     faces : (n_target,) int64
-        Fitted-generic triangle (-1 where uncovered).
+        Fitted-generic triangle of the closest point.
     bary : (n_target, 3) float64
-        Barycentric coordinates in that triangle (0 where uncovered).
+        Barycentric coordinates in that triangle.
     covered : (n_target,) bool
-        False where no normal-compatible point lies within the bound.
+        False where that point is beyond the bound or fails the 60 degree normal test.
     distance : (n_target,) float64
         Distance to that point, in target units.
     """
@@ -207,16 +207,23 @@ class DeformableModel:
         Solver backend.
     """
 
-    def __init__(self, generic: GenericModel, target: Mesh, landmarks, backend: str = "auto",
-                 max_back_samples: int = 20000, bending: bool = True):
+    def __init__(self, generic: GenericModel, target: Mesh, landmarks=None, backend: str = "auto",
+                 max_back_samples: int = 20000, bending: bool = True, alignment: Similarity | None = None):
         import igl
 
         self.generic, self.target = generic, target
-        P = np.asarray(getattr(landmarks, "positions", landmarks), dtype=np.float64)
-        self.alignment = fit_similarity(generic.landmark_positions(), P)
+        if landmarks is not None:
+            P = np.asarray(getattr(landmarks, "positions", landmarks), dtype=np.float64)
+            self.alignment = fit_similarity(generic.landmark_positions(), P) if alignment is None else alignment
+            w = [np.linalg.norm(P[generic.landmark_index(a)] - P[generic.landmark_index(b)]) for a, b in EYE_CORNERS]
+            self.w_eye = float(np.mean(w))
+        elif alignment is not None:  # no landmarks (the landmark stage's template fit)
+            self.alignment = alignment
+            P = alignment.apply(generic.landmark_positions())
+            self.w_eye = alignment.s * generic.w_eye
+        else:
+            raise ValueError("fit needs landmarks or an alignment")
         # normalised frame: landmark centroid at the origin, target eye width = 1
-        self.w_eye = float(np.mean([np.linalg.norm(P[generic.landmark_index(a)] - P[generic.landmark_index(b)])
-                                    for a, b in EYE_CORNERS]))
         self.origin = P.mean(axis=0)
         self.landmarks = (P - self.origin) / self.w_eye
         F = generic.neutral.F
@@ -320,8 +327,8 @@ class _Tri:
         self.V, self.F = V, F
 
 
-def fit(generic: GenericModel, target: Mesh, landmarks, schedule: Schedule | None = None,
-        backend: str = "auto") -> FitResult:
+def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule | None = None,
+        backend: str = "auto", alignment: Similarity | None = None) -> FitResult:
     """Fit the generic onto the target (the paper's elastic deformable model).
 
     Parameters
@@ -329,7 +336,11 @@ def fit(generic: GenericModel, target: Mesh, landmarks, schedule: Schedule | Non
     generic : GenericModel
     target : Mesh
     landmarks : (k, 3) array_like or Landmarks
-        Landmarks on the target in the generic's landmark order (detected or known).
+        Landmarks on the target in the generic's landmark order (detected or known). The fit starts
+        from the similarity that takes the generic's landmarks onto these.
+    alignment : Similarity, optional
+        Start from this generic -> target similarity instead (with ``landmarks=None`` and ``km = 0``:
+        a landmark-free fit, used by the landmark stage).
     schedule : Schedule, optional
         Annealing weights; default :meth:`Schedule.default`. :meth:`Schedule.paper` gives the paper's.
 
@@ -340,7 +351,8 @@ def fit(generic: GenericModel, target: Mesh, landmarks, schedule: Schedule | Non
         annealing step's positions and weights.
     """
     schedule = schedule or Schedule.default()
-    model = DeformableModel(generic, target, landmarks, backend=backend, bending=any(k > 0 for k in schedule.kb))
+    model = DeformableModel(generic, target, landmarks, backend=backend, bending=any(k > 0 for k in schedule.kb),
+                            alignment=alignment)
     X = model.V0
     steps = []
     for k in range(len(schedule)):
@@ -353,9 +365,12 @@ def fit(generic: GenericModel, target: Mesh, landmarks, schedule: Schedule | Non
 
 
 def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25) -> Correspondence:
-    """Each target vertex on the fitted generic: normal-compatible closest point within ``max_distance`` w_eye.
+    """Each target vertex on the fitted generic.
 
-    Target vertices farther away, or whose normal differs by more than 60 degrees, are uncovered.
+    A vertex is covered when its closest point on the fitted generic is within ``max_distance`` w_eye
+    and the normals there differ by less than 60 degrees. ``faces`` and ``bary`` give that point; for
+    uncovered vertices they give the plain closest point, and ``distance`` its distance (target units),
+    so that stage 4 can fade displacements out with the distance.
     """
     import igl
 
@@ -365,4 +380,4 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
     bary /= bary.sum(axis=1, keepdims=True)
     ok = np.einsum("ij,ij->i", fitted.face_normals()[faces], target.vertex_normals()) > _COS_60
     ok &= dist <= max_distance * w_eye
-    return Correspondence(np.where(ok, faces, -1), np.where(ok[:, None], bary, 0.0), ok, dist)
+    return Correspondence(faces.astype(np.int64), bary, ok, dist)

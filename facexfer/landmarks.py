@@ -1,0 +1,372 @@
+"""Stage 1: landmarks on any individual, in any pose and unit (the paper's Algorithm 1, made robust).
+
+1. **Global pre-alignment** (:func:`prealign`). The paper assumes roughly
+   aligned models; we do not. The target's scale is guessed from its extent,
+   then many rotation (and scale) hypotheses are refined by trimmed,
+   normal-compatible similarity ICP of the generic's face onto the target,
+   coarse to fine; the lowest trimmed residual wins.
+2. **Template fit.** The aligned generic is fitted to the target by the
+   deformable model without landmarks (stiff, closest points only), so that
+   the generic takes the individual's shape before any landmark is read.
+3. **Per-landmark registration** (Algorithm 1). Each landmark's geodesic
+   patch (libigl ``exact_geodesic``, computed once per generic and cached in
+   it) is taken from the fitted model, which looks like the target, and
+   registered rigidly to the target by ICP from 9 starts (no shift and shifts
+   of r/2 in the view plane); closest points must pass a 60 degree normal
+   test; the start with the lowest error wins; the landmark is moved by that
+   transform and snapped to the target.
+
+The same function, given a fitted model, runs step 3 alone: that is the
+refinement pass (the paper's Fig. 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import FacexferError
+from .generic import GenericModel
+from .geometry import Similarity, barycentric, fit_similarity, rotation_matrix
+from .mesh import Mesh, boundary_vertices
+
+__all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
+
+_COS_60 = 0.5
+#: Patch radius in units of the generic's w_eye (the paper: 0.06). Chosen by measurement (docs/method.md).
+DEFAULT_RADIUS = 0.5
+
+
+class LandmarkError(FacexferError, ValueError):
+    """The target cannot carry the landmarks (not a face, or far too small)."""
+
+
+@dataclass
+class Landmarks:
+    """Landmarks found on a target.
+
+    Attributes
+    ----------
+    names : list of str
+    positions : (k, 3) ndarray
+        On the target, in its own frame and unit.
+    faces : (k,) ndarray of int64
+        Target triangle holding each landmark.
+    barycentric : (k, 3) ndarray
+        Barycentric coordinates in that triangle.
+    errors : (k,) ndarray
+        Per-landmark registration error (RMS patch distance, in w_eye).
+    alignment : Similarity
+        Generic -> target similarity found by the pre-alignment.
+    residual : float
+        Trimmed RMS distance of the pre-alignment, in w_eye.
+    low_confidence : bool
+        True when the target does not look like the generic's face (see ``reason``).
+    reason : str
+    """
+
+    names: list
+    positions: np.ndarray
+    faces: np.ndarray
+    barycentric: np.ndarray
+    errors: np.ndarray
+    alignment: Similarity
+    residual: float
+    low_confidence: bool = False
+    reason: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"names": list(self.names), "positions": self.positions.tolist(), "faces": self.faces.tolist(),
+                "barycentric": self.barycentric.tolist(), "errors": self.errors.tolist(),
+                "residual": self.residual, "low_confidence": self.low_confidence, "reason": self.reason}
+
+
+class _Surface:
+    """Fast approximate closest points on a mesh: nearest vertex (k-d tree), then its tangent plane.
+
+    Exact closest points (libigl's AABB) cost about 3 microseconds a query; this costs a tenth of that
+    and is what ICP needs: the projection onto the nearest vertex's tangent plane is within a fraction
+    of an edge length of the surface point. Final snapping uses the exact query.
+    """
+
+    def __init__(self, mesh: Mesh):
+        from scipy.spatial import cKDTree
+
+        self.mesh = mesh
+        self.kd = cKDTree(mesh.V)
+        self.vn = mesh.vertex_normals()
+        self.boundary = boundary_vertices(mesh.F, mesh.n_vertices)
+
+    def closest(self, P):
+        """(distance, nearest vertex, closest point on its tangent plane) for points P (k, 3)."""
+        _, v = self.kd.query(P)
+        n = self.vn[v]
+        C = P - np.einsum("ij,ij->i", P - self.mesh.V[v], n)[:, None] * n
+        return np.linalg.norm(P - C, axis=1), v, C
+
+    def snap(self, P):
+        """Exact closest points: (faces, barycentric, points)."""
+        import igl
+
+        _, faces, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P), self.mesh.V, self.mesh.F)
+        bary = np.clip(barycentric(C, self.mesh, faces), 0, 1)
+        return faces.astype(np.int64), bary / bary.sum(axis=1, keepdims=True), C
+
+
+def _subsample(n: int, count: int, seed: int = 0) -> np.ndarray:
+    idx = np.arange(n)
+    if n > count:
+        idx = np.sort(np.random.default_rng(seed).choice(n, count, replace=False))
+    return idx
+
+
+def _trimmed(d, ok, trim):
+    keep = np.flatnonzero(ok)
+    return keep[np.argsort(d[keep])[: max(3, int(trim * len(d)))]]
+
+
+def _icp_similarity(gen: _Surface, g_idx, tgt: _Surface, t_idx, T: Similarity, iterations: int, trim: float,
+                    tau: float):
+    """Symmetric, trimmed, normal-compatible similarity ICP between generic and target samples.
+
+    Generic points find the target (works when the target has more: neck, shoulders) and target
+    points find the generic (works when the target has less: a face crop); each side keeps its
+    closest ``trim`` fraction of normal-compatible pairs. ``tau`` is in generic units.
+    """
+    err = np.inf
+    P, PN = gen.mesh.V[g_idx], gen.vn[g_idx]
+    Q, QN = tgt.mesh.V[t_idx], tgt.vn[t_idx]
+    for _ in range(iterations):
+        X = T.apply(P)
+        d1, v1, C1 = tgt.closest(X)
+        ok1 = (np.einsum("ij,ij->i", PN @ T.R.T, tgt.vn[v1]) > _COS_60) & (d1 < tau * T.s)
+        Tinv = T.inverse()
+        Y = Tinv.apply(Q)
+        d2, v2, C2 = gen.closest(Y)
+        ok2 = (np.einsum("ij,ij->i", QN @ Tinv.R.T, gen.vn[v2]) > _COS_60) & (d2 < tau)
+        k1, k2 = _trimmed(d1 / T.s, ok1, trim), _trimmed(d2, ok2, trim)
+        if len(k1) < 10 or len(k2) < 10:
+            return T, np.inf
+        err = float(np.sqrt(0.5 * (np.mean((d1[k1] / T.s) ** 2) + np.mean(d2[k2] ** 2))))
+        # pairs in the target frame: (moved generic point, target point)
+        src = np.vstack([X[k1], T.apply(C2[k2])])
+        dst = np.vstack([C1[k1], Q[k2]])
+        T = T.then(fit_similarity(src, dst))
+    return T, err
+
+
+def _rotations() -> list[np.ndarray]:
+    """Rotation hypotheses: identity and 40 degrees about 14 axes (covers 45 degrees anywhere)."""
+    axes = [np.eye(3)[i] * s for i in range(3) for s in (1, -1)]
+    axes += [np.array([a, b, c]) / np.sqrt(3) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
+    return [np.eye(3)] + [rotation_matrix(ax, np.radians(40.0)) for ax in axes]
+
+
+def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = None,
+             _generic: _Surface | None = None) -> tuple[Similarity, float]:
+    """Similarity that takes the generic onto the target, and its trimmed RMS residual in w_eye.
+
+    Works for any rotation up to 45 degrees, any translation and unit, and targets that are a
+    face only or a head with neck and shoulders: hypotheses of rotation (15), scale (2) and
+    placement (2) are refined by a few iterations of symmetric trimmed ICP on small samples;
+    the best four continue on larger samples; the lowest residual wins.
+    """
+    tgt = _target or _Surface(target)
+    gen = _generic or _Surface(generic.neutral)
+    gV = generic.neutral.V
+    g_coarse, g_fine = _subsample(len(gV), 300), _subsample(len(gV), 2000)
+    t_coarse, t_fine = _subsample(target.n_vertices, 300, 1), _subsample(target.n_vertices, 2000, 1)
+    base = np.linalg.norm(np.ptp(target.V, axis=0)) / np.linalg.norm(np.ptp(gV, axis=0))
+    t_centre = target.V.mean(axis=0)
+    g_centre = gV.mean(axis=0)
+    face_centre = generic.landmark_positions().mean(axis=0)
+    hypotheses = []
+    for R in _rotations():
+        for k in (0.6, 1.0):  # a face crop is about 0.6 of a head's extent
+            s = base * k
+            for anchor in (g_centre, face_centre):  # the target's centre is the head's, or the face's
+                hypotheses.append(Similarity(s, R, t_centre - s * (R @ anchor)))
+    w = generic.w_eye
+    scored = sorted((_icp_similarity(gen, g_coarse, tgt, t_coarse, T, 5, 0.6, 2.0 * w)[::-1] for T in hypotheses),
+                    key=lambda e: e[0])
+    best = (np.inf, scored[0][1])
+    for _, T in scored[:4]:
+        T2, err = _icp_similarity(gen, g_fine, tgt, t_fine, T, 20, 0.7, 0.5 * w)
+        if err < best[0]:
+            best = (err, T2)
+    # last, the face alone decides: the back of the head says little about where the features are
+    face = np.flatnonzero(np.linalg.norm(gV - face_centre, axis=1) < 3.0 * w)
+    face = face[_subsample(len(face), 2000, 2)]
+    T, err = best[1], best[0]
+    T_face, _ = _icp_face(gen, face, tgt, T, 15, 0.8, 0.3 * w)
+    return T_face, err / w
+
+
+def _icp_face(gen: _Surface, g_idx, tgt: _Surface, T: Similarity, iterations: int, trim: float, tau: float):
+    """One-sided trimmed similarity ICP of generic points (the face) onto the target."""
+    P, PN = gen.mesh.V[g_idx], gen.vn[g_idx]
+    err = np.inf
+    for _ in range(iterations):
+        X = T.apply(P)
+        d, v, C = tgt.closest(X)
+        ok = (np.einsum("ij,ij->i", PN @ T.R.T, tgt.vn[v]) > _COS_60) & (d < tau * T.s) & ~tgt.boundary[v]
+        keep = _trimmed(d / T.s, ok, trim)
+        if len(keep) < 10:
+            break
+        err = float(np.sqrt(np.mean((d[keep] / T.s) ** 2)))
+        T = T.then(fit_similarity(X[keep], C[keep]))
+    return T, err
+
+
+# -- geodesic patches ----------------------------------------------------------
+
+def _nearest_vertex(generic: GenericModel, k: int) -> int:
+    f = generic.landmark_faces[k]
+    return int(generic.neutral.F[f][np.argmax(generic.landmark_bary[k])])
+
+
+def patches(generic: GenericModel, radius: float = DEFAULT_RADIUS) -> list[np.ndarray]:
+    """Vertex indices of each landmark's geodesic neighbourhood (radius in w_eye), cached in the generic.
+
+    Exact geodesics (libigl ``exact_geodesic``) are computed on the part of the mesh within the
+    same Euclidean radius, which contains the whole geodesic ball, so the result is exact and fast.
+    """
+    import igl
+
+    key = f"landmarks/patches_r{radius:.4f}"
+    if key + "/indices" not in generic.cache:
+        V, F = generic.neutral.V, generic.neutral.F
+        r = radius * generic.w_eye
+        flat, offsets = [], [0]
+        for k in range(len(generic.landmark_names)):
+            src = _nearest_vertex(generic, k)
+            near = np.linalg.norm(V - V[src], axis=1) <= r * 1.01
+            faces = np.flatnonzero(near[F].all(axis=1))
+            sub_v = np.unique(F[faces])
+            remap = np.full(len(V), -1)
+            remap[sub_v] = np.arange(len(sub_v))
+            SF = remap[F[faces]]
+            d = igl.exact_geodesic(V[sub_v], SF, np.array([remap[src]]), np.array([], dtype=np.int64),
+                                   np.arange(len(sub_v)), np.array([], dtype=np.int64))
+            idx = sub_v[np.asarray(d) <= r]
+            flat.append(idx)
+            offsets.append(offsets[-1] + len(idx))
+        generic.cache[key + "/indices"] = np.concatenate(flat).astype(np.int64)
+        generic.cache[key + "/offsets"] = np.array(offsets, dtype=np.int64)
+    flat, off = generic.cache[key + "/indices"], generic.cache[key + "/offsets"]
+    return [flat[off[i]:off[i + 1]] for i in range(len(off) - 1)]
+
+
+def _patch_error(P, N, T: Similarity, target: _Surface, tau: float) -> float:
+    """RMS distance of the moved patch to the target; normal-incompatible or boundary pairs count as tau."""
+    X = T.apply(P)
+    d, v, _ = target.closest(X)
+    ok = (np.einsum("ij,ij->i", N @ T.R.T, target.vn[v]) > _COS_60) & ~target.boundary[v]
+    return float(np.sqrt(np.mean(np.where(ok, np.minimum(d, tau), tau) ** 2)))
+
+
+def _register_patch(P, N, target: _Surface, view: Similarity, shift: float, iterations: int, tau: float):
+    """Algorithm 1 for one landmark: rigid ICP of patch points P (normals N) from 9 starts.
+
+    Returns (error, transform) of the start with the lowest final error, and the error of not moving.
+    """
+    best = (np.inf, Similarity.identity())
+    right, up = view.R[:, 0], view.R[:, 1]  # the generic's x and y axes, in the target frame
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            T = Similarity(1.0, np.eye(3), (dx * right + dy * up) * shift)
+            for _ in range(iterations):
+                X = T.apply(P)
+                d, v, C = target.closest(X)
+                ok = (np.einsum("ij,ij->i", N @ T.R.T, target.vn[v]) > _COS_60) & (d < tau) & ~target.boundary[v]
+                if ok.sum() < 3:
+                    break
+                T = T.then(fit_similarity(X[ok], C[ok], scale=False))
+            err = _patch_error(P, N, T, target, tau)
+            if err < best[0]:
+                best = (err, T)
+    return best[0], best[1], _patch_error(P, N, Similarity.identity(), target, tau)
+
+
+def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius: float = DEFAULT_RADIUS,
+                     iterations: int = 8, alignment: Similarity | None = None, patch_icp: bool | None = None,
+                     accept: float = 0.8) -> Landmarks:
+    """Find the generic's landmarks on ``target``.
+
+    Parameters
+    ----------
+    generic : GenericModel
+    target : Mesh
+    fitted : Mesh or (n, 3) array, optional
+        A model already fitted to the target (generic topology, target frame). Given, the patches
+        are taken from it and only the per-landmark registration runs (the refinement pass).
+        Otherwise the generic is pre-aligned and template-fitted first.
+    radius : float
+        Patch radius in w_eye of the generic.
+    iterations : int
+        ICP iterations per start.
+    alignment : Similarity, optional
+        Skip the global pre-alignment and use this generic -> target similarity.
+    patch_icp : bool, optional
+        Run the per-landmark patch registration (Algorithm 1). Default: only when ``fitted`` is
+        given (the refinement pass). On the first pass the landmarks are read off the template fit:
+        measured on the benchmark, the rigid patch ICP moved them away from the truth more often than
+        towards it (docs/method.md).
+    accept : float
+        A landmark is moved by its patch registration only if that lowers the patch's error to at most
+        ``accept`` times the error of not moving it.
+
+    Returns
+    -------
+    Landmarks
+
+    Raises
+    ------
+    LandmarkError
+        The target is far too small to hold the patches.
+    """
+    tgt = _Surface(target)
+    residual = 0.0
+    if alignment is None:
+        alignment, residual = prealign(generic, target, tgt)
+    w = alignment.s * generic.w_eye  # the eye width in target units, as far as the alignment knows
+    extent = np.linalg.norm(np.ptp(target.V, axis=0))
+    if extent < 2.0 * w:
+        raise LandmarkError(f"target is far too small to hold the landmark patches: its extent is "
+                            f"{extent / w:.2f} eye widths after alignment (a face is about 7)")
+    first = fitted is None
+    if first:
+        fitted = _template_fit(generic, target, alignment)
+    if patch_icp is None:
+        patch_icp = not first
+    FV = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    lm_fitted = generic.landmark_positions(FV)
+    positions, errors = lm_fitted.copy(), np.zeros(len(lm_fitted))
+    if patch_icp:
+        FN = Mesh(FV, generic.neutral.F).vertex_normals()
+        tau = 0.5 * radius * w
+        for k, idx in enumerate(patches(generic, radius)):
+            err, T, err_still = _register_patch(FV[idx], FN[idx], tgt, alignment, 0.5 * radius * w, iterations, tau)
+            if err <= accept * err_still:
+                positions[k] = T.apply(lm_fitted[k])
+            errors[k] = min(err, err_still) / w
+    faces, bary, C = tgt.snap(np.array(positions))
+    low, reason = False, ""
+    if residual > 0.08:
+        low, reason = True, f"pre-alignment residual {residual:.3f} w_eye: the target does not look like the generic's face"
+    return Landmarks(names=list(generic.landmark_names), positions=C, faces=faces.astype(np.int64), barycentric=bary,
+                     errors=np.array(errors), alignment=alignment, residual=residual, low_confidence=low,
+                     reason=reason, extra={"fitted": FV if first else None})
+
+
+def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) -> np.ndarray:
+    """The aligned generic fitted to the target without landmarks: stiff, closest points only."""
+    from .deform import Schedule, fit
+
+    steps = 6
+    schedule = Schedule(ks=tuple(np.geomspace(30.0, 3.0, steps)), kb=(0.0,) * steps,
+                        km=(0.0,) * steps, kc=tuple(np.linspace(300.0, 3000.0, steps)), kc_back=(0.0,) * steps,
+                        max_distance=tuple(np.geomspace(0.5, 0.15, steps)))
+    return fit(generic, target, alignment=alignment, schedule=schedule).mesh.V

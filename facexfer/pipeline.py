@@ -1,0 +1,182 @@
+"""The whole job, in the paper's four steps: landmarks, deformable fit, deformation transfer, interpolation.
+
+    result = facexfer.transfer(generic, target)
+    result.expressions["jawOpen"]        # (n_target, 3), the individual's own vertex order
+    result.save("out/")                   # OBJ per expression, neutral, landmarks.json, expressions.glb
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._files import atomic_folder
+from .deform import Correspondence, FitResult, correspond, fit
+from .errors import FacexferError
+from .generic import GenericModel
+from .interpolate import coverage_weights, interpolate_displacements
+from .io import MESH_FORMATS, read_mesh, write_mesh
+from .landmarks import Landmarks, detect_landmarks
+from .mesh import Mesh
+from .progress import as_progress
+from .transfer import DeformationTransfer, generic_anchors
+
+__all__ = ["transfer", "TransferResult"]
+
+#: Displacements are kept in full within FALLOFF[0] w_eye of the fitted generic and fade out by FALLOFF[1].
+FALLOFF = (0.1, 0.5)
+
+
+@dataclass
+class TransferResult:
+    """Everything the pipeline produced for one individual.
+
+    Attributes
+    ----------
+    target : Mesh
+        The individual's neutral, as given.
+    landmarks, landmarks_first_pass : Landmarks
+        Final landmarks (after the refinement pass, if run) and those of the first pass.
+    deformed : Mesh
+        The fitted generic (generic vertex order, target shape and frame).
+    fit : FitResult
+        With every annealing step (for the viewer and notebooks).
+    correspondence : Correspondence
+        Each target vertex on the fitted generic.
+    expressions : dict of str -> (n_target, 3) ndarray
+        The individual's expressions, absolute positions in the target's vertex order.
+    timings : dict of str -> float
+        Seconds per stage.
+    """
+
+    target: Mesh
+    landmarks: Landmarks
+    landmarks_first_pass: Landmarks
+    deformed: Mesh
+    fit: FitResult
+    correspondence: Correspondence
+    expressions: dict
+    timings: dict = field(default_factory=dict)
+    generic_expressions: dict = field(default_factory=dict, repr=False)
+
+    def save(self, folder: str | os.PathLike, format: str = "obj") -> Path:
+        """Write the individual's expressions to ``folder`` (replaced atomically as a whole).
+
+        Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology
+        and vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb``
+        (the neutral with one morph target per expression), ``landmarks.json``, and ``result.npz``
+        (fit steps, correspondence, fitted generic: what ``facexfer view`` shows).
+        """
+        from .gltf import write_glb
+
+        fmt = format.lower().lstrip(".")
+        if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
+            raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
+                                f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
+        folder = Path(folder)
+        with atomic_folder(folder) as tmp:
+            if fmt != "glb":
+                write_mesh(self.target, tmp / f"neutral.{fmt}")
+                for name, X in self.expressions.items():
+                    write_mesh(self.target.with_vertices(X), tmp / f"{name}.{fmt}")
+            write_glb(tmp / "expressions.glb", self.target.V, self.target.F,
+                      {name: X - self.target.V for name, X in self.expressions.items()})
+            info = {"landmarks": self.landmarks.as_dict(), "landmarks_first_pass": self.landmarks_first_pass.as_dict(),
+                    "timings": self.timings, "expressions": list(self.expressions)}
+            (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
+            np.savez(tmp / "result.npz", target_V=self.target.V, target_F=self.target.F,
+                     deformed_V=self.deformed.V, generic_F=self.deformed.F,
+                     steps_V=np.stack([s["V"] for s in self.fit.steps]),
+                     corr_faces=self.correspondence.faces, corr_bary=self.correspondence.bary,
+                     corr_covered=self.correspondence.covered,
+                     landmarks=self.landmarks.positions, landmarks_first_pass=self.landmarks_first_pass.positions,
+                     expression_names=np.array(list(self.expressions), dtype=np.str_),
+                     expressions=np.stack(list(self.expressions.values())) if self.expressions else np.zeros((0, 0, 3)))
+        return folder
+
+
+def _as_generic(generic) -> GenericModel:
+    if isinstance(generic, GenericModel):
+        return generic
+    return GenericModel.load(generic)
+
+
+def _as_mesh(target) -> Mesh:
+    return target if isinstance(target, Mesh) else read_mesh(target)
+
+
+def transfer(generic, target, expressions=None, refine_landmarks: bool = True, progress=False,
+             landmarks=None) -> TransferResult:
+    """Give ``target`` the expressions of ``generic``.
+
+    Parameters
+    ----------
+    generic : GenericModel or path to its .npz
+    target : Mesh or path to a mesh file
+        The individual's neutral face: any topology, pose and unit.
+    expressions : list of str, optional
+        Expression names (default: all of the generic's).
+    refine_landmarks : bool
+        Run the second landmark pass on the fitted model and refit (the paper's Fig. 5).
+    progress : bool or Progress
+        Print a line per stage with its time.
+    landmarks : (k, 3) array_like, optional
+        Known landmarks on the target (skips detection).
+
+    Returns
+    -------
+    TransferResult
+    """
+    prog = as_progress(progress)
+    generic = _as_generic(generic)
+    target = _as_mesh(target)
+    names = generic.expression_names if expressions is None else list(expressions)
+    unknown = [n for n in names if n not in generic.expressions]
+    if unknown:
+        raise FacexferError(f"unknown expressions {', '.join(unknown)}; the generic has "
+                            f"{', '.join(generic.expression_names)}")
+    # 1. landmarks
+    with prog.stage("landmarks (first pass)"):
+        if landmarks is None:
+            first = detect_landmarks(generic, target)
+        else:
+            first = _given_landmarks(generic, target, landmarks)
+    # 2. elastic deformable model
+    with prog.stage("fit"):
+        fitted = fit(generic, target, first.positions)
+    final = first
+    if refine_landmarks and landmarks is None:
+        with prog.stage("landmarks (refinement pass)"):
+            final = detect_landmarks(generic, target, fitted.mesh, alignment=first.alignment)
+        with prog.stage("refit"):
+            fitted = fit(generic, target, final.positions)
+    # 3. deformation transfer onto the fitted generic, all expressions in one solve
+    with prog.stage(f"deformation transfer ({len(names)} expressions)"):
+        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic))
+        moved = dt.transfer([generic.expressions[n] for n in names])
+        displacements = {n: X - fitted.mesh.V for n, X in zip(names, moved)}
+    # 4. interpolation onto the individual
+    with prog.stage("interpolation"):
+        corr = correspond(fitted.mesh, target, fitted.w_eye)
+        weights = coverage_weights(corr.distance, FALLOFF[0] * fitted.w_eye, FALLOFF[1] * fitted.w_eye)
+        moved_t = interpolate_displacements(displacements, generic.neutral.F, corr, weights)
+        exprs = {n: target.V + D for n, D in moved_t.items()}
+    return TransferResult(target=target, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
+                          fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
+                          generic_expressions=displacements)
+
+
+def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:
+    from .geometry import closest_points, fit_similarity
+
+    P = np.asarray(positions, dtype=np.float64)
+    if P.shape != (len(generic.landmark_names), 3):
+        raise FacexferError(f"landmarks must have shape ({len(generic.landmark_names)}, 3) "
+                            f"(one per generic landmark: {', '.join(generic.landmark_names)}); got {P.shape}")
+    hit = closest_points(P, target)
+    return Landmarks(names=list(generic.landmark_names), positions=hit.points, faces=hit.faces, barycentric=hit.bary,
+                     errors=np.zeros(len(P)), alignment=fit_similarity(generic.landmark_positions(), P), residual=0.0)

@@ -1,0 +1,67 @@
+"""Headless pictures of a result through polyscope (EGL with Mesa works without a screen).
+
+Pictures of the ICT model or of results made from it carry its license: the ICT Face Model is
+MIT-licensed, Copyright (c) 2020 USC Institute for Creative Technologies.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ._files import atomic_folder
+
+__all__ = ["render_result", "init_headless", "DEFAULT_EXPRESSIONS"]
+
+DEFAULT_EXPRESSIONS = ("jawOpen", "eyeBlink_L", "eyeBlink_R", "mouthSmile_L", "mouthSmile_R", "browInnerUp_L",
+                       "mouthPucker", "cheekPuff_L")
+_SKIN = (0.86, 0.72, 0.64)
+_started = False
+
+
+def init_headless(backend: str = "openGL3_egl"):
+    """Start polyscope once per process without a window (``openGL_mock`` for logic-only tests)."""
+    global _started
+    import polyscope as ps
+
+    if not _started:
+        ps.set_allow_headless_backends(True)
+        ps.set_program_name("facexfer")
+        ps.set_verbosity(0)
+        ps.init(backend)
+        ps.set_ground_plane_mode("none")
+        ps.set_window_size(900, 900)
+        _started = True
+    return ps
+
+
+def _camera(ps, centre, view, up, distance):
+    ps.look_at_dir(tuple(centre + view * distance), tuple(centre), tuple(up))
+
+
+def render_result(result, folder, expressions=DEFAULT_EXPRESSIONS, backend: str = "openGL3_egl") -> list[Path]:
+    """PNG pictures of the individual: neutral, then each expression, seen from the front.
+
+    Returns the paths written (the folder is replaced atomically).
+    """
+    ps = init_headless(backend)
+    R = result.landmarks.alignment.R
+    centre = result.landmarks.positions.mean(axis=0)
+    view, up = R @ np.array([0.0, 0.0, 1.0]), R @ np.array([0.0, 1.0, 0.0])
+    distance = 11.0 * result.fit.w_eye
+    names = ["neutral"] + [n for n in expressions if n in result.expressions]
+    folder = Path(folder)
+    written = []
+    with atomic_folder(folder) as tmp:
+        ps.remove_all_structures()
+        mesh = ps.register_surface_mesh("individual", result.target.V, result.target.F, color=_SKIN,
+                                        smooth_shade=True)
+        for name in names:
+            V = result.target.V if name == "neutral" else result.expressions[name]
+            mesh.update_vertex_positions(V)
+            _camera(ps, centre, view, up, distance)
+            ps.screenshot(str(tmp / f"{name}.png"), transparent_bg=False)
+            written.append(folder / f"{name}.png")
+        ps.remove_all_structures()
+    return written
