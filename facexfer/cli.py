@@ -18,9 +18,19 @@ def _ict_build(args) -> int:
     else:
         folder = ict.locate(download=True, progress=True) if not args.download else ict.fetch(progress=True)
     model = ict.load_generic(folder, region=args.region, progress=True)
+    _precompute(model)
     model.save(args.output)
     print(f"wrote {args.output}: {model!r} from {folder}")
     return 0
+
+
+def _precompute(model) -> None:
+    """Store the landmark patches (exact geodesics) in the model, so no target pays for them."""
+    from .landmarks import patches
+    from .progress import Progress
+
+    with Progress(True).stage("landmark patches (exact geodesics)"):
+        patches(model)
 
 
 def _ict_fetch(args) -> int:
@@ -50,6 +60,7 @@ def _ict_generic(ict_dir=None, identities=False):
         except FacexferError:
             pass  # rebuild below
     model = ict.load_generic(folder, progress=True)
+    _precompute(model)
     if ict_dir is None:
         model.save(cached)
     return model, folder

@@ -34,6 +34,10 @@ from .mesh import Mesh, boundary_vertices
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
 _COS_60 = 0.5
+#: Fewer target vertices than this cannot hold 20 landmark patches.
+MIN_VERTICES = 300
+#: A pre-alignment residual above this (w_eye) flags the target as not looking like the generic's face.
+MAX_RESIDUAL = 0.15
 #: Patch radius in units of the generic's w_eye (the paper: 0.06). Chosen by measurement (docs/method.md).
 DEFAULT_RADIUS = 0.5
 
@@ -200,8 +204,8 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     face = np.flatnonzero(np.linalg.norm(gV - face_centre, axis=1) < 3.0 * w)
     face = face[_subsample(len(face), 2000, 2)]
     T, err = best[1], best[0]
-    T_face, _ = _icp_face(gen, face, tgt, T, 15, 0.8, 0.3 * w)
-    return T_face, err / w
+    T_face, err_face = _icp_face(gen, face, tgt, T, 30, 0.8, 0.3 * w)
+    return T_face, max(err, err_face) / w if np.isfinite(err_face) else err / w
 
 
 def _icp_face(gen: _Surface, g_idx, tgt: _Surface, T: Similarity, iterations: int, trim: float, tau: float):
@@ -327,6 +331,9 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     LandmarkError
         The target is far too small to hold the patches.
     """
+    if target.n_vertices < MIN_VERTICES:
+        raise LandmarkError(f"target has only {target.n_vertices} vertices: far too few to hold the landmark "
+                            f"patches (at least {MIN_VERTICES} expected; a face scan has thousands)")
     tgt = _Surface(target)
     residual = 0.0
     if alignment is None:
@@ -354,8 +361,9 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
             errors[k] = min(err, err_still) / w
     faces, bary, C = tgt.snap(np.array(positions))
     low, reason = False, ""
-    if residual > 0.08:
-        low, reason = True, f"pre-alignment residual {residual:.3f} w_eye: the target does not look like the generic's face"
+    if residual > MAX_RESIDUAL:
+        low, reason = True, (f"pre-alignment residual {residual:.3f} w_eye (over {MAX_RESIDUAL}): the target does "
+                             f"not look like the generic's face; check the landmarks")
     return Landmarks(names=list(generic.landmark_names), positions=C, faces=faces.astype(np.int64), barycentric=bary,
                      errors=np.array(errors), alignment=alignment, residual=residual, low_confidence=low,
                      reason=reason, extra={"fitted": FV if first else None})

@@ -34,6 +34,44 @@ def test_module_entry_point_help():
     assert result.returncode == 0 and "ict" in result.stdout and "demo" in result.stdout
 
 
-def test_demo_writes_the_generic(ict_dir, tmp_path, capsys):
-    assert main(["demo", "-o", str(tmp_path / "demo"), "--ict-dir", str(ict_dir)]) == 0
-    assert GenericModel.load(tmp_path / "demo" / "generic.npz").neutral.n_vertices == 11248
+def test_demo_leaves_expressions_and_pictures(ict_dir, tmp_path, capsys):
+    from facexfer import read_mesh
+    from facexfer.gltf import read_glb
+
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--ict-dir", str(ict_dir)]) == 0
+    individual = read_mesh(out / "individual.obj")
+    names = ict.EXPRESSIONS
+    for name in ("neutral",) + names:
+        m = read_mesh(out / "expressions" / f"{name}.obj")
+        assert np.array_equal(m.F, individual.F)  # the individual's own topology and vertex order
+    assert list(read_glb(out / "expressions" / "expressions.glb")["targets"]) == list(names)
+    pictures = sorted(p.name for p in (out / "pictures").glob("*.png"))
+    assert "neutral.png" in pictures and "jawOpen.png" in pictures
+    assert "demo:" in capsys.readouterr().out
+
+
+def test_transfer_command(ict_dir, ict_generic, tmp_path, capsys):
+    from facexfer import read_mesh, write_mesh
+
+    model = ict_generic.save(tmp_path / "generic.npz")
+    target = write_mesh(ict_generic.neutral, tmp_path / "me.ply")
+    out = tmp_path / "out"
+    assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "jawOpen,eyeBlink_L",
+                 "--format", "ply"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["expressions.glb", "eyeBlink_L.ply", "jawOpen.ply",
+                                                      "landmarks.json", "neutral.ply", "result.npz"]
+    err = capsys.readouterr().err
+    for stage in ("landmarks (first pass)", "fit", "deformation transfer (2 expressions)", "interpolation"):
+        assert f"[facexfer] {stage}:" in err
+    jaw = read_mesh(out / "jawOpen.ply")
+    assert np.linalg.norm(jaw.V - ict_generic.neutral.V, axis=1).max() > 0.5  # the mouth opened
+
+
+def test_transfer_command_failure_is_one_line(ict_generic, tmp_path, capsys):
+    model = ict_generic.save(tmp_path / "generic.npz")
+    out = tmp_path / "out"
+    assert main(["transfer", str(model), str(tmp_path / "missing.obj"), "-o", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"facexfer: error: {tmp_path / 'missing.obj'}: no such file"] and not out.exists()
+    assert main(["transfer", str(model), str(model), "-o", str(out), "--expressions", "frown"]) == 1

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from facexfer import Mesh, detect_landmarks, metrics, read_mesh, synth
+from facexfer.geometry import Similarity, rotation_matrix
+from facexfer.landmarks import LandmarkError, patches, prealign
+
+from conftest import grid_mesh
+
+
+@pytest.fixture(scope="module")
+def source(ict_dir):
+    return synth.Source.from_ict(ict_dir)
+
+
+def sphere(radius=90.0):
+    import igl
+
+    V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
+    F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    V, F = igl.upsample(V, F, 5)
+    return Mesh(radius * V / np.linalg.norm(V, axis=1, keepdims=True), F)
+
+
+def test_patches_are_geodesic_balls_cached_in_the_generic(ict_generic, tmp_path):
+    from facexfer import GenericModel
+
+    P = patches(ict_generic, 0.5)
+    V = ict_generic.neutral.V
+    assert len(P) == 20 and all(len(p) >= 20 for p in P)
+    lm = ict_generic.landmark_positions()
+    for k, idx in enumerate(P):
+        # geodesic distance is at least the Euclidean one: every patch vertex is within the radius
+        assert np.linalg.norm(V[idx] - lm[k], axis=1).max() <= 0.5 * ict_generic.w_eye * 1.02
+    assert "landmarks/patches_r0.5000/indices" in ict_generic.cache
+    back = GenericModel.load(ict_generic.save(tmp_path / "g.npz"))
+    assert all(np.array_equal(a, b) for a, b in zip(patches(back, 0.5), P))
+
+
+def test_prealign_recovers_pose_and_unit(ict_generic):
+    g = ict_generic
+    sim = Similarity(10.0, rotation_matrix([1.0, 0.5, -0.2], np.radians(45.0)), np.array([40.0, 1500.0, -80.0]))
+    T, residual = prealign(g, Mesh(sim.apply(g.neutral.V), g.neutral.F))
+    assert residual < 0.06  # trimmed RMS of the coarse-to-fine ICP, in w_eye
+    assert T.s == pytest.approx(10.0, rel=2e-3) and np.abs(T.R - sim.R).max() < 0.02
+    assert np.linalg.norm(T.apply(g.landmark_positions()) - sim.apply(g.landmark_positions()), axis=1).max() \
+        < 0.02 * 10.0 * g.w_eye
+
+
+@pytest.mark.parametrize("changes", [dict(), dict(rotation_deg=45.0, unit="mm", translation=(5.0, 900.0, 30.0)),
+                                     dict(unit="m", region="face"), dict(holes=3, noise=0.01)])
+def test_detection_on_individuals(source, changes):
+    spec = synth.Spec("lm", seed=101, sigma=0.7, remesh="retriangulate", vertices=15000, **changes)
+    ind = synth.make_individual(spec, source)
+    L = detect_landmarks(source.generic, ind.target)
+    e = metrics.landmark_errors(L.positions, ind.landmarks, ind.w_eye)
+    assert np.median(e) < 0.08 and not L.low_confidence, (np.median(e), L.reason)
+    # landmarks lie on the target, and faces/barycentrics say where
+    on = np.einsum("kc,kcd->kd", L.barycentric, ind.target.V[ind.target.F[L.faces]])
+    assert np.allclose(on, L.positions, atol=1e-9 * ind.w_eye * 1e3)
+
+
+def test_detection_is_deterministic(source):
+    ind = synth.make_individual(synth.Spec("d", seed=5, remesh="decimate", vertices=3000), source)
+    a = detect_landmarks(source.generic, ind.target)
+    b = detect_landmarks(source.generic, ind.target)
+    assert np.array_equal(a.positions, b.positions)
+
+
+def test_not_a_face_is_flagged(ict_generic):
+    L = detect_landmarks(ict_generic, sphere())
+    assert L.low_confidence and "does not look like the generic's face" in L.reason
+    V, F = grid_mesh(30, 30)
+    L = detect_landmarks(ict_generic, Mesh(200 * V, F))
+    assert L.low_confidence
+
+
+def test_far_too_small_target_is_an_error(ict_generic):
+    V, F = grid_mesh(6, 5)
+    with pytest.raises(LandmarkError, match="target has only 30 vertices: far too few to hold the landmark patches"):
+        detect_landmarks(ict_generic, Mesh(V, F))
+
+
+def test_real_scan_is_not_flagged(ict_generic, scans_dir):
+    L = detect_landmarks(ict_generic, read_mesh(scans_dir / "niosh" / "NIOSH_medium_20k.stl"))
+    assert not L.low_confidence
+    assert 8.0 < L.alignment.s < 12.0  # centimetres to millimetres, give or take the head's size

@@ -1,0 +1,134 @@
+"""The whole job: identities, equivariance, outputs, robustness to topology, inputs left unchanged."""
+
+import json
+
+import numpy as np
+import pytest
+
+import facexfer
+from facexfer import FacexferError, Mesh, metrics, synth
+from facexfer.geometry import Similarity, rotation_matrix
+from facexfer import gltf
+from facexfer.gltf import read_glb
+
+NAMES = ["jawOpen", "eyeBlink_L", "eyeBlink_R", "mouthSmile_L", "mouthClose"]
+
+
+@pytest.fixture(scope="module")
+def source(ict_dir):
+    return synth.Source.from_ict(ict_dir)
+
+
+def rel(a, b, base):
+    return np.linalg.norm(a - b) / np.linalg.norm(b - base)
+
+
+def test_transfer_onto_the_generic_itself_gives_its_expressions(ict_generic):
+    g = ict_generic
+    r = facexfer.transfer(g, g.neutral, landmarks=g.landmark_positions())
+    assert np.abs(r.deformed.V - g.neutral.V).max() <= 1e-9 * np.abs(g.neutral.V).max()
+    for name in g.expression_names:
+        assert rel(r.expressions[name], g.expressions[name], g.neutral.V) < 1e-6, name
+
+
+def test_similar_target_gives_similar_expressions(ict_generic):
+    g = ict_generic
+    sim = Similarity(10.0, rotation_matrix([0.2, 1.0, -0.3], np.radians(40)), np.array([100.0, 1500.0, -20.0]))
+    target = Mesh(sim.apply(g.neutral.V), g.neutral.F)
+    r = facexfer.transfer(g, target, expressions=NAMES, landmarks=sim.apply(g.landmark_positions()))
+    for name in NAMES:
+        assert rel(r.expressions[name], sim.apply(g.expressions[name]), target.V) < 1e-6, name
+
+
+def test_detected_pipeline_on_the_generic_is_close(ict_generic):
+    g = ict_generic
+    r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"])
+    e = metrics.landmark_errors(r.landmarks.positions, g.landmark_positions(), g.w_eye)
+    assert np.median(e) < 0.03 and not r.landmarks.low_confidence
+    assert rel(r.expressions["jawOpen"], g.expressions["jawOpen"], g.neutral.V) < 0.1
+    assert set(r.timings) >= {"landmarks (first pass)", "fit", "landmarks (refinement pass)", "refit",
+                              "deformation transfer (1 expressions)", "interpolation"}
+
+
+@pytest.mark.parametrize("spec", [
+    synth.Spec("fewer", seed=21, sigma=0.7, remesh="decimate", vertices=2000),
+    synth.Spec("more", seed=22, sigma=0.7, remesh="subdivide", subdivisions=1, unit="mm", rotation_deg=30.0),
+])
+def test_many_more_or_far_fewer_vertices(source, spec):
+    ind = synth.make_individual(spec, source)
+    before = ind.target.V.copy()
+    r = facexfer.transfer(source.generic, ind.target, expressions=NAMES, landmarks=ind.landmarks)
+    assert np.array_equal(ind.target.V, before)  # input unchanged
+    for name in NAMES:
+        X = r.expressions[name]
+        assert X.shape == ind.target.V.shape and np.isfinite(X).all()
+        assert metrics.relative_l2(X - ind.target.V, ind.expression_displacement(name)) < 0.35, name
+    assert metrics.degenerate_triangles(r.expressions["jawOpen"], ind.target.F) == 0
+
+
+def test_expressions_do_not_drift_and_eyes_close_and_mouth_opens(source):
+    ind = synth.make_individual(synth.Spec("mild", seed=23, sigma=0.7, remesh="retriangulate", vertices=15000), source)
+    g = source.generic
+    r = facexfer.transfer(g, ind.target, expressions=NAMES, landmarks=ind.landmarks)
+    # the back of the head (far from every expression) keeps its place
+    still = np.linalg.norm(ind.to_target(np.max([np.linalg.norm(X - g.neutral.V, axis=1)
+                                                  for X in g.expressions.values()], axis=0)[:, None]), axis=1) == 0
+    assert still.sum() > 100
+    for name in NAMES:
+        assert np.abs(r.expressions[name][still] - ind.target.V[still]).max() < 1e-3 * ind.w_eye
+    from facexfer.bench import _locator, generic_reference
+    f = metrics.functional_checks(ind.target.V, lambda n: r.expressions[n], ind.target.F, _locator(ind, g), ind.w_eye)
+    ref = generic_reference(g)
+    for key in ("eyelid_ratio_L", "eyelid_ratio_R", "jaw_opening"):
+        assert abs(f[key] - ref[key]) <= 0.15 * ref[key], (key, f[key], ref[key])
+
+
+def test_save_writes_every_output_atomically(ict_generic, tmp_path, monkeypatch):
+    g = ict_generic
+    r = facexfer.transfer(g, g.neutral, expressions=["jawOpen", "mouthClose"], landmarks=g.landmark_positions())
+    out = r.save(tmp_path / "out")
+    assert sorted(p.name for p in out.iterdir()) == ["expressions.glb", "jawOpen.obj", "landmarks.json",
+                                                      "mouthClose.obj", "neutral.obj", "result.npz"]
+    jaw = facexfer.read_mesh(out / "jawOpen.obj")
+    assert np.array_equal(jaw.V, r.expressions["jawOpen"]) and np.array_equal(jaw.F, g.neutral.F)
+    glb = read_glb(out / "expressions.glb")
+    assert np.allclose(glb["positions"], g.neutral.V.astype(np.float32))
+    assert np.array_equal(glb["indices"], g.neutral.F)
+    assert list(glb["targets"]) == ["jawOpen", "mouthClose"]
+    assert np.allclose(glb["targets"]["jawOpen"], (r.expressions["jawOpen"] - g.neutral.V).astype(np.float32), atol=1e-6)
+    info = json.loads((out / "landmarks.json").read_text())
+    assert info["landmarks"]["names"] == g.landmark_names and len(info["landmarks"]["positions"]) == 20
+
+    monkeypatch.setattr(gltf, "write_glb", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
+    with pytest.raises(OSError, match="disk full"):
+        r.save(tmp_path / "out")  # the old folder survives whole
+    with pytest.raises(OSError, match="disk full"):
+        r.save(tmp_path / "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert (tmp_path / "out" / "jawOpen.obj").is_file()
+
+
+def test_glb_is_valid_gltf(tmp_path):
+    from facexfer.gltf import write_glb
+
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    path = write_glb(tmp_path / "t.glb", V, np.array([[0, 1, 2]]), {"up": np.array([[0, 0, 1.0]] * 3)})
+    data = path.read_bytes()
+    assert data[:4] == b"glTF" and len(data) % 4 == 0
+    doc = read_glb(path)["json"]
+    assert doc["asset"]["version"] == "2.0" and doc["meshes"][0]["extras"]["targetNames"] == ["up"]
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["targets"][0]["POSITION"]]
+    assert acc["min"] == [0, 0, 1] and acc["max"] == [0, 0, 1]  # glTF requires bounds on morph positions
+
+
+def test_bad_inputs(ict_generic, tmp_path):
+    g = ict_generic
+    with pytest.raises(FacexferError, match="unknown expressions frown"):
+        facexfer.transfer(g, g.neutral, expressions=["frown"])
+    with pytest.raises(FacexferError, match=r"landmarks must have shape \(20, 3\)"):
+        facexfer.transfer(g, g.neutral, landmarks=np.zeros((3, 3)))
+    with pytest.raises(facexfer.MeshFileError, match="no such file"):
+        facexfer.transfer(g, tmp_path / "nobody.obj")
+    r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    with pytest.raises(FacexferError, match="unknown output format 'fbx'"):
+        r.save(tmp_path / "x", format="fbx")
