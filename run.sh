@@ -3,6 +3,8 @@
 #
 #   ./run.sh demo [ARGS]   the main job (see README)
 #   ./run.sh test [ARGS]   the test suite (what CI runs)
+#   ./run.sh bench [ARGS]  the full benchmark with its peers (installs the [bench] extras), writes
+#                          docs/benchmarks.md
 #   ./run.sh setup         set-up only
 #
 # Environment: FACEXFER_VENV (default .venv), PYTHON (default python3).
@@ -51,5 +53,9 @@ case "$task" in
   setup) system_packages; python_env ;;
   test) system_packages; python_env; exec "$VENV/bin/python" -m pytest "$@" ;;
   demo) system_packages; python_env; exec "$VENV/bin/facexfer" demo "$@" ;;
-  *) echo "usage: ./run.sh demo|test|setup [ARGS]" >&2; exit 2 ;;
+  bench)
+    system_packages; python_env
+    "$VENV/bin/python" -m pip install -q -e ".[test,bench]"
+    exec "$VENV/bin/facexfer" bench --json out/bench.json --doc docs/benchmarks.md "$@" ;;
+  *) echo "usage: ./run.sh demo|test|bench|setup [ARGS]" >&2; exit 2 ;;
 esac

@@ -243,7 +243,7 @@ def _fit_figures(fitted, ind, generic, seconds) -> dict:
 
 
 def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=(), repeats: int = 1,
-        log=print) -> dict:
+        scaling_repeats: int = 3, log=print) -> dict:
     results = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
                            "processor": platform.processor() or platform.machine()},
                "date": time.strftime("%Y-%m-%d"), "paper": PAPER, "within": WITHIN,
@@ -257,7 +257,7 @@ def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=
         results["individuals"].append(rec)
         log(f"  [{i}/{len(specs)}] {spec.name}: {rec['n_vertices']} vertices, {time.perf_counter() - start:.1f} s")
     for spec in scaling:
-        rec = run_individual(spec, source, (), repeats)
+        rec = run_individual(spec, source, (), scaling_repeats)
         results["scaling"].append({"name": spec.name, "n_vertices": rec["n_vertices"], "seconds": rec["seconds"],
                                    "memory_mb": rec["memory_mb"]})
         log(f"  scaling {spec.name}: {rec['n_vertices']} vertices")
@@ -375,13 +375,14 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                      _num(_mean([r["memory_mb"]["oracle_transfer"] for r in recs]), "{:.0f}"),
                      _num(_mean([r["seconds"]["naive_transfer"] for r in recs]), "{:.3f}"),
                      _num(_mean([r["memory_mb"]["naive_transfer"] for r in recs]), "{:.0f}")])
-    out.append(("Seconds per stage (median of repeats, mean over the row) and peak traced memory (MB)",
+    out.append(("Seconds per stage (one run each, mean over the row; the scaling table has medians of repeats) "
+                "and peak traced memory (MB)",
                 ["row", "make target", "landmarks (first pass)", "fit (10 solves)", "transfer (53 expr.)",
                  "whole pipeline", "oracle transfer", "oracle MB", "naive transfer", "naive MB"], body))
 
     if results["scaling"]:
         sec = lambda s, key: _num(s["seconds"].get(key), "{:.2f}")
-        out.append(("Scaling: one individual at five sizes (seconds)",
+        out.append(("Scaling: one individual at five sizes (seconds, median of repeats)",
                     ["vertices", "landmarks (first pass)", "fit", "landmarks (refinement)", "refit", "transfer",
                      "interpolation", "whole pipeline"],
                     [[str(s["n_vertices"]), sec(s, "landmarks (first pass)"), sec(s, "fit"),
@@ -393,6 +394,10 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
 
 def format_text(results) -> str:
     lines = []
+    if "loading" in results:
+        lo = results["loading"]
+        lines += [f"Loading the ICT generic: from the FaceXModel folder {lo['ict_folder_seconds']:.2f} s, "
+                  f"from the .npz {lo['npz_seconds']:.3f} s (medians of 3)", ""]
     for title, header, body in tables(results):
         widths = [max(len(str(x)) for x in col) for col in zip(header, *body)]
         lines.append(title)
@@ -413,6 +418,10 @@ def format_markdown(results, plot_name: str | None = None) -> str:
            f"{len(results['individuals'])} individuals.", "",
            "The paper's figures, for comparison: " + "; ".join(f"{k}: {v}" for k, v in results["paper"].items()) + ".",
            ""]
+    if "loading" in results:
+        lo = results["loading"]
+        out += [f"Loading the ICT generic: from the FaceXModel folder {lo['ict_folder_seconds']:.2f} s, from the "
+                f".npz {lo['npz_seconds']:.3f} s (medians of 3).", ""]
     for title, header, body in tables(results):
         out += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         out += ["| " + " | ".join(str(c) for c in row) + " |" for row in body]
@@ -470,7 +479,8 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--json", type=Path, default=None, help="write every figure to this JSON file")
     parser.add_argument("--doc", type=Path, default=None, help="write the benchmark page (markdown + plot)")
     parser.add_argument("--no-peers", action="store_true", help="skip MeshMonk and trimesh")
-    parser.add_argument("--repeats", type=int, default=None, help="timing repeats (default 3, quick 1)")
+    parser.add_argument("--repeats", type=int, default=1, help="timing repeats per suite individual (default 1)")
+    parser.add_argument("--scaling-repeats", type=int, default=3, help="timing repeats per scaling size (default 3)")
     parser.add_argument("--only", default=None, help="comma-separated individual names")
     parser.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder with identities")
     return parser
@@ -488,10 +498,26 @@ def main(argv=None) -> int:
     return run_cli(build_parser().parse_args(argv))
 
 
+def measure_loading(ict_dir=None, repeats: int = 3) -> dict:
+    """Seconds to build the ICT generic from its FaceXModel folder and to load it from the .npz (medians)."""
+    import tempfile
+
+    from . import ict
+    from .generic import GenericModel
+
+    folder = ict.locate(ict_dir)
+    model, from_folder, _ = measure(lambda: ict.load_generic(folder), repeats, memory=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = model.save(Path(tmp) / "generic.npz")
+        _, from_npz, _ = measure(lambda: GenericModel.load(path), repeats, memory=False)
+    return {"ict_folder_seconds": from_folder, "npz_seconds": from_npz}
+
+
 def run_cli(args) -> int:
     start = time.perf_counter()
     print("facexfer bench: loading the ICT model and its identity modes", file=sys.stderr)
     source = synth.Source.from_ict(args.ict_dir)
+    loading = measure_loading(args.ict_dir)
     specs = quick_suite() if args.quick else suite()
     if args.only:
         wanted = set(args.only.split(","))
@@ -499,9 +525,9 @@ def run_cli(args) -> int:
         specs = list({s.name: s for s in specs}.values())
     peers = () if (args.quick or args.no_peers) else baselines.PEERS
     scaling = () if (args.quick or args.only) else scaling_suite()
-    repeats = args.repeats or (1 if args.quick else 3)
-    results = run(specs, source, peers=peers, scaling=scaling, repeats=repeats,
-                  log=lambda m: print(m, file=sys.stderr))
+    results = run(specs, source, peers=peers, scaling=scaling, repeats=args.repeats,
+                  scaling_repeats=args.scaling_repeats, log=lambda m: print(m, file=sys.stderr))
+    results["loading"] = loading
     results["total_seconds"] = time.perf_counter() - start
     print(format_text(results))
     print(f"total: {results['total_seconds']:.1f} s")

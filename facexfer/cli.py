@@ -91,6 +91,21 @@ def _transfer(args) -> int:
     return 0
 
 
+def _view(args) -> int:  # pragma: no cover - opens a window
+    from .viewer import show
+
+    show(args.result)
+    return 0
+
+
+def _render(args) -> int:
+    from .viewer import render
+
+    paths = render(args.result, args.output)
+    print(f"wrote {len(paths)} pictures to {args.output}")
+    return 0
+
+
 def _demo(args) -> int:
     """The main job on a demo individual that facexfer makes itself from the ICT identity modes."""
     import time
@@ -116,6 +131,8 @@ def _demo(args) -> int:
         pictures = render_result(result, out / "pictures")
     except ImportError as exc:  # polyscope missing: the expressions are still there
         print(f"facexfer: no pictures ({exc}); pip install polyscope", file=sys.stderr)
+    except RuntimeError as exc:  # no OpenGL/EGL on this machine
+        print(f"facexfer: no pictures (polyscope could not start headless: {exc})", file=sys.stderr)
     print(f"demo: individual {out / 'individual.obj'} ({individual.target.n_vertices} vertices, mm, rotated), "
           f"{len(result.expressions)} expressions in {out / 'expressions'}, {len(pictures)} pictures in "
           f"{out / 'pictures'}; {time.perf_counter() - start:.1f} s")
@@ -147,6 +164,14 @@ def build_parser() -> argparse.ArgumentParser:
     from .bench import build_parser as bench_parser
     bench_parser(bench)
     bench.set_defaults(func=_bench)
+
+    view = sub.add_parser("view", help="open the polyscope viewer on a result folder")
+    view.add_argument("result", type=Path, help="a folder written by `facexfer transfer`")
+    view.set_defaults(func=_view)
+    render = sub.add_parser("render", help="write the viewer's views of a result folder as PNGs (headless)")
+    render.add_argument("result", type=Path, help="a folder written by `facexfer transfer`")
+    render.add_argument("-o", "--output", type=Path, required=True, help="folder for the PNGs")
+    render.set_defaults(func=_render)
 
     tr = sub.add_parser("transfer", help="give a face mesh the generic's expressions")
     tr.add_argument("generic", help="a generic-model .npz, or 'ict' for the ICT Face Model")

@@ -39,7 +39,7 @@ import scipy.sparse as sp
 
 from .generic import EYE_CORNERS, GenericModel
 from .geometry import Similarity, SurfacePoints, barycentric, fit_similarity
-from .mesh import Mesh, boundary_vertices
+from .mesh import Mesh, boundary_vertices, face_normals, vertex_normals
 from .solver import CholeskySolver
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "DeformableModel", "correspond"]
@@ -153,19 +153,6 @@ def _landmark_matrix(generic: GenericModel) -> sp.csr_matrix:
                          shape=(k, generic.neutral.n_vertices))
 
 
-def _vertex_normals(V, F):
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    vn = np.zeros_like(V)
-    for c in range(3):
-        np.add.at(vn, F[:, c], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-
-
-def _face_normals(V, F):
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    return fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
-
-
 class _Pattern:
     """A fixed sparsity pattern; any term whose entries lie inside it maps onto its data array."""
 
@@ -251,7 +238,7 @@ class DeformableModel:
         self.tree.init(self.T, self.TF)
         self.target_boundary = boundary_vertices(self.TF, len(self.T))
         self.generic_boundary = boundary_vertices(F, n)
-        self.target_normals = _face_normals(self.T, self.TF)
+        self.target_normals = face_normals(self.T, self.TF)
         # target samples for the backward term (area-weighted, at most max_back_samples)
         tarea = igl.massmatrix(self.T, self.TF, igl.MASSMATRIX_TYPE_VORONOI).diagonal()
         idx = np.flatnonzero(~self.target_boundary)
@@ -260,13 +247,13 @@ class DeformableModel:
             idx.sort()
         self.back_idx = idx
         self.back_area = tarea[idx] * (np.sum(tarea[~self.target_boundary]) / np.sum(tarea[idx]))
-        self.target_vnormals = _vertex_normals(self.T, self.TF)
+        self.target_vnormals = vertex_normals(self.T, self.TF)
 
     # -- correspondences -------------------------------------------------
     def forward_pairs(self, X, max_distance):
         """Each model vertex -> closest target point; (valid mask, points)."""
         sqd, faces, C = self.tree.squared_distance(self.T, self.TF, X)
-        n_model = _vertex_normals(X, self.F)
+        n_model = vertex_normals(X, self.F)
         ok = np.einsum("ij,ij->i", n_model, self.target_normals[faces]) > _COS_60
         ok &= np.sqrt(sqd) <= max_distance
         ok &= ~self.target_boundary[self.TF[faces]].any(axis=1)
@@ -279,7 +266,7 @@ class DeformableModel:
 
         Pt = self.T[self.back_idx]
         sqd, faces, C = igl.point_mesh_squared_distance(Pt, X, self.F)
-        fn = _face_normals(X, self.F)[faces]
+        fn = face_normals(X, self.F)[faces]
         ok = np.einsum("ij,ij->i", fn, self.target_vnormals[self.back_idx]) > _COS_60
         ok &= np.sqrt(sqd) <= max_distance
         ok &= ~self.generic_boundary[self.F[faces]].any(axis=1)

@@ -8,7 +8,7 @@ import numpy as np
 
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices"]
+__all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals"]
 
 # A face whose doubled area is below this fraction of the squared bounding-box
 # diagonal has no usable normal or cotangent weights.
@@ -97,6 +97,26 @@ def _check_manifold_edges(F: np.ndarray, source: str | None) -> None:
         e = uniq[np.argmax(bad)]
         raise _fail(source, f"{int(bad.sum())} non-manifold edges are shared by more than two faces; "
                             f"first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces")
+
+
+def face_normals(V, F, normalize: bool = True) -> np.ndarray:
+    """Normals (m, 3) of triangles F of vertices V, right-handed; unnormalised ones are 2 x area long."""
+    V = np.asarray(V)
+    F = np.asarray(F)
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    if normalize:
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n
+
+
+def vertex_normals(V, F) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3); zero for vertices in no face."""
+    fn = face_normals(V, F, normalize=False)
+    vn = np.zeros((len(V), 3))
+    for k in range(3):
+        np.add.at(vn, np.asarray(F)[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
 
 
 def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -193,8 +213,7 @@ class Mesh:
     def face_normals(self) -> np.ndarray:
         """Unit normal of each face, (m, 3), right-handed in the vertex order."""
         if "face_normals" not in self._cache:
-            n = np.cross(self.V[self.F[:, 1]] - self.V[self.F[:, 0]], self.V[self.F[:, 2]] - self.V[self.F[:, 0]])
-            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            n = face_normals(self.V, self.F)
             n.flags.writeable = False
             self._cache["face_normals"] = n
         return self._cache["face_normals"]
@@ -202,12 +221,7 @@ class Mesh:
     def vertex_normals(self) -> np.ndarray:
         """Area-weighted unit vertex normals, (n, 3); zero for unreferenced vertices."""
         if "vertex_normals" not in self._cache:
-            fn = np.cross(self.V[self.F[:, 1]] - self.V[self.F[:, 0]], self.V[self.F[:, 2]] - self.V[self.F[:, 0]])
-            vn = np.zeros_like(self.V)
-            for k in range(3):
-                np.add.at(vn, self.F[:, k], fn)
-            norm = np.linalg.norm(vn, axis=1, keepdims=True)
-            vn = np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+            vn = vertex_normals(self.V, self.F)
             vn.flags.writeable = False
             self._cache["vertex_normals"] = vn
         return self._cache["vertex_normals"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import closest_points, interpolate
-from .mesh import Mesh
+from .mesh import Mesh, face_normals
 
 __all__ = ["landmark_errors", "correspondence_errors", "summary", "fit_residual", "relative_l2",
            "flipped_triangles", "degenerate_triangles", "gap", "functional_checks", "FUNCTIONAL_CHECKS"]
@@ -75,9 +75,7 @@ def degenerate_triangles(V, F, rtol: float = 1e-12) -> int:
 
 
 def _raw_normals(V, F):
-    V = np.asarray(V)
-    F = np.asarray(F)
-    return np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    return face_normals(V, F, normalize=False)
 
 
 def gap(positions, F, a, b) -> float:

@@ -20,7 +20,7 @@ from .errors import FacexferError
 from .generic import GenericModel
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_mesh
-from .landmarks import Landmarks, detect_landmarks
+from .landmarks import Landmarks, detect_landmarks, patches
 from .mesh import Mesh
 from .progress import as_progress
 from .transfer import DeformationTransfer, generic_anchors
@@ -62,6 +62,7 @@ class TransferResult:
     expressions: dict
     timings: dict = field(default_factory=dict)
     generic_expressions: dict = field(default_factory=dict, repr=False)
+    generic: GenericModel | None = field(default=None, repr=False)
 
     def save(self, folder: str | os.PathLike, format: str = "obj") -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole).
@@ -69,7 +70,8 @@ class TransferResult:
         Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology
         and vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb``
         (the neutral with one morph target per expression), ``landmarks.json``, and ``result.npz``
-        (fit steps, correspondence, fitted generic: what ``facexfer view`` shows).
+        (fit steps, correspondence, fitted generic, and the generic's neutral, landmarks, patches and
+        expression displacements: what ``facexfer view`` and ``facexfer render`` show).
         """
         from .gltf import write_glb
 
@@ -85,10 +87,19 @@ class TransferResult:
                     write_mesh(self.target.with_vertices(X), tmp / f"{name}.{fmt}")
             write_glb(tmp / "expressions.glb", self.target.V, self.target.F,
                       {name: X - self.target.V for name, X in self.expressions.items()})
+            R = self.landmarks.alignment.R
             info = {"landmarks": self.landmarks.as_dict(), "landmarks_first_pass": self.landmarks_first_pass.as_dict(),
-                    "timings": self.timings, "expressions": list(self.expressions)}
+                    "timings": self.timings, "expressions": list(self.expressions), "w_eye": self.fit.w_eye,
+                    "w_eye_generic": self.generic.w_eye, "view": (R @ [0.0, 0.0, 1.0]).tolist(),
+                    "up": (R @ [0.0, 1.0, 0.0]).tolist()}
             (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
+            g = self.generic
+            flat = patches(g)
             np.savez(tmp / "result.npz", target_V=self.target.V, target_F=self.target.F,
+                     generic_V=g.neutral.V, generic_landmarks=g.landmark_positions(),
+                     generic_displacements=np.stack([g.expressions[n] - g.neutral.V for n in self.expressions]
+                                                    ).astype(np.float32) if self.expressions else np.zeros((0, 0, 3)),
+                     patch_indices=np.concatenate(flat), patch_offsets=np.cumsum([0] + [len(p) for p in flat]),
                      deformed_V=self.deformed.V, generic_F=self.deformed.F,
                      steps_V=np.stack([s["V"] for s in self.fit.steps]),
                      corr_faces=self.correspondence.faces, corr_bary=self.correspondence.bary,
@@ -167,7 +178,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         exprs = {n: target.V + D for n, D in moved_t.items()}
     return TransferResult(target=target, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
-                          generic_expressions=displacements)
+                          generic_expressions=displacements, generic=generic)
 
 
 def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:

@@ -1,0 +1,249 @@
+"""Seeing every stage: one polyscope window, and the same views as headless PNGs.
+
+``facexfer view RESULT_FOLDER`` (or :func:`show`) opens a window with, as toggles:
+the generic with its landmarks and their geodesic patches; the target with the
+landmarks of both passes; the fitted generic at any annealing step (a slider)
+coloured by its distance to the target; the correspondence as the paper's
+chessboard (Fig. 6) on generic, fitted generic and target; and the individual's
+expressions mixed live with one weight slider each (and a reset button), beside
+the generic doing the same. ``facexfer render RESULT_FOLDER -o FOLDER``
+(:func:`render`) writes each of these views as a PNG through polyscope's EGL backend.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FacexferError
+
+__all__ = ["ResultView", "load", "show", "render", "chessboard"]
+
+_SKIN = (0.86, 0.72, 0.64)
+
+
+@dataclass
+class ResultView:
+    """The arrays of a saved result (``result.npz`` + ``landmarks.json``) that the views need."""
+
+    target_V: np.ndarray
+    target_F: np.ndarray
+    generic_V: np.ndarray
+    generic_F: np.ndarray
+    generic_landmarks: np.ndarray
+    generic_displacements: np.ndarray   # (E, n, 3)
+    patches: list
+    deformed_V: np.ndarray
+    steps_V: np.ndarray                 # (S, n, 3)
+    corr_faces: np.ndarray
+    corr_bary: np.ndarray
+    landmarks: np.ndarray
+    landmarks_first_pass: np.ndarray
+    names: list
+    displacements: np.ndarray           # (E, n_target, 3)
+    w_eye: float
+    w_eye_generic: float
+    view: np.ndarray                    # (3,) towards the viewer, in the target frame
+    up: np.ndarray
+
+    def mix(self, weights) -> tuple[np.ndarray, np.ndarray]:
+        """(individual, generic) vertex positions for expression weights (E,)."""
+        w = np.asarray(weights, dtype=np.float64)
+        return (self.target_V + np.tensordot(w, self.displacements, axes=1),
+                self.generic_V + np.tensordot(w, self.generic_displacements, axes=1))
+
+
+def load(folder) -> ResultView:
+    """Read a folder written by :meth:`facexfer.TransferResult.save`."""
+    folder = Path(folder)
+    npz, js = folder / "result.npz", folder / "landmarks.json"
+    if not npz.is_file() or not js.is_file():
+        raise FacexferError(f"{folder}: not a facexfer result folder (needs result.npz and landmarks.json, "
+                            f"as written by `facexfer transfer`)")
+    with np.load(npz, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    info = json.loads(js.read_text())
+    off = a["patch_offsets"]
+    return ResultView(
+        target_V=a["target_V"], target_F=a["target_F"], generic_V=a["generic_V"], generic_F=a["generic_F"],
+        generic_landmarks=a["generic_landmarks"], generic_displacements=a["generic_displacements"].astype(np.float64),
+        patches=[a["patch_indices"][off[i]:off[i + 1]] for i in range(len(off) - 1)],
+        deformed_V=a["deformed_V"], steps_V=a["steps_V"], corr_faces=a["corr_faces"], corr_bary=a["corr_bary"],
+        landmarks=a["landmarks"], landmarks_first_pass=a["landmarks_first_pass"],
+        names=[str(s) for s in a["expression_names"]],
+        displacements=a["expressions"] - a["target_V"][None] if len(a["expressions"]) else np.zeros((0,) + a["target_V"].shape),
+        w_eye=float(info["w_eye"]), w_eye_generic=float(info["w_eye_generic"]), view=np.asarray(info["view"]),
+        up=np.asarray(info["up"]))
+
+
+def chessboard(V, origin, axes, square: float) -> np.ndarray:
+    """0/1 per vertex: a chessboard of ``square``-sized cells in the plane of ``axes`` (2, 3) through ``origin``."""
+    uv = (np.asarray(V) - origin) @ np.asarray(axes).T / square
+    return (np.floor(uv[:, 0]) + np.floor(uv[:, 1])) % 2
+
+
+def _chessboards(rv: ResultView):
+    """The same chessboard on the generic, the fitted generic (by vertex) and the target (by correspondence)."""
+    on_generic = chessboard(rv.generic_V, rv.generic_landmarks.mean(axis=0), np.eye(3)[:2], 0.25 * rv.w_eye_generic)
+    on_target = np.einsum("kc,kc->k", rv.corr_bary, on_generic[rv.generic_F[rv.corr_faces]])
+    return on_generic, on_generic, on_target
+
+
+def _register(ps, rv: ResultView):
+    """Every structure of the window; returns them by name."""
+    shift = np.cross(rv.up, rv.view) * 8.0 * rv.w_eye  # the generic stands beside the target
+    g_frame = _generic_in_target_frame(rv)
+    s = {}
+    s["target"] = ps.register_surface_mesh("target", rv.target_V, rv.target_F, color=_SKIN, smooth_shade=True)
+    s["landmarks"] = ps.register_point_cloud("landmarks", rv.landmarks, radius=0.004, color=(0.1, 0.4, 0.9))
+    s["landmarks_first_pass"] = ps.register_point_cloud("landmarks (first pass)", rv.landmarks_first_pass,
+                                                        radius=0.004, color=(0.9, 0.5, 0.1))
+    s["fitted"] = ps.register_surface_mesh("fitted generic", rv.deformed_V, rv.generic_F, color=(0.6, 0.75, 0.9),
+                                           smooth_shade=True, enabled=False)
+    s["generic"] = ps.register_surface_mesh("generic", g_frame(rv.generic_V) - shift, rv.generic_F,
+                                            color=(0.8, 0.8, 0.8), smooth_shade=True)
+    s["generic_landmarks"] = ps.register_point_cloud("generic landmarks", g_frame(rv.generic_landmarks) - shift,
+                                                     radius=0.004, color=(0.1, 0.4, 0.9))
+    s["generic"].add_scalar_quantity("landmark patches", _patch_field(rv), cmap="rainbow", enabled=False)
+    on_g, on_f, on_t = _chessboards(rv)
+    s["generic"].add_scalar_quantity("chessboard", on_g, cmap="blues", enabled=False)
+    s["fitted"].add_scalar_quantity("chessboard", on_f, cmap="blues", enabled=False)
+    s["target"].add_scalar_quantity("chessboard", on_t, cmap="blues", enabled=False)
+    return s, g_frame, shift
+
+
+def _generic_in_target_frame(rv: ResultView):
+    """The similarity that puts the generic where the fitted generic is (for side-by-side views)."""
+    from .geometry import fit_similarity
+
+    sim = fit_similarity(rv.generic_V, rv.deformed_V)
+    return sim.apply
+
+
+def _residual(rv: ResultView, V) -> np.ndarray:
+    import igl
+
+    d, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(V), rv.target_V, rv.target_F)
+    return np.sqrt(d) / rv.w_eye
+
+
+def _look(ps, rv: ResultView, centre, distance=11.0):
+    ps.look_at_dir(tuple(centre + rv.view * distance * rv.w_eye), tuple(centre), tuple(rv.up))
+
+
+def show(result, backend: str | None = None):  # pragma: no cover - interactive
+    """Open the viewer on a :class:`TransferResult` or a saved result folder."""
+    import polyscope as ps
+    import polyscope.imgui as gui
+
+    rv = load(result) if not hasattr(result, "save") else _from_result(result)
+    if backend:
+        ps.set_allow_headless_backends(True)
+        ps.init(backend)
+    else:
+        ps.init()
+    ps.set_ground_plane_mode("none")
+    s, g_frame, shift = _register(ps, rv)
+    state = {"step": len(rv.steps_V) - 1, "w": np.zeros(len(rv.names))}
+
+    def update_expressions():
+        ind, gen = rv.mix(state["w"])
+        s["target"].update_vertex_positions(ind)
+        s["generic"].update_vertex_positions(g_frame(gen) - shift)
+
+    def callback():
+        changed, state["step"] = gui.SliderInt("fit step", state["step"], 0, len(rv.steps_V) - 1)
+        if changed:
+            V = rv.steps_V[state["step"]]
+            s["fitted"].update_vertex_positions(V)
+            s["fitted"].add_scalar_quantity("distance to target (w_eye)", _residual(rv, V), enabled=True)
+        if gui.Button("reset expressions"):
+            state["w"][:] = 0
+            update_expressions()
+        moved = False
+        for k, name in enumerate(rv.names):
+            c, state["w"][k] = gui.SliderFloat(name, float(state["w"][k]), 0.0, 1.0)
+            moved |= c
+        if moved:
+            update_expressions()
+
+    s["fitted"].add_scalar_quantity("distance to target (w_eye)", _residual(rv, rv.deformed_V))
+    ps.set_user_callback(callback)
+    _look(ps, rv, rv.landmarks.mean(axis=0), 16.0)
+    ps.show()
+
+
+def _from_result(result) -> ResultView:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        result.save(Path(tmp) / "r", format="glb")
+        return load(Path(tmp) / "r")
+
+
+def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "eyeBlink_L", "mouthSmile_L")) -> list:
+    """Write every view of a saved result as a PNG into ``out`` (replaced atomically); returns the paths."""
+    from ._files import atomic_folder
+    from .render import init_headless
+
+    rv = load(folder)
+    ps = init_headless(backend)
+    out = Path(out)
+    written = []
+    with atomic_folder(out) as tmp:
+        ps.remove_all_structures()
+        s, g_frame, shift = _register(ps, rv)
+        centre = rv.landmarks.mean(axis=0)
+        names = list(s)
+
+        boards = dict(zip(("generic", "fitted", "target"), _chessboards(rv)))
+
+        def only(*keep, quantity=None):
+            for name in names:
+                s[name].set_enabled(name in keep)
+            for name in keep:
+                if quantity:
+                    s[name].add_scalar_quantity("chessboard", boards[name], cmap="blues", enabled=True)
+
+        def shot(name, look_at):
+            _look(ps, rv, look_at)
+            ps.screenshot(str(tmp / f"{name}.png"), transparent_bg=False)
+            written.append(out / f"{name}.png")
+
+        only("generic", "generic_landmarks")
+        s["generic"].add_scalar_quantity("landmark patches", _patch_field(rv), cmap="rainbow", enabled=True)
+        shot("generic_landmarks_patches", centre - shift)
+        only("target", "landmarks", "landmarks_first_pass")
+        shot("target_landmarks_both_passes", centre)
+        only("fitted")
+        for k in sorted({0, len(rv.steps_V) // 2, len(rv.steps_V) - 1}):
+            V = rv.steps_V[k]
+            s["fitted"].update_vertex_positions(V)
+            s["fitted"].add_scalar_quantity("distance to target (w_eye)", _residual(rv, V), enabled=True,
+                                            vminmax=(0.0, 0.1))
+            shot(f"fit_step_{k:02d}_residual", centre)
+        s["fitted"].update_vertex_positions(rv.deformed_V)
+        for name, look_at in (("generic", centre - shift), ("fitted", centre), ("target", centre)):
+            only(name, quantity="chessboard")
+            shot(f"chessboard_{name}", look_at)
+        only("target", "generic")
+        s["target"].add_scalar_quantity("chessboard", np.zeros(len(rv.target_V)), enabled=False)
+        s["generic"].add_scalar_quantity("landmark patches", np.zeros(len(rv.generic_V)), enabled=False)
+        for name in [n for n in expressions if n in rv.names]:
+            w = np.array([1.0 if n == name else 0.0 for n in rv.names])
+            ind, gen = rv.mix(w)
+            s["target"].update_vertex_positions(ind)
+            s["generic"].update_vertex_positions(g_frame(gen) - shift)
+            shot(f"expression_{name}", centre - 0.5 * shift)
+        ps.remove_all_structures()
+    return written
+
+
+def _patch_field(rv: ResultView) -> np.ndarray:
+    patch = np.zeros(len(rv.generic_V))
+    for k, idx in enumerate(rv.patches):
+        patch[idx] = k + 1
+    return patch

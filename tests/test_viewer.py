@@ -1,0 +1,74 @@
+"""The viewer's views: logic on the mock backend, pictures through EGL that show what they claim."""
+
+import numpy as np
+import pytest
+
+import facexfer
+from facexfer import viewer
+
+pytest.importorskip("polyscope")
+
+
+@pytest.fixture(scope="module")
+def saved(ict_generic, tmp_path_factory):
+    g = ict_generic
+    target = facexfer.Mesh(g.neutral.V * [1.03, 0.98, 1.0], g.neutral.F)
+    r = facexfer.transfer(g, target, expressions=["jawOpen", "eyeBlink_L", "mouthSmile_L"],
+                          landmarks=g.landmark_positions(target.V))
+    return r, r.save(tmp_path_factory.mktemp("res") / "result")
+
+
+def test_load_round_trips_the_result(saved):
+    r, folder = saved
+    rv = viewer.load(folder)
+    assert rv.names == ["jawOpen", "eyeBlink_L", "mouthSmile_L"]
+    assert np.array_equal(rv.target_V, r.target.V) and np.array_equal(rv.deformed_V, r.deformed.V)
+    assert len(rv.steps_V) == len(r.fit.steps) and len(rv.patches) == 20
+    ind, gen = rv.mix([1.0, 0.0, 0.0])
+    assert np.allclose(ind, r.expressions["jawOpen"])
+    ind, gen = rv.mix([0.5, 0.0, 0.5])  # mixing is linear in the weights
+    assert np.allclose(ind - r.target.V, 0.5 * (r.expressions["jawOpen"] - r.target.V)
+                       + 0.5 * (r.expressions["mouthSmile_L"] - r.target.V))
+
+
+def test_chessboard_hand_computed():
+    V = np.array([[0.1, 0.1, 0], [1.1, 0.1, 0], [0.1, 1.1, 0], [1.1, 1.1, 5]])
+    assert viewer.chessboard(V, np.zeros(3), np.eye(3)[:2], 1.0).tolist() == [0, 1, 1, 0]
+
+
+def test_not_a_result_folder(tmp_path):
+    with pytest.raises(facexfer.FacexferError, match="not a facexfer result folder"):
+        viewer.load(tmp_path)
+
+
+def test_structures_register_on_the_mock_backend(saved):
+    import polyscope as ps
+
+    from facexfer.render import init_headless
+
+    _, folder = saved
+    rv = viewer.load(folder)
+    ps_mod = init_headless("openGL3_egl")
+    structures, _, _ = viewer._register(ps_mod, rv)
+    assert {"target", "landmarks", "landmarks_first_pass", "fitted", "generic", "generic_landmarks"} <= set(structures)
+    ps.remove_all_structures()
+
+
+def test_render_writes_views_that_show_what_they_claim(saved, tmp_path):
+    import matplotlib.image as mpimg
+
+    _, folder = saved
+    paths = viewer.render(folder, tmp_path / "pics")
+    names = [p.stem for p in paths]
+    for expected in ("generic_landmarks_patches", "target_landmarks_both_passes", "chessboard_generic",
+                     "chessboard_fitted", "chessboard_target", "expression_jawOpen"):
+        assert expected in names
+    assert any(n.startswith("fit_step_") for n in names)
+    images = {p.stem: mpimg.imread(p)[..., :3] for p in paths}
+    for name, im in images.items():
+        filled = 1 - np.all(im > 0.98, axis=2).mean()
+        assert 0.03 < filled < 0.95, name  # the mesh is in the picture
+    # the chessboard shows two colours of cells, the neutral view none
+    board = images["chessboard_target"]
+    assert np.abs(board - images["target_landmarks_both_passes"]).max() > 0.2
+    assert np.abs(images["expression_jawOpen"] - images["expression_eyeBlink_L"]).max(axis=2).mean() > 0.001
