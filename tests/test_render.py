@@ -1,6 +1,12 @@
 """Headless pictures through polyscope's EGL backend show the mesh and change with the expression."""
 
 import numpy as np
+
+
+def _png(path):
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255.0
 import pytest
 
 import facexfer
@@ -8,14 +14,13 @@ import facexfer
 
 def test_render_shows_the_face_and_its_expression(ict_generic, tmp_path):
     pytest.importorskip("polyscope")
-    import matplotlib.image as mpimg
     from facexfer.render import render_result
 
     g = ict_generic
     r = facexfer.transfer(g, g.neutral, expressions=["jawOpen", "eyeBlink_L"], landmarks=g.landmark_positions())
     paths = render_result(r, tmp_path / "pics", expressions=["jawOpen", "eyeBlink_L"])
     assert [p.name for p in paths] == ["neutral.png", "jawOpen.png", "eyeBlink_L.png"]
-    images = [mpimg.imread(p)[..., :3] for p in paths]
+    images = [_png(p) for p in paths]
     for im in images:
         background = np.all(im > 0.98, axis=2)
         assert 0.05 < 1 - background.mean() < 0.9  # a mesh fills part of the picture, not all, not none

@@ -1,6 +1,12 @@
 """The viewer's views: logic on the mock backend, pictures through EGL that show what they claim."""
 
 import numpy as np
+
+
+def _png(path):
+    from PIL import Image
+
+    return np.asarray(Image.open(path).convert("RGB"), dtype=np.float64) / 255.0
 import pytest
 
 import facexfer
@@ -55,7 +61,6 @@ def test_structures_register_on_the_mock_backend(saved):
 
 
 def test_render_writes_views_that_show_what_they_claim(saved, tmp_path):
-    import matplotlib.image as mpimg
 
     _, folder = saved
     paths = viewer.render(folder, tmp_path / "pics")
@@ -64,7 +69,7 @@ def test_render_writes_views_that_show_what_they_claim(saved, tmp_path):
                      "chessboard_fitted", "chessboard_target", "expression_jawOpen"):
         assert expected in names
     assert any(n.startswith("fit_step_") for n in names)
-    images = {p.stem: mpimg.imread(p)[..., :3] for p in paths}
+    images = {p.stem: _png(p) for p in paths}
     for name, im in images.items():
         filled = 1 - np.all(im > 0.98, axis=2).mean()
         assert 0.03 < filled < 0.95, name  # the mesh is in the picture
