@@ -56,6 +56,6 @@ case "$task" in
   bench)
     system_packages; python_env
     "$VENV/bin/python" -m pip install -q -e ".[test,bench]"
-    exec "$VENV/bin/facexfer" bench --json out/bench.json --doc docs/benchmarks.md "$@" ;;
+    exec "$VENV/bin/facexfer" bench --json docs/benchmarks.json --doc docs/benchmarks.md "$@" ;;
   *) echo "usage: ./run.sh demo|test|bench|setup [ARGS]" >&2; exit 2 ;;
 esac
