@@ -87,7 +87,7 @@ def chessboard(V, origin, axes, square: float) -> np.ndarray:
 
 def _chessboards(rv: ResultView):
     """The same chessboard on the generic, the fitted generic (by vertex) and the target (by correspondence)."""
-    on_generic = chessboard(rv.generic_V, rv.generic_landmarks.mean(axis=0), np.eye(3)[:2], 0.25 * rv.w_eye_generic)
+    on_generic = chessboard(rv.generic_V, rv.generic_landmarks.mean(axis=0), np.eye(3)[:2], 0.5 * rv.w_eye_generic)
     on_target = np.einsum("kc,kc->k", rv.corr_bary, on_generic[rv.generic_F[rv.corr_faces]])
     return on_generic, on_generic, on_target
 
@@ -208,8 +208,8 @@ def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "e
                 if quantity:
                     s[name].add_scalar_quantity("chessboard", boards[name], cmap="blues", enabled=True)
 
-        def shot(name, look_at):
-            _look(ps, rv, look_at)
+        def shot(name, look_at, distance=11.0):
+            _look(ps, rv, look_at, distance)
             ps.screenshot(str(tmp / f"{name}.png"), transparent_bg=False)
             written.append(out / f"{name}.png")
 
@@ -230,14 +230,14 @@ def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "e
             only(name, quantity="chessboard")
             shot(f"chessboard_{name}", look_at)
         only("target", "generic")
-        s["target"].add_scalar_quantity("chessboard", np.zeros(len(rv.target_V)), enabled=False)
-        s["generic"].add_scalar_quantity("landmark patches", np.zeros(len(rv.generic_V)), enabled=False)
+        s["target"].remove_all_quantities()  # plain skin for the expressions
+        s["generic"].remove_all_quantities()
         for name in [n for n in expressions if n in rv.names]:
             w = np.array([1.0 if n == name else 0.0 for n in rv.names])
             ind, gen = rv.mix(w)
             s["target"].update_vertex_positions(ind)
             s["generic"].update_vertex_positions(g_frame(gen) - shift)
-            shot(f"expression_{name}", centre - 0.5 * shift)
+            shot(f"expression_{name}", centre - 0.5 * shift, distance=18.0)
         ps.remove_all_structures()
     return written
 
