@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .generic import EYE_CORNERS, GenericModel
+from .generic import GenericModel
 from .geometry import Similarity, SurfacePoints, barycentric, fit_similarity
 from .mesh import Mesh, boundary_vertices, face_normals, vertex_normals
 from .solver import CholeskySolver
@@ -202,8 +202,7 @@ class DeformableModel:
         if landmarks is not None:
             P = np.asarray(getattr(landmarks, "positions", landmarks), dtype=np.float64)
             self.alignment = fit_similarity(generic.landmark_positions(), P) if alignment is None else alignment
-            w = [np.linalg.norm(P[generic.landmark_index(a)] - P[generic.landmark_index(b)]) for a, b in EYE_CORNERS]
-            self.w_eye = float(np.mean(w))
+            self.w_eye = generic.eye_width(P)
         elif alignment is not None:  # no landmarks (the landmark stage's template fit)
             self.alignment = alignment
             P = alignment.apply(generic.landmark_positions())

@@ -143,12 +143,16 @@ class GenericModel:
         except ValueError:
             raise KeyError(f"no landmark {name!r}; landmarks are {', '.join(self.landmark_names)}") from None
 
+    def eye_width(self, P) -> float:
+        """Mean eye width (outer to inner corner) of landmark positions ``P`` (k, 3) in this model's order."""
+        P = np.asarray(P)
+        return float(np.mean([np.linalg.norm(P[self.landmark_index(a)] - P[self.landmark_index(b)])
+                              for a, b in EYE_CORNERS]))
+
     @property
     def w_eye(self) -> float:
         """Mean eye width (outer to inner corner) of the neutral: facexfer's unit of length."""
-        P = self.landmark_positions()
-        widths = [np.linalg.norm(P[self.landmark_index(a)] - P[self.landmark_index(b)]) for a, b in EYE_CORNERS]
-        return float(np.mean(widths))
+        return self.eye_width(self.landmark_positions())
 
     # -- persistence -----------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
-from .generic import EYE_CORNERS, GenericModel
+from .generic import GenericModel
 from .geometry import Similarity, closest_points, rotation_matrix
 from .mesh import Mesh, boundary_vertices
 
@@ -289,7 +289,7 @@ def make_individual(spec: Spec, source: Source) -> Individual:
                       np.asarray(spec.translation, dtype=np.float64))
     Vt = pose.apply(Vt)
     true_landmarks = pose.apply(generic.landmark_positions(V_ind))
-    scale = pose.s * _eye_width(generic, generic.landmark_positions(V_ind))  # individual's w_eye, target units
+    scale = pose.s * generic.eye_width(generic.landmark_positions(V_ind))  # individual's w_eye, target units
 
     # defects: holes and raggedness are chosen on the clean surface, so noise does not move them
     region = keep.copy()
@@ -318,11 +318,7 @@ def make_individual(spec: Spec, source: Source) -> Individual:
     bary = np.where(covered[:, None], on_target.bary, np.nan)
     lm = closest_points(true_landmarks, target).points
 
-    return Individual(spec=spec, target=target, w_eye=float(_eye_width(generic, lm)), landmarks=lm,
+    return Individual(spec=spec, target=target, w_eye=generic.eye_width(lm), landmarks=lm,
                       covered=covered, generic_positions=positions, generic_faces=faces, generic_bary=bary,
                       pose=pose, individual=V_ind, weights=weights, _source_map=W.tocsr(), _source=source)
 
-
-def _eye_width(generic: GenericModel, P: np.ndarray) -> float:
-    return float(np.mean([np.linalg.norm(P[generic.landmark_index(a)] - P[generic.landmark_index(b)])
-                          for a, b in EYE_CORNERS]))
