@@ -33,7 +33,7 @@ has the numbers):
 from __future__ import annotations
 
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -66,6 +66,11 @@ class Schedule:
         Pairs farther apart than this (in w_eye) are dropped.
     iterations : int
         Closest-point updates per step.
+    coarse_iterations : int, optional
+        Closest-point updates per coarse step (default: ``iterations``).
+    relaxation : float
+        Over-relaxation of the updates after a step's first (1: none). Below 2, so that a part
+        of the model that is already where the update puts it does not oscillate.
     coarse_steps : int
         How many of the first steps run on the generic decimated to ``coarse_faces`` triangles
         (:func:`coarse_generic`); their displacement is carried to the full generic for the rest.
@@ -86,6 +91,8 @@ class Schedule:
     kc_back: tuple
     max_distance: tuple
     iterations: int = 1
+    coarse_iterations: int | None = None
+    relaxation: float = 1.0
     coarse_steps: int = 0
     coarse_faces: int = 4000
     approximate: bool = False
@@ -97,9 +104,19 @@ class Schedule:
             raise ValueError(f"Schedule arrays must have one length; got lengths {sorted(lengths)}")
         if not 0 <= self.coarse_steps <= len(self.ks):
             raise ValueError(f"coarse_steps must be between 0 and the {len(self.ks)} steps; got {self.coarse_steps}")
+        if not 0 < self.relaxation < 2:
+            raise ValueError(f"relaxation must be in (0, 2); got {self.relaxation}")
 
     def __len__(self):
         return len(self.ks)
+
+    def tail(self, steps: int) -> "Schedule":
+        """The last ``steps`` steps, all at full resolution: to continue a fit from where it ended
+        (``fit(..., initial=...)``), as the pipeline's refit after the refinement pass does."""
+        if not 1 <= steps <= len(self):
+            raise ValueError(f"tail needs between 1 and {len(self)} steps; got {steps}")
+        cut = {f: getattr(self, f)[-steps:] for f in ("ks", "kb", "km", "kc", "kc_back", "max_distance")}
+        return replace(self, **cut, coarse_steps=0)
 
     @classmethod
     def paper(cls, steps: int = 10) -> "Schedule":
@@ -111,14 +128,17 @@ class Schedule:
 
     @classmethod
     def default(cls) -> "Schedule":
-        """facexfer's default, chosen by measurement on the benchmark (docs/method.md): bending-dominated
-        (kb 10 to 0.1, ks 1 to 0.01, geometric), landmarks 100 to 1000 and closest points 0 to 3000 (linear),
-        pairs beyond 0.5 to 0.08 w_eye dropped, one-sided closest points."""
-        steps = 10
-        return cls(ks=tuple(np.geomspace(1.0, 0.01, steps)), kb=tuple(np.geomspace(10.0, 0.1, steps)),
+        """facexfer's default, chosen by measurement on the benchmark (docs/method.md): 20 steps,
+        bending-dominated and starting very stiff (kb 1000 to 0.1, ks 1 to 0.01, geometric), landmarks
+        100 to 1000 and closest points 0 to 3000 (linear), pairs beyond 1 to 0.08 w_eye dropped,
+        one-sided exact closest points; the first 19 steps on the generic decimated to 2,000 triangles,
+        with four over-relaxed closest-point updates each (one factorisation per step)."""
+        steps = 20
+        return cls(ks=tuple(np.geomspace(1.0, 0.01, steps)), kb=tuple(np.geomspace(1000.0, 0.1, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
-                   kc_back=(0.0,) * steps, max_distance=tuple(np.geomspace(0.5, 0.08, steps)), iterations=1,
-                   coarse_steps=9, coarse_faces=4000)
+                   kc_back=(0.0,) * steps, max_distance=tuple(np.geomspace(1.0, 0.08, steps)), iterations=1,
+                   coarse_iterations=4, relaxation=1.8, coarse_steps=steps - 1, coarse_faces=2000,
+                   reuse_factor=True)
 
 
 @dataclass
@@ -489,7 +509,7 @@ class _Tri:
 
 
 def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule | None = None,
-        backend: str = "auto", alignment: Similarity | None = None) -> FitResult:
+        backend: str = "auto", alignment: Similarity | None = None, initial=None) -> FitResult:
     """Fit the generic onto the target (the paper's elastic deformable model).
 
     Parameters
@@ -504,6 +524,10 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         a landmark-free fit, used by the landmark stage).
     schedule : Schedule, optional
         Annealing weights; default :meth:`Schedule.default`. :meth:`Schedule.paper` gives the paper's.
+    initial : (n, 3) array_like, optional
+        Start the closest-point updates from these positions (target frame, generic vertex order)
+        instead of the aligned generic, e.g. a previous fit with :meth:`Schedule.tail`. The
+        smoothness terms stay anchored to the aligned generic. Needs a schedule without coarse steps.
 
     Returns
     -------
@@ -519,23 +543,38 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
                                                                      "max_distance")} for k in range(len(schedule))]
     steps = []
     X = model.V0
+    if initial is not None:
+        if schedule.coarse_steps:
+            raise ValueError("fit from initial positions needs a schedule without coarse steps (Schedule.tail)")
+        initial = np.asarray(initial, dtype=np.float64)
+        if initial.shape != X.shape:
+            raise ValueError(f"initial positions must have the generic's shape {X.shape}; got {initial.shape}")
+        X = (initial - model.origin) / model.w_eye
     if schedule.coarse_steps:
         # the first, stiff steps on the coarse generic, in the same frame and from the same similarity
         cg, P = coarse_generic(generic, schedule.coarse_faces)
         cm = DeformableModel(cg, target, landmarks, backend=backend, bending=bending, alignment=model.alignment,
                              frame=(model.origin, model.w_eye), approximate=schedule.approximate)
         Xc = cm.V0
+        iterations = schedule.iterations if schedule.coarse_iterations is None else schedule.coarse_iterations
         for w in weights[:schedule.coarse_steps]:
-            for i in range(schedule.iterations):
-                Xc = cm.solve_step(Xc, **w, refactor=i == 0 or not schedule.reuse_factor)
+            for i in range(iterations):
+                Xc = _relaxed(Xc, cm.solve_step(Xc, **w, refactor=i == 0 or not schedule.reuse_factor), i, schedule)
             X = model.V0 + P @ (Xc - cm.V0)
             steps.append({"V": model.to_target_frame(X), **w, "coarse": True})
     for w in weights[schedule.coarse_steps:]:
         for i in range(schedule.iterations):
-            X = model.solve_step(X, **w, refactor=i == 0 or not schedule.reuse_factor)
+            X = _relaxed(X, model.solve_step(X, **w, refactor=i == 0 or not schedule.reuse_factor), i, schedule)
         steps.append({"V": model.to_target_frame(X), **w, "coarse": False})
     return FitResult(mesh=Mesh(model.to_target_frame(X), generic.neutral.F), alignment=model.alignment,
                      steps=steps, w_eye=model.w_eye)
+
+
+def _relaxed(X, X_new, i, schedule):
+    """The step's i-th closest-point update, over-relaxed after the first: each update moves the model
+    only part of the way the surface asks along it (the stiff early steps most), so going further
+    reaches the same place in fewer updates."""
+    return X_new if i == 0 else X + schedule.relaxation * (X_new - X)
 
 
 def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25) -> Correspondence:

@@ -114,9 +114,8 @@ def face_normals(V, F, normalize: bool = True) -> np.ndarray:
 def vertex_normals(V, F) -> np.ndarray:
     """Area-weighted unit vertex normals (n, 3); zero for vertices in no face."""
     fn = face_normals(V, F, normalize=False)
-    vn = np.zeros((len(V), 3))
-    for k in range(3):
-        np.add.at(vn, np.asarray(F)[:, k], fn)
+    corners = np.asarray(F).T.ravel()  # each face's normal goes to its three corners (bincount: no np.add.at)
+    vn = np.stack([np.bincount(corners, weights=np.tile(fn[:, c], 3), minlength=len(V)) for c in range(3)], axis=1)
     norm = np.linalg.norm(vn, axis=1, keepdims=True)
     return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
 

@@ -10,7 +10,7 @@ def test_generic_onto_itself_is_unchanged(ict_generic):
     g = ict_generic
     r = fit(g, g.neutral, g.landmark_positions())
     assert np.abs(r.mesh.V - g.neutral.V).max() <= 1e-9 * np.abs(g.neutral.V).max()
-    assert len(r.steps) == 10 and {"ks", "kb", "km", "kc", "V"} <= set(r.steps[0])
+    assert len(r.steps) == len(Schedule.default()) and {"ks", "kb", "km", "kc", "V"} <= set(r.steps[0])
 
 
 def test_similarity_of_the_generic_is_fitted_exactly(ict_generic):
@@ -114,7 +114,9 @@ def test_coarse_steps_match_the_full_resolution_fit(ict_dir):
     source = synth.Source.from_ict(ict_dir)
     ind = synth.make_individual(synth.Spec("c", seed=9, sigma=1.0, remesh="retriangulate", vertices=12000), source)
     g = source.generic
-    full = fit(g, ind.target, ind.landmarks, schedule=dataclasses.replace(Schedule.default(), coarse_steps=0))
+    d = Schedule.default()
+    full = fit(g, ind.target, ind.landmarks,
+               schedule=dataclasses.replace(d, coarse_steps=0, iterations=d.coarse_iterations))
     coarse = fit(g, ind.target, ind.landmarks)
     narrow = np.arange(6706)
     e_full = metrics.correspondence_errors(full.mesh.V, ind.generic_positions, ind.covered, ind.w_eye, narrow)
@@ -126,3 +128,52 @@ def test_coarse_steps_match_the_full_resolution_fit(ict_dir):
 def test_schedule_rejects_more_coarse_steps_than_steps():
     with pytest.raises(ValueError, match="coarse_steps must be between 0 and the 1 steps; got 2"):
         Schedule(ks=(1.0,), kb=(1.0,), km=(1.0,), kc=(1.0,), kc_back=(0.0,), max_distance=(1.0,), coarse_steps=2)
+
+
+def _one_step(iterations, relaxation):
+    return Schedule(ks=(0.3,), kb=(30.0,), km=(300.0,), kc=(1000.0,), kc_back=(0.0,), max_distance=(0.5,),
+                    iterations=iterations, coarse_steps=1, coarse_faces=2000, reuse_factor=True,
+                    relaxation=relaxation)
+
+
+def test_relaxed_updates_approach_the_same_fit_faster(ict_generic):
+    # over-relaxation changes how fast the closest-point updates converge, not where they go
+    g = ict_generic
+    V = g.neutral.V * [1.08, 0.95, 1.0]
+    target, P = Mesh(V, g.neutral.F), g.landmark_positions(V)
+    converged = fit(g, target, P, schedule=_one_step(300, 1.8)).mesh.V
+    plain = fit(g, target, P, schedule=_one_step(40, 1.0)).mesh.V
+    relaxed = fit(g, target, P, schedule=_one_step(40, 1.8)).mesh.V
+    def error(X):
+        return np.linalg.norm(X - converged, axis=1).mean() / g.w_eye
+    assert error(relaxed) < 0.7 * error(plain)
+    assert np.linalg.norm(fit(g, target, P, schedule=_one_step(300, 1.0)).mesh.V - converged, axis=1).mean() \
+        < 0.5 * error(plain) * g.w_eye
+
+
+def test_a_fit_continues_from_initial_positions(ict_generic):
+    g = ict_generic
+    tail = Schedule.default().tail(2)
+    assert len(tail) == 2 and tail.coarse_steps == 0 and tail.kc == Schedule.default().kc[-2:]
+    # the generic onto itself, continued from itself, stays itself
+    r = fit(g, g.neutral, g.landmark_positions(), schedule=tail, initial=g.neutral.V)
+    assert np.abs(r.mesh.V - g.neutral.V).max() <= 1e-9 * np.abs(g.neutral.V).max() and len(r.steps) == 2
+    # the start matters: from a displaced start the result differs from the aligned start's
+    moved = g.neutral.V + 0.05 * g.w_eye * g.neutral.vertex_normals()
+    target = Mesh(g.neutral.V * [1.05, 1.0, 1.0], g.neutral.F)
+    a = fit(g, target, g.landmark_positions(target.V), schedule=tail, initial=moved).mesh.V
+    b = fit(g, target, g.landmark_positions(target.V), schedule=tail).mesh.V
+    assert np.abs(a - b).max() > 1e-4 * g.w_eye
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda g: fit(g, g.neutral, g.landmark_positions(), initial=g.neutral.V),
+     "needs a schedule without coarse steps"),
+    (lambda g: fit(g, g.neutral, g.landmark_positions(), schedule=Schedule.default().tail(1), initial=g.neutral.V[:5]),
+     r"initial positions must have the generic's shape \(11248, 3\); got \(5, 3\)"),
+    (lambda g: Schedule.default().tail(0), "tail needs between 1 and 20 steps; got 0"),
+    (lambda g: _one_step(2, 2.0), r"relaxation must be in \(0, 2\); got 2.0"),
+], ids=["initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation"])
+def test_fit_options_reject_bad_values(ict_generic, call, message):
+    with pytest.raises(ValueError, match=message):
+        call(ict_generic)
