@@ -111,3 +111,27 @@ def test_pipeline_keeps_the_first_pass_verdict(ict_generic):
     r = facexfer.transfer(ict_generic, sphere(), expressions=["jawOpen"])
     assert r.landmarks_first_pass.low_confidence and r.landmarks.low_confidence
     assert r.landmarks.reason == r.landmarks_first_pass.reason and r.landmarks.residual > 0.15
+
+
+def test_batched_similarity_fits_recover_known_transforms():
+    # each row of the batch recovers its own similarity from exact pairs; zero-weight pairs are ignored,
+    # and with all weights one the answer is fit_similarity's
+    from facexfer.geometry import fit_similarity
+    from facexfer.landmarks import _similarity_fits
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(4, 30, 3))
+    truth = [Similarity(s, rotation_matrix(rng.normal(size=3), a), rng.normal(size=3))
+             for s, a in [(0.5, 0.3), (1.0, 1.2), (2.5, -0.7), (10.0, 2.9)]]
+    C = np.stack([T.apply(x) for T, x in zip(truth, X)])
+    w = np.ones((4, 30))
+    w[:, :5] = 0.0
+    C[:, :5] += 100.0  # outliers, weight zero
+    s, R, t = _similarity_fits(X, C, w)
+    for k, T in enumerate(truth):
+        assert s[k] == pytest.approx(T.s, rel=1e-12)
+        assert np.allclose(R[k], T.R, atol=1e-12) and np.allclose(t[k], T.t, atol=1e-10)
+    noisy = C + rng.normal(scale=0.05, size=C.shape)
+    s, R, t = _similarity_fits(X, noisy, np.ones((4, 30)))
+    one = fit_similarity(X[2], noisy[2])
+    assert s[2] == pytest.approx(one.s, rel=1e-12) and np.allclose(R[2], one.R) and np.allclose(t[2], one.t)
