@@ -240,7 +240,9 @@ def _fit_figures(fitted, ind, generic, seconds) -> dict:
     e = metrics.correspondence_errors(fitted.mesh.V, ind.generic_positions, ind.covered, ind.w_eye, NARROW_FACE)
     covered = NARROW_FACE[ind.covered[NARROW_FACE]]
     return {**metrics.summary(e), "residual": metrics.fit_residual(fitted.mesh, ind.target, ind.w_eye, covered),
-            "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral), "seconds": seconds}
+            # against the generic in the fit's own pose, so a rotated target's normals are not counted as flips
+            "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(
+                fitted.alignment.apply(generic.neutral.V))), "seconds": seconds}
 
 
 def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=(), repeats: int = 1,
@@ -373,13 +375,15 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
     body = []
     for row, recs in rows.items():
         ours = [r["fit"]["ours_true_landmarks"] for r in recs]
+        detected = [r["fit"]["ours_detected_landmarks"] for r in recs]
         body.append([row, *fit(recs, "similarity_only"), *fit(recs, "ours_true_landmarks"),
                      *fit(recs, "ours_detected_landmarks"),
                      _pct(_mean([o["residual"] for o in ours])) if ours[0] != ABSENT else ABSENT,
-                     str(max(o["flipped"] for o in ours)) if ours[0] != ABSENT else ABSENT])
+                     *(str(max(o["flipped"] for o in fits)) if fits[0] != ABSENT else ABSENT
+                       for fits in (ours, detected))])
     out.append(("Fit: correspondence over the narrow face (mean, p95 in w_eye), residual, flipped triangles",
                 ["row", "similarity only: mean", "p95", "ours (true lm): mean", "p95", "ours (detected lm): mean",
-                 "p95", "residual (true lm)", "flipped (max)"], body))
+                 "p95", "residual (true lm)", "flipped, true lm (max)", "flipped, detected lm (max)"], body))
 
     peer_rows = []
     for rec in results["individuals"]:
@@ -428,7 +432,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                      _num(_mean([r["memory_mb"]["naive_transfer"] for r in recs]), "{:.0f}")])
     out.append(("Seconds per stage (one run each, mean over the row; the scaling table has medians of repeats) "
                 "and peak traced memory (MB)",
-                ["row", "make target", "landmarks (first pass)", "fit (10 solves)", "transfer (53 expr.)",
+                ["row", "make target", "landmarks (first pass)", "fit", "transfer (53 expr.)",
                  "whole pipeline", "oracle transfer", "oracle MB", "naive transfer", "naive MB"], body))
 
     if results["scaling"]:

@@ -20,10 +20,13 @@ has the numbers):
 - **Anchored smoothness.** Stretch and bend act on the displacement from the
   aligned generic (not from the previous step), so the generic's own shape is
   what resists, all the way through.
-- **Symmetric closest points.** Besides each generic vertex pulled to its
-  closest target point, sampled target vertices pull their closest point on
-  the fitted model; features of the target (nose, lips) then draw the
-  generic's features instead of only pushing it along the normal.
+- **Many updates, from very stiff.** The correspondence along the surface is
+  decided in the stiff steps and converges slowly there, so the default makes
+  20 steps starting a hundred times stiffer than before, with four
+  over-relaxed closest-point updates per step on a coarse generic.
+- **Symmetric closest points (optional).** Besides each generic vertex pulled
+  to its closest target point, sampled target vertices can pull their closest
+  point on the fitted model (``kc_back``; off by default: measured no better).
 - **Rejection.** A pair is dropped when normals differ by more than 60
   degrees, when it is farther than a distance that tightens over the
   schedule, or when it touches a boundary of either mesh (holes, crops, the
@@ -39,13 +42,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from .generic import GenericModel, landmark_at_vertex
-from .geometry import Similarity, SurfacePoints, barycentric, fit_similarity, onto_vertex_planes
+from .geometry import Similarity, SurfacePoints, barycentric, closest_on_triangles, fit_similarity, onto_vertex_planes
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices, face_normals, vertex_normals
 from .solver import CholeskySolver
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "DeformableModel", "correspond", "coarse_generic"]
 
 _COS_60 = 0.5
+
+#: Dense correspondence: how much a normal disagreement weighs against distance (see :func:`correspond`).
+#: A 60 degree difference costs as much as 0.022 w_eye of distance.
+NORMAL_WEIGHT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -577,20 +584,55 @@ def _relaxed(X, X_new, i, schedule):
     return X_new if i == 0 else X + schedule.relaxation * (X_new - X)
 
 
-def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25) -> Correspondence:
+def _bary(P, mesh, faces):
+    b = np.clip(barycentric(P, mesh, faces), 0, 1)
+    return b / np.maximum(b.sum(axis=1, keepdims=True), 1e-300)
+
+
+def _unit(n):
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25,
+               normal_weight: float | None = None) -> Correspondence:
     """Each target vertex on the fitted generic.
 
-    A vertex is covered when its closest point on the fitted generic is within ``max_distance`` w_eye
-    and the normals there differ by less than 60 degrees. ``faces`` and ``bary`` give that point; for
-    uncovered vertices they give the plain closest point, and ``distance`` its distance (target units),
-    so that stage 4 can fade displacements out with the distance.
+    The point chosen minimises ``(distance / w_eye)^2 + normal_weight * (1 - cos)``, ``cos`` between the
+    target vertex's normal and the fitted generic's normal there (its vertex normals, interpolated);
+    ``normal_weight`` defaults to :data:`NORMAL_WEIGHT`, and 0 gives the plain closest point. Where the
+    lips meet, the nearest fitted surface is as often the other lip, a few thousandths of ``w_eye``
+    closer, and most mouth expressions move the lips apart: the normals tell them apart. Only target
+    vertices whose closest point's normal differs by more than 14 degrees search further (among the 24
+    fitted triangles with the nearest centroids), so a target on the fitted surface keeps its own point.
+
+    A vertex is covered when its point is within ``max_distance`` w_eye and the normals there differ
+    by less than 60 degrees. ``faces`` and ``bary`` give the point for every vertex, covered or not,
+    and ``distance`` its distance (target units), so that stage 4 can fade displacements out with it.
     """
     import igl
+    from scipy.spatial import cKDTree
 
+    beta = NORMAL_WEIGHT if normal_weight is None else normal_weight
     sqd, faces, C = igl.point_mesh_squared_distance(target.V, fitted.V, fitted.F)
+    faces = faces.astype(np.int64)
+    vn, tn = fitted.vertex_normals(), target.vertex_normals()
+    bary = _bary(C, fitted, faces)
+    cos = np.einsum("ij,ij->i", _unit(np.einsum("kc,kcd->kd", bary, vn[fitted.F[faces]])), tn)
+    redo = np.flatnonzero(cos < np.cos(np.radians(14.0))) if beta > 0 else np.zeros(0, dtype=np.int64)
+    if len(redo):
+        F, V = fitted.F, fitted.V
+        _, near = cKDTree(V[F].mean(axis=1)).query(target.V[redo], k=min(24, len(F)))
+        cand = np.concatenate([faces[redo, None], near.reshape(len(redo), -1)], axis=1)
+        P = target.V[redo][:, None, :]
+        Q = closest_on_triangles(P, V[F[cand, 0]], V[F[cand, 1]], V[F[cand, 2]])
+        d2 = np.einsum("kci,kci->kc", P - Q, P - Q)
+        bq = _bary(Q.reshape(-1, 3), fitted, cand.ravel())
+        nq = _unit(np.einsum("kc,kcd->kd", bq, vn[F[cand.ravel()]])).reshape(Q.shape)
+        c = np.einsum("kci,ki->kc", nq, tn[redo])
+        best = np.argmin(d2 / w_eye ** 2 + beta * (1 - c), axis=1)
+        k = np.arange(len(redo))
+        faces[redo], sqd[redo], cos[redo] = cand[k, best], d2[k, best], c[k, best]
+        bary[redo] = bq.reshape(len(redo), -1, 3)[k, best]
     dist = np.sqrt(np.maximum(sqd, 0))
-    bary = np.clip(barycentric(C, fitted, faces), 0, 1)
-    bary /= bary.sum(axis=1, keepdims=True)
-    ok = np.einsum("ij,ij->i", fitted.face_normals()[faces], target.vertex_normals()) > _COS_60
-    ok &= dist <= max_distance * w_eye
-    return Correspondence(faces.astype(np.int64), bary, ok, dist)
+    ok = (cos > _COS_60) & (dist <= max_distance * w_eye)
+    return Correspondence(faces, bary, ok, dist)

@@ -8,8 +8,8 @@ import numpy as np
 
 from .mesh import Mesh
 
-__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "barycentric",
-           "interpolate", "SurfacePoints"]
+__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "closest_on_triangles",
+           "barycentric", "interpolate", "SurfacePoints"]
 
 
 @dataclass(frozen=True)
@@ -119,6 +119,35 @@ def onto_vertex_planes(P, V, normals, v) -> np.ndarray:
     """
     n = normals[v]
     return P - np.einsum("ij,ij->i", P - V[v], n)[:, None] * n
+
+
+def closest_on_triangles(P, A, B, C) -> np.ndarray:
+    """Closest points to P on triangles (A, B, C), row by row (arrays of matching shape (..., 3)).
+
+    The projection onto the plane when it falls inside the triangle, else the closest point on one of
+    its edges (a degenerate triangle falls back to its edges).
+    """
+    def on_segment(a, b):
+        ab = b - a
+        t = np.einsum("...i,...i->...", P - a, ab) / np.maximum(np.einsum("...i,...i->...", ab, ab), 1e-300)
+        return a + np.clip(t, 0.0, 1.0)[..., None] * ab
+
+    def sq(x):
+        return np.einsum("...i,...i->...", x, x)
+
+    best = on_segment(A, B)
+    for a, b in ((B, C), (C, A)):
+        q = on_segment(a, b)
+        best = np.where((sq(P - q) < sq(P - best))[..., None], q, best)
+    e0, e1, w = B - A, C - A, P - A
+    d00, d01, d11 = sq(e0), np.einsum("...i,...i->...", e0, e1), sq(e1)
+    d20, d21 = np.einsum("...i,...i->...", w, e0), np.einsum("...i,...i->...", w, e1)
+    den = d00 * d11 - d01 * d01
+    ok = den > 1e-12 * np.maximum(d00 * d11, 1e-300)
+    den = np.where(ok, den, 1.0)
+    v, t = (d11 * d20 - d01 * d21) / den, (d00 * d21 - d01 * d20) / den
+    inside = ok & (v >= 0) & (t >= 0) & (v + t <= 1)
+    return np.where(inside[..., None], A + v[..., None] * e0 + t[..., None] * e1, best)
 
 
 def interpolate(values, F, faces, bary) -> np.ndarray:

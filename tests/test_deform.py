@@ -177,3 +177,25 @@ def test_a_fit_continues_from_initial_positions(ict_generic):
 def test_fit_options_reject_bad_values(ict_generic, call, message):
     with pytest.raises(ValueError, match=message):
         call(ict_generic)
+
+
+def test_correspondence_tells_touching_sheets_apart_by_their_normals():
+    # two sheets 0.01 apart facing each other, like lips that meet: a target point 0.006 above the lower
+    # sheet, with the lower sheet's normal, is nearer the upper sheet; the normals pick the lower one
+    from facexfer.deform import NORMAL_WEIGHT
+
+    lower = np.array([[-1.0, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]])
+    upper = lower + [0, 0, 0.01]
+    V = np.vstack([lower, upper])
+    F = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])  # lower faces up (+z), upper faces down
+    fitted = Mesh(V, F)
+    P = np.array([[0.1, 0.2, 0.006], [0.3, -0.1, 0.006], [-0.2, 0.4, 0.006]])
+    target = Mesh(P, np.array([[0, 2, 1]]))  # normal +z, as the lower sheet's
+    assert np.allclose(target.vertex_normals(), [0, 0, 1])
+    plain = correspond(fitted, target, w_eye=1.0, normal_weight=0.0)
+    assert set(plain.faces) <= {2, 3} and np.allclose(plain.distance, 0.004) and not plain.covered.any()
+    aware = correspond(fitted, target, w_eye=1.0)
+    assert NORMAL_WEIGHT > 0 and set(aware.faces) <= {0, 1} and aware.covered.all()
+    assert np.allclose(aware.distance, 0.006)
+    points = np.einsum("kc,kcd->kd", aware.bary, V[F[aware.faces]])
+    assert np.allclose(points, P * [1, 1, 0])

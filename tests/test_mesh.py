@@ -115,3 +115,20 @@ def test_projection_onto_vertex_planes_hand_computed():
     N = np.array([[0.0, 0, 1], [1.0, 0, 0]])
     C = onto_vertex_planes(np.array([[2.0, 3, 4], [1.0, 2, 3]]), V, N, np.array([0, 1]))
     assert np.allclose(C, [[2, 3, 1], [5, 2, 3]])  # onto z = 1, and onto x = 5
+
+
+def test_closest_points_on_triangles_match_libigl():
+    import igl
+    from facexfer.geometry import closest_on_triangles
+
+    rng = np.random.default_rng(5)
+    A, B, C = (rng.normal(size=(300, 3)) for _ in range(3))
+    P = 1.5 * rng.normal(size=(300, 3))
+    Q = closest_on_triangles(P, A, B, C)
+    for i in range(300):
+        _, _, ref = igl.point_mesh_squared_distance(P[i:i + 1], np.array([A[i], B[i], C[i]]), np.array([[0, 1, 2]]))
+        assert np.allclose(Q[i], ref[0], atol=1e-12)
+    # hand-computed: above the interior, beyond an edge, beyond a corner
+    T = [np.array([[0.0, 0, 0]]), np.array([[1.0, 0, 0]]), np.array([[0.0, 1, 0]])]
+    for p, q in [([0.2, 0.2, 5.0], [0.2, 0.2, 0]), ([0.5, -1.0, 0.0], [0.5, 0, 0]), ([2.0, -1.0, 1.0], [1.0, 0, 0])]:
+        assert np.allclose(closest_on_triangles(np.array([p]), *T), [q])
