@@ -452,9 +452,7 @@ class DeformableModel:
         ok = np.einsum("ij,ij->i", fn, self.index.vertex_normals[idx]) > _COS_60
         ok &= np.sqrt(sqd) <= max_distance
         ok &= ~self.generic_boundary[self.F[faces]].any(axis=1)
-        bary = np.clip(barycentric(C, _Tri(X, self.F), faces), 0, 1)
-        bary /= bary.sum(axis=1, keepdims=True)
-        return ok, faces, bary, Pt
+        return ok, faces, _bary(C, _Tri(X, self.F), faces), Pt
 
     # -- one solve --------------------------------------------------------
     def solve_step(self, X, ks, kb, km, kc, kc_back, max_distance, refactor: bool = True):

@@ -149,11 +149,6 @@ def _subsample(n: int, count: int, seed: int = 0) -> np.ndarray:
     return idx
 
 
-def _trimmed(d, ok, trim):
-    keep = np.flatnonzero(ok)
-    return keep[np.argsort(d[keep])[: max(3, int(trim * len(d)))]]
-
-
 def _icp_similarities(gen: _Surface, g_idx, tgt: _Surface, t_idx, Ts: list, iterations: int, trim: float,
                       tau: float) -> list:
     """Symmetric, trimmed, normal-compatible similarity ICP between generic and target samples.
@@ -277,7 +272,8 @@ def _icp_face(gen: _Surface, g_idx, tgt: _Surface, T: Similarity, iterations: in
         X = T.apply(P)
         d, v, C = tgt.closest(X, 2.0 * tau * T.s)
         ok = (np.einsum("ij,ij->i", PN @ T.R.T, tgt.vn[v]) > _COS_60) & (d < tau * T.s) & ~tgt.boundary[v]
-        keep = _trimmed(d / T.s, ok, trim)
+        order, valid = _trimmed_rows((d / T.s)[None], ok[None], trim)
+        keep = order[0][valid[0]]
         if len(keep) < 10:
             break
         err = float(np.sqrt(np.mean((d[keep] / T.s) ** 2)))
