@@ -455,12 +455,13 @@ class DeformableModel:
         return ok, faces, _bary(C, _Tri(X, self.F), faces), Pt
 
     # -- one solve --------------------------------------------------------
-    def solve_step(self, X, ks, kb, km, kc, kc_back, max_distance, refactor: bool = True):
+    def solve_step(self, X, ks, kb, km, kc, kc_back, max_distance, refactor: bool = True, exclude=None):
         """One solve from positions X (normalised frame) with these weights; returns the new positions.
 
         ``refactor=False`` (for repeated closest-point updates at the same weights, without the backward
         term) keeps the previous solve's accepted pairs and factorisation and only moves their closest
-        points: one factorisation per annealing step instead of one per update.
+        points: one factorisation per annealing step instead of one per update. ``exclude`` (n,) bool
+        drops the closest-point pairs of those vertices (the fold repair of :func:`fit`).
         """
         n = len(self.V0)
         V0 = self.V0
@@ -471,6 +472,8 @@ class DeformableModel:
             ok, C = self.forward_pairs(X, max_distance)
             if reuse:
                 ok = self._ok
+            if exclude is not None:
+                ok = ok & ~exclude
             self._ok = ok
             w = kc * self.area * ok
             if not reuse:
@@ -571,8 +574,37 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         for i in range(schedule.iterations):
             X = _relaxed(X, model.solve_step(X, **w, refactor=i == 0 or not schedule.reuse_factor), i, schedule)
         steps.append({"V": model.to_target_frame(X), **w, "coarse": False})
+    X = _repair_folds(model, X, weights[-1])
+    steps[-1]["V"] = model.to_target_frame(X)
     return FitResult(mesh=Mesh(model.to_target_frame(X), generic.neutral.F), alignment=model.alignment,
                      steps=steps, w_eye=model.w_eye)
+
+
+#: Fold repair: rounds, and how many rings around a folded triangle lose their closest-point pairs.
+REPAIR_ROUNDS, REPAIR_RINGS = 3, 2
+
+
+def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:
+    """The last step solved again without the closest-point pairs around triangles that folded over.
+
+    A fold is a triangle whose normal turned against the aligned generic's: the surface pulled its
+    vertices across each other (around the ears of a strong identity fitted from poor landmarks, say).
+    Without those pairs the vertices take the smooth shape their neighbours give them.
+    """
+    F = model.F
+    n0 = face_normals(model.V0, F, normalize=False)
+    drop = np.zeros(len(X), dtype=bool)
+    for _ in range(REPAIR_ROUNDS):
+        folded = np.einsum("ij,ij->i", face_normals(X, F, normalize=False), n0) < 0
+        if not folded.any():
+            break
+        grow = np.zeros(len(X), dtype=bool)
+        grow[F[folded].ravel()] = True
+        for _ in range(REPAIR_RINGS):
+            grow[F[grow[F].any(axis=1)].ravel()] = True
+        drop |= grow
+        X = model.solve_step(X, **w, exclude=drop)
+    return X
 
 
 def _relaxed(X, X_new, i, schedule):

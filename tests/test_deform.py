@@ -199,3 +199,23 @@ def test_correspondence_tells_touching_sheets_apart_by_their_normals():
     assert np.allclose(aware.distance, 0.006)
     points = np.einsum("kc,kcd->kd", aware.bary, V[F[aware.faces]])
     assert np.allclose(points, P * [1, 1, 0])
+
+
+def test_fold_repair_unfolds_and_keeps_the_rest(ict_generic):
+    # a vertex dragged across its neighbours folds its triangles; the repair drops the closest-point
+    # pairs around them and solves again: the folds go, and on the generic itself the rest is untouched
+    from facexfer.deform import DeformableModel, _repair_folds
+    from facexfer.mesh import face_normals
+
+    g = ict_generic
+    model = DeformableModel(g, g.neutral, g.landmark_positions())
+    X = model.V0.copy()
+    v = 1000
+    ring = np.unique(model.F[(model.F == v).any(axis=1)])
+    X[v] = X[ring[ring != v]].mean(axis=0) + 3 * (X[ring[ring != v]] - X[v]).mean(axis=0)
+    before = np.sum(np.einsum("ij,ij->i", face_normals(X, model.F), face_normals(model.V0, model.F)) < 0)
+    assert before > 0
+    w = {k: float(getattr(Schedule.default(), k)[-1]) for k in ("ks", "kb", "km", "kc", "kc_back", "max_distance")}
+    Y = _repair_folds(model, X, w)
+    assert np.sum(np.einsum("ij,ij->i", face_normals(Y, model.F), face_normals(model.V0, model.F)) < 0) == 0
+    assert np.abs(Y - model.V0).max() < 1e-6
