@@ -42,7 +42,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .generic import GenericModel, landmark_at_vertex
-from .geometry import Similarity, SurfacePoints, barycentric, closest_on_triangles, fit_similarity, onto_vertex_planes
+from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_triangles, fit_similarity, interpolate,
+                       onto_vertex_planes)
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices, face_normals, vertex_normals
 from .solver import CholeskySolver
 
@@ -566,13 +567,11 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         Xc = cm.V0
         iterations = schedule.iterations if schedule.coarse_iterations is None else schedule.coarse_iterations
         for w in weights[:schedule.coarse_steps]:
-            for i in range(iterations):
-                Xc = _relaxed(Xc, cm.solve_step(Xc, **w, refactor=i == 0 or not schedule.reuse_factor), i, schedule)
+            Xc = _updates(cm, Xc, w, iterations, schedule)
             X = model.V0 + P @ (Xc - cm.V0)
             steps.append({"V": model.to_target_frame(X), **w, "coarse": True})
     for w in weights[schedule.coarse_steps:]:
-        for i in range(schedule.iterations):
-            X = _relaxed(X, model.solve_step(X, **w, refactor=i == 0 or not schedule.reuse_factor), i, schedule)
+        X = _updates(model, X, w, schedule.iterations, schedule)
         steps.append({"V": model.to_target_frame(X), **w, "coarse": False})
     X = _repair_folds(model, X, weights[-1])
     steps[-1]["V"] = model.to_target_frame(X)
@@ -607,11 +606,14 @@ def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:
     return X
 
 
-def _relaxed(X, X_new, i, schedule):
-    """The step's i-th closest-point update, over-relaxed after the first: each update moves the model
-    only part of the way the surface asks along it (the stiff early steps most), so going further
-    reaches the same place in fewer updates."""
-    return X_new if i == 0 else X + schedule.relaxation * (X_new - X)
+def _updates(model: DeformableModel, X, w, iterations: int, schedule: Schedule) -> np.ndarray:
+    """One annealing step: ``iterations`` closest-point updates at weights ``w``, over-relaxed after the
+    first. Each update moves the model only part of the way the surface asks along it (the stiff early
+    steps most), so going further reaches the same place in fewer updates."""
+    for i in range(iterations):
+        X_new = model.solve_step(X, **w, refactor=i == 0 or not schedule.reuse_factor)
+        X = X_new if i == 0 else X + schedule.relaxation * (X_new - X)
+    return X
 
 
 def _bary(P, mesh, faces):
@@ -647,7 +649,7 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
     faces = faces.astype(np.int64)
     vn, tn = fitted.vertex_normals(), target.vertex_normals()
     bary = _bary(C, fitted, faces)
-    cos = np.einsum("ij,ij->i", _unit(np.einsum("kc,kcd->kd", bary, vn[fitted.F[faces]])), tn)
+    cos = np.einsum("ij,ij->i", _unit(interpolate(vn, fitted.F, faces, bary)), tn)
     redo = np.flatnonzero(cos < np.cos(np.radians(14.0))) if beta > 0 else np.zeros(0, dtype=np.int64)
     if len(redo):
         F, V = fitted.F, fitted.V
@@ -657,7 +659,7 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
         Q = closest_on_triangles(P, V[F[cand, 0]], V[F[cand, 1]], V[F[cand, 2]])
         d2 = np.einsum("kci,kci->kc", P - Q, P - Q)
         bq = _bary(Q.reshape(-1, 3), fitted, cand.ravel())
-        nq = _unit(np.einsum("kc,kcd->kd", bq, vn[F[cand.ravel()]])).reshape(Q.shape)
+        nq = _unit(interpolate(vn, F, cand.ravel(), bq)).reshape(Q.shape)
         c = np.einsum("kci,ki->kc", nq, tn[redo])
         best = np.argmin(d2 / w_eye ** 2 + beta * (1 - c), axis=1)
         k = np.arange(len(redo))
