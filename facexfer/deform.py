@@ -31,6 +31,9 @@ has the numbers):
   degrees, when it is farther than a distance that tightens over the
   schedule, or when it touches a boundary of either mesh (holes, crops, the
   neck cut). Where the target has no data the generic keeps its smooth shape.
+- **Openings onto openings.** The generic's eye and mouth loops are paired with
+  the target's boundary edges (where the target has openings there), so the lid
+  and lip margins land on the individual's own.
 """
 
 from __future__ import annotations
@@ -42,18 +45,27 @@ import numpy as np
 import scipy.sparse as sp
 
 from .generic import GenericModel, landmark_at_vertex
-from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_triangles, fit_similarity, interpolate,
+from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles, fit_similarity, interpolate,
                        onto_vertex_planes)
-from .mesh import Mesh, _LastMeshMemo, boundary_vertices, face_normals, vertex_normals
+from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals, vertex_normals
 from .solver import CholeskySolver
 
-__all__ = ["Schedule", "FitResult", "Correspondence", "fit", "DeformableModel", "correspond", "coarse_generic"]
+__all__ = ["Schedule", "FitResult", "Correspondence", "fit", "DeformableModel", "correspond", "coarse_generic",
+           "Openings", "openings"]
 
 _COS_60 = 0.5
 
 #: Dense correspondence: how much a normal disagreement weighs against distance (see :func:`correspond`).
 #: A 60 degree difference costs as much as 0.022 w_eye of distance.
 NORMAL_WEIGHT = 1e-3
+
+#: Openings (eyes, mouth) are the generic's boundary loops shorter than this, in w_eye (the ICT skin's eye
+#: loops measure 2.4 and its mouth 3.9; the outer cut around the neck 25).
+OPENING_PERIMETER = 8.0
+#: Weight of an opening's boundary pairs, as a multiple of a closest-point pair of the same Voronoi area.
+OPENING_WEIGHT = 4.0
+#: An opening vertex pairs with a target boundary edge only if their directions differ by less than this.
+_COS_45 = np.cos(np.radians(45.0))
 
 
 @dataclass(frozen=True)
@@ -87,6 +99,13 @@ class Schedule:
         Triangle count of that coarse generic.
     approximate : bool
         Approximate closest points (nearest target vertex and its tangent plane) instead of exact ones.
+    opening_weight : float
+        Weight of the pairs that put the generic's openings (eye and mouth loops) on the target's
+        boundary edges, as a multiple of an ordinary pair's (0 turns them off; see :func:`openings`).
+    coarse_openings : bool
+        Pair the openings in the coarse steps too. The coarse generic's loops have 5-8 vertices, chords
+        that cut across the lids, so they do not lie on the generic's boundary: a fit of the generic onto
+        itself would no longer be exact, and on the main fit they made the eyes worse (docs/method.md).
     reuse_factor : bool
         Within a step, updates after the first keep its accepted pairs and factorisation (see
         :meth:`DeformableModel.solve_step`).
@@ -104,6 +123,8 @@ class Schedule:
     coarse_steps: int = 0
     coarse_faces: int = 4000
     approximate: bool = False
+    opening_weight: float = OPENING_WEIGHT
+    coarse_openings: bool = False
     reuse_factor: bool = False
 
     def __post_init__(self):
@@ -114,6 +135,8 @@ class Schedule:
             raise ValueError(f"coarse_steps must be between 0 and the {len(self.ks)} steps; got {self.coarse_steps}")
         if not 0 < self.relaxation < 2:
             raise ValueError(f"relaxation must be in (0, 2); got {self.relaxation}")
+        if not self.opening_weight >= 0:
+            raise ValueError(f"opening_weight must be at least 0; got {self.opening_weight}")
 
     def __len__(self):
         return len(self.ks)
@@ -129,18 +152,19 @@ class Schedule:
     @classmethod
     def paper(cls, steps: int = 10) -> "Schedule":
         """The paper's schedule, linear over 10 solves: ks 1 to 1e-3, kb 1e-9 to 1e-12, km 100 to 1000,
-        kc 0 to 3000; one-sided closest points, no distance tightening beyond 1 w_eye."""
+        kc 0 to 3000; one-sided closest points, no distance tightening beyond 1 w_eye, no opening pairs."""
         return cls(ks=tuple(np.linspace(1.0, 1e-3, steps)), kb=tuple(np.linspace(1e-9, 1e-12, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
-                   kc_back=(0.0,) * steps, max_distance=(1.0,) * steps)
+                   kc_back=(0.0,) * steps, max_distance=(1.0,) * steps, opening_weight=0.0)
 
     @classmethod
     def default(cls) -> "Schedule":
         """facexfer's default, chosen by measurement on the benchmark (docs/method.md): 20 steps,
         bending-dominated and starting very stiff (kb 1000 to 0.1, ks 1 to 0.01, geometric), landmarks
         100 to 1000 and closest points 0 to 3000 (linear), pairs beyond 1 to 0.08 w_eye dropped,
-        one-sided exact closest points; the first 19 steps on the generic decimated to 2,000 triangles,
-        with four over-relaxed closest-point updates each (one factorisation per step)."""
+        one-sided exact closest points, the generic's openings paired with the target's boundary edges
+        (weight 4); the first 19 steps on the generic decimated to 2,000 triangles, with four
+        over-relaxed closest-point updates each (one factorisation per step)."""
         steps = 20
         return cls(ks=tuple(np.geomspace(1.0, 0.01, steps)), kb=tuple(np.geomspace(1000.0, 0.1, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
@@ -191,6 +215,53 @@ class FitResult:
     alignment: Similarity
     steps: list = field(default_factory=list)
     w_eye: float = 1.0
+
+
+@dataclass(frozen=True)
+class Openings:
+    """The vertices of a mesh's openings (boundary loops shorter than a bound), in loop order.
+
+    Attributes
+    ----------
+    vertices : (p,) int64
+        Every opening vertex.
+    prev, next : (p,) int64
+        Its neighbours along its loop (for the loop's direction there).
+    """
+
+    vertices: np.ndarray
+    prev: np.ndarray
+    next: np.ndarray
+
+    def __len__(self):
+        return len(self.vertices)
+
+
+_NO_OPENINGS = Openings(*(np.zeros(0, dtype=np.int64),) * 3)
+
+
+def openings(V, F, w_eye: float, max_perimeter: float = OPENING_PERIMETER) -> Openings:
+    """The boundary loops of (V, F) shorter than ``max_perimeter`` w_eye: a face's eye and mouth openings.
+
+    The generic's openings are paired with the target's boundary edges during the fit, so that an
+    individual's eye and mouth openings (scans and game heads often have them) pull the generic's lid and
+    lip margins onto their own, where the expressions move most. The outer cut (neck, crop) is much
+    longer and is left out: where a crop ends says nothing about the correspondence.
+    """
+    import igl
+
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    keep, prev, nxt = [], [], []
+    for loop in igl.boundary_loop_all(F) if len(F) else []:
+        loop = np.asarray(loop, dtype=np.int64)
+        P = V[loop]
+        if len(loop) >= 3 and np.linalg.norm(P - np.roll(P, -1, axis=0), axis=1).sum() < max_perimeter * w_eye:
+            keep.append(loop)
+            prev.append(np.roll(loop, 1))
+            nxt.append(np.roll(loop, -1))
+    empty = np.zeros(0, dtype=np.int64)
+    cat = lambda parts: np.concatenate(parts) if parts else empty
+    return Openings(cat(keep), cat(prev), cat(nxt))
 
 
 def _landmark_matrix(generic: GenericModel) -> sp.csr_matrix:
@@ -252,6 +323,7 @@ class _Operators:
         self.bend = self.pattern.values(*_Pattern.coo(K_bend)) if bending else 0.0
         self.landmark = self.pattern.values(*_Pattern.coo((self.B.T @ self.B).tocsc()))
         self.boundary = boundary_vertices(F, n)
+        self.openings = openings(V, F, generic.w_eye)
         self.solvers = {}  # backend -> CholeskySolver, analysed once
 
 
@@ -276,7 +348,7 @@ class _TargetIndex:
         self.tree.init(self.V, self.F)
         self.boundary = boundary_vertices(self.F, len(self.V))
         self.face_normals = face_normals(self.V, self.F)
-        self._vertex_normals = self._area = self._kd = None
+        self._vertex_normals = self._area = self._kd = self._segments = None
 
     def nearest_plane(self, P):
         """Approximate closest points: nearest vertex (k-d tree), projected on its tangent plane.
@@ -292,6 +364,18 @@ class _TargetIndex:
         _, v = self._kd.query(P)
         C = onto_vertex_planes(P, self.V, self.vertex_normals, v)
         return np.einsum("ij,ij->i", P - C, P - C), v, C
+
+    def boundary_segments(self):
+        """The target's boundary edges: (start points, end points, start normals, k-d tree of midpoints),
+        or None for a closed target."""
+        if self._segments is None:
+            from scipy.spatial import cKDTree
+
+            edges, counts = edge_counts(self.F)
+            E = edges[counts == 1]
+            A, B = self.V[E[:, 0]], self.V[E[:, 1]]
+            self._segments = (A, B, self.vertex_normals[E[:, 0]], cKDTree(0.5 * (A + B))) if len(E) else ()
+        return self._segments or None
 
     @property
     def vertex_normals(self):
@@ -380,11 +464,13 @@ class DeformableModel:
         The normalised frame (default: landmark centroid, target eye width).
     approximate : bool
         Closest points by nearest vertex and its tangent plane instead of the exact query.
+    opening_weight : float
+        Weight of the opening pairs (see :class:`Schedule`); 0 leaves the generic's openings unpaired.
     """
 
     def __init__(self, generic: GenericModel, target: Mesh, landmarks=None, backend: str = "auto",
                  max_back_samples: int = 20000, bending: bool = True, alignment: Similarity | None = None,
-                 frame: tuple | None = None, approximate: bool = False):
+                 frame: tuple | None = None, approximate: bool = False, opening_weight: float = 0.0):
         self.generic, self.target = generic, target
         if landmarks is not None:
             P = np.asarray(getattr(landmarks, "positions", landmarks), dtype=np.float64)
@@ -405,6 +491,8 @@ class DeformableModel:
         ops = self.ops = _operators(generic, bending)
         c2 = (self.alignment.s / self.w_eye) ** 2  # the normalised frame's scale of the neutral, squared
         self.area = ops.area * c2
+        self.openings = ops.openings if opening_weight > 0 else _NO_OPENINGS
+        self.area[self.openings.vertices] *= opening_weight
         self._fixed = (ops.stretch, ops.bend / c2, ops.landmark)
         self.B, self.pattern, self.generic_boundary = ops.B, ops.pattern, ops.boundary
         self.index = _target_index(target)
@@ -428,7 +516,35 @@ class DeformableModel:
             ok &= ~t.boundary[t.F[faces]].any(axis=1)
         ok &= np.sqrt(sqd) <= max_distance * self.w_eye
         ok &= ~self.generic_boundary
+        if len(self.openings):
+            self._opening_pairs(X, n_model, max_distance, ok, C)
         return ok, (C - self.origin) / self.w_eye
+
+    def _opening_pairs(self, X, n_model, max_distance, ok, C):
+        """Each opening vertex -> closest point on the target's boundary edges that run the same way as its
+        loop (within 45 degrees), where the normals agree (60 degrees), if within ``max_distance``; fills
+        ``ok`` and ``C`` (target frame) in place.
+
+        ``C`` gets the point even when the pair is rejected, so that a reused factorisation (which keeps
+        the first update's pairs) always pulls an opening onto a boundary.
+        """
+        seg = self.index.boundary_segments()
+        o = self.openings
+        if seg is None:
+            return
+        A, B, NA, kd = seg
+        P = self.to_target_frame(X[o.vertices])
+        _, cand = kd.query(P, k=min(8, len(A)))
+        cand = cand.reshape(len(P), -1)
+        Q = closest_on_segments(P[:, None], A[cand], B[cand])
+        d = np.linalg.norm(P[:, None] - Q, axis=2)
+        direction = _unit((B[cand] - A[cand]).reshape(-1, 3)).reshape(Q.shape)
+        along = np.abs(np.einsum("pi,pki->pk", _unit(X[o.next] - X[o.prev]), direction))
+        fits = (np.einsum("pi,pki->pk", n_model[o.vertices], NA[cand]) > _COS_60) & (along > _COS_45)
+        best = np.argmin(np.where(fits, d, np.inf), axis=1)
+        r = np.arange(len(P))
+        ok[o.vertices] = fits[r, best] & (d[r, best] <= max_distance * self.w_eye)
+        C[o.vertices] = Q[r, best]
 
     def _back_samples(self):
         """Target samples for the backward term: area-weighted, at most max_back_samples."""
@@ -547,7 +663,7 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
     schedule = schedule or Schedule.default()
     bending = any(k > 0 for k in schedule.kb)
     model = DeformableModel(generic, target, landmarks, backend=backend, bending=bending, alignment=alignment,
-                            approximate=schedule.approximate)
+                            approximate=schedule.approximate, opening_weight=schedule.opening_weight)
     weights = [{name: float(getattr(schedule, name)[k]) for name in ("ks", "kb", "km", "kc", "kc_back",
                                                                      "max_distance")} for k in range(len(schedule))]
     steps = []
@@ -563,7 +679,8 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         # the first, stiff steps on the coarse generic, in the same frame and from the same similarity
         cg, P = coarse_generic(generic, schedule.coarse_faces)
         cm = DeformableModel(cg, target, landmarks, backend=backend, bending=bending, alignment=model.alignment,
-                             frame=(model.origin, model.w_eye), approximate=schedule.approximate)
+                             frame=(model.origin, model.w_eye), approximate=schedule.approximate,
+                             opening_weight=schedule.opening_weight if schedule.coarse_openings else 0.0)
         Xc = cm.V0
         iterations = schedule.iterations if schedule.coarse_iterations is None else schedule.coarse_iterations
         for w in weights[:schedule.coarse_steps]:

@@ -8,7 +8,7 @@ import numpy as np
 
 from .mesh import Mesh
 
-__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "closest_on_triangles",
+__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "closest_on_segments", "closest_on_triangles",
            "barycentric", "interpolate", "SurfacePoints"]
 
 
@@ -121,23 +121,25 @@ def onto_vertex_planes(P, V, normals, v) -> np.ndarray:
     return P - np.einsum("ij,ij->i", P - V[v], n)[:, None] * n
 
 
+def closest_on_segments(P, A, B) -> np.ndarray:
+    """Closest points to P on segments (A, B), broadcasting over leading axes (arrays (..., 3))."""
+    ab = B - A
+    t = np.einsum("...i,...i->...", P - A, ab) / np.maximum(np.einsum("...i,...i->...", ab, ab), 1e-300)
+    return A + np.clip(t, 0.0, 1.0)[..., None] * ab
+
+
 def closest_on_triangles(P, A, B, C) -> np.ndarray:
     """Closest points to P on triangles (A, B, C), row by row (arrays of matching shape (..., 3)).
 
     The projection onto the plane when it falls inside the triangle, else the closest point on one of
     its edges (a degenerate triangle falls back to its edges).
     """
-    def on_segment(a, b):
-        ab = b - a
-        t = np.einsum("...i,...i->...", P - a, ab) / np.maximum(np.einsum("...i,...i->...", ab, ab), 1e-300)
-        return a + np.clip(t, 0.0, 1.0)[..., None] * ab
-
     def sq(x):
         return np.einsum("...i,...i->...", x, x)
 
-    best = on_segment(A, B)
+    best = closest_on_segments(P, A, B)
     for a, b in ((B, C), (C, A)):
-        q = on_segment(a, b)
+        q = closest_on_segments(P, a, b)
         best = np.where((sq(P - q) < sq(P - best))[..., None], q, best)
     e0, e1, w = B - A, C - A, P - A
     d00, d01, d11 = sq(e0), np.einsum("...i,...i->...", e0, e1), sq(e1)

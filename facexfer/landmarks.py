@@ -468,7 +468,9 @@ def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) ->
     landmark errors read off this fit: 3.8% of w_eye, against 5.4% with one update per step; a
     stretch-only schedule was worse (11.5% against 8.4% at one update per step, full resolution).
     Six updates relaxed by 1.4 give the same landmarks as eight plain ones on the 34 benchmark
-    individuals (the same share within 8% on each), for a quarter fewer updates.
+    individuals (the same share within 8% on each), for a quarter fewer updates. The generic's eye and
+    mouth openings are paired with the target's in every step (``coarse_openings``): 77.5% to 80.6% of
+    the landmarks within 8% on 8 development individuals.
     """
     from .deform import Schedule, fit
 
@@ -477,5 +479,6 @@ def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) ->
     schedule = Schedule(ks=tuple(np.geomspace(0.3, 0.03, steps)), kb=tuple(np.geomspace(1000.0, 3.0, steps)),
                         km=(0.0,) * steps, kc=kc, kc_back=(0.0,) * steps,
                         max_distance=tuple(np.geomspace(0.5, 0.15, steps)), iterations=6, relaxation=1.4,
-                        coarse_steps=steps, coarse_faces=TEMPLATE_COARSE_FACES, approximate=True, reuse_factor=True)
+                        coarse_steps=steps, coarse_faces=TEMPLATE_COARSE_FACES, approximate=True, reuse_factor=True,
+                        coarse_openings=True)
     return fit(generic, target, alignment=alignment, schedule=schedule).mesh.V

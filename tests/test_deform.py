@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -173,7 +175,9 @@ def test_a_fit_continues_from_initial_positions(ict_generic):
      r"initial positions must have the generic's shape \(11248, 3\); got \(5, 3\)"),
     (lambda g: Schedule.default().tail(0), "tail needs between 1 and 20 steps; got 0"),
     (lambda g: _one_step(2, 2.0), r"relaxation must be in \(0, 2\); got 2.0"),
-], ids=["initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation"])
+    (lambda g: dataclasses.replace(Schedule.default(), opening_weight=-1.0),
+     "opening_weight must be at least 0; got -1.0"),
+], ids=["initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation", "opening-weight"])
 def test_fit_options_reject_bad_values(ict_generic, call, message):
     with pytest.raises(ValueError, match=message):
         call(ict_generic)
@@ -219,3 +223,44 @@ def test_fold_repair_unfolds_and_keeps_the_rest(ict_generic):
     Y = _repair_folds(model, X, w)
     assert np.sum(np.einsum("ij,ij->i", face_normals(Y, model.F), face_normals(model.V0, model.F)) < 0) == 0
     assert np.abs(Y - model.V0).max() < 1e-6
+
+
+def test_openings_are_the_eye_and_mouth_loops_of_the_ict_skin(ict_generic):
+    from facexfer.deform import openings
+    from facexfer.mesh import boundary_vertices
+
+    g = ict_generic
+    o = openings(g.neutral.V, g.neutral.F, g.w_eye)
+    boundary = np.flatnonzero(boundary_vertices(g.neutral.F, g.neutral.n_vertices))
+    assert set(o.vertices) < set(boundary) and len(o) == 42 + 42 + 74  # two eyes and the mouth; not the neck
+    # prev and next are neighbours along a boundary edge
+    edges = {tuple(sorted(e)) for f in g.neutral.F for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    assert all(tuple(sorted((a, b))) in edges for a, b in zip(o.vertices, o.next))
+    prev_of = dict(zip(o.vertices.tolist(), o.prev.tolist()))
+    assert all(prev_of[b] == a for a, b in zip(o.vertices.tolist(), o.next.tolist()))
+
+
+def test_fit_puts_the_openings_on_the_targets_opening(ict_generic):
+    # the target is the generic with one ring of triangles cut away around each opening: the openings'
+    # pairs pull the generic's loops out towards the target's larger openings (the one full-resolution step
+    # of the default schedule goes about half way, against the stiffness); without them they stay put
+    from facexfer.deform import openings
+
+    g = ict_generic
+    o = openings(g.neutral.V, g.neutral.F, g.w_eye)
+    F = g.neutral.F
+    cut = np.isin(F, o.vertices).any(axis=1)
+    target = Mesh(g.neutral.V, F[~cut])  # unreferenced vertices are fine: only its triangles count
+    new_loop = np.setdiff1d(np.unique(F[cut]), o.vertices)
+    ring_gap = np.linalg.norm(g.neutral.V[o.vertices][:, None] - g.neutral.V[new_loop][None], axis=2).min(axis=1)
+    P = g.landmark_positions()
+
+    def gap_to_target_loop(schedule):
+        V = fit(g, target, P, schedule=schedule).mesh.V
+        return np.linalg.norm(V[o.vertices][:, None] - g.neutral.V[new_loop][None], axis=2).min(axis=1)
+
+    on = gap_to_target_loop(Schedule.default())
+    off = gap_to_target_loop(dataclasses.replace(Schedule.default(), opening_weight=0.0))
+    assert np.median(ring_gap) > 0.02 * g.w_eye  # a ring is a real distance (0.04 w_eye)
+    assert np.allclose(off, ring_gap)  # without the pairs an opening's rim has nothing to follow
+    assert np.median(on) < 0.6 * np.median(ring_gap)

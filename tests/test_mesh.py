@@ -132,3 +132,15 @@ def test_closest_points_on_triangles_match_libigl():
     T = [np.array([[0.0, 0, 0]]), np.array([[1.0, 0, 0]]), np.array([[0.0, 1, 0]])]
     for p, q in [([0.2, 0.2, 5.0], [0.2, 0.2, 0]), ([0.5, -1.0, 0.0], [0.5, 0, 0]), ([2.0, -1.0, 1.0], [1.0, 0, 0])]:
         assert np.allclose(closest_on_triangles(np.array([p]), *T), [q])
+
+
+def test_closest_on_segments_by_hand():
+    from facexfer.geometry import closest_on_segments
+
+    A, B = np.array([0.0, 0, 0]), np.array([2.0, 0, 0])
+    P = np.array([[0.5, 1, 0], [-1, 1, 0], [3, 0, 1], [1, -2, 5]])
+    assert np.allclose(closest_on_segments(P, A, B), [[0.5, 0, 0], [0, 0, 0], [2, 0, 0], [1, 0, 0]])
+    assert np.allclose(closest_on_segments(P, A, A), 0.0)  # a point segment is its point
+    # broadcasting: every point against two segments at once
+    Q = closest_on_segments(P[:, None], np.array([A, A + [0, 0, 1]])[None], np.array([B, B + [0, 0, 1]])[None])
+    assert Q.shape == (4, 2, 3) and np.allclose(Q[:, 1], closest_on_segments(P, A, B) + [0, 0, 1])
