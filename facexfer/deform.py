@@ -63,7 +63,7 @@ NORMAL_WEIGHT = 1e-3
 #: loops measure 2.4 and its mouth 3.9; the outer cut around the neck 25).
 OPENING_PERIMETER = 8.0
 #: Weight of an opening's boundary pairs, as a multiple of a closest-point pair of the same Voronoi area.
-OPENING_WEIGHT = 4.0
+OPENING_WEIGHT = 16.0
 #: An opening vertex pairs with a target boundary edge only if their directions differ by less than this.
 _COS_45 = np.cos(np.radians(45.0))
 
@@ -163,7 +163,7 @@ class Schedule:
         bending-dominated and starting very stiff (kb 1000 to 0.1, ks 1 to 0.01, geometric), landmarks
         100 to 1000 and closest points 0 to 3000 (linear), pairs beyond 1 to 0.08 w_eye dropped,
         one-sided exact closest points, the generic's openings paired with the target's boundary edges
-        (weight 4); the first 19 steps on the generic decimated to 2,000 triangles, with four
+        (weight 16, in the last step); the first 19 steps on the generic decimated to 2,000 triangles, with four
         over-relaxed closest-point updates each (one factorisation per step)."""
         steps = 20
         return cls(ks=tuple(np.geomspace(1.0, 0.01, steps)), kb=tuple(np.geomspace(1000.0, 0.1, steps)),

@@ -469,8 +469,8 @@ def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) ->
     stretch-only schedule was worse (11.5% against 8.4% at one update per step, full resolution).
     Six updates relaxed by 1.4 give the same landmarks as eight plain ones on the 34 benchmark
     individuals (the same share within 8% on each), for a quarter fewer updates. The generic's eye and
-    mouth openings are paired with the target's in every step (``coarse_openings``): 77.5% to 80.6% of
-    the landmarks within 8% on 8 development individuals.
+    mouth openings are paired with the target's in every step (``coarse_openings``, weight 4): on 16
+    development individuals 81.9% of the landmarks within 8% without, 86.6% with (86.0% at weight 16).
     """
     from .deform import Schedule, fit
 
@@ -480,5 +480,5 @@ def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) ->
                         km=(0.0,) * steps, kc=kc, kc_back=(0.0,) * steps,
                         max_distance=tuple(np.geomspace(0.5, 0.15, steps)), iterations=6, relaxation=1.4,
                         coarse_steps=steps, coarse_faces=TEMPLATE_COARSE_FACES, approximate=True, reuse_factor=True,
-                        coarse_openings=True)
+                        opening_weight=4.0, coarse_openings=True)
     return fit(generic, target, alignment=alignment, schedule=schedule).mesh.V

@@ -243,7 +243,7 @@ def test_openings_are_the_eye_and_mouth_loops_of_the_ict_skin(ict_generic):
 def test_fit_puts_the_openings_on_the_targets_opening(ict_generic):
     # the target is the generic with one ring of triangles cut away around each opening: the openings'
     # pairs pull the generic's loops out towards the target's larger openings (the one full-resolution step
-    # of the default schedule goes about half way, against the stiffness); without them they stay put
+    # of the default schedule goes most of the way, against the stiffness); without them they stay put
     from facexfer.deform import openings
 
     g = ict_generic
