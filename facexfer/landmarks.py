@@ -42,6 +42,9 @@ MAX_RESIDUAL = 0.15
 DEFAULT_RADIUS = 0.5
 #: Triangles of the coarse generic the template fit runs on.
 TEMPLATE_COARSE_FACES = 4000
+#: Iterations of the pre-alignment's last ICP, of the generic's face alone (15 left a posed generic's
+#: landmarks 4% of w_eye from their place, against under 2% with 30).
+FACE_ICP_ITERATIONS = 30
 #: At most this many points of each patch take part in its registration (evenly sampled).
 PATCH_POINTS = 80
 
@@ -218,8 +221,10 @@ def _rotations() -> list[np.ndarray]:
 
 #: Pre-alignment stages: (hypotheses kept after it, sample points, k-d tree vertices (None: all), ICP iterations,
 #: trimmed fraction, distance bound in w_eye). Keeping one hypothesis after the second stage instead of two gave
-#: the same landmarks on all 34 benchmark individuals and saves a fifth of the landmark stage's time.
-_PREALIGN_STAGES = [(12, 150, 1000, 3, 0.6, 2.0), (1, 400, 3000, 10, 0.7, 1.0), (1, 1000, None, 30, 0.7, 0.5)]
+#: the same landmarks on all 34 benchmark individuals and saves a fifth of the landmark stage's time. The last
+#: stage's 15 iterations instead of 30 gave 87.2% of the landmarks within 8% against 86.0% on 20 individuals,
+#: for a tenth less time (the face ICP that follows converges the pose: :data:`FACE_ICP_ITERATIONS`).
+_PREALIGN_STAGES = [(12, 150, 1000, 3, 0.6, 2.0), (1, 400, 3000, 10, 0.7, 1.0), (1, 1000, None, 15, 0.7, 0.5)]
 
 
 def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = None,
@@ -260,7 +265,7 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     face = np.flatnonzero(np.linalg.norm(gV - face_centre, axis=1) < 3.0 * w)
     face = face[_subsample(len(face), 2000, 2)]
     T, err = best[1], best[0]
-    T_face, err_face = _icp_face(gen, face, tgt, T, 30, 0.8, 0.3 * w)
+    T_face, err_face = _icp_face(gen, face, tgt, T, FACE_ICP_ITERATIONS, 0.8, 0.3 * w)
     return T_face, max(err, err_face) / w if np.isfinite(err_face) else err / w
 
 
