@@ -218,10 +218,16 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     rec["seconds"]["fit_true_landmarks"] = secs
     rec["fit"]["ours_true_landmarks"] = _fit_figures(fitted, ind, generic, secs)
     # ... and the whole pipeline, as users get it
-    result, secs, _ = measure(lambda: transfer(generic, ind.target), repeats, memory=False)
+    stage_seconds = []
+
+    def pipeline():
+        r = transfer(generic, ind.target)
+        stage_seconds.append(r.timings)
+        return r
+    result, secs, _ = measure(pipeline, repeats, memory=False)
     rec["seconds"]["pipeline"] = secs
-    for stage, t in result.timings.items():
-        rec["seconds"][stage] = t
+    for stage in result.timings:  # each stage's median over the repeats, as the whole pipeline's
+        rec["seconds"][stage] = statistics.median(t[stage] for t in stage_seconds)
     for key, lm in (("first_pass", result.landmarks_first_pass), ("refined", result.landmarks)):
         e = metrics.landmark_errors(lm.positions, ind.landmarks, ind.w_eye)
         rec["landmarks"][key] = {**metrics.summary(e, WITHIN), "per_landmark": e.tolist(),

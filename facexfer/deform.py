@@ -45,8 +45,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from .generic import GenericModel, landmark_at_vertex
-from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles, fit_similarity, interpolate,
-                       onto_vertex_planes)
+from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles,
+                       fit_similarity, interpolate, onto_vertex_planes)
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals, vertex_normals
 from .solver import CholeskySolver
 
@@ -163,8 +163,8 @@ class Schedule:
         bending-dominated and starting very stiff (kb 1000 to 0.1, ks 1 to 0.01, geometric), landmarks
         100 to 1000 and closest points 0 to 3000 (linear), pairs beyond 1 to 0.08 w_eye dropped,
         one-sided exact closest points, the generic's openings paired with the target's boundary edges
-        (weight 16, in the last step); the first 19 steps on the generic decimated to 2,000 triangles, with four
-        over-relaxed closest-point updates each (one factorisation per step)."""
+        (weight 16, in the last step); the first 19 steps on the generic decimated to 2,000 triangles,
+        with four over-relaxed closest-point updates each (one factorisation per step)."""
         steps = 20
         return cls(ks=tuple(np.geomspace(1.0, 0.01, steps)), kb=tuple(np.geomspace(1000.0, 0.1, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
@@ -259,9 +259,9 @@ def openings(V, F, w_eye: float, max_perimeter: float = OPENING_PERIMETER) -> Op
             keep.append(loop)
             prev.append(np.roll(loop, 1))
             nxt.append(np.roll(loop, -1))
-    empty = np.zeros(0, dtype=np.int64)
-    cat = lambda parts: np.concatenate(parts) if parts else empty
-    return Openings(cat(keep), cat(prev), cat(nxt))
+    if not keep:
+        return _NO_OPENINGS
+    return Openings(np.concatenate(keep), np.concatenate(prev), np.concatenate(nxt))
 
 
 def _landmark_matrix(generic: GenericModel) -> sp.csr_matrix:
@@ -697,7 +697,7 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
 
 
 #: Fold repair: rounds, and how many rings around a folded triangle lose their closest-point pairs.
-REPAIR_ROUNDS, REPAIR_RINGS = 3, 2
+REPAIR_ROUNDS, REPAIR_RINGS = 6, 2
 
 
 def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:

@@ -8,8 +8,8 @@ import numpy as np
 
 from .mesh import Mesh
 
-__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "closest_on_segments", "closest_on_triangles",
-           "barycentric", "interpolate", "SurfacePoints"]
+__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "closest_on_segments",
+           "closest_on_triangles", "barycentric", "interpolate", "SurfacePoints"]
 
 
 @dataclass(frozen=True)
