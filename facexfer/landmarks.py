@@ -8,16 +8,21 @@
 2. **Template fit.** The aligned generic is fitted to the target by the
    deformable model without landmarks (stiff, closest points only), so that
    the generic takes the individual's shape before any landmark is read.
-3. **Per-landmark registration** (Algorithm 1). Each landmark's geodesic
-   patch (libigl ``exact_geodesic``, computed once per generic and cached in
-   it) is taken from the fitted model, which looks like the target, and
-   registered rigidly to the target by ICP from 9 starts (no shift and shifts
-   of r/2 in the view plane); closest points must pass a 60 degree normal
-   test; the start with the lowest error wins; the landmark is moved by that
-   transform and snapped to the target.
+3. **Per-landmark registration** (Algorithm 1, ``patch_icp=True``). Each
+   landmark's geodesic patch (libigl ``exact_geodesic``, computed once per
+   generic and cached in it) is taken from the fitted model, which looks like
+   the target, and registered rigidly to the target by ICP from 9 starts (no
+   shift and shifts of r/2 in the view plane); closest points must pass a 60
+   degree normal test; the start with the lowest error wins; the landmark is
+   moved by that transform and snapped to the target. Measured on the
+   benchmark it moved landmarks away from the truth more often than towards
+   it, so by default the landmarks are read off the fitted model and the
+   patches only measure how well each one sits (``Landmarks.errors``).
 
-The same function, given a fitted model, runs step 3 alone: that is the
-refinement pass (the paper's Fig. 5).
+Given a model already fitted with landmarks, the same function runs the
+refinement pass (the paper's Fig. 5): the fit is continued for two steps
+without its landmark term, so that the surface, not the first pass, decides
+where the features are, and the landmarks are read off that.
 """
 
 from __future__ import annotations
@@ -389,7 +394,7 @@ def _register_patch(P, N, target: _Surface, view: Similarity, shift: float, iter
 
 
 def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius: float = DEFAULT_RADIUS,
-                     iterations: int = 8, alignment: Similarity | None = None, patch_icp: bool | None = None,
+                     iterations: int = 8, alignment: Similarity | None = None, patch_icp: bool = False,
                      accept: float = 0.4) -> Landmarks:
     """Find the generic's landmarks on ``target``.
 
@@ -398,36 +403,46 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     generic : GenericModel
     target : Mesh
     fitted : Mesh or (n, 3) array, optional
-        A model already fitted to the target (generic topology, target frame). Given, the patches
-        are taken from it and only the per-landmark registration runs (the refinement pass).
-        Otherwise the generic is pre-aligned and template-fitted first.
+        A model already fitted to the target with landmarks (generic topology, target frame), such
+        as ``fit(...).mesh``. Given, this is the refinement pass: the fit is continued without its
+        landmark term (:data:`REFINE_STEPS` steps) and the landmarks are read off it. Otherwise the
+        generic is pre-aligned and template-fitted first.
     radius : float
         Patch radius in w_eye of the generic.
     iterations : int
         ICP iterations per start.
     alignment : Similarity, optional
         Skip the global pre-alignment and use this generic -> target similarity.
-    patch_icp : bool, optional
-        Run the per-landmark patch registration (Algorithm 1). Default: only when ``fitted`` is
-        given (the refinement pass). On the first pass the landmarks are read off the template fit:
-        measured on the benchmark, the rigid patch ICP moved them away from the truth more often than
-        towards it (docs/method.md).
+    patch_icp : bool
+        Move each landmark by its patch registration (Algorithm 1). Off by default: measured on the
+        benchmark, the rigid patch ICP moved landmarks away from the truth more often than towards
+        it (docs/method.md).
     accept : float
-        A landmark is moved by its patch registration only if that lowers the patch's error to at most
+        With ``patch_icp``, a landmark is moved only if that lowers its patch's error to at most
         ``accept`` times the error of not moving it.
 
     Returns
     -------
     Landmarks
+        ``errors`` holds each landmark's patch error (RMS distance of its patch on the model to the
+        target, in w_eye; after the registration with ``patch_icp``).
 
     Raises
     ------
     LandmarkError
         The target is far too small to hold the patches.
+    ValueError
+        ``fitted`` is not in the generic's vertex count.
     """
     if target.n_vertices < MIN_VERTICES:
         raise LandmarkError(f"target has only {target.n_vertices} vertices: far too few to hold the landmark "
                             f"patches (at least {MIN_VERTICES} expected; a face scan has thousands)")
+    first = fitted is None
+    if not first:
+        FV = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+        if FV.shape != generic.neutral.V.shape:
+            raise ValueError(f"fitted model must have the generic's {generic.neutral.n_vertices} vertices, shape "
+                             f"{generic.neutral.V.shape}; got shape {FV.shape}")
     tgt = _surface(target)
     residual = 0.0
     if alignment is None:
@@ -437,23 +452,20 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     if extent < 2.0 * w:
         raise LandmarkError(f"target is far too small to hold the landmark patches: its extent is "
                             f"{extent / w:.2f} eye widths after alignment (a face is about 7)")
-    first = fitted is None
-    if first:
-        fitted = _template_fit(generic, target, alignment)
-    if patch_icp is None:
-        patch_icp = not first
-    FV = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    FV = _template_fit(generic, target, alignment) if first else _continued_fit(generic, target, FV)
     lm_fitted = generic.landmark_positions(FV)
     positions, errors = lm_fitted.copy(), np.zeros(len(lm_fitted))
-    if patch_icp:
-        FN = Mesh(FV, generic.neutral.F).vertex_normals()
-        tau = 0.5 * radius * w
-        for k, idx in enumerate(patches(generic, radius)):
-            idx = idx[_subsample(len(idx), PATCH_POINTS, k)]  # a rigid fit needs few points; queries cost
+    FN = Mesh(FV, generic.neutral.F).vertex_normals()
+    tau = 0.5 * radius * w
+    for k, idx in enumerate(patches(generic, radius)):
+        idx = idx[_subsample(len(idx), PATCH_POINTS, k)]  # a rigid fit needs few points; queries cost
+        if patch_icp:
             err, T, err_still = _register_patch(FV[idx], FN[idx], tgt, alignment, 0.5 * radius * w, iterations, tau)
             if err <= accept * err_still:
                 positions[k] = T.apply(lm_fitted[k])
             errors[k] = min(err, err_still) / w
+        else:
+            errors[k] = _patch_errors(FV[idx], FN[idx], np.eye(3)[None], np.zeros((1, 3)), tgt, tau)[0] / w
     faces, bary, C = tgt.snap(np.array(positions))
     low, reason = False, ""
     if residual > MAX_RESIDUAL:
@@ -461,7 +473,29 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
                              f"not look like the generic's face; check the landmarks")
     return Landmarks(names=list(generic.landmark_names), positions=C, faces=faces.astype(np.int64), barycentric=bary,
                      errors=np.array(errors), alignment=alignment, residual=residual, low_confidence=low,
-                     reason=reason, extra={"fitted": FV if first else None})
+                     reason=reason, extra={"fitted": FV})
+
+
+#: The refinement pass continues the fit for this many of the default schedule's last steps, without landmarks.
+REFINE_STEPS = 2
+
+
+def _continued_fit(generic: GenericModel, target: Mesh, FV) -> np.ndarray:
+    """A fit with landmarks (FV, target frame), continued without its landmark term (the refinement pass).
+
+    The landmark term holds the first pass's landmarks where it put them; without it, for the last two
+    steps of the default schedule (two closest-point updates each), the surface moves them to where its
+    own shape says the features are. Measured on 20 benchmark individuals (docs/method.md): 84.5% of the
+    landmarks within 8% of w_eye before, 86.8% after (the moderate identities 80.0% to 82.5%); the paper's
+    patch registration from the fitted model moved nearly none of them.
+    """
+    from dataclasses import replace
+
+    from .deform import Schedule, fit
+
+    tail = Schedule.default().tail(REFINE_STEPS)
+    tail = replace(tail, km=(0.0,) * REFINE_STEPS, iterations=2)
+    return fit(generic, target, generic.landmark_positions(FV), schedule=tail, initial=FV).mesh.V
 
 
 def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) -> np.ndarray:

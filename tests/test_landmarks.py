@@ -135,3 +135,41 @@ def test_batched_similarity_fits_recover_known_transforms():
     s, R, t = _similarity_fits(X, noisy, np.ones((4, 30)))
     one = fit_similarity(X[2], noisy[2])
     assert s[2] == pytest.approx(one.s, rel=1e-12) and np.allclose(R[2], one.R) and np.allclose(t[2], one.t)
+
+
+def test_refinement_pass_on_the_generic_itself_is_exact(ict_generic):
+    # the fit of the generic onto itself is exact, so is its continuation: the landmarks are the generic's
+    from facexfer.geometry import Similarity
+
+    g = ict_generic
+    identity = Similarity(1.0, np.eye(3), np.zeros(3))
+    L = detect_landmarks(g, g.neutral, g.neutral, alignment=identity)
+    assert np.abs(L.positions - g.landmark_positions()).max() < 1e-9 * g.w_eye
+    # every patch sits on the target; where its points touch an opening's rim they count as misses
+    from facexfer.landmarks import patches
+    from facexfer.mesh import boundary_vertices
+
+    rim = boundary_vertices(g.neutral.F, g.neutral.n_vertices)
+    inner = np.array([not rim[p].any() for p in patches(g)])
+    assert inner.sum() >= 10 and L.errors[inner].max() < 1e-6 and L.errors[~inner].min() > 0.01
+
+
+def test_refinement_pass_moves_landmarks_the_surface_asks_for(source):
+    # the first fit pinned to landmarks displaced by 6% of w_eye: its two-step continuation without the
+    # landmark term lets the surface pull them back, about a third of the way (5.9% to 4.0% here)
+    from facexfer import fit
+
+    ind = synth.make_individual(synth.Spec("r", seed=11, sigma=0.7, remesh="retriangulate", vertices=15000), source)
+    g = source.generic
+    off = ind.landmarks + 0.06 * ind.w_eye * np.array([1.0, 0.0, 0.0])
+    first = fit(g, ind.target, off)
+    L = detect_landmarks(g, ind.target, first.mesh, alignment=first.alignment)
+    before = metrics.landmark_errors(g.landmark_positions(first.mesh.V), ind.landmarks, ind.w_eye)
+    after = metrics.landmark_errors(L.positions, ind.landmarks, ind.w_eye)
+    assert np.median(after) < 0.8 * np.median(before), (np.median(before), np.median(after))
+
+
+def test_refinement_pass_rejects_a_model_of_another_size(ict_generic):
+    with pytest.raises(ValueError, match=r"fitted model must have the generic's 11248 vertices, shape \(11248, 3\); "
+                                         r"got shape \(5, 3\)"):
+        detect_landmarks(ict_generic, ict_generic.neutral, ict_generic.neutral.V[:5])
