@@ -47,6 +47,8 @@ MAX_RESIDUAL = 0.15
 DEFAULT_RADIUS = 0.5
 #: Triangles of the coarse generic the template fit runs on.
 TEMPLATE_COARSE_FACES = 4000
+#: Annealing steps of the template fit.
+TEMPLATE_STEPS = 10
 #: Iterations of the pre-alignment's last ICP, of the generic's face alone (15 left a posed generic's
 #: landmarks 4% of w_eye from their place, against under 2% with 30).
 FACE_ICP_ITERATIONS = 30
@@ -228,8 +230,9 @@ def _rotations() -> list[np.ndarray]:
 #: trimmed fraction, distance bound in w_eye). Keeping one hypothesis after the second stage instead of two gave
 #: the same landmarks on all 34 benchmark individuals and saves a fifth of the landmark stage's time. The last
 #: stage's 15 iterations instead of 30 gave 87.2% of the landmarks within 8% against 86.0% on 20 individuals,
-#: for a tenth less time (the face ICP that follows converges the pose: :data:`FACE_ICP_ITERATIONS`).
-_PREALIGN_STAGES = [(12, 150, 1000, 3, 0.6, 2.0), (1, 400, 3000, 10, 0.7, 1.0), (1, 1000, None, 15, 0.7, 0.5)]
+#: for a tenth less time (the face ICP that follows converges the pose: :data:`FACE_ICP_ITERATIONS`), and the
+#: second stage's 250 points instead of 400 87.5%, for another tenth.
+_PREALIGN_STAGES = [(12, 150, 1000, 3, 0.6, 2.0), (1, 250, 3000, 10, 0.7, 1.0), (1, 1000, None, 15, 0.7, 0.5)]
 
 
 def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = None,
@@ -513,7 +516,7 @@ def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) ->
     """
     from .deform import Schedule, fit
 
-    steps = 10
+    steps = TEMPLATE_STEPS
     kc = tuple(np.linspace(300.0, 3000.0, steps))
     schedule = Schedule(ks=tuple(np.geomspace(0.3, 0.03, steps)), kb=tuple(np.geomspace(1000.0, 3.0, steps)),
                         km=(0.0,) * steps, kc=kc, kc_back=(0.0,) * steps,
