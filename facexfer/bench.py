@@ -444,10 +444,10 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
     if results["scaling"]:
         sec = lambda s, key: _num(s["seconds"].get(key), "{:.2f}")
         out.append(("Scaling: one individual at five sizes (seconds, median of repeats)",
-                    ["vertices", "landmarks (first pass)", "fit", "landmarks (refinement)", "refit", "transfer",
-                     "interpolation", "whole pipeline"],
+                    ["vertices", "landmarks (first pass)", "fit", "landmarks (refinement pass, with the refit)",
+                     "transfer", "interpolation", "whole pipeline"],
                     [[str(s["n_vertices"]), sec(s, "landmarks (first pass)"), sec(s, "fit"),
-                      sec(s, "landmarks (refinement pass)"), sec(s, "refit"),
+                      sec(s, "landmarks (refinement pass)"),
                       sec(s, "deformation transfer (53 expressions)"), sec(s, "interpolation"), sec(s, "pipeline")]
                      for s in results["scaling"]]))
         proc = [s for s in results["scaling"] if "process" in s]
@@ -540,7 +540,7 @@ def write_plot(results, path: Path) -> bool:
         return False
     n = [s["n_vertices"] for s in results["scaling"]]
     fig, ax = plt.subplots(figsize=(6, 4))
-    stages = ["landmarks (first pass)", "fit", "landmarks (refinement pass)", "refit",
+    stages = ["landmarks (first pass)", "fit", "landmarks (refinement pass)",
               "deformation transfer (53 expressions)", "interpolation", "pipeline"]
     stages = [k for k in stages if all(k in s["seconds"] for s in results["scaling"])]
     for stage in stages:

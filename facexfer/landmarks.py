@@ -28,6 +28,7 @@ where the features are, and the landmarks are read off that.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +36,9 @@ from .errors import FacexferError
 from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices
+
+if TYPE_CHECKING:  # deform imports this module's callers; only the annotation needs it here
+    from .deform import FitResult
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
@@ -82,6 +86,9 @@ class Landmarks:
     low_confidence : bool
         True when the target does not look like the generic's face (see ``reason``).
     reason : str
+    refit : FitResult or None
+        The refinement pass only: the continued fit the landmarks were read off (see
+        :func:`detect_landmarks`); the pipeline's final fitted model.
     """
 
     names: list
@@ -93,6 +100,7 @@ class Landmarks:
     residual: float
     low_confidence: bool = False
     reason: str = ""
+    refit: "FitResult | None" = None
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -408,8 +416,8 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     fitted : Mesh or (n, 3) array, optional
         A model already fitted to the target with landmarks (generic topology, target frame), such
         as ``fit(...).mesh``. Given, this is the refinement pass: the fit is continued without its
-        landmark term (:data:`REFINE_STEPS` steps) and the landmarks are read off it. Otherwise the
-        generic is pre-aligned and template-fitted first.
+        landmark term (:data:`REFINE_STEPS` steps), the landmarks are read off it, and the continued fit
+        is returned as ``Landmarks.refit``. Otherwise the generic is pre-aligned and template-fitted first.
     radius : float
         Patch radius in w_eye of the generic.
     iterations : int
@@ -455,7 +463,12 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     if extent < 2.0 * w:
         raise LandmarkError(f"target is far too small to hold the landmark patches: its extent is "
                             f"{extent / w:.2f} eye widths after alignment (a face is about 7)")
-    FV = _template_fit(generic, target, alignment) if first else _continued_fit(generic, target, FV)
+    refit = None
+    if first:
+        FV = _template_fit(generic, target, alignment)
+    else:
+        refit = _continued_fit(generic, target, FV)
+        FV = refit.mesh.V
     lm_fitted = generic.landmark_positions(FV)
     positions, errors = lm_fitted.copy(), np.zeros(len(lm_fitted))
     FN = Mesh(FV, generic.neutral.F).vertex_normals()
@@ -476,21 +489,22 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
                              f"not look like the generic's face; check the landmarks")
     return Landmarks(names=list(generic.landmark_names), positions=C, faces=faces.astype(np.int64), barycentric=bary,
                      errors=np.array(errors), alignment=alignment, residual=residual, low_confidence=low,
-                     reason=reason, extra={"fitted": FV})
+                     reason=reason, refit=refit, extra={"fitted": FV})
 
 
 #: The refinement pass continues the fit for this many of the default schedule's last steps, without landmarks.
 REFINE_STEPS = 2
 
 
-def _continued_fit(generic: GenericModel, target: Mesh, FV) -> np.ndarray:
+def _continued_fit(generic: GenericModel, target: Mesh, FV):
     """A fit with landmarks (FV, target frame), continued without its landmark term (the refinement pass).
 
     The landmark term holds the first pass's landmarks where it put them; without it, for the last two
     steps of the default schedule (two closest-point updates each), the surface moves them to where its
     own shape says the features are. Measured on 20 benchmark individuals (docs/method.md): 84.5% of the
     landmarks within 8% of w_eye before, 86.8% after (the moderate identities 80.0% to 82.5%); the paper's
-    patch registration from the fitted model moved nearly none of them.
+    patch registration from the fitted model moved nearly none of them. Returns the FitResult: it is also
+    the refit (as close to the individual as a refit from these landmarks, measured on 6, and 0.2 s less).
     """
     from dataclasses import replace
 
@@ -498,7 +512,7 @@ def _continued_fit(generic: GenericModel, target: Mesh, FV) -> np.ndarray:
 
     tail = Schedule.default().tail(REFINE_STEPS)
     tail = replace(tail, km=(0.0,) * REFINE_STEPS, iterations=2)
-    return fit(generic, target, generic.landmark_positions(FV), schedule=tail, initial=FV).mesh.V
+    return fit(generic, target, generic.landmark_positions(FV), schedule=tail, initial=FV)
 
 
 def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) -> np.ndarray:

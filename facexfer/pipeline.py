@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import atomic_folder
-from .deform import Correspondence, FitResult, Schedule, correspond, fit
+from .deform import Correspondence, FitResult, correspond, fit
 from .errors import FacexferError
 from .generic import GenericModel
 from .interpolate import coverage_weights, interpolate_displacements
@@ -29,10 +29,6 @@ __all__ = ["transfer", "TransferResult", "precompute"]
 
 #: Displacements are kept in full within FALLOFF[0] w_eye of the fitted generic and fade out by FALLOFF[1].
 FALLOFF = (0.1, 0.5)
-
-#: The refit after the refinement pass: the default schedule's last steps, from the first fit.
-REFIT_STEPS = 2
-
 
 @dataclass
 class TransferResult:
@@ -153,7 +149,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     expressions : list of str, optional
         Expression names (default: all of the generic's).
     refine_landmarks : bool
-        Run the second landmark pass on the fitted model and refit (the paper's Fig. 5).
+        Run the second landmark pass on the fitted model, which refits it (the paper's Fig. 5).
     progress : bool or Progress
         Print a line per stage with its time.
     landmarks : (k, 3) array_like, optional
@@ -187,11 +183,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             # the refinement pass does not align again: the first pass's verdict on the target stands
             final = replace(final, residual=first.residual, low_confidence=first.low_confidence,
                             reason=first.reason)
-        with prog.stage("refit"):
-            # the refined landmarks move little: continue the first fit with the schedule's last steps
-            refit = fit(generic, target, final.positions, schedule=Schedule.default().tail(REFIT_STEPS),
-                        initial=fitted.mesh.V)
-            fitted = replace(refit, steps=fitted.steps + refit.steps)
+            # the fit it continued to find them is the refit: the model those landmarks were read off
+            fitted = replace(final.refit, steps=fitted.steps + final.refit.steps)
     # 3. deformation transfer onto the fitted generic, all expressions in one solve
     with prog.stage(f"deformation transfer ({len(names)} expressions)"):
         dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic))

@@ -46,8 +46,12 @@ def test_detected_pipeline_on_the_generic_is_close(ict_generic):
     e = metrics.landmark_errors(r.landmarks.positions, g.landmark_positions(), g.w_eye)
     assert np.median(e) < 0.03 and not r.landmarks.low_confidence
     assert rel(r.expressions["jawOpen"], g.expressions["jawOpen"], g.neutral.V) < 0.1
-    assert set(r.timings) >= {"landmarks (first pass)", "fit", "landmarks (refinement pass)", "refit",
+    assert set(r.timings) >= {"landmarks (first pass)", "fit", "landmarks (refinement pass)",
                               "deformation transfer (1 expressions)", "interpolation"}
+    # the final model is the refinement pass's continued fit, and the final landmarks lie on it
+    assert r.deformed is r.landmarks.refit.mesh and r.landmarks_first_pass.refit is None
+    assert np.abs(g.landmark_positions(r.deformed.V) - r.landmarks.positions).max() < 0.01 * g.w_eye
+    assert len(r.fit.steps) == len(facexfer.deform.Schedule.default()) + facexfer.landmarks.REFINE_STEPS
 
 
 @pytest.mark.parametrize("spec", [
