@@ -264,3 +264,18 @@ def test_fit_puts_the_openings_on_the_targets_opening(ict_generic):
     assert np.median(ring_gap) > 0.02 * g.w_eye  # a ring is a real distance (0.04 w_eye)
     assert np.allclose(off, ring_gap)  # without the pairs an opening's rim has nothing to follow
     assert np.median(on) < 0.6 * np.median(ring_gap)
+
+
+def test_a_closed_target_gives_the_openings_nothing_to_pair_with(ict_generic, scans_dir):
+    # a closed scan has no boundary edges: the opening weight changes nothing, exactly
+    from facexfer import detect_landmarks, read_mesh
+    from facexfer.deform import openings
+    from facexfer.mesh import boundary_vertices
+
+    g = ict_generic
+    scan = read_mesh(scans_dir / "niosh" / "NIOSH_medium_20k.stl")
+    assert not boundary_vertices(scan.F, scan.n_vertices).any() and len(openings(scan.V, scan.F, 10 * g.w_eye)) == 0
+    P = detect_landmarks(g, scan).positions
+    on = fit(g, scan, P).mesh.V
+    off = fit(g, scan, P, schedule=dataclasses.replace(Schedule.default(), opening_weight=0.0)).mesh.V
+    assert np.array_equal(on, off)
