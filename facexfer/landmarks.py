@@ -58,6 +58,10 @@ TEMPLATE_STEPS = 10
 FACE_ICP_ITERATIONS = 30
 #: At most this many points of each patch take part in its registration (evenly sampled).
 PATCH_POINTS = 80
+#: The ICPs' k-d queries may return a vertex up to (1 + KD_EPS) times farther than the nearest: the tangent
+#: plane there is as good a closest point, and the landmark stage costs a tenth less (87.5% of the landmarks
+#: within 8% on 20 individuals either way: one moved out on decimated-0, one in on face-0).
+KD_EPS = 1.0
 
 
 class LandmarkError(FacexferError, ValueError):
@@ -140,7 +144,7 @@ class _Surface:
         Points with no vertex within ``bound`` get distance inf (and vertex 0): a bounded k-d query
         gives up early, which is what makes bad ICP hypotheses (points far from the mesh) cheap.
         """
-        dv, v = self.kd.query(P, distance_upper_bound=bound)
+        dv, v = self.kd.query(P, distance_upper_bound=bound, eps=KD_EPS)
         far = ~np.isfinite(dv)
         v[far] = 0
         C = onto_vertex_planes(P, self.V, self.vn, v)
