@@ -504,9 +504,9 @@ def _continued_fit(generic: GenericModel, target: Mesh, FV):
     """A fit with landmarks (FV, target frame), continued without its landmark term (the refinement pass).
 
     The landmark term holds the first pass's landmarks where it put them; without it, for the last two
-    steps of the default schedule (two closest-point updates each), the surface moves them to where its
-    own shape says the features are. Measured on 20 benchmark individuals (docs/method.md): 84.5% of the
-    landmarks within 8% of w_eye before, 86.8% after (the moderate identities 80.0% to 82.5%); the paper's
+    steps of the default schedule (four closest-point updates each), the surface moves them to where its
+    own shape says the features are. Measured on 20 benchmark individuals (docs/method.md): 85.0% of the
+    landmarks within 8% of w_eye before, 88.2% after (the moderate identities 80.0% to 83.8%); the paper's
     patch registration from the fitted model moved nearly none of them. Returns the FitResult: it is also
     the refit (as close to the individual as a refit from these landmarks, measured on 6, and 0.2 s less).
     """
@@ -515,7 +515,7 @@ def _continued_fit(generic: GenericModel, target: Mesh, FV):
     from .deform import Schedule, fit
 
     tail = Schedule.default().tail(REFINE_STEPS)
-    tail = replace(tail, km=(0.0,) * REFINE_STEPS, iterations=2)
+    tail = replace(tail, km=(0.0,) * REFINE_STEPS, iterations=4)  # over-relaxed, one factorisation a step
     return fit(generic, target, generic.landmark_positions(FV), schedule=tail, initial=FV)
 
 

@@ -156,7 +156,7 @@ def test_refinement_pass_on_the_generic_itself_is_exact(ict_generic):
 
 def test_refinement_pass_moves_landmarks_the_surface_asks_for(source):
     # the first fit pinned to landmarks displaced by 6% of w_eye: its two-step continuation without the
-    # landmark term lets the surface pull them back, about a third of the way (5.9% to 4.0% here)
+    # landmark term lets the surface pull them back, about 40% of the way (5.9% to 3.5% here)
     from facexfer import fit
 
     ind = synth.make_individual(synth.Spec("r", seed=11, sigma=0.7, remesh="retriangulate", vertices=15000), source)
