@@ -37,7 +37,7 @@ from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices
 
-if TYPE_CHECKING:  # deform imports this module's callers; only the annotation needs it here
+if TYPE_CHECKING:  # for the annotation only: the functions below import deform where they use it
     from .deform import FitResult
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]

@@ -30,6 +30,7 @@ __all__ = ["transfer", "TransferResult", "precompute"]
 #: Displacements are kept in full within FALLOFF[0] w_eye of the fitted generic and fade out by FALLOFF[1].
 FALLOFF = (0.1, 0.5)
 
+
 @dataclass
 class TransferResult:
     """Everything the pipeline produced for one individual.
