@@ -27,7 +27,7 @@ where the features are, and the landmarks are read off that.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -510,8 +510,6 @@ def _continued_fit(generic: GenericModel, target: Mesh, FV):
     patch registration from the fitted model moved nearly none of them. Returns the FitResult: it is also
     the refit (as close to the individual as a refit from these landmarks, measured on 6, and 0.2 s less).
     """
-    from dataclasses import replace
-
     from .deform import Schedule, fit
 
     tail = Schedule.default().tail(REFINE_STEPS)

@@ -227,15 +227,16 @@ def test_fold_repair_unfolds_and_keeps_the_rest(ict_generic):
 
 def test_openings_are_the_eye_and_mouth_loops_of_the_ict_skin(ict_generic):
     from facexfer.deform import openings
-    from facexfer.mesh import boundary_vertices
+    from facexfer.mesh import boundary_vertices, edge_counts
 
     g = ict_generic
     o = openings(g.neutral.V, g.neutral.F, g.w_eye)
     boundary = np.flatnonzero(boundary_vertices(g.neutral.F, g.neutral.n_vertices))
     assert set(o.vertices) < set(boundary) and len(o) == 42 + 42 + 74  # two eyes and the mouth; not the neck
     # prev and next are neighbours along a boundary edge
-    edges = {tuple(sorted(e)) for f in g.neutral.F for e in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
-    assert all(tuple(sorted((a, b))) in edges for a, b in zip(o.vertices, o.next))
+    edges, counts = edge_counts(g.neutral.F)
+    rim = {tuple(sorted(e)) for e in edges[counts == 1].tolist()}
+    assert all(tuple(sorted((a, b))) in rim for a, b in zip(o.vertices.tolist(), o.next.tolist()))
     prev_of = dict(zip(o.vertices.tolist(), o.prev.tolist()))
     assert all(prev_of[b] == a for a, b in zip(o.vertices.tolist(), o.next.tolist()))
 

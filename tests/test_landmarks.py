@@ -139,16 +139,13 @@ def test_batched_similarity_fits_recover_known_transforms():
 
 def test_refinement_pass_on_the_generic_itself_is_exact(ict_generic):
     # the fit of the generic onto itself is exact, so is its continuation: the landmarks are the generic's
-    from facexfer.geometry import Similarity
+    from facexfer.mesh import boundary_vertices
 
     g = ict_generic
     identity = Similarity(1.0, np.eye(3), np.zeros(3))
     L = detect_landmarks(g, g.neutral, g.neutral, alignment=identity)
     assert np.abs(L.positions - g.landmark_positions()).max() < 1e-9 * g.w_eye
     # every patch sits on the target; where its points touch an opening's rim they count as misses
-    from facexfer.landmarks import patches
-    from facexfer.mesh import boundary_vertices
-
     rim = boundary_vertices(g.neutral.F, g.neutral.n_vertices)
     inner = np.array([not rim[p].any() for p in patches(g)])
     assert inner.sum() >= 10 and L.errors[inner].max() < 1e-6 and L.errors[~inner].min() > 0.01
