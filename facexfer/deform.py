@@ -50,7 +50,7 @@ from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segmen
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals, vertex_normals
 from .solver import CholeskySolver
 
-__all__ = ["Schedule", "FitResult", "Correspondence", "fit", "DeformableModel", "correspond", "coarse_generic",
+__all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond", "coarse_generic",
            "Openings", "openings"]
 
 _COS_60 = 0.5
@@ -694,6 +694,45 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
     steps[-1]["V"] = model.to_target_frame(X)
     return FitResult(mesh=Mesh(model.to_target_frame(X), generic.neutral.F), alignment=model.alignment,
                      steps=steps, w_eye=model.w_eye)
+
+
+#: A fit is released from its landmarks for this many of the default schedule's last steps.
+RELEASE_STEPS = 2
+
+
+def release_landmarks(generic: GenericModel, target: Mesh, fitted, steps: int = RELEASE_STEPS) -> FitResult:
+    """A fit with landmarks, continued without its landmark term: the surface alone decides the end.
+
+    The landmark term pins the generic's landmark points to the given ones, and around them the fitted
+    surface bends to meet both the pins and the target. Released for the default schedule's last
+    ``steps`` steps (four over-relaxed closest-point updates each, one factorisation a step), the
+    surface moves them to where its own shape says the features are. The landmark stage's refinement
+    pass reads its landmarks off this fit, and the pipeline releases every fit, with detected or given
+    landmarks (docs/method.md has the measurements).
+
+    Parameters
+    ----------
+    generic : GenericModel
+    target : Mesh
+    fitted : Mesh, FitResult or (n, 3) array
+        The fitted generic (generic vertex order, target frame), e.g. ``fit(...).mesh``.
+    steps : int
+        How many of the default schedule's last steps to continue for.
+
+    Returns
+    -------
+    FitResult
+        The continued fit; its ``steps`` are the continuation's only.
+    """
+    V = getattr(getattr(fitted, "mesh", fitted), "V", fitted)
+    V = np.asarray(V, dtype=np.float64)
+    if V.shape != generic.neutral.V.shape:
+        raise ValueError(f"fitted model must have the generic's {generic.neutral.n_vertices} vertices, shape "
+                         f"{generic.neutral.V.shape}; got shape {V.shape}")
+    tail = Schedule.default().tail(steps)
+    tail = replace(tail, km=(0.0,) * steps, iterations=4)
+    # the landmarks read off the fit itself only set the frame; with km = 0 they pull nothing
+    return fit(generic, target, generic.landmark_positions(V), schedule=tail, initial=V)
 
 
 #: Fold repair: rounds, and how many rings around a folded triangle lose their closest-point pairs.

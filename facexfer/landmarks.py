@@ -37,7 +37,9 @@ from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices
 
-if TYPE_CHECKING:  # for the annotation only: the functions below import deform where they use it
+from .deform import RELEASE_STEPS
+
+if TYPE_CHECKING:  # for the annotation only: the functions below import the rest of deform where they use it
     from .deform import FitResult
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
@@ -53,6 +55,8 @@ DEFAULT_RADIUS = 0.5
 TEMPLATE_COARSE_FACES = 4000
 #: Annealing steps of the template fit.
 TEMPLATE_STEPS = 10
+#: The refinement pass continues the fit for this many of the default schedule's last steps, without landmarks.
+REFINE_STEPS = RELEASE_STEPS
 #: Iterations of the pre-alignment's last ICP, of the generic's face alone (15 left a posed generic's
 #: landmarks 4% of w_eye from their place, against under 2% with 30).
 FACE_ICP_ITERATIONS = 30
@@ -496,25 +500,19 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
                      reason=reason, refit=refit, extra={"fitted": FV})
 
 
-#: The refinement pass continues the fit for this many of the default schedule's last steps, without landmarks.
-REFINE_STEPS = 2
-
-
 def _continued_fit(generic: GenericModel, target: Mesh, FV):
     """A fit with landmarks (FV, target frame), continued without its landmark term (the refinement pass).
 
-    The landmark term holds the first pass's landmarks where it put them; without it, for the last two
-    steps of the default schedule (four closest-point updates each), the surface moves them to where its
-    own shape says the features are. Measured on 20 benchmark individuals (docs/method.md): 85.0% of the
-    landmarks within 8% of w_eye before, 88.2% after (the moderate identities 80.0% to 83.8%); the paper's
-    patch registration from the fitted model moved nearly none of them. Returns the FitResult: it is also
-    the refit (as close to the individual as a refit from these landmarks, measured on 6, and 0.2 s less).
+    Without the landmark term, for the last two steps of the default schedule, the surface moves the
+    first pass's landmarks to where its own shape says the features are. Measured on 20 benchmark
+    individuals (docs/method.md): 85.0% of the landmarks within 8% of w_eye before, 88.2% after (the
+    moderate identities 80.0% to 83.8%); the paper's patch registration from the fitted model moved
+    nearly none of them. Returns the FitResult: it is also the refit (as close to the individual as a
+    refit from these landmarks, measured on 6, and 0.2 s less).
     """
-    from .deform import Schedule, fit
+    from .deform import release_landmarks
 
-    tail = Schedule.default().tail(REFINE_STEPS)
-    tail = replace(tail, km=(0.0,) * REFINE_STEPS, iterations=4)  # over-relaxed, one factorisation a step
-    return fit(generic, target, generic.landmark_positions(FV), schedule=tail, initial=FV)
+    return release_landmarks(generic, target, FV, REFINE_STEPS)
 
 
 def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) -> np.ndarray:

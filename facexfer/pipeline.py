@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import atomic_folder
-from .deform import Correspondence, FitResult, correspond, fit
+from .deform import Correspondence, FitResult, correspond, fit, release_landmarks
 from .errors import FacexferError
 from .generic import GenericModel
 from .interpolate import coverage_weights, interpolate_displacements
@@ -150,7 +150,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     expressions : list of str, optional
         Expression names (default: all of the generic's).
     refine_landmarks : bool
-        Run the second landmark pass on the fitted model, which refits it (the paper's Fig. 5).
+        Run the second landmark pass on the fitted model, which refits it (the paper's Fig. 5). Without
+        it (or with ``landmarks`` given), the fit is still continued without its landmark term
+        (:func:`facexfer.deform.release_landmarks`): the landmarks stay as they are.
     progress : bool or Progress
         Print a line per stage with its time.
     landmarks : (k, 3) array_like, optional
@@ -186,6 +188,11 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                             reason=first.reason)
             # the fit it continued to find them is the refit: the model those landmarks were read off
             fitted = replace(final.refit, steps=fitted.steps + final.refit.steps)
+    else:
+        # no refinement pass to release the fit from its landmarks: release it here (docs/method.md)
+        with prog.stage("fit (released from the landmarks)"):
+            released = release_landmarks(generic, target, fitted.mesh)
+            fitted = replace(released, steps=fitted.steps + released.steps)
     # 3. deformation transfer onto the fitted generic, all expressions in one solve
     with prog.stage(f"deformation transfer ({len(names)} expressions)"):
         dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic))

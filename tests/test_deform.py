@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from facexfer import Mesh, fit, metrics, synth
-from facexfer.deform import Schedule, correspond
+from facexfer.deform import RELEASE_STEPS, Schedule, correspond, release_landmarks
 from facexfer.geometry import Similarity, rotation_matrix
 
 
@@ -168,7 +168,26 @@ def test_a_fit_continues_from_initial_positions(ict_generic):
     assert np.abs(a - b).max() > 1e-4 * g.w_eye
 
 
+def test_release_from_wrong_landmarks_lets_the_surface_correct_them(ict_generic):
+    # the generic stretched by 5% across, fitted from landmarks displaced 5% of w_eye sideways: the pins
+    # drag the surface around them along it; released, the surface pulls the landmark points back
+    g = ict_generic
+    target = Mesh(g.neutral.V * [1.05, 1.0, 1.0], g.neutral.F)
+    true = g.landmark_positions(target.V)
+    pinned = fit(g, target, true + 0.05 * g.w_eye * np.array([0.0, 1.0, 0.0]))
+    released = release_landmarks(g, target, pinned.mesh)
+    assert len(released.steps) == RELEASE_STEPS and all(s["km"] == 0.0 for s in released.steps)
+    before = np.linalg.norm(g.landmark_positions(pinned.mesh.V) - true, axis=1)
+    after = np.linalg.norm(g.landmark_positions(released.mesh.V) - true, axis=1)
+    assert np.median(after) < 0.8 * np.median(before), (np.median(before), np.median(after))
+    # and on the generic itself there is nothing to release
+    same = release_landmarks(g, g.neutral, g.neutral.V).mesh.V
+    assert np.abs(same - g.neutral.V).max() <= 1e-9 * np.abs(g.neutral.V).max()
+
+
 @pytest.mark.parametrize("call, message", [
+    (lambda g: release_landmarks(g, g.neutral, g.neutral.V[:5]),
+     r"fitted model must have the generic's 11248 vertices, shape \(11248, 3\); got shape \(5, 3\)"),
     (lambda g: fit(g, g.neutral, g.landmark_positions(), initial=g.neutral.V),
      "needs a schedule without coarse steps"),
     (lambda g: fit(g, g.neutral, g.landmark_positions(), schedule=Schedule.default().tail(1), initial=g.neutral.V[:5]),
@@ -177,7 +196,7 @@ def test_a_fit_continues_from_initial_positions(ict_generic):
     (lambda g: _one_step(2, 2.0), r"relaxation must be in \(0, 2\); got 2.0"),
     (lambda g: dataclasses.replace(Schedule.default(), opening_weight=-1.0),
      "opening_weight must be at least 0; got -1.0"),
-], ids=["initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation", "opening-weight"])
+], ids=["release-shape", "initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation", "opening-weight"])
 def test_fit_options_reject_bad_values(ict_generic, call, message):
     with pytest.raises(ValueError, match=message):
         call(ict_generic)

@@ -7,7 +7,7 @@ import pytest
 
 import facexfer
 from facexfer import FacexferError, Mesh, metrics, synth
-from facexfer.geometry import Similarity, rotation_matrix
+from facexfer.geometry import Similarity, closest_points, rotation_matrix
 from facexfer import gltf
 from facexfer.gltf import read_glb
 
@@ -29,6 +29,20 @@ def test_transfer_onto_the_generic_itself_gives_its_expressions(ict_generic):
     assert np.abs(r.deformed.V - g.neutral.V).max() <= 1e-9 * np.abs(g.neutral.V).max()
     for name in g.expression_names:
         assert rel(r.expressions[name], g.expressions[name], g.neutral.V) < 1e-6, name
+
+
+def test_given_landmarks_stay_and_the_fit_is_released_from_them(ict_generic):
+    g = ict_generic
+    target = Mesh(g.neutral.V * [1.05, 1.0, 1.0], g.neutral.F)
+    given = g.landmark_positions(target.V) + 0.03 * g.w_eye * np.array([0.0, 1.0, 0.0])
+    r = facexfer.transfer(g, target, expressions=["jawOpen"], landmarks=given)
+    assert "fit (released from the landmarks)" in r.timings and "landmarks (refinement pass)" not in r.timings
+    assert len(r.fit.steps) == len(facexfer.deform.Schedule.default()) + facexfer.deform.RELEASE_STEPS
+    assert r.landmarks is r.landmarks_first_pass
+    snapped = closest_points(given, target).points
+    assert np.array_equal(r.landmarks.positions, snapped)  # the given landmarks, on the surface, unchanged
+    # the released model is the one transferred onto: it no longer holds them exactly
+    assert np.abs(g.landmark_positions(r.deformed.V) - snapped).max() > 0.005 * g.w_eye
 
 
 def test_similar_target_gives_similar_expressions(ict_generic):
