@@ -32,7 +32,7 @@ from . import baselines, metrics, synth
 from .geometry import fit_similarity
 from .deform import fit
 from .pipeline import precompute, transfer
-from .transfer import DeformationTransfer, generic_anchors
+from .transfer import DeformationTransfer, generic_anchors, generic_contacts
 
 ABSENT = "absent"
 NARROW_FACE = np.arange(6706)  # ICT narrow face area: the part that carries the expressions
@@ -239,6 +239,29 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
         "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + pipe[n], F, locate, ind.w_eye),
         "flipped_or_degenerate": int(sum(metrics.degenerate_triangles(result.expressions[n], F) for n in names))}
     rec["transfer"]["pipeline"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["pipeline"]["rel_l2"].values())))
+
+    # contacts kept (transfer(..., contacts=True), off by default): the oracle, the pipeline as users get it,
+    # and the pipeline given the true landmarks
+    found = generic_contacts(generic)
+
+    def oracle_contacts():
+        true_fitted = ind.pose.apply(ind.individual)
+        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, true_fitted, anchors=generic_anchors(generic),
+                                 w_eye=generic.w_eye)
+        moved = dt.transfer([generic.expressions[n] for n in names], [found.get(n) for n in names])
+        return {n: ind.to_target(X - true_fitted) for n, X in zip(names, moved)}
+
+    def pipeline_contacts(landmarks):
+        r = transfer(generic, ind.target, landmarks=landmarks, contacts=True)
+        return {n: r.expressions[n] - ind.target.V for n in names}
+    rec["transfer"]["contacts"] = {}
+    for key, run in (("oracle", oracle_contacts), ("pipeline", lambda: pipeline_contacts(None)),
+                     ("pipeline_true_landmarks", lambda: pipeline_contacts(ind.landmarks))):
+        D = run()
+        errors = [metrics.relative_l2(D[n], truth[n]) for n in names]
+        rec["transfer"]["contacts"][key] = {
+            "mean_rel_l2": float(np.mean(errors)),
+            "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + D[n], F, locate, ind.w_eye)}
     return rec
 
 
@@ -346,6 +369,11 @@ def _mean(values):
     return float(np.mean(values)) if values else None
 
 
+def _eyelid(functional):
+    """Mean eyelid ratio over both eyes of these functional-check records, formatted."""
+    return _num(_mean([f.get("eyelid_ratio_L") for f in functional] + [f.get("eyelid_ratio_R") for f in functional]))
+
+
 def _status(recs, getter):
     """Mean of a figure over records, or 'absent' if the stage is not built."""
     values = [getter(r) for r in recs]
@@ -410,15 +438,12 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         oracle_f = [r["transfer"]["oracle"]["functional"] for r in recs]
         pipe_f = [r["transfer"]["pipeline"]["functional"] for r in recs]
 
-        def eyelid(fs):
-            return _num(_mean([f.get("eyelid_ratio_L") for f in fs] + [f.get("eyelid_ratio_R") for f in fs]))
-
         def jaw(fs):
             return _num(_mean([f.get("jaw_opening") for f in fs]))
         body.append([row, _pct(_mean([r["transfer"]["naive"]["mean_rel_l2"] for r in recs])),
                      _pct(_mean([r["transfer"]["oracle"]["mean_rel_l2"] for r in recs])),
                      _pct(_mean([r["transfer"]["pipeline"]["mean_rel_l2"] for r in recs])),
-                     eyelid(naive_f), eyelid(oracle_f), eyelid(ict_f), eyelid(pipe_f),
+                     _eyelid(naive_f), _eyelid(oracle_f), _eyelid(ict_f), _eyelid(pipe_f),
                      jaw(naive_f), jaw(oracle_f), jaw(ict_f), jaw(pipe_f)])
     out.append((f"Transfer: expression error (relative L2 of displacement against the ICT composition) and "
                 f"functional checks (generic: eyelid ratio {ref['eyelid_ratio_L']:.3f}/{ref['eyelid_ratio_R']:.3f}, "
@@ -426,6 +451,20 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                 ["row", "naive: error", "oracle: error", "pipeline: error", "naive: eyelid ratio",
                  "oracle: eyelid ratio", "ICT composition: eyelid ratio", "pipeline: eyelid ratio",
                  "naive: jaw", "oracle: jaw", "ICT composition: jaw", "pipeline: jaw"], body))
+
+    body = []
+    for row, recs in rows.items():
+        kept = [r["transfer"].get("contacts") for r in recs]
+        if any(k is None for k in kept):
+            continue
+        cells = [row]
+        for key in ("oracle", "pipeline", "pipeline_true_landmarks"):
+            cells += [_pct(_mean([k[key]["mean_rel_l2"] for k in kept])), _eyelid([k[key]["functional"] for k in kept])]
+        body.append(cells)
+    if body:
+        out.append(("Transfer with the contacts kept (transfer(..., contacts=True), off by default): error and eyelid "
+                    "ratio", ["row", "oracle: error", "eyelid ratio", "pipeline: error", "eyelid ratio",
+                              "pipeline, true landmarks: error", "eyelid ratio"], body))
 
     body = []
     for row, recs in rows.items():

@@ -70,7 +70,8 @@ def _transfer(args) -> int:
     start = time.perf_counter()
     generic = _load_generic(args.generic, args.ict_dir)
     names = args.expressions.split(",") if args.expressions else None
-    result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True)
+    result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True,
+                      contacts=args.contacts)
     out = result.save(args.output, format=args.format)
     lm = result.landmarks
     print(f"wrote {len(result.expressions)} expressions for {args.target} "
@@ -170,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="per-expression mesh files (glb: only the glTF with morph targets)")
     tr.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
     tr.add_argument("--no-refine", action="store_true", help="skip the second landmark pass")
+    tr.add_argument("--contacts", action="store_true",
+                    help="close lids and lips to the generic's fraction (off: needs very accurate lid landmarks)")
     tr.set_defaults(func=_transfer)
 
     demo = sub.add_parser("demo", help="the main job on the ICT model (local copy, else downloaded)")

@@ -139,7 +139,7 @@ def _as_mesh(target) -> Mesh:
 
 
 def transfer(generic, target, expressions=None, refine_landmarks: bool = True, progress=False,
-             landmarks=None) -> TransferResult:
+             landmarks=None, contacts: bool = False) -> TransferResult:
     """Give ``target`` the expressions of ``generic``.
 
     Parameters
@@ -157,6 +157,11 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         Print a line per stage with its time.
     landmarks : (k, 3) array_like, optional
         Known landmarks on the target (skips detection).
+    contacts : bool
+        Close the gaps that the generic's expressions close across its openings (lids, lips) to the
+        same fraction on the individual (:func:`facexfer.transfer.contact_pairs`). Off by default: it
+        needs the lids placed to about 1% of the eye width, which good given landmarks give and
+        detected ones do not yet (docs/method.md).
 
     Returns
     -------
@@ -195,8 +200,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             fitted = replace(released, steps=fitted.steps + released.steps)
     # 3. deformation transfer onto the fitted generic, all expressions in one solve
     with prog.stage(f"deformation transfer ({len(names)} expressions)"):
-        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic))
-        moved = transfer_generic_expressions(dt, generic, names)
+        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic),
+                                 w_eye=generic.w_eye)
+        moved = transfer_generic_expressions(dt, generic, names, contacts=contacts)
         displacements = {n: X - fitted.mesh.V for n, X in zip(names, moved)}
     # 4. interpolation onto the individual
     with prog.stage("interpolation"):

@@ -21,6 +21,12 @@ Two choices beyond the paper:
   vertices) are held at their fitted positions, which removes the freedom and
   keeps everything far from any expression in place. A generic with no such
   vertex gets its least-moving vertex held instead.
+
+Optionally (``contacts``), the gaps that an expression closes across an opening
+(the lids in a blink, the lips in mouthClose) close on the fitted model to the
+same fraction as on the generic (:func:`contact_pairs`). Off by default: with
+the true correspondence it closes the eyes as the generic does, but from
+detected landmarks the lids are not placed well enough for it (docs/method.md).
 """
 
 from __future__ import annotations
@@ -29,12 +35,14 @@ import weakref
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.spatial import cKDTree
 
 from .geometry import Similarity, fit_similarity
 from .mesh import Mesh
 from .solver import CholeskySolver
 
-__all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions", "static_vertices", "generic_anchors", "triangle_frames"]
+__all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions",
+           "static_vertices", "generic_anchors", "triangle_frames", "contact_pairs", "generic_contacts"]
 
 
 def triangle_frames(V, F) -> np.ndarray:
@@ -61,6 +69,109 @@ def generic_anchors(generic) -> np.ndarray:
     if key not in generic.cache:
         generic.cache[key] = static_vertices(generic.neutral.V, generic.expressions.values(), 1e-6 * generic.w_eye)
     return generic.cache[key]
+
+
+#: Contact pairs: an expression must move a vertex by MOVING w_eye; its partner lies within REACH w_eye in the
+#: neutral; the pair closes to at most CLOSING of its neutral distance and by at least CLOSES_BY w_eye; the
+#: edge path between the two is more than DETOUR times the straight line (they face each other across an
+#: opening or a fold); at most KEEP well-spread pairs per expression.
+CONTACT_MOVING, CONTACT_REACH, CONTACT_CLOSING, CONTACT_CLOSES_BY, CONTACT_DETOUR, CONTACT_KEEP = \
+    0.05, 0.6, 0.35, 0.15, 2.0, 64
+
+
+def contact_pairs(neutral_V, F, expression_V, w_eye: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex pairs that an expression brings together across an opening or a fold, and how far.
+
+    Each vertex the expression moves is paired with the vertex it comes closest to relative to their
+    neutral distance; a pair is kept if it closes far enough (see the ``CONTACT_*`` constants) and the
+    surface between its ends is much longer than the gap (so it faces across an opening or a fold).
+
+    Parameters
+    ----------
+    neutral_V, expression_V : (n, 3) arrays
+        The generic's neutral and one of its expressions.
+    F : (m, 3) int array
+    w_eye : float
+        The generic's eye width.
+
+    Returns
+    -------
+    pairs : (p, 2) int64
+    ratios : (p,) float64
+        Gap in the expression over gap in the neutral, per pair.
+    """
+    from scipy.sparse.csgraph import dijkstra
+
+    V, X = np.asarray(neutral_V, dtype=np.float64), np.asarray(expression_V, dtype=np.float64)
+    none = (np.zeros((0, 2), dtype=np.int64), np.zeros(0))
+    moving = np.flatnonzero(np.linalg.norm(X - V, axis=1) > CONTACT_MOVING * w_eye)
+    if len(moving) == 0:
+        return none
+    near = cKDTree(X).query_ball_point(X[moving], CONTACT_CLOSING * CONTACT_REACH * w_eye)
+    I = np.repeat(moving, [len(b) for b in near])
+    J = np.concatenate([np.asarray(b, dtype=np.int64) for b in near])
+    d0 = np.linalg.norm(V[I] - V[J], axis=1)
+    keep = (d0 > 0.05 * w_eye) & (d0 <= CONTACT_REACH * w_eye)
+    I, J, d0 = I[keep], J[keep], d0[keep]
+    ratio = np.linalg.norm(X[I] - X[J], axis=1) / d0
+    # each moving vertex with the partner it closes on most
+    order = np.lexsort((ratio, I))
+    I, J, d0, ratio = I[order], J[order], d0[order], ratio[order]
+    first = np.r_[True, I[1:] != I[:-1]]
+    keep = first & (ratio <= CONTACT_CLOSING) & (d0 * (1 - ratio) >= CONTACT_CLOSES_BY * w_eye)
+    I, J, d0, ratio = I[keep], J[keep], d0[keep], ratio[keep]
+    if len(I) == 0:
+        return none
+    spread = _spread(0.5 * (V[I] + V[J]), ratio, 4 * CONTACT_KEEP)
+    I, J, d0, ratio = I[spread], J[spread], d0[spread], ratio[spread]
+    E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    length = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    graph = sp.csr_matrix((np.r_[length, length], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                          shape=(len(V), len(V)))
+    sources, row = np.unique(I, return_inverse=True)
+    path = dijkstra(graph, indices=sources, limit=CONTACT_DETOUR * CONTACT_REACH * w_eye)[row, J]
+    keep = path > CONTACT_DETOUR * d0
+    I, J, ratio = I[keep], J[keep], ratio[keep]
+    _, unique = np.unique(np.sort(np.c_[I, J], axis=1), axis=0, return_index=True)
+    unique.sort()
+    I, J, ratio = I[unique], J[unique], ratio[unique]
+    if len(I) == 0:
+        return none
+    spread = _spread(0.5 * (V[I] + V[J]), ratio, CONTACT_KEEP)
+    return np.c_[I[spread], J[spread]].astype(np.int64), ratio[spread]
+
+
+def _spread(points, ratio, keep: int) -> np.ndarray:
+    """Farthest-point sample of ``points`` (at most ``keep``), starting from the smallest ratio."""
+    chosen = [int(np.argmin(ratio))]
+    gap = np.linalg.norm(points - points[chosen[0]], axis=1)
+    while len(chosen) < min(keep, len(points)):
+        k = int(np.argmax(gap))
+        if gap[k] <= 0:
+            break
+        chosen.append(k)
+        gap = np.minimum(gap, np.linalg.norm(points - points[k], axis=1))
+    return np.array(chosen)
+
+
+def generic_contacts(generic) -> dict:
+    """name -> (pairs, ratios) of :func:`contact_pairs` for every expression of ``generic`` that has some.
+
+    Kept in ``generic.cache`` (and so in its model file once saved).
+    """
+    key = "transfer/contacts/"
+    if key + "offsets" not in generic.cache:
+        names = generic.expression_names
+        found = [contact_pairs(generic.neutral.V, generic.neutral.F, generic.expressions[n], generic.w_eye)
+                 for n in names]
+        generic.cache[key + "pairs"] = np.concatenate([p for p, _ in found]).reshape(-1, 2)
+        generic.cache[key + "ratios"] = np.concatenate([r for _, r in found])
+        generic.cache[key + "offsets"] = np.cumsum([0] + [len(r) for _, r in found])
+        generic.cache[key + "names"] = np.array(names, dtype=np.str_)
+    pairs, ratios = generic.cache[key + "pairs"], generic.cache[key + "ratios"]
+    off = generic.cache[key + "offsets"]
+    return {str(n): (pairs[a:b], ratios[a:b]) for n, a, b in zip(generic.cache[key + "names"], off[:-1], off[1:])
+            if b > a}
 
 
 def _gradient_operator(F: np.ndarray, frames: np.ndarray, n: int) -> sp.csr_matrix:
@@ -96,6 +207,9 @@ class DeformationTransfer:
         Vertices held at their fitted positions (default: the least-moving vertex).
     backend : str
         Solver backend (see :class:`facexfer.CholeskySolver`).
+    w_eye : float, optional
+        The generic's eye width; needed only to keep contacts (:meth:`keep_contacts` corrects within
+        one eye width of them).
 
     Attributes
     ----------
@@ -104,8 +218,9 @@ class DeformationTransfer:
     solver : CholeskySolver
     """
 
-    def __init__(self, generic_V, F, fitted_V, anchors=None, backend: str = "auto"):
+    def __init__(self, generic_V, F, fitted_V, anchors=None, backend: str = "auto", w_eye: float | None = None):
         self.generic_V = np.asarray(generic_V, dtype=np.float64)
+        self.w_eye = w_eye
         self.F = np.asarray(F, dtype=np.int64)
         fitted_V = np.asarray(fitted_V, dtype=np.float64)
         n, m = len(self.generic_V), len(self.F)
@@ -124,29 +239,84 @@ class DeformationTransfer:
         self._free = np.flatnonzero(free)
         self._A_free = A[:, self._free].tocsc()
         self._A_fixed = A[:, anchors].tocsc()
-        self.solver = CholeskySolver((self._A_free.T @ self._A_free).tocsc(), backend=backend)
+        self._K = (self._A_free.T @ self._A_free).tocsc()
+        self.solver = CholeskySolver(self._K, backend=backend)
         self._G = self._b_fixed = None
+        self._position = self._tree = None
 
     def source_gradients(self, expression_V) -> np.ndarray:
         """S_j = V~_j V_j^-1 for every generic triangle: (m, 3, 3)."""
         return triangle_frames(expression_V, self.F) @ self._source_inv
 
-    def transfer(self, expressions) -> list[np.ndarray]:
+    def transfer(self, expressions, contacts=None) -> list[np.ndarray]:
         """Transfer generic expressions (list of (n, 3) positions); returns fitted-model positions (n, 3) each.
 
-        All expressions are solved together as one multi-column right-hand side.
+        All expressions are solved together as one multi-column right-hand side. ``contacts``, one entry
+        per expression (None or ``(pairs, ratios)`` as :func:`contact_pairs` gives), closes each pair's gap
+        to that fraction of its gap on the fitted neutral (:meth:`keep_contacts`).
         """
-        return self.transfer_gradients([self.source_gradients(np.asarray(X, dtype=np.float64)) for X in expressions])
+        return self.transfer_gradients([self.source_gradients(np.asarray(X, dtype=np.float64)) for X in expressions],
+                                       contacts)
 
-    def transfer_gradients(self, gradients) -> list[np.ndarray]:
+    def transfer_gradients(self, gradients, contacts=None) -> list[np.ndarray]:
         """Like :meth:`transfer`, from the source deformation gradients (list of (m, 3, 3), see
         :meth:`source_gradients` and :func:`expression_gradients`), which depend only on the generic."""
         gradients = list(gradients)
         if not gradients:
             return []
-        return self._solve(np.concatenate([_columns(S) for S in gradients], axis=1))
+        return self._solve(np.concatenate([_columns(S) for S in gradients], axis=1), contacts)
 
-    def _solve(self, columns) -> list[np.ndarray]:
+    def keep_contacts(self, x, pairs, ratios) -> np.ndarray:
+        """Correct one solution (all n + m unknowns, the generic's frame) so each pair's gap is ``ratios``
+        times its gap on the fitted neutral, keeping the plain solution's direction.
+
+        The correction is the least change in the transfer's own energy that meets the pairs exactly,
+        solved on the unknowns within 1 w_eye of them (held at zero beyond): the lids or lips around
+        a contact follow it, the rest of the face does not move.
+        """
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        ratios = np.asarray(ratios, dtype=np.float64)
+        n, m = len(self.generic_V), len(self.F)
+        if len(pairs) == 0:
+            return x
+        if pairs.min() < 0 or pairs.max() >= n or len(ratios) != len(pairs):
+            raise ValueError(f"contact pairs must index the generic's {n} vertices, one ratio each; got "
+                             f"{len(pairs)} pairs in [{pairs.min()}, {pairs.max()}] and {len(ratios)} ratios")
+        if self.w_eye is None:
+            raise ValueError("keeping contacts needs the generic's eye width: DeformationTransfer(..., w_eye=...)")
+        w_eye = self.w_eye
+        if self._position is None:
+            self._position = np.full(n + m, -1, dtype=np.int64)
+            self._position[self._free] = np.arange(len(self._free))
+            self._tree = cKDTree(self.generic_V)
+        region = np.zeros(n, dtype=bool)
+        region[np.concatenate(self._tree.query_ball_point(self.generic_V[np.unique(pairs)], w_eye))] = True
+        faces = np.flatnonzero(region[self.F].any(axis=1))
+        unknowns = np.r_[np.flatnonzero(region), n + faces]
+        unknowns = unknowns[self._position[unknowns] >= 0]
+        local = np.full(n + m, -1, dtype=np.int64)
+        local[unknowns] = np.arange(len(unknowns))
+        i, j = pairs[:, 0], pairs[:, 1]
+        q = len(pairs)
+        rows, vals = np.r_[local[i], local[j]], np.r_[np.ones(q), -np.ones(q)]
+        inside = rows >= 0
+        C = sp.csc_matrix((vals[inside], (rows[inside], np.r_[np.arange(q), np.arange(q)][inside])),
+                          shape=(len(unknowns), q))
+        K = self._K[self._position[unknowns]][:, self._position[unknowns]]
+        Z = CholeskySolver(K.tocsc(), backend=self.solver.backend).solve(C.toarray())
+        CZ = C.T @ Z
+        CZ += 1e-9 * np.trace(CZ) / q * np.eye(q)  # pairs that share vertices in a cycle stay solvable
+        gap = x[i] - x[j]
+        rest = self.rest[i] - self.rest[j]
+        length = np.linalg.norm(gap, axis=1, keepdims=True)
+        direction = np.where(length > 1e-12 * w_eye, gap / np.maximum(length, 1e-300),
+                             rest / np.linalg.norm(rest, axis=1, keepdims=True))
+        wanted = direction * (ratios * np.linalg.norm(rest, axis=1))[:, None]
+        out = x.copy()
+        out[unknowns] -= Z @ np.linalg.solve(CZ, gap - wanted)
+        return out
+
+    def _solve(self, columns, contacts=None) -> list[np.ndarray]:
         """Solve for source gradients in column layout (3m, 3k) (see :func:`_columns`)."""
         n, m = len(self.generic_V), len(self.F)
         k = columns.shape[1] // 3
@@ -157,11 +327,16 @@ class DeformationTransfer:
         rhs = self._G @ columns
         rhs.reshape(len(rhs), k, 3)[:] -= self._b_fixed[:, None, :]
         solution = self.solver.solve(rhs)
+        contacts = [None] * k if contacts is None else list(contacts)
+        if len(contacts) != k:
+            raise ValueError(f"contacts must have one entry per expression ({k}); got {len(contacts)}")
         out = []
         for j in range(k):
             x = np.empty((n + m, 3))
             x[self._free] = solution[:, 3 * j:3 * j + 3]
             x[self.anchors] = self.rest[self.anchors]
+            if contacts[j] is not None:
+                x = self.keep_contacts(x, *contacts[j])
             out.append(self.frame.apply(x[:n]))
         return out
 
@@ -190,22 +365,23 @@ def expression_gradients(generic, names) -> list[np.ndarray]:
     return [memo[n] for n in names]
 
 
-def transfer_generic_expressions(dt: DeformationTransfer, generic, names) -> list[np.ndarray]:
+def transfer_generic_expressions(dt: DeformationTransfer, generic, names, contacts: bool = False) -> list[np.ndarray]:
     """``dt.transfer`` of the named expressions of ``generic``, from gradients computed once per generic.
 
     The right-hand-side block of the last set of names asked for is kept in memory too (it is what the
-    pipeline asks for every individual).
+    pipeline asks for every individual). ``contacts``: keep the contacts of :func:`generic_contacts`.
     """
     names = list(names)
     if not names:
         return []
+    found = generic_contacts(generic) if contacts else {}
     memo = _GRADIENTS.setdefault(generic, {})
     key = ("columns", tuple(names))
     if key not in memo:
         memo.pop(memo.get("last_columns"), None)
         memo[key] = np.concatenate([_columns(S) for S in expression_gradients(generic, names)], axis=1)
         memo["last_columns"] = key
-    return dt._solve(memo[key])
+    return dt._solve(memo[key], [found.get(n) for n in names])
 
 
 def transfer_expressions(generic_V, F, fitted_V, expressions, anchors=None) -> list[np.ndarray]:

@@ -26,7 +26,7 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
     assert main(["bench", "--quick", "--ict-dir", str(ict_dir), "--json", str(out),
                  "--doc", str(tmp_path / "benchmarks.md")]) == 0
     text = capsys.readouterr().out
-    for title in ("Targets", "Landmarks", "Fit", "Transfer", "Seconds per stage"):
+    for title in ("Targets", "Landmarks", "Fit", "Transfer", "Transfer with the contacts kept", "Seconds per stage"):
         assert title in text
     results = json.loads(out.read_text())
     recs = results["individuals"]
@@ -39,6 +39,9 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
         assert 0 < ideal["median"] < 0.5 and len(ideal["per_landmark"]) == 20
         assert rec["transfer"]["oracle"]["mean_rel_l2"] < rec["transfer"]["naive"]["mean_rel_l2"]
         assert rec["seconds"]["synth"] > 0
+        kept = rec["transfer"]["contacts"]
+        assert set(kept) == {"oracle", "pipeline", "pipeline_true_landmarks"}
+        assert all(0 < k["mean_rel_l2"] < 1 and "eyelid_ratio_L" in k["functional"] for k in kept.values())
     ref = results["generic"]["functional"]
     assert np.isclose(ref["eyelid_ratio_L"], 0.228, atol=1e-3)
     page = (tmp_path / "benchmarks.md").read_text()

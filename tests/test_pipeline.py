@@ -31,6 +31,13 @@ def test_transfer_onto_the_generic_itself_gives_its_expressions(ict_generic):
         assert rel(r.expressions[name], g.expressions[name], g.neutral.V) < 1e-6, name
 
 
+def test_kept_contacts_onto_the_generic_itself_change_nothing(ict_generic):
+    g = ict_generic
+    r = facexfer.transfer(g, g.neutral, expressions=NAMES, landmarks=g.landmark_positions(), contacts=True)
+    for name in NAMES:
+        assert rel(r.expressions[name], g.expressions[name], g.neutral.V) < 1e-6, name
+
+
 def test_given_landmarks_stay_and_the_fit_is_released_from_them(ict_generic):
     g = ict_generic
     target = Mesh(g.neutral.V * [1.05, 1.0, 1.0], g.neutral.F)

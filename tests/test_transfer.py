@@ -88,3 +88,70 @@ def test_interpolation_hand_computed():
     assert np.allclose(out["a"][0], [1, 2, 0]) and np.allclose(out["a"][1], w[1] * np.array([4.5, 7.5, 4.5]))
     assert np.allclose(out["a"][2], 0) and np.allclose(out["b"][0], [1 / 3, 1 / 3, 1 / 3])
     assert interpolate_displacements({}, F, c) == {}
+
+
+def test_contact_pairs_of_a_blink_face_each_other_across_the_eye(ict_generic):
+    from facexfer.transfer import contact_pairs, generic_contacts
+
+    g = ict_generic
+    V, X = g.neutral.V, g.expressions["eyeBlink_L"]
+    pairs, ratios = contact_pairs(V, g.neutral.F, X, g.w_eye)
+    assert 16 <= len(pairs) <= 64
+    gap0 = np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]], axis=1)
+    np.testing.assert_allclose(ratios, np.linalg.norm(X[pairs[:, 0]] - X[pairs[:, 1]], axis=1) / gap0)
+    assert ratios.max() <= 0.35 and (gap0 * (1 - ratios)).min() >= 0.15 * g.w_eye
+    # all around the left eye: the generic's left eye landmarks are the closest of the two eyes
+    left = g.landmark_positions()[[g.landmark_index("eye_inner_l"), g.landmark_index("eye_outer_l")]].mean(axis=0)
+    right = g.landmark_positions()[[g.landmark_index("eye_inner_r"), g.landmark_index("eye_outer_r")]].mean(axis=0)
+    mid = 0.5 * (V[pairs[:, 0]] + V[pairs[:, 1]])
+    assert (np.linalg.norm(mid - left, axis=1) < np.linalg.norm(mid - right, axis=1)).all()
+    # an expression that closes nothing has none
+    assert len(contact_pairs(V, g.neutral.F, g.expressions["browInnerUp_L"], g.w_eye)[0]) == 0
+    found = generic_contacts(g)
+    assert {"eyeBlink_L", "eyeBlink_R", "mouthClose"} <= set(found) and "browInnerUp_L" not in found
+    assert np.array_equal(found["eyeBlink_L"][0], pairs)
+
+
+def test_kept_contacts_close_as_the_generic_does_and_leave_the_rest(ict_generic):
+    from facexfer.transfer import generic_contacts
+
+    g = ict_generic
+    names = ["eyeBlink_L", "jawOpen"]
+    found = generic_contacts(g)
+    contacts = [found.get(n) for n in names]
+    # onto the generic itself the contacts already hold: the expressions come back unchanged
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=generic_anchors(g), w_eye=g.w_eye)
+    for X, name in zip(dt.transfer([g.expressions[n] for n in names], contacts), names):
+        assert np.linalg.norm(X - g.expressions[name]) <= 1e-6 * np.linalg.norm(g.expressions[name] - g.neutral.V)
+    # an individual whose eyes are 30% taller: plain transfer leaves the lids apart, the contacts close them
+    V = g.neutral.V.copy()
+    centre = g.landmark_positions()[[g.landmark_index("eye_inner_l"), g.landmark_index("eye_outer_l")]].mean(axis=0)
+    near = np.linalg.norm(V - centre, axis=1) < 1.5 * g.w_eye
+    V[near, 1] = centre[1] + 1.3 * (V[near, 1] - centre[1])
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, V, anchors=generic_anchors(g), w_eye=g.w_eye)
+    plain, kept = (dt.transfer([g.expressions["eyeBlink_L"]], c)[0] for c in (None, [found["eyeBlink_L"]]))
+    pairs, ratios = found["eyeBlink_L"]
+    def ratio(X):
+        return np.linalg.norm(X[pairs[:, 0]] - X[pairs[:, 1]], axis=1) / np.linalg.norm(V[pairs[:, 0]] - V[pairs[:, 1]],
+                                                                                      axis=1)
+    assert np.abs(ratio(plain) - ratios).max() > 0.05
+    np.testing.assert_allclose(ratio(kept), ratios, atol=1e-6)
+    # beyond one eye width of every pair nothing moves
+    far = np.min(np.linalg.norm(g.neutral.V[:, None] - g.neutral.V[np.unique(pairs)][None], axis=2), axis=1) > g.w_eye
+    assert far.sum() > 5000 and np.abs(kept[far] - plain[far]).max() < 1e-9 * g.w_eye
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda dt, g: dt.transfer([g.expressions["eyeBlink_L"]], [None, None]),
+     r"contacts must have one entry per expression \(1\); got 2"),
+    (lambda dt, g: dt.transfer([g.expressions["eyeBlink_L"]], [(np.array([[0, 99999]]), np.array([0.2]))]),
+     r"contact pairs must index the generic's 11248 vertices, one ratio each; got 1 pairs in \[0, 99999\]"),
+    (lambda dt, g: DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V).transfer(
+        [g.expressions["eyeBlink_L"]], [(np.array([[0, 1]]), np.array([0.2]))]),
+     r"keeping contacts needs the generic's eye width"),
+], ids=["length", "indices", "w_eye"])
+def test_contacts_reject_bad_input(ict_generic, call, message):
+    g = ict_generic
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=generic_anchors(g), w_eye=g.w_eye)
+    with pytest.raises(ValueError, match=message):
+        call(dt, g)
