@@ -50,8 +50,8 @@ from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segmen
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals, vertex_normals
 from .solver import CholeskySolver
 
-__all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond", "coarse_generic",
-           "Openings", "openings"]
+__all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
+           "coarse_generic", "Openings", "openings"]
 
 _COS_60 = 0.5
 

@@ -160,7 +160,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     contacts : bool
         Close the gaps that the generic's expressions close across its openings (lids, lips) to the
         same fraction on the individual (:func:`facexfer.transfer.contact_pairs`). Off by default: it
-        needs the lids placed to about 1% of the eye width, which good given landmarks give and
+        needs the lids placed to about 1% of the eye width. Good given landmarks place them so;
         detected ones do not yet (docs/method.md).
 
     Returns

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .geometry import Similarity, fit_similarity
-from .mesh import Mesh
+from .mesh import Mesh, edge_counts
 from .solver import CholeskySolver
 
 __all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions",
@@ -100,9 +100,21 @@ def contact_pairs(neutral_V, F, expression_V, w_eye: float) -> tuple[np.ndarray,
     ratios : (p,) float64
         Gap in the expression over gap in the neutral, per pair.
     """
+    V = np.asarray(neutral_V, dtype=np.float64)
+    return _contact_pairs(V, np.asarray(expression_V, dtype=np.float64), w_eye, _edge_graph(V, F))
+
+
+def _edge_graph(V, F) -> sp.csr_matrix:
+    """The mesh's edges as a symmetric sparse graph weighted by their lengths."""
+    E = edge_counts(F)[0]
+    length = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    return sp.csr_matrix((np.r_[length, length], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
+                         shape=(len(V), len(V)))
+
+
+def _contact_pairs(V, X, w_eye: float, graph: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
     from scipy.sparse.csgraph import dijkstra
 
-    V, X = np.asarray(neutral_V, dtype=np.float64), np.asarray(expression_V, dtype=np.float64)
     none = (np.zeros((0, 2), dtype=np.int64), np.zeros(0))
     moving = np.flatnonzero(np.linalg.norm(X - V, axis=1) > CONTACT_MOVING * w_eye)
     if len(moving) == 0:
@@ -124,10 +136,6 @@ def contact_pairs(neutral_V, F, expression_V, w_eye: float) -> tuple[np.ndarray,
         return none
     spread = _spread(0.5 * (V[I] + V[J]), ratio, 4 * CONTACT_KEEP)
     I, J, d0, ratio = I[spread], J[spread], d0[spread], ratio[spread]
-    E = np.vstack([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    length = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
-    graph = sp.csr_matrix((np.r_[length, length], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])),
-                          shape=(len(V), len(V)))
     sources, row = np.unique(I, return_inverse=True)
     path = dijkstra(graph, indices=sources, limit=CONTACT_DETOUR * CONTACT_REACH * w_eye)[row, J]
     keep = path > CONTACT_DETOUR * d0
@@ -162,8 +170,8 @@ def generic_contacts(generic) -> dict:
     key = "transfer/contacts/"
     if key + "offsets" not in generic.cache:
         names = generic.expression_names
-        found = [contact_pairs(generic.neutral.V, generic.neutral.F, generic.expressions[n], generic.w_eye)
-                 for n in names]
+        graph = _edge_graph(generic.neutral.V, generic.neutral.F)  # the neutral's, shared by every expression
+        found = [_contact_pairs(generic.neutral.V, generic.expressions[n], generic.w_eye, graph) for n in names]
         generic.cache[key + "pairs"] = np.concatenate([p for p, _ in found]).reshape(-1, 2)
         generic.cache[key + "ratios"] = np.concatenate([r for _, r in found])
         generic.cache[key + "offsets"] = np.cumsum([0] + [len(r) for _, r in found])

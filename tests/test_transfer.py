@@ -108,7 +108,7 @@ def test_contact_pairs_of_a_blink_face_each_other_across_the_eye(ict_generic):
     # an expression that closes nothing has none
     assert len(contact_pairs(V, g.neutral.F, g.expressions["browInnerUp_L"], g.w_eye)[0]) == 0
     found = generic_contacts(g)
-    assert {"eyeBlink_L", "eyeBlink_R", "mouthClose"} <= set(found) and "browInnerUp_L" not in found
+    assert {"eyeBlink_L", "eyeBlink_R", "mouthRollUpper"} <= set(found) and "browInnerUp_L" not in found
     assert np.array_equal(found["eyeBlink_L"][0], pairs)
 
 
