@@ -200,10 +200,11 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     rec["transfer"]["naive"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["naive"]["rel_l2"].values())))
 
     # the oracle: deformation transfer onto the true individual, carried to the target by the true correspondence
-    def oracle():
+    def oracle(contacts=None):
         true_fitted = ind.pose.apply(ind.individual)
-        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, true_fitted, anchors=generic_anchors(generic))
-        moved = dt.transfer([generic.expressions[n] for n in names])
+        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, true_fitted, anchors=generic_anchors(generic),
+                                 w_eye=generic.w_eye)
+        moved = dt.transfer([generic.expressions[n] for n in names], contacts)
         return {n: ind.to_target(X - true_fitted) for n, X in zip(names, moved)}
     orc, secs, mem = measure(oracle, repeats)
     rec["seconds"]["oracle_transfer"] = secs
@@ -244,18 +245,11 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     # and the pipeline given the true landmarks
     found = generic_contacts(generic)
 
-    def oracle_contacts():
-        true_fitted = ind.pose.apply(ind.individual)
-        dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, true_fitted, anchors=generic_anchors(generic),
-                                 w_eye=generic.w_eye)
-        moved = dt.transfer([generic.expressions[n] for n in names], [found.get(n) for n in names])
-        return {n: ind.to_target(X - true_fitted) for n, X in zip(names, moved)}
-
     def pipeline_contacts(landmarks):
         r = transfer(generic, ind.target, landmarks=landmarks, contacts=True)
         return {n: r.expressions[n] - ind.target.V for n in names}
     rec["transfer"]["contacts"] = {}
-    for key, run in (("oracle", oracle_contacts), ("pipeline", lambda: pipeline_contacts(None)),
+    for key, run in (("oracle", lambda: oracle([found.get(n) for n in names])), ("pipeline", lambda: pipeline_contacts(None)),
                      ("pipeline_true_landmarks", lambda: pipeline_contacts(ind.landmarks))):
         D = run()
         errors = [metrics.relative_l2(D[n], truth[n]) for n in names]

@@ -28,19 +28,14 @@ where the features are, and the landmarks are read off that.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, release_landmarks
 from .errors import FacexferError
 from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices
-
-from .deform import RELEASE_STEPS
-
-if TYPE_CHECKING:  # for the annotation only: the functions below import the rest of deform where they use it
-    from .deform import FitResult
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
@@ -108,7 +103,7 @@ class Landmarks:
     residual: float
     low_confidence: bool = False
     reason: str = ""
-    refit: "FitResult | None" = None
+    refit: FitResult | None = None
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -158,8 +153,7 @@ class _Surface:
 
     def snap(self, P):
         """Exact closest points: (faces, barycentric, points)."""
-        from .deform import _target_index  # the AABB tree every stage shares for this target
-
+        # the AABB tree every stage shares for this target
         _, faces, C = _target_index(self.mesh).tree.squared_distance(self.mesh.V, self.mesh.F, np.ascontiguousarray(P))
         bary = np.clip(barycentric(C, self.mesh, faces), 0, 1)
         return faces.astype(np.int64), bary / bary.sum(axis=1, keepdims=True), C
@@ -457,11 +451,11 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
         raise LandmarkError(f"target has only {target.n_vertices} vertices: far too few to hold the landmark "
                             f"patches (at least {MIN_VERTICES} expected; a face scan has thousands)")
     first = fitted is None
+    refit = None
     if not first:
-        FV = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
-        if FV.shape != generic.neutral.V.shape:
-            raise ValueError(f"fitted model must have the generic's {generic.neutral.n_vertices} vertices, shape "
-                             f"{generic.neutral.V.shape}; got shape {FV.shape}")
+        # the fit released from its landmarks (it checks the model's size): 85.0% of the landmarks within 8%
+        # of w_eye before, 88.2% after on 20 benchmark individuals (docs/method.md); also the refit
+        refit = release_landmarks(generic, target, fitted, REFINE_STEPS)
     tgt = _surface(target)
     residual = 0.0
     if alignment is None:
@@ -471,12 +465,7 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     if extent < 2.0 * w:
         raise LandmarkError(f"target is far too small to hold the landmark patches: its extent is "
                             f"{extent / w:.2f} eye widths after alignment (a face is about 7)")
-    refit = None
-    if first:
-        FV = _template_fit(generic, target, alignment)
-    else:
-        refit = _continued_fit(generic, target, FV)
-        FV = refit.mesh.V
+    FV = _template_fit(generic, target, alignment) if first else refit.mesh.V
     lm_fitted = generic.landmark_positions(FV)
     positions, errors = lm_fitted.copy(), np.zeros(len(lm_fitted))
     FN = Mesh(FV, generic.neutral.F).vertex_normals()
@@ -500,21 +489,6 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
                      reason=reason, refit=refit, extra={"fitted": FV})
 
 
-def _continued_fit(generic: GenericModel, target: Mesh, FV):
-    """A fit with landmarks (FV, target frame), continued without its landmark term (the refinement pass).
-
-    Without the landmark term, for the last two steps of the default schedule, the surface moves the
-    first pass's landmarks to where its own shape says the features are. Measured on 20 benchmark
-    individuals (docs/method.md): 85.0% of the landmarks within 8% of w_eye before, 88.2% after (the
-    moderate identities 80.0% to 83.8%); the paper's patch registration from the fitted model moved
-    nearly none of them. Returns the FitResult: it is also the refit (as close to the individual as a
-    refit from these landmarks, measured on 6, and 0.2 s less).
-    """
-    from .deform import release_landmarks
-
-    return release_landmarks(generic, target, FV, REFINE_STEPS)
-
-
 def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) -> np.ndarray:
     """The aligned generic fitted to the target without landmarks: bending-dominated, closest points only.
 
@@ -528,8 +502,6 @@ def _template_fit(generic: GenericModel, target: Mesh, alignment: Similarity) ->
     mouth openings are paired with the target's in every step (``coarse_openings``, weight 4): on 16
     development individuals 81.9% of the landmarks within 8% without, 86.6% with (86.0% at weight 16).
     """
-    from .deform import Schedule, fit
-
     steps = TEMPLATE_STEPS
     kc = tuple(np.linspace(300.0, 3000.0, steps))
     schedule = Schedule(ks=tuple(np.geomspace(0.3, 0.03, steps)), kb=tuple(np.geomspace(1000.0, 3.0, steps)),
