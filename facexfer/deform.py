@@ -27,6 +27,11 @@ has the numbers):
 - **Symmetric closest points (optional).** Besides each generic vertex pulled
   to its closest target point, sampled target vertices can pull their closest
   point on the fitted model (``kc_back``; off by default: measured no better).
+- **Closest points that see the shape (coarse steps).** In the stiff steps a
+  vertex's target point is chosen by distance and normal agreement together
+  (the exact closest point, or the target vertex nearest in position and
+  normal, whichever agrees better), so curved parts (temples, the sides of the
+  head) slide less along the surface.
 - **Rejection.** A pair is dropped when normals differ by more than 60
   degrees, when it is farther than a distance that tightens over the
   schedule, or when it touches a boundary of either mesh (holes, crops, the
@@ -58,6 +63,12 @@ _COS_60 = 0.5
 #: Dense correspondence: how much a normal disagreement weighs against distance (see :func:`correspond`).
 #: A 60 degree difference costs as much as 0.022 w_eye of distance.
 NORMAL_WEIGHT = 1e-3
+
+#: The default schedule's weight of normal agreement in choosing the coarse steps' pairs (Schedule).
+COARSE_NORMAL_WEIGHT = 0.1
+
+#: Squared normal difference (about 4 degrees) below which the closest point is kept without a search.
+_NORMAL_LOOK = (2 * np.sin(np.radians(2.0))) ** 2
 
 #: Openings (eyes, mouth) are the generic's boundary loops shorter than this, in w_eye (the ICT skin's eye
 #: loops measure 2.4 and its mouth 3.9; the outer cut around the neck 25).
@@ -99,6 +110,11 @@ class Schedule:
         Triangle count of that coarse generic.
     approximate : bool
         Approximate closest points (nearest target vertex and its tangent plane) instead of exact ones.
+    coarse_normal_weight : float
+        In the coarse steps, choose each vertex's target point by position and normal together,
+        ``(distance / w_eye)^2 + coarse_normal_weight * |normal difference|^2`` (see
+        :meth:`DeformableModel.forward_pairs`), instead of the plain closest point; 0 turns it off. On a
+        curved surface the normals tell along-the-surface positions apart where the distance cannot.
     opening_weight : float
         Weight of the pairs that put the generic's openings (eye and mouth loops) on the target's
         boundary edges, as a multiple of an ordinary pair's (0 turns them off; see :func:`openings`).
@@ -123,6 +139,7 @@ class Schedule:
     coarse_steps: int = 0
     coarse_faces: int = 4000
     approximate: bool = False
+    coarse_normal_weight: float = 0.0
     opening_weight: float = OPENING_WEIGHT
     coarse_openings: bool = False
     reuse_factor: bool = False
@@ -135,6 +152,8 @@ class Schedule:
             raise ValueError(f"coarse_steps must be between 0 and the {len(self.ks)} steps; got {self.coarse_steps}")
         if not 0 < self.relaxation < 2:
             raise ValueError(f"relaxation must be in (0, 2); got {self.relaxation}")
+        if not self.coarse_normal_weight >= 0:
+            raise ValueError(f"coarse_normal_weight must be at least 0; got {self.coarse_normal_weight}")
         if not self.opening_weight >= 0:
             raise ValueError(f"opening_weight must be at least 0; got {self.opening_weight}")
 
@@ -164,13 +183,14 @@ class Schedule:
         100 to 1000 and closest points 0 to 3000 (linear), pairs beyond 1 to 0.08 w_eye dropped,
         one-sided exact closest points, the generic's openings paired with the target's boundary edges
         (weight 16, in the last step); the first 19 steps on the generic decimated to 2,000 triangles,
-        with four over-relaxed closest-point updates each (one factorisation per step)."""
+        with four over-relaxed closest-point updates each (one factorisation per step), their pairs
+        chosen by position and normal (weight 0.1)."""
         steps = 20
         return cls(ks=tuple(np.geomspace(1.0, 0.01, steps)), kb=tuple(np.geomspace(1000.0, 0.1, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
                    kc_back=(0.0,) * steps, max_distance=tuple(np.geomspace(1.0, 0.08, steps)), iterations=1,
                    coarse_iterations=4, relaxation=1.8, coarse_steps=steps - 1, coarse_faces=2000,
-                   reuse_factor=True)
+                   reuse_factor=True, coarse_normal_weight=COARSE_NORMAL_WEIGHT)
 
 
 @dataclass
@@ -349,6 +369,7 @@ class _TargetIndex:
         self.boundary = boundary_vertices(self.F, len(self.V))
         self.face_normals = face_normals(self.V, self.F)
         self._vertex_normals = self._area = self._kd = self._segments = None
+        self._kd6 = (None, None)
 
     def nearest_plane(self, P):
         """Approximate closest points: nearest vertex (k-d tree), projected on its tangent plane.
@@ -364,6 +385,17 @@ class _TargetIndex:
         _, v = self._kd.query(P)
         C = onto_vertex_planes(P, self.V, self.vertex_normals, v)
         return np.einsum("ij,ij->i", P - C, P - C), v, C
+
+    def nearest_by_normal(self, P, N, scale):
+        """Target vertices nearest to points P with unit normals N in position and normal together,
+        ``|p - v|^2 + scale^2 |n - n_v|^2``, each point then projected onto its vertex's tangent plane.
+        Returns (nearest vertex, point). One k-d tree (6-D) is kept for the last ``scale``."""
+        if self._kd6[0] != scale:
+            from scipy.spatial import cKDTree
+
+            self._kd6 = (scale, cKDTree(np.hstack([self.V, scale * self.vertex_normals])))
+        _, v = self._kd6[1].query(np.hstack([P, scale * N]), eps=0.5)
+        return v, onto_vertex_planes(P, self.V, self.vertex_normals, v)
 
     def boundary_segments(self):
         """The target's boundary edges: (start points, end points, start normals, k-d tree of midpoints),
@@ -466,11 +498,19 @@ class DeformableModel:
         Closest points by nearest vertex and its tangent plane instead of the exact query.
     opening_weight : float
         Weight of the opening pairs (see :class:`Schedule`); 0 leaves the generic's openings unpaired.
+    normal_weight : float
+        Weight of normal agreement in choosing the closest points (``Schedule.coarse_normal_weight``);
+        0 gives plain closest points.
+    rest_normals : (n, 3) array_like, optional
+        With ``normal_weight``: the unit normal each vertex should find on the target when the model is
+        at rest (generic frame; default: the model's own vertex normals). The coarse generic's come from
+        the full generic's surface under it.
     """
 
     def __init__(self, generic: GenericModel, target: Mesh, landmarks=None, backend: str = "auto",
                  max_back_samples: int = 20000, bending: bool = True, alignment: Similarity | None = None,
-                 frame: tuple | None = None, approximate: bool = False, opening_weight: float = 0.0):
+                 frame: tuple | None = None, approximate: bool = False, opening_weight: float = 0.0,
+                 normal_weight: float = 0.0, rest_normals=None):
         self.generic, self.target = generic, target
         if landmarks is not None:
             P = np.asarray(getattr(landmarks, "positions", landmarks), dtype=np.float64)
@@ -499,6 +539,11 @@ class DeformableModel:
         self.max_back_samples = max_back_samples
         self._back = None
         self.approximate = approximate
+        self.normal_weight = normal_weight
+        if normal_weight > 0:
+            own = vertex_normals(self.V0, self.F)
+            rest = own if rest_normals is None else np.asarray(rest_normals, dtype=np.float64) @ self.alignment.R.T
+            self._rest_normals = (own, rest)
         self._ok = None
 
     # -- correspondences -------------------------------------------------
@@ -506,12 +551,15 @@ class DeformableModel:
         """Each model vertex -> closest target point; (valid mask, points), in the normalised frame."""
         t = self.index
         n_model = vertex_normals(X, self.F)
-        if self.approximate:
-            sqd, v, C = t.nearest_plane(self.to_target_frame(X))
+        P = self.to_target_frame(X)
+        if self.normal_weight > 0:
+            sqd, ok, C = self._pairs_by_normal(P, n_model)
+        elif self.approximate:
+            sqd, v, C = t.nearest_plane(P)
             ok = np.einsum("ij,ij->i", n_model, t.vertex_normals[v]) > _COS_60
             ok &= ~t.boundary[v]
         else:
-            sqd, faces, C = t.tree.squared_distance(t.V, t.F, self.to_target_frame(X))
+            sqd, faces, C = t.tree.squared_distance(t.V, t.F, P)
             ok = np.einsum("ij,ij->i", n_model, t.face_normals[faces]) > _COS_60
             ok &= ~t.boundary[t.F[faces]].any(axis=1)
         ok &= np.sqrt(sqd) <= max_distance * self.w_eye
@@ -519,6 +567,41 @@ class DeformableModel:
         if len(self.openings):
             self._opening_pairs(X, n_model, max_distance, ok, C)
         return ok, (C - self.origin) / self.w_eye
+
+    def _pairs_by_normal(self, P, n_model):
+        """Target points for P (target frame) chosen by position and normal: (squared distance, normals
+        agree and off the boundary, points).
+
+        The normal each vertex looks for is its rest normal turned as its own normal has turned since
+        rest. Two candidates: the exact closest point (the target's vertex normals interpolated there)
+        and the target vertex nearest in position and normal together, projected onto its tangent
+        plane; the one of lower ``(distance / w_eye)^2 + normal_weight * |normal difference|^2`` wins.
+        At rest on a target that is the generic the exact point costs nothing, so the fit stays exact.
+        The vertex is searched for only where the exact point's normal is more than 4 degrees off; with
+        ``approximate`` the vertex candidate alone is used.
+        """
+        t = self.index
+        wanted = _unit(_turn(self._rest_normals[1], self._rest_normals[0], n_model))
+        scale2 = self.normal_weight * self.w_eye ** 2
+        if self.approximate:  # the vertex candidate alone
+            v, C = t.nearest_by_normal(P, wanted, np.sqrt(scale2))
+            ok = (np.einsum("ij,ij->i", n_model, t.vertex_normals[v]) > _COS_60) & ~t.boundary[v]
+            return np.sum((P - C) ** 2, axis=1), ok, C
+        sqd, faces, C = t.tree.squared_distance(t.V, t.F, P)
+        N = _unit(interpolate(t.vertex_normals, t.F, faces, _bary(C, t, faces)))
+        off_boundary = ~t.boundary[t.F[faces]].any(axis=1)
+        cost = sqd + scale2 * np.sum((wanted - N) ** 2, axis=1)
+        # only where the normals disagree can a vertex of the target do better than the closest point
+        look = np.flatnonzero(cost > sqd + scale2 * _NORMAL_LOOK)
+        if len(look):
+            v, Cv = t.nearest_by_normal(P[look], wanted[look], np.sqrt(scale2))
+            Nv = t.vertex_normals[v]
+            sqd_v = np.sum((P[look] - Cv) ** 2, axis=1)
+            better = sqd_v + scale2 * np.sum((wanted[look] - Nv) ** 2, axis=1) < cost[look]
+            k = look[better]
+            C[k], N[k], sqd[k], off_boundary[k] = Cv[better], Nv[better], sqd_v[better], ~t.boundary[v[better]]
+        ok = (np.einsum("ij,ij->i", n_model, N) > _COS_60) & off_boundary
+        return sqd, ok, C
 
     def _opening_pairs(self, X, n_model, max_distance, ok, C):
         """Each opening vertex -> closest point on the target's boundary edges that run the same way as its
@@ -680,7 +763,9 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         cg, P = coarse_generic(generic, schedule.coarse_faces)
         cm = DeformableModel(cg, target, landmarks, backend=backend, bending=bending, alignment=model.alignment,
                              frame=(model.origin, model.w_eye), approximate=schedule.approximate,
-                             opening_weight=schedule.opening_weight if schedule.coarse_openings else 0.0)
+                             opening_weight=schedule.opening_weight if schedule.coarse_openings else 0.0,
+                             normal_weight=schedule.coarse_normal_weight,
+                             rest_normals=_normals_under(cg, generic) if schedule.coarse_normal_weight else None)
         Xc = cm.V0
         iterations = schedule.iterations if schedule.coarse_iterations is None else schedule.coarse_iterations
         for w in weights[:schedule.coarse_steps]:
@@ -762,6 +847,18 @@ def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:
     return X
 
 
+def _normals_under(coarse: GenericModel, generic: GenericModel) -> np.ndarray:
+    """The full generic's unit normal (vertex normals, interpolated) under each coarse vertex."""
+    from .geometry import closest_points
+
+    key = f"deform/normals_under_{coarse.neutral.n_vertices}"
+    memo = _OPERATORS.setdefault(generic, {})
+    if key not in memo:
+        hit = closest_points(coarse.neutral.V, generic.neutral)
+        memo[key] = _unit(interpolate(generic.neutral.vertex_normals(), generic.neutral.F, hit.faces, hit.bary))
+    return memo[key]
+
+
 def _updates(model: DeformableModel, X, w, iterations: int, schedule: Schedule) -> np.ndarray:
     """One annealing step: ``iterations`` closest-point updates at weights ``w``, over-relaxed after the
     first. Each update moves the model only part of the way the surface asks along it (the stiff early
@@ -779,6 +876,13 @@ def _bary(P, mesh, faces):
 
 def _unit(n):
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def _turn(r, a, b):
+    """Unit vectors r (k, 3) turned by the least rotation that takes unit a onto unit b (rows)."""
+    axis = np.cross(a, b)
+    c = np.einsum("ij,ij->i", a, b)[:, None]
+    return r * c + np.cross(axis, r) + axis * np.einsum("ij,ij->i", axis, r)[:, None] / np.maximum(1 + c, 1e-12)
 
 
 def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25,

@@ -96,7 +96,10 @@ def _two_steps(**kw):
     (_two_steps(reuse_factor=True), 1e-9),
     # nearest-vertex tangent planes are not the exact closest points of the coarse vertices
     (_two_steps(reuse_factor=True, approximate=True), 0.02),
-], ids=["default", "coarse-reused", "coarse-approximate-reused"])
+    # pairs chosen by position and normal: exact where the exact closest point is a candidate
+    (_two_steps(coarse_normal_weight=0.3), 1e-9),
+    (_two_steps(reuse_factor=True, approximate=True, coarse_normal_weight=0.3), 0.02),
+], ids=["default", "coarse-reused", "coarse-approximate-reused", "coarse-by-normal", "coarse-approximate-by-normal"])
 def test_fit_variants_onto_a_similar_generic(ict_generic, schedule, tolerance):
     # coarse steps and reused factorisations keep the generic's own shape (in any pose and unit)
     # as their fixed point, exactly; approximate closest points keep it to a fraction of an edge
@@ -196,7 +199,10 @@ def test_release_from_wrong_landmarks_lets_the_surface_correct_them(ict_generic)
     (lambda g: _one_step(2, 2.0), r"relaxation must be in \(0, 2\); got 2.0"),
     (lambda g: dataclasses.replace(Schedule.default(), opening_weight=-1.0),
      "opening_weight must be at least 0; got -1.0"),
-], ids=["release-shape", "initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation", "opening-weight"])
+    (lambda g: dataclasses.replace(Schedule.default(), coarse_normal_weight=-0.5),
+     "coarse_normal_weight must be at least 0; got -0.5"),
+], ids=["release-shape", "initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation", "opening-weight",
+        "coarse-normal-weight"])
 def test_fit_options_reject_bad_values(ict_generic, call, message):
     with pytest.raises(ValueError, match=message):
         call(ict_generic)
@@ -299,3 +305,34 @@ def test_a_closed_target_gives_the_openings_nothing_to_pair_with(ict_generic, sc
     on = fit(g, scan, P).mesh.V
     off = fit(g, scan, P, schedule=dataclasses.replace(Schedule.default(), opening_weight=0.0)).mesh.V
     assert np.array_equal(on, off)
+
+
+def test_turn_is_the_least_rotation_between_normals():
+    from facexfer.deform import _turn
+
+    z, x, y = np.eye(3)[[2, 0, 1]]
+    a, b = np.tile(z, (3, 1)), np.tile(x, (3, 1))
+    # z onto x is a quarter turn about y: z -> x, y stays, x -> -z
+    assert np.allclose(_turn(np.array([z, y, x]), a, b), [x, y, -z])
+    assert np.allclose(_turn(np.array([x, y, z]), a, a), [x, y, z])  # no turn
+
+
+def test_pairs_by_normal_find_the_side_whose_normal_agrees():
+    # a roof: two planes meeting at a ridge along y. A point just above the left slope, looking for the
+    # right slope's normal, pairs with a vertex of the right slope; looking for its own, with the left.
+    from facexfer.deform import _TargetIndex
+
+    u = np.linspace(-1.0, 1.0, 21)
+    X, Y = np.meshgrid(u, u, indexing="ij")
+    V = np.c_[X.ravel(), Y.ravel(), 0.5 - 0.5 * np.abs(X.ravel())]
+    ij = np.arange(21 * 21).reshape(21, 21)
+    F = np.vstack([np.c_[ij[:-1, :-1].ravel(), ij[1:, :-1].ravel(), ij[1:, 1:].ravel()],
+                   np.c_[ij[:-1, :-1].ravel(), ij[1:, 1:].ravel(), ij[:-1, 1:].ravel()]])
+    t = _TargetIndex(Mesh(V, F))
+    left, right = np.array([-0.5, 0.0, 1.0]) / np.sqrt(1.25), np.array([0.5, 0.0, 1.0]) / np.sqrt(1.25)
+    P = np.array([[-0.3, 0.0, 0.36], [-0.3, 0.0, 0.36]])
+    v, C = t.nearest_by_normal(P, np.array([left, right]), scale=1.0)
+    assert V[v[0], 0] < 0 < V[v[1], 0]
+    # each point is projected onto its vertex's tangent plane
+    assert np.allclose(np.einsum("ij,ij->i", C - V[v], t.vertex_normals[v]), 0.0, atol=1e-12)
+
