@@ -370,6 +370,7 @@ class _TargetIndex:
         self.face_normals = face_normals(self.V, self.F)
         self._vertex_normals = self._area = self._kd = self._segments = None
         self._kd6 = (None, None)
+        self._near_boundary = None
 
     def nearest_plane(self, P):
         """Approximate closest points: nearest vertex (k-d tree), projected on its tangent plane.
@@ -408,6 +409,15 @@ class _TargetIndex:
             A, B = self.V[E[:, 0]], self.V[E[:, 1]]
             self._segments = (A, B, self.vertex_normals[E[:, 0]], cKDTree(0.5 * (A + B))) if len(E) else ()
         return self._segments or None
+
+    @property
+    def near_boundary(self):
+        """(n,) bool: boundary vertices and the vertices of their triangles."""
+        if self._near_boundary is None:
+            near = np.zeros(len(self.V), dtype=bool)
+            near[self.F[self.boundary[self.F].any(axis=1)].ravel()] = True
+            self._near_boundary = near
+        return self._near_boundary
 
     @property
     def vertex_normals(self):
@@ -577,29 +587,32 @@ class DeformableModel:
         and the target vertex nearest in position and normal together, projected onto its tangent
         plane; the one of lower ``(distance / w_eye)^2 + normal_weight * |normal difference|^2`` wins.
         At rest on a target that is the generic the exact point costs nothing, so the fit stays exact.
-        The vertex is searched for only where the exact point's normal is more than 4 degrees off; with
-        ``approximate`` the vertex candidate alone is used.
+        The vertex is searched for only where the exact point's normal is more than 4 degrees off and
+        away from the target's boundary, and it must not touch a boundary triangle; with ``approximate``
+        the vertex candidate alone is used.
         """
         t = self.index
         wanted = _unit(_turn(self._rest_normals[1], self._rest_normals[0], n_model))
         scale2 = self.normal_weight * self.w_eye ** 2
         if self.approximate:  # the vertex candidate alone
             v, C = t.nearest_by_normal(P, wanted, np.sqrt(scale2))
-            ok = (np.einsum("ij,ij->i", n_model, t.vertex_normals[v]) > _COS_60) & ~t.boundary[v]
+            ok = (np.einsum("ij,ij->i", n_model, t.vertex_normals[v]) > _COS_60) & ~t.near_boundary[v]
             return np.sum((P - C) ** 2, axis=1), ok, C
         sqd, faces, C = t.tree.squared_distance(t.V, t.F, P)
         N = _unit(interpolate(t.vertex_normals, t.F, faces, _bary(C, t, faces)))
         off_boundary = ~t.boundary[t.F[faces]].any(axis=1)
         cost = sqd + scale2 * np.sum((wanted - N) ** 2, axis=1)
-        # only where the normals disagree can a vertex of the target do better than the closest point
-        look = np.flatnonzero(cost > sqd + scale2 * _NORMAL_LOOK)
+        # only where the normals disagree can a vertex of the target do better than the closest point; a
+        # point whose closest point is at a boundary has no data there, and a vertex next to a boundary
+        # would extend the target past it (its tangent plane)
+        look = np.flatnonzero((cost > sqd + scale2 * _NORMAL_LOOK) & off_boundary)
         if len(look):
             v, Cv = t.nearest_by_normal(P[look], wanted[look], np.sqrt(scale2))
             Nv = t.vertex_normals[v]
             sqd_v = np.sum((P[look] - Cv) ** 2, axis=1)
-            better = sqd_v + scale2 * np.sum((wanted[look] - Nv) ** 2, axis=1) < cost[look]
+            better = (sqd_v + scale2 * np.sum((wanted[look] - Nv) ** 2, axis=1) < cost[look]) & ~t.near_boundary[v]
             k = look[better]
-            C[k], N[k], sqd[k], off_boundary[k] = Cv[better], Nv[better], sqd_v[better], ~t.boundary[v[better]]
+            C[k], N[k], sqd[k] = Cv[better], Nv[better], sqd_v[better]
         ok = (np.einsum("ij,ij->i", n_model, N) > _COS_60) & off_boundary
         return sqd, ok, C
 

@@ -336,3 +336,19 @@ def test_pairs_by_normal_find_the_side_whose_normal_agrees():
     # each point is projected onto its vertex's tangent plane
     assert np.allclose(np.einsum("ij,ij->i", C - V[v], t.vertex_normals[v]), 0.0, atol=1e-12)
 
+
+
+@pytest.mark.parametrize("weight", [0.0, 0.3])
+def test_where_a_cut_target_has_no_data_nothing_pulls(ict_generic, weight):
+    # the generic's own neutral with its top cut away: the fit stays the generic, also past the cut,
+    # where no target point (closest or by normal) may pull it onto the cut's edge or beyond
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    keep = V[F].mean(axis=1)[:, 1] < np.percentile(V[:, 1], 80)
+    used = np.unique(F[keep])
+    index = np.full(len(V), -1)
+    index[used] = np.arange(len(used))
+    cut = Mesh(V[used], index[F[keep]])
+    schedule = dataclasses.replace(Schedule.default(), coarse_normal_weight=weight)
+    r = fit(g, cut, g.landmark_positions(), schedule=schedule)
+    assert np.abs(r.mesh.V - V).max() <= 1e-9 * np.abs(V).max()
