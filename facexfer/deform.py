@@ -550,6 +550,7 @@ class DeformableModel:
         self._back = None
         self.approximate = approximate
         self.normal_weight = normal_weight
+        self._chosen = None  # the pairs by normal: each vertex's chosen target vertex, or -1 (exact point)
         if normal_weight > 0:
             own = vertex_normals(self.V0, self.F)
             rest = own if rest_normals is None else np.asarray(rest_normals, dtype=np.float64) @ self.alignment.R.T
@@ -557,13 +558,17 @@ class DeformableModel:
         self._ok = None
 
     # -- correspondences -------------------------------------------------
-    def forward_pairs(self, X, max_distance):
-        """Each model vertex -> closest target point; (valid mask, points), in the normalised frame."""
+    def forward_pairs(self, X, max_distance, reuse: bool = False):
+        """Each model vertex -> closest target point; (valid mask, points), in the normalised frame.
+
+        ``reuse`` (the later updates of a step, which keep its first update's accepted pairs) also keeps
+        the kind of point the pairs by normal chose: a vertex's tangent plane or the exact closest point.
+        """
         t = self.index
         n_model = vertex_normals(X, self.F)
         P = self.to_target_frame(X)
         if self.normal_weight > 0:
-            sqd, ok, C = self._pairs_by_normal(P, n_model)
+            sqd, ok, C = self._pairs_by_normal(P, n_model, reuse)
         elif self.approximate:
             sqd, v, C = t.nearest_plane(P)
             ok = np.einsum("ij,ij->i", n_model, t.vertex_normals[v]) > _COS_60
@@ -578,7 +583,7 @@ class DeformableModel:
             self._opening_pairs(X, n_model, max_distance, ok, C)
         return ok, (C - self.origin) / self.w_eye
 
-    def _pairs_by_normal(self, P, n_model):
+    def _pairs_by_normal(self, P, n_model, reuse: bool = False):
         """Target points for P (target frame) chosen by position and normal: (squared distance, normals
         agree and off the boundary, points).
 
@@ -592,13 +597,22 @@ class DeformableModel:
         the vertex candidate alone is used.
         """
         t = self.index
+        if reuse and self._chosen is not None:  # the step's first update chose; the points follow the model
+            v = self._chosen
+            on_plane = v >= 0
+            C = onto_vertex_planes(P, t.V, t.vertex_normals, np.maximum(v, 0))
+            if not self.approximate and not on_plane.all():
+                C[~on_plane] = t.tree.squared_distance(t.V, t.F, P[~on_plane])[2]
+            return np.sum((P - C) ** 2, axis=1), np.ones(len(P), dtype=bool), C  # solve_step keeps its pairs
         wanted = _unit(_turn(self._rest_normals[1], self._rest_normals[0], n_model))
         scale2 = self.normal_weight * self.w_eye ** 2
         if self.approximate:  # the vertex candidate alone
             v, C = t.nearest_by_normal(P, wanted, np.sqrt(scale2))
             ok = (np.einsum("ij,ij->i", n_model, t.vertex_normals[v]) > _COS_60) & ~t.near_boundary[v]
+            self._chosen = v
             return np.sum((P - C) ** 2, axis=1), ok, C
         sqd, faces, C = t.tree.squared_distance(t.V, t.F, P)
+        self._chosen = np.full(len(P), -1)
         N = _unit(interpolate(t.vertex_normals, t.F, faces, _bary(C, t, faces)))
         off_boundary = ~t.boundary[t.F[faces]].any(axis=1)
         cost = sqd + scale2 * np.sum((wanted - N) ** 2, axis=1)
@@ -613,6 +627,7 @@ class DeformableModel:
             better = (sqd_v + scale2 * np.sum((wanted[look] - Nv) ** 2, axis=1) < cost[look]) & ~t.near_boundary[v]
             k = look[better]
             C[k], N[k], sqd[k] = Cv[better], Nv[better], sqd_v[better]
+            self._chosen[k] = v[better]
         ok = (np.einsum("ij,ij->i", n_model, N) > _COS_60) & off_boundary
         return sqd, ok, C
 
@@ -682,7 +697,7 @@ class DeformableModel:
         data = None if reuse else ks * self._fixed[0] + kb * self._fixed[1] + km * self._fixed[2]
         rhs = km * (self.B.T @ (self.landmarks - self.B @ V0))
         if kc > 0:
-            ok, C = self.forward_pairs(X, max_distance)
+            ok, C = self.forward_pairs(X, max_distance, reuse=reuse)
             if reuse:
                 ok = self._ok
             if exclude is not None:
