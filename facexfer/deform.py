@@ -51,7 +51,7 @@ import scipy.sparse as sp
 
 from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles,
-                       fit_similarity, interpolate, onto_vertex_planes)
+                       closest_points, fit_similarity, interpolate, onto_vertex_planes)
 from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals, vertex_normals
 from .solver import CholeskySolver
 
@@ -449,8 +449,6 @@ def coarse_generic(generic: GenericModel, faces: int = 4000) -> tuple[GenericMod
     Computed once per generic and kept in its ``cache`` (saved with it).
     """
     import igl
-
-    from .geometry import closest_points
 
     key = f"deform/coarse_f{int(faces)}"
     if key + "/V" not in generic.cache:
@@ -877,8 +875,6 @@ def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:
 
 def _normals_under(coarse: GenericModel, generic: GenericModel) -> np.ndarray:
     """The full generic's unit normal (vertex normals, interpolated) under each coarse vertex."""
-    from .geometry import closest_points
-
     key = f"deform/normals_under_{coarse.neutral.n_vertices}"
     memo = _OPERATORS.setdefault(generic, {})
     if key not in memo:
