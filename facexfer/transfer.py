@@ -6,7 +6,9 @@ an expression deforms it to ``V~`` and its deformation gradient is
 deformed so that its own triangles' gradients match ``S`` in the least-squares
 sense. The normal equations depend only on the fitted neutral, so they are
 factored once (CHOLMOD) and every expression is one column block of a single
-multi-column solve.
+multi-column solve. The source gradients are not formed: they are the generic's
+own gradient operator applied to the expression (with its fourth vertices), so
+the right-hand side is one sparse product with the expressions' positions.
 
 Two choices beyond the paper:
 
@@ -42,7 +44,7 @@ from .mesh import Mesh, edge_counts
 from .solver import CholeskySolver
 
 __all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions",
-           "static_vertices", "generic_anchors", "triangle_frames", "contact_pairs", "generic_contacts"]
+           "with_fourth_vertices", "static_vertices", "generic_anchors", "triangle_frames", "contact_pairs", "generic_contacts"]
 
 
 def triangle_frames(V, F) -> np.ndarray:
@@ -53,6 +55,27 @@ def triangle_frames(V, F) -> np.ndarray:
     n = np.cross(e1, e2)
     e3 = n / np.sqrt(np.linalg.norm(n, axis=1, keepdims=True))
     return np.stack([e1, e2, e3], axis=2)
+
+
+def with_fourth_vertices(expressions, F) -> np.ndarray:
+    """The unknowns' positions of each expression: its n vertices, then each triangle's fourth vertex.
+
+    Parameters
+    ----------
+    expressions : list of (n, 3) arrays
+    F : (m, 3) int array
+
+    Returns
+    -------
+    (n + m, 3k) ndarray
+        Column block ``3i:3i+3`` holds expression i, as :func:`triangle_frames` places its fourth vertices.
+    """
+    X = np.stack([np.asarray(x, dtype=np.float64) for x in expressions], axis=1)  # (n, k, 3)
+    v1 = X[F[:, 0]]
+    e1, e2 = X[F[:, 1]] - v1, X[F[:, 2]] - v1
+    normal = np.cross(e1, e2)
+    v1 += normal / np.sqrt(np.linalg.norm(normal, axis=2, keepdims=True))  # now the fourth vertices
+    return np.concatenate([X, v1]).reshape(len(X) + len(F), -1)
 
 
 def static_vertices(neutral_V, expressions, tol: float) -> np.ndarray:
@@ -236,7 +259,7 @@ class DeformationTransfer:
         self.rest = self.frame.inverse().apply(fitted_V)  # the fitted neutral in the generic's frame
         anchors = np.array([0]) if anchors is None or len(anchors) == 0 else np.unique(np.asarray(anchors))
         self.anchors = anchors
-        self._source_inv = np.linalg.inv(triangle_frames(self.generic_V, self.F))
+        self._source_inv = self._source_operator = self._H = None
         frames = triangle_frames(self.rest, self.F)
         # weight each triangle by its area so the result does not depend on the tessellation
         area = 0.5 * np.linalg.norm(np.cross(frames[:, :, 0], frames[:, :, 1]), axis=1)
@@ -254,6 +277,8 @@ class DeformationTransfer:
 
     def source_gradients(self, expression_V) -> np.ndarray:
         """S_j = V~_j V_j^-1 for every generic triangle: (m, 3, 3)."""
+        if self._source_inv is None:
+            self._source_inv = np.linalg.inv(triangle_frames(self.generic_V, self.F))
         return triangle_frames(expression_V, self.F) @ self._source_inv
 
     def transfer(self, expressions, contacts=None) -> list[np.ndarray]:
@@ -263,8 +288,21 @@ class DeformationTransfer:
         per expression (None or ``(pairs, ratios)`` as :func:`contact_pairs` gives), closes each pair's gap
         to that fraction of its gap on the fitted neutral (:meth:`keep_contacts`).
         """
-        return self.transfer_gradients([self.source_gradients(np.asarray(X, dtype=np.float64)) for X in expressions],
-                                       contacts)
+        expressions = list(expressions)
+        if not expressions:
+            return []
+        return self.transfer_positions(with_fourth_vertices(expressions, self.F), contacts)
+
+    def transfer_positions(self, positions, contacts=None, source_operator=None) -> list[np.ndarray]:
+        """Like :meth:`transfer`, from the expressions' positions with their fourth vertices ((n + m, 3k), see
+        :func:`with_fourth_vertices`). Their gradients are the generic's gradient operator applied to them, so
+        the right-hand side is one sparse product: the gradients themselves are never formed.
+        ``source_operator``: that operator (:func:`source_operator`), if the caller keeps it for the generic."""
+        if self._H is None:
+            A = source_operator if source_operator is not None else \
+                _gradient_operator(self.F, triangle_frames(self.generic_V, self.F), len(self.generic_V))
+            self._H = (self._gradient_rows() @ A).tocsr()
+        return self._finish(self._H @ positions, contacts)
 
     def transfer_gradients(self, gradients, contacts=None) -> list[np.ndarray]:
         """Like :meth:`transfer`, from the source deformation gradients (list of (m, 3, 3), see
@@ -272,7 +310,8 @@ class DeformationTransfer:
         gradients = list(gradients)
         if not gradients:
             return []
-        return self._solve(np.concatenate([_columns(S) for S in gradients], axis=1), contacts)
+        return self._finish(self._gradient_rows() @ np.concatenate([_columns(S) for S in gradients], axis=1),
+                            contacts)
 
     def keep_contacts(self, x, pairs, ratios) -> np.ndarray:
         """Correct one solution (all n + m unknowns, the generic's frame) so each pair's gap is ``ratios``
@@ -324,15 +363,19 @@ class DeformationTransfer:
         out[unknowns] -= Z @ np.linalg.solve(CZ, gap - wanted)
         return out
 
-    def _solve(self, columns, contacts=None) -> list[np.ndarray]:
-        """Solve for source gradients in column layout (3m, 3k) (see :func:`_columns`)."""
-        n, m = len(self.generic_V), len(self.F)
-        k = columns.shape[1] // 3
+    def _gradient_rows(self) -> sp.csr_matrix:
+        """G, with G @ (source gradients in column layout, see :func:`_columns`) the normal equations' right side."""
         if self._G is None:
             self._G = (self._A_free.T @ sp.diags(self._w)).tocsr()
             fixed = self.rest[self.anchors]  # anchors stay where the fitted neutral has them
             self._b_fixed = self._A_free.T @ (self._A_fixed @ fixed)
-        rhs = self._G @ columns
+        return self._G
+
+    def _finish(self, rhs, contacts=None) -> list[np.ndarray]:
+        """Solve from the right-hand side ``G @ gradients`` ((free unknowns, 3k)), the anchors' part not yet taken."""
+        n, m = len(self.generic_V), len(self.F)
+        k = rhs.shape[1] // 3
+        self._gradient_rows()
         rhs.reshape(len(rhs), k, 3)[:] -= self._b_fixed[:, None, :]
         solution = self.solver.solve(rhs)
         contacts = [None] * k if contacts is None else list(contacts)
@@ -374,22 +417,26 @@ def expression_gradients(generic, names) -> list[np.ndarray]:
 
 
 def transfer_generic_expressions(dt: DeformationTransfer, generic, names, contacts: bool = False) -> list[np.ndarray]:
-    """``dt.transfer`` of the named expressions of ``generic``, from gradients computed once per generic.
+    """``dt.transfer`` of the named expressions of ``generic``, from what depends only on the generic.
 
-    The right-hand-side block of the last set of names asked for is kept in memory too (it is what the
-    pipeline asks for every individual). ``contacts``: keep the contacts of :func:`generic_contacts`.
+    The generic's gradient operator and the expressions' positions with their fourth vertices (for the
+    last set of names asked for: what the pipeline asks for every individual) are kept in memory with the
+    generic. ``contacts``: keep the contacts of :func:`generic_contacts`.
     """
     names = list(names)
     if not names:
         return []
     found = generic_contacts(generic) if contacts else {}
     memo = _GRADIENTS.setdefault(generic, {})
-    key = ("columns", tuple(names))
+    if "operator" not in memo:
+        V, F = generic.neutral.V, generic.neutral.F
+        memo["operator"] = _gradient_operator(F, triangle_frames(V, F), len(V))
+    key = ("positions", tuple(names))
     if key not in memo:
-        memo.pop(memo.get("last_columns"), None)
-        memo[key] = np.concatenate([_columns(S) for S in expression_gradients(generic, names)], axis=1)
-        memo["last_columns"] = key
-    return dt._solve(memo[key], [found.get(n) for n in names])
+        memo.pop(memo.get("last_positions"), None)
+        memo[key] = with_fourth_vertices([generic.expressions[n] for n in names], generic.neutral.F)
+        memo["last_positions"] = key
+    return dt.transfer_positions(memo[key], [found.get(n) for n in names], source_operator=memo["operator"])
 
 
 def transfer_expressions(generic_V, F, fitted_V, expressions, anchors=None) -> list[np.ndarray]:

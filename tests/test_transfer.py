@@ -59,6 +59,19 @@ def test_far_vertices_keep_their_place(ict_generic):
     assert np.abs(out[still] - fitted[still]).max() < 1e-3 * g.w_eye  # no drift of what does not move
 
 
+def test_fourth_vertices_by_hand():
+    from facexfer.transfer import with_fourth_vertices
+
+    F = np.array([[0, 1, 2]])
+    X = np.array([[0.0, 0, 0], [2, 0, 0], [0, 2, 0]])
+    P = with_fourth_vertices([X, X + [1.0, 0, 0]], F)
+    # the normal (0, 0, 4) scaled to the square root of its length: v4 = v1 + (0, 0, 2)
+    assert P.shape == (4, 6)
+    assert np.allclose(P[:, :3], [[0, 0, 0], [2, 0, 0], [0, 2, 0], [0, 0, 2]])
+    assert np.allclose(P[:, 3:], [[1, 0, 0], [3, 0, 0], [1, 2, 0], [1, 0, 2]])
+    assert np.allclose(P[3, :3] - X[0], triangle_frames(X, F)[0][:, 2])
+
+
 def test_cached_expression_gradients_give_the_same_transfer(ict_generic):
     from facexfer.transfer import expression_gradients, transfer_generic_expressions
 
