@@ -259,7 +259,7 @@ class DeformationTransfer:
         self.rest = self.frame.inverse().apply(fitted_V)  # the fitted neutral in the generic's frame
         anchors = np.array([0]) if anchors is None or len(anchors) == 0 else np.unique(np.asarray(anchors))
         self.anchors = anchors
-        self._source_inv = self._source_operator = self._H = None
+        self._source_inv = self._H = None
         frames = triangle_frames(self.rest, self.F)
         # weight each triangle by its area so the result does not depend on the tessellation
         area = 0.5 * np.linalg.norm(np.cross(frames[:, :, 0], frames[:, :, 1]), axis=1)
@@ -288,16 +288,27 @@ class DeformationTransfer:
         per expression (None or ``(pairs, ratios)`` as :func:`contact_pairs` gives), closes each pair's gap
         to that fraction of its gap on the fitted neutral (:meth:`keep_contacts`).
         """
-        expressions = list(expressions)
+        expressions = [np.asarray(X, dtype=np.float64) for X in expressions]
         if not expressions:
             return []
+        n = len(self.generic_V)
+        wrong = [(i, X.shape) for i, X in enumerate(expressions) if X.shape != (n, 3)]
+        if wrong:
+            raise ValueError(f"expressions must be ({n}, 3) positions of the generic's vertices; expression "
+                             f"{wrong[0][0]} has shape {wrong[0][1]}")
         return self.transfer_positions(with_fourth_vertices(expressions, self.F), contacts)
 
     def transfer_positions(self, positions, contacts=None, source_operator=None) -> list[np.ndarray]:
         """Like :meth:`transfer`, from the expressions' positions with their fourth vertices ((n + m, 3k), see
         :func:`with_fourth_vertices`). Their gradients are the generic's gradient operator applied to them, so
         the right-hand side is one sparse product: the gradients themselves are never formed.
-        ``source_operator``: that operator (:func:`source_operator`), if the caller keeps it for the generic."""
+        ``source_operator``: that operator ((3m, n + m) sparse; built here if not given), for a caller that keeps
+        it with the generic, as :func:`transfer_generic_expressions` does."""
+        positions = np.asarray(positions, dtype=np.float64)
+        rows = len(self.generic_V) + len(self.F)
+        if positions.ndim != 2 or positions.shape[0] != rows or positions.shape[1] % 3:
+            raise ValueError(f"positions must be ({rows}, 3k): the generic's vertices and one fourth vertex per "
+                             f"triangle, three columns per expression; got shape {positions.shape}")
         if self._H is None:
             A = source_operator if source_operator is not None else \
                 _gradient_operator(self.F, triangle_frames(self.generic_V, self.F), len(self.generic_V))

@@ -162,8 +162,14 @@ def test_kept_contacts_close_as_the_generic_does_and_leave_the_rest(ict_generic)
     (lambda dt, g: DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V).transfer(
         [g.expressions["eyeBlink_L"]], [(np.array([[0, 1]]), np.array([0.2]))]),
      r"keeping contacts needs the generic's eye width"),
-], ids=["length", "indices", "w_eye"])
-def test_contacts_reject_bad_input(ict_generic, call, message):
+    (lambda dt, g: dt.transfer([g.expressions["eyeBlink_L"], g.expressions["jawOpen"][:-1]]),
+     r"expressions must be \(11248, 3\) positions of the generic's vertices; expression 1 has shape \(11247, 3\)"),
+    (lambda dt, g: dt.transfer_positions(np.zeros((11248, 3))),
+     r"positions must be \(\d+, 3k\).*got shape \(11248, 3\)"),
+    (lambda dt, g: dt.transfer_positions(np.zeros((len(g.neutral.V) + len(g.neutral.F), 4))),
+     r"three columns per expression; got shape \(\d+, 4\)"),
+], ids=["length", "indices", "w_eye", "expression shape", "positions rows", "positions columns"])
+def test_transfer_rejects_bad_input(ict_generic, call, message):
     g = ict_generic
     dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=generic_anchors(g), w_eye=g.w_eye)
     with pytest.raises(ValueError, match=message):
