@@ -8,7 +8,9 @@ sense. The normal equations depend only on the fitted neutral, so they are
 factored once (CHOLMOD) and every expression is one column block of a single
 multi-column solve. The source gradients are not formed: they are the generic's
 own gradient operator applied to the expression (with its fourth vertices), so
-the right-hand side is one sparse product with the expressions' positions.
+the right-hand side is one sparse product with the expressions' positions. Each
+fourth vertex belongs to one triangle, so the normal equations' fourth-vertex
+block is diagonal and is eliminated exactly: only the vertices are factored.
 
 Two choices beyond the paper:
 
@@ -44,7 +46,8 @@ from .mesh import Mesh, edge_counts
 from .solver import CholeskySolver
 
 __all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions",
-           "with_fourth_vertices", "static_vertices", "generic_anchors", "triangle_frames", "contact_pairs", "generic_contacts"]
+           "with_fourth_vertices", "static_vertices", "generic_anchors", "triangle_frames", "contact_pairs",
+           "generic_contacts"]
 
 
 def triangle_frames(V, F) -> np.ndarray:
@@ -247,6 +250,7 @@ class DeformationTransfer:
     frame : Similarity
         Maps the generic's frame onto the fitted neutral's (the best similarity).
     solver : CholeskySolver
+        The factored normal equations on the free vertices (the fourth vertices eliminated exactly).
     """
 
     def __init__(self, generic_V, F, fitted_V, anchors=None, backend: str = "auto", w_eye: float | None = None):
@@ -270,9 +274,19 @@ class DeformationTransfer:
         self._free = np.flatnonzero(free)
         self._A_free = A[:, self._free].tocsc()
         self._A_fixed = A[:, anchors].tocsc()
-        self._K = (self._A_free.T @ self._A_free).tocsc()
-        self.solver = CholeskySolver(self._K, backend=backend)
-        self._G = self._b_fixed = None
+        self._K = (self._A_free.T @ self._A_free).tocsc()  # all free unknowns (keep_contacts solves on it)
+        # A fourth vertex belongs to one triangle, so its block of K is diagonal: the fourth vertices are
+        # eliminated exactly (Schur complement) and only the free vertices, a third of the unknowns, are factored.
+        nv = int(np.searchsorted(self._free, n))
+        self._nv = nv
+        Kvf = self._K[:nv, nv:]
+        self._kff = self._K[nv:, nv:].diagonal()
+        self._Kfv = Kvf.T.tocsr()
+        # [I, -Kvf Kff^-1]: takes a right-hand side of all free unknowns to the reduced system's
+        self._reduce = sp.hstack([sp.identity(nv, format="csr"), -(Kvf @ sp.diags(1.0 / self._kff))]).tocsr()
+        reduced = self._K[:nv, :nv] + self._reduce[:, nv:] @ self._Kfv
+        self.solver = CholeskySolver(reduced.tocsc(), backend=backend)
+        self._G = self._b_fixed = self._b_reduced = None
         self._position = self._tree = None
 
     def source_gradients(self, expression_V) -> np.ndarray:
@@ -312,8 +326,9 @@ class DeformationTransfer:
         if self._H is None:
             A = source_operator if source_operator is not None else \
                 _gradient_operator(self.F, triangle_frames(self.generic_V, self.F), len(self.generic_V))
-            self._H = (self._gradient_rows() @ A).tocsr()
-        return self._finish(self._H @ positions, contacts)
+            H = (self._gradient_rows() @ A).tocsr()
+            self._H = (self._reduce @ H).tocsr(), H[self._nv:]  # the reduced system's rows, the fourth vertices'
+        return self._finish(self._H[0] @ positions, lambda cols: self._H[1] @ positions[:, cols], contacts)
 
     def transfer_gradients(self, gradients, contacts=None) -> list[np.ndarray]:
         """Like :meth:`transfer`, from the source deformation gradients (list of (m, 3, 3), see
@@ -321,8 +336,8 @@ class DeformationTransfer:
         gradients = list(gradients)
         if not gradients:
             return []
-        return self._finish(self._gradient_rows() @ np.concatenate([_columns(S) for S in gradients], axis=1),
-                            contacts)
+        rhs = self._gradient_rows() @ np.concatenate([_columns(S) for S in gradients], axis=1)
+        return self._finish(self._reduce @ rhs, lambda cols: rhs[self._nv:, cols], contacts)
 
     def keep_contacts(self, x, pairs, ratios) -> np.ndarray:
         """Correct one solution (all n + m unknowns, the generic's frame) so each pair's gap is ``ratios``
@@ -382,20 +397,34 @@ class DeformationTransfer:
             self._b_fixed = self._A_free.T @ (self._A_fixed @ fixed)
         return self._G
 
-    def _finish(self, rhs, contacts=None) -> list[np.ndarray]:
-        """Solve from the right-hand side ``G @ gradients`` ((free unknowns, 3k)), the anchors' part not yet taken."""
-        n, m = len(self.generic_V), len(self.F)
+    def _finish(self, rhs, fourth, contacts=None) -> list[np.ndarray]:
+        """Solve the reduced system for the free vertices of every expression and place them.
+
+        ``rhs``: the reduced right-hand side (free vertices, 3k), the anchors' part not yet taken.
+        ``fourth(cols)``: the full right-hand side's fourth-vertex rows of those columns; the fourth
+        vertices are only needed (back-substituted) for an expression whose contacts are kept.
+        """
+        n, nv = len(self.generic_V), self._nv
         k = rhs.shape[1] // 3
-        self._gradient_rows()
-        rhs.reshape(len(rhs), k, 3)[:] -= self._b_fixed[:, None, :]
-        solution = self.solver.solve(rhs)
         contacts = [None] * k if contacts is None else list(contacts)
         if len(contacts) != k:
             raise ValueError(f"contacts must have one entry per expression ({k}); got {len(contacts)}")
+        self._gradient_rows()
+        if self._b_reduced is None:
+            self._b_reduced = self._reduce @ self._b_fixed
+        rhs.reshape(nv, k, 3)[:] -= self._b_reduced[:, None, :]
+        solution = self.solver.solve(rhs)
+        vertices, fourths = self._free[:nv], self._free[nv:]
         out = []
         for j in range(k):
-            x = np.empty((n + m, 3))
-            x[self._free] = solution[:, 3 * j:3 * j + 3]
+            xv = solution[:, 3 * j:3 * j + 3]
+            if contacts[j] is None:
+                x = np.empty((n, 3))
+            else:
+                x = np.empty((n + len(self.F), 3))
+                bf = fourth(slice(3 * j, 3 * j + 3)) - self._b_fixed[nv:]
+                x[fourths] = (bf - self._Kfv @ xv) / self._kff[:, None]
+            x[vertices] = xv
             x[self.anchors] = self.rest[self.anchors]
             if contacts[j] is not None:
                 x = self.keep_contacts(x, *contacts[j])
