@@ -438,7 +438,8 @@ def _columns(S) -> np.ndarray:
     return np.transpose(S, (0, 2, 1)).reshape(-1, 3)
 
 
-_GRADIENTS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+#: What depends only on a generic (gradients, its gradient operator, its expressions' positions), held with it.
+_PER_GENERIC: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def expression_gradients(generic, names) -> list[np.ndarray]:
@@ -447,7 +448,7 @@ def expression_gradients(generic, names) -> list[np.ndarray]:
     They depend only on the generic, so they are computed once per generic (and kept in memory
     with it) and reused for every individual.
     """
-    memo = _GRADIENTS.setdefault(generic, {})
+    memo = _PER_GENERIC.setdefault(generic, {})
     missing = [n for n in names if n not in memo]
     if missing:
         inv = np.linalg.inv(triangle_frames(generic.neutral.V, generic.neutral.F))
@@ -467,7 +468,7 @@ def transfer_generic_expressions(dt: DeformationTransfer, generic, names, contac
     if not names:
         return []
     found = generic_contacts(generic) if contacts else {}
-    memo = _GRADIENTS.setdefault(generic, {})
+    memo = _PER_GENERIC.setdefault(generic, {})
     if "operator" not in memo:
         V, F = generic.neutral.V, generic.neutral.F
         memo["operator"] = _gradient_operator(F, triangle_frames(V, F), len(V))
