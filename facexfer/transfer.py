@@ -50,13 +50,18 @@ __all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients"
            "generic_contacts"]
 
 
+def _frame_edges(V, F):
+    """v1, v2 - v1, v3 - v1 and v4 - v1 of every triangle (v4 the paper's fourth vertex, eq. 7), for
+    positions V of shape (n, ..., 3): each (m, ..., 3)."""
+    v1 = V[F[:, 0]]
+    e1, e2 = V[F[:, 1]] - v1, V[F[:, 2]] - v1
+    normal = np.cross(e1, e2)
+    return v1, e1, e2, normal / np.sqrt(np.linalg.norm(normal, axis=-1, keepdims=True))
+
+
 def triangle_frames(V, F) -> np.ndarray:
     """Frames (m, 3, 3) with columns v2 - v1, v3 - v1, v4 - v1 (v4 the paper's fourth vertex, eq. 7)."""
-    V = np.asarray(V)
-    e1 = V[F[:, 1]] - V[F[:, 0]]
-    e2 = V[F[:, 2]] - V[F[:, 0]]
-    n = np.cross(e1, e2)
-    e3 = n / np.sqrt(np.linalg.norm(n, axis=1, keepdims=True))
+    _, e1, e2, e3 = _frame_edges(np.asarray(V), F)
     return np.stack([e1, e2, e3], axis=2)
 
 
@@ -74,11 +79,8 @@ def with_fourth_vertices(expressions, F) -> np.ndarray:
         Column block ``3i:3i+3`` holds expression i, as :func:`triangle_frames` places its fourth vertices.
     """
     X = np.stack([np.asarray(x, dtype=np.float64) for x in expressions], axis=1)  # (n, k, 3)
-    v1 = X[F[:, 0]]
-    e1, e2 = X[F[:, 1]] - v1, X[F[:, 2]] - v1
-    normal = np.cross(e1, e2)
-    v1 += normal / np.sqrt(np.linalg.norm(normal, axis=2, keepdims=True))  # now the fourth vertices
-    return np.concatenate([X, v1]).reshape(len(X) + len(F), -1)
+    v1, _, _, e3 = _frame_edges(X, F)
+    return np.concatenate([X, v1 + e3]).reshape(len(X) + len(F), -1)
 
 
 def static_vertices(neutral_V, expressions, tol: float) -> np.ndarray:
@@ -286,7 +288,10 @@ class DeformationTransfer:
         self._reduce = sp.hstack([sp.identity(nv, format="csr"), -(Kvf @ sp.diags(1.0 / self._kff))]).tocsr()
         reduced = self._K[:nv, :nv] + self._reduce[:, nv:] @ self._Kfv
         self.solver = CholeskySolver(reduced.tocsc(), backend=backend)
-        self._G = self._b_fixed = self._b_reduced = None
+        fixed = self.rest[anchors]  # anchors stay where the fitted neutral has them
+        self._b_fixed = self._A_free.T @ (self._A_fixed @ fixed)
+        self._b_reduced = self._reduce @ self._b_fixed
+        self._G = None
         self._position = self._tree = None
 
     def source_gradients(self, expression_V) -> np.ndarray:
@@ -393,8 +398,6 @@ class DeformationTransfer:
         """G, with G @ (source gradients in column layout, see :func:`_columns`) the normal equations' right side."""
         if self._G is None:
             self._G = (self._A_free.T @ sp.diags(self._w)).tocsr()
-            fixed = self.rest[self.anchors]  # anchors stay where the fitted neutral has them
-            self._b_fixed = self._A_free.T @ (self._A_fixed @ fixed)
         return self._G
 
     def _finish(self, rhs, fourth, contacts=None) -> list[np.ndarray]:
@@ -409,9 +412,6 @@ class DeformationTransfer:
         contacts = [None] * k if contacts is None else list(contacts)
         if len(contacts) != k:
             raise ValueError(f"contacts must have one entry per expression ({k}); got {len(contacts)}")
-        self._gradient_rows()
-        if self._b_reduced is None:
-            self._b_reduced = self._reduce @ self._b_fixed
         rhs.reshape(nv, k, 3)[:] -= self._b_reduced[:, None, :]
         solution = self.solver.solve(rhs)
         vertices, fourths = self._free[:nv], self._free[nv:]
