@@ -268,8 +268,58 @@ def _fit_figures(fitted, ind, generic, seconds) -> dict:
                 fitted.alignment.apply(generic.neutral.V))), "seconds": seconds}
 
 
+#: Mesh files taken as real heads from the scans folder.
+SCAN_SUFFIXES = (".stl", ".ply", ".obj", ".off")
+
+
+def scan_folders() -> list[Path]:
+    """Where the real heads are looked for, in order: ``$FACEXFER_SCANS_DIR``; ``shared/data/scans``
+    beside the working folder or beside facexfer's own checkout (as for the ICT model)."""
+    import os
+
+    places = [Path(os.environ["FACEXFER_SCANS_DIR"])] if os.environ.get("FACEXFER_SCANS_DIR") else []
+    checkout = Path(__file__).resolve().parents[1]
+    places += [root.parent / "shared" / "data" / "scans" for root in (Path.cwd(), checkout)]
+    return places
+
+
+def find_scans(folder=None) -> list[Path]:
+    """The mesh files under ``folder`` (default: the first of :func:`scan_folders` that exists), sorted."""
+    folders = [Path(folder)] if folder is not None else [p for p in scan_folders() if p.is_dir()][:1]
+    return sorted(f for d in folders for f in d.rglob("*") if f.suffix.lower() in SCAN_SUFFIXES)
+
+
+def run_scan(path: Path, generic, repeats: int = 1) -> dict:
+    """The pipeline on a real head, which has no ground truth: what can still be checked is that the
+    fitted model lies on the scan, has no folded triangles and covers the face, and how long it took."""
+    from .io import read_mesh
+
+    target = read_mesh(path)
+    stage_seconds = []
+
+    def pipeline():
+        r = transfer(generic, target)
+        stage_seconds.append(r.timings)
+        return r
+    result, secs, _ = measure(pipeline, repeats, memory=False)
+    fitted = result.fit
+    covered = result.correspondence.covered
+    return {"name": f"{path.parent.name}/{path.name}", "n_vertices": target.n_vertices,
+            "seconds": {"pipeline": secs, **{k: statistics.median(t[k] for t in stage_seconds) for k in result.timings}},
+            "alignment_residual": result.landmarks.residual, "low_confidence": bool(result.landmarks.low_confidence),
+            # the generic's nostrils and inner lips have no counterpart on a closed scan: the model's distance
+            # to the scan counts them, the scan's distance to the model (where it is covered) does not
+            "residual": metrics.fit_residual(fitted.mesh, target, fitted.w_eye, NARROW_FACE),
+            "scan_to_fit": float(np.mean(result.correspondence.distance[covered]) / fitted.w_eye),
+            "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(
+                fitted.alignment.apply(generic.neutral.V))),
+            "covered_share": float(np.mean(covered)),
+            "degenerate_expression_triangles": int(sum(metrics.degenerate_triangles(X, target.F)
+                                                       for X in result.expressions.values()))}
+
+
 def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=(), repeats: int = 1,
-        scaling_repeats: int = 3, log=print, process: bool = True) -> dict:
+        scaling_repeats: int = 3, log=print, process: bool = True, scans=()) -> dict:
     results = {"machine": {"python": platform.python_version(), "platform": platform.platform(),
                            "processor": platform.processor() or platform.machine()},
                "date": time.strftime("%Y-%m-%d"), "paper": PAPER, "within": WITHIN,
@@ -277,12 +327,18 @@ def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=
                            "landmark_names": list(source.generic.landmark_names),
                            "functional": generic_reference(source.generic)},
                "individuals": [], "scaling": []}
+    if scans:
+        results["scans"] = []
     for i, spec in enumerate(specs, 1):
         use_peers = peers if spec.name in peer_subset else ()
         start = time.perf_counter()
         rec = run_individual(spec, source, use_peers, repeats)
         results["individuals"].append(rec)
         log(f"  [{i}/{len(specs)}] {spec.name}: {rec['n_vertices']} vertices, {time.perf_counter() - start:.1f} s")
+    for path in scans:
+        rec = run_scan(Path(path), source.generic, repeats=max(repeats, 3))
+        results["scans"].append(rec)
+        log(f"  real head {rec['name']}: {rec['n_vertices']} vertices, {rec['flipped']} folded triangles")
     with tempfile.TemporaryDirectory() as tmp:
         generic_npz = source.generic.save(Path(tmp) / "generic.npz") if scaling else None
         for spec in scaling:
@@ -460,6 +516,18 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                     "ratio", ["row", "oracle: error", "eyelid ratio", "pipeline: error", "eyelid ratio",
                               "pipeline, true landmarks: error", "eyelid ratio"], body))
 
+    if results.get("scans"):
+        sec = lambda r, key: _num(r["seconds"].get(key), "{:.2f}")
+        out.append(("Real heads (no ground truth): the pipeline as users get it, seconds the median of 3 runs",
+                    ["scan", "vertices", "alignment residual", "low confidence", "fit residual (narrow face)",
+                     "scan to fit (covered)", "flipped triangles", "scan vertices covered", "landmarks (first pass)",
+                     "fit",
+                     "landmarks (refinement pass)", "transfer", "whole pipeline"],
+                    [[r["name"], str(r["n_vertices"]), _pct(r["alignment_residual"]), "yes" if r["low_confidence"] else "no",
+                      _pct(r["residual"]), _pct(r.get("scan_to_fit")), str(r["flipped"]), _pct(r["covered_share"]),
+                      sec(r, "landmarks (first pass)"), sec(r, "fit"), sec(r, "landmarks (refinement pass)"),
+                      sec(r, "deformation transfer (53 expressions)"), sec(r, "pipeline")] for r in results["scans"]]))
+
     body = []
     for row, recs in rows.items():
         sec = lambda key: _num(_mean([r["seconds"].get(key) for r in recs]), "{:.2f}")
@@ -636,6 +704,8 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--scaling-repeats", type=int, default=3, help="timing repeats per scaling size (default 3)")
     parser.add_argument("--only", default=None, help="comma-separated individual names")
     parser.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder with identities")
+    parser.add_argument("--scans", type=Path, default=None,
+                        help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
     return parser
 
 
@@ -680,8 +750,12 @@ def run_cli(args) -> int:
         specs = list({s.name: s for s in specs}.values())
     peers = () if (args.quick or args.no_peers) else baselines.PEERS
     scaling = () if (args.quick or args.only) else scaling_suite()
+    scans = () if (args.quick or args.only) and args.scans is None else find_scans(args.scans)
+    if not scans and not (args.quick or args.only):
+        print("facexfer bench: no real heads found (--scans, or shared/data/scans beside the checkout)",
+              file=sys.stderr)
     results = run(specs, source, peers=peers, scaling=scaling, repeats=args.repeats,
-                  scaling_repeats=args.scaling_repeats, log=lambda m: print(m, file=sys.stderr))
+                  scaling_repeats=args.scaling_repeats, log=lambda m: print(m, file=sys.stderr), scans=scans)
     results["loading"] = loading
     results["total_seconds"] = time.perf_counter() - start
     print(format_text(results))

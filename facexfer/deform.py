@@ -681,18 +681,21 @@ class DeformableModel:
         return ok, faces, _bary(C, _Tri(X, self.F), faces), Pt
 
     # -- one solve --------------------------------------------------------
-    def solve_step(self, X, ks, kb, km, kc, kc_back, max_distance, refactor: bool = True, exclude=None):
+    def solve_step(self, X, ks, kb, km, kc, kc_back, max_distance, refactor: bool = True, exclude=None, stiff=None):
         """One solve from positions X (normalised frame) with these weights; returns the new positions.
 
         ``refactor=False`` (for repeated closest-point updates at the same weights, without the backward
         term) keeps the previous solve's accepted pairs and factorisation and only moves their closest
         points: one factorisation per annealing step instead of one per update. ``exclude`` (n,) bool
-        drops the closest-point pairs of those vertices (the fold repair of :func:`fit`).
+        drops the closest-point pairs of those vertices, and ``stiff`` (pattern data) adds a stretch term
+        of its own (both for the fold repair of :func:`fit`).
         """
         n = len(self.V0)
         V0 = self.V0
         reuse = not refactor and kc_back == 0 and self._ok is not None and self.solver is not None
         data = None if reuse else ks * self._fixed[0] + kb * self._fixed[1] + km * self._fixed[2]
+        if stiff is not None and not reuse:
+            data = data + stiff
         rhs = km * (self.B.T @ (self.landmarks - self.B @ V0))
         if kc > 0:
             ok, C = self.forward_pairs(X, max_distance, reuse=reuse)
@@ -848,14 +851,21 @@ def release_landmarks(generic: GenericModel, target: Mesh, fitted, steps: int = 
 
 #: Fold repair: rounds, and how many rings around a folded triangle lose their closest-point pairs.
 REPAIR_ROUNDS, REPAIR_RINGS = 6, 2
+#: Fold repair: stretch weight of the repaired region's own triangles (the default's last step has 0.01).
+REPAIR_STIFFNESS = 100.0
 
 
 def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:
-    """The last step solved again without the closest-point pairs around triangles that folded over.
+    """The last step solved again, the region around triangles that folded over made stiff and unpaired.
 
     A fold is a triangle whose normal turned against the aligned generic's: the surface pulled its
-    vertices across each other (around the ears of a strong identity fitted from poor landmarks, say).
-    Without those pairs the vertices take the smooth shape their neighbours give them.
+    vertices across each other. That happens around the ears of a strong identity fitted from poor
+    landmarks, and where the generic has a cavity the target has not (the ICT skin's nostrils on a scan
+    whose nostrils are filled in): the rim is pulled onto the target and the cavity between is squeezed
+    inside out. Dropping the region's closest-point pairs is not enough there, since the soft last step
+    still passes the rim's squeeze on to the cavity; so the region's own triangles also get a stiff
+    stretch term (``REPAIR_STIFFNESS``), and it follows its surroundings nearly as a whole. The region
+    grows by ``REPAIR_RINGS`` rings a round while folds remain.
     """
     F = model.F
     n0 = face_normals(model.V0, F, normalize=False)
@@ -869,8 +879,20 @@ def _repair_folds(model: DeformableModel, X, w) -> np.ndarray:
         for _ in range(REPAIR_RINGS):
             grow[F[grow[F].any(axis=1)].ravel()] = True
         drop |= grow
-        X = model.solve_step(X, **w, exclude=drop)
+        X = model.solve_step(X, **w, exclude=drop, stiff=REPAIR_STIFFNESS * _region_stretch(model, drop))
     return X
+
+
+def _region_stretch(model: DeformableModel, region) -> np.ndarray:
+    """Pattern data of the stretch energy (cotangent Dirichlet) of the triangles with all corners in
+    ``region``: a sum of the triangles' own positive semi-definite terms, so it only adds stiffness."""
+    import igl
+
+    faces = model.F[region[model.F].all(axis=1)]
+    if len(faces) == 0:
+        return np.zeros(len(model.pattern.keys))
+    K = (-igl.cotmatrix(model.V0, faces)).tocoo()
+    return model.pattern.values(K.row, K.col, K.data)
 
 
 def _normals_under(coarse: GenericModel, generic: GenericModel) -> np.ndarray:

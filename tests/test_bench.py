@@ -80,3 +80,27 @@ def test_the_whole_job_is_measured_in_a_process_of_its_own(ict_generic, ict_dir,
     V, F = grid_mesh(6, 5)
     with pytest.raises(RuntimeError, match="facexfer transfer failed in the benchmark.*far too few"):
         bench.measure_process(npz, Mesh(V, F), tmp_path)
+
+
+def test_a_real_head_is_reported_by_what_can_be_checked_without_truth(ict_generic, tmp_path):
+    # the generic itself, turned and in millimetres, stands in for a scan: it must come out lying on
+    # itself, unfolded and wholly covered; the folder's other files are not taken for heads
+    from facexfer import Mesh, write_mesh
+    from facexfer.geometry import rotation_matrix
+
+    g = ict_generic
+    heads = tmp_path / "heads"
+    heads.mkdir()
+    R = rotation_matrix([0.3, 1.0, 0.2], np.radians(35.0))
+    path = write_mesh(Mesh(10.0 * g.neutral.V @ R.T, g.neutral.F), heads / "self.ply")
+    (heads / "notes.txt").write_text("not a mesh")
+    assert bench.find_scans(heads) == [path]
+    rec = bench.run_scan(path, g)
+    assert rec["name"] == "heads/self.ply" and rec["n_vertices"] == g.neutral.n_vertices
+    assert rec["flipped"] == 0 and rec["degenerate_expression_triangles"] == 0 and not rec["low_confidence"]
+    assert rec["residual"] < 1e-3 and rec["scan_to_fit"] < 1e-3 and rec["covered_share"] == 1.0
+    assert rec["seconds"]["pipeline"] >= rec["seconds"]["fit"] > 0
+    results = {"individuals": [], "scaling": [], "generic": {"functional": {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2,
+                                                                           "jaw_opening": 1.4}}, "scans": [rec]}
+    title, header, body = next(t for t in bench.tables(results) if t[0].startswith("Real heads"))
+    assert body[0][0] == "heads/self.ply" and body[0][header.index("flipped triangles")] == "0"

@@ -250,6 +250,25 @@ def test_fold_repair_unfolds_and_keeps_the_rest(ict_generic):
     assert np.abs(Y - model.V0).max() < 1e-6
 
 
+def test_region_stretch_is_the_stretch_of_the_regions_own_triangles(ict_generic):
+    # all vertices: the whole stretch operator; none: nothing; a patch: positive semi-definite, zero on
+    # translations, and blind to displacements outside the patch
+    from facexfer.deform import DeformableModel, _region_stretch
+
+    g = ict_generic
+    model = DeformableModel(g, g.neutral, g.landmark_positions())
+    n = len(model.V0)
+    assert np.allclose(_region_stretch(model, np.ones(n, dtype=bool)), model._fixed[0])
+    assert not _region_stretch(model, np.zeros(n, dtype=bool)).any()
+    region = np.linalg.norm(model.V0 - model.V0[1000], axis=1) < 0.3
+    K = model.pattern.matrix(_region_stretch(model, region))
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(n, 3))
+    assert np.einsum("ij,ij->", d, K @ d) > 0
+    assert np.abs(K @ np.ones(n)).max() < 1e-9
+    assert np.abs(K @ np.where(region, 0.0, rng.normal(size=n))).max() < 1e-12
+
+
 def test_openings_are_the_eye_and_mouth_loops_of_the_ict_skin(ict_generic):
     from facexfer.deform import openings
     from facexfer.mesh import boundary_vertices, edge_counts
@@ -302,9 +321,13 @@ def test_a_closed_target_gives_the_openings_nothing_to_pair_with(ict_generic, sc
     scan = read_mesh(scans_dir / "niosh" / "NIOSH_medium_20k.stl")
     assert not boundary_vertices(scan.F, scan.n_vertices).any() and len(openings(scan.V, scan.F, 10 * g.w_eye)) == 0
     P = detect_landmarks(g, scan).positions
-    on = fit(g, scan, P).mesh.V
+    fitted = fit(g, scan, P)
+    on = fitted.mesh.V
     off = fit(g, scan, P, schedule=dataclasses.replace(Schedule.default(), opening_weight=0.0)).mesh.V
     assert np.array_equal(on, off)
+    # its nostrils are filled in: the generic's are squeezed inside out unless the repair holds them
+    # (37 folded triangles here before the repair stiffened what it releases)
+    assert metrics.flipped_triangles(fitted.mesh, g.neutral.with_vertices(fitted.alignment.apply(g.neutral.V))) == 0
 
 
 def test_turn_is_the_least_rotation_between_normals():
