@@ -289,12 +289,35 @@ def find_scans(folder=None) -> list[Path]:
     return sorted(f for d in folders for f in d.rglob("*") if f.suffix.lower() in SCAN_SUFFIXES)
 
 
-def run_scan(path: Path, generic, repeats: int = 1) -> dict:
+#: The real heads are also cut to a face mask: the part within this many w_eye of their landmarks (about
+#: 0.4 of a head's extent: it ends in front of the ears).
+MASK_RADIUS = 2.5
+
+
+def face_mask(head, landmarks, w_eye: float, radius: float = MASK_RADIUS):
+    """The triangles of ``head`` with every corner within ``radius`` w_eye of the landmarks' centroid, as a
+    mesh of its own (unreferenced vertices dropped, the rest in their order)."""
+    from .mesh import Mesh
+
+    inside = np.linalg.norm(head.V - np.mean(landmarks, axis=0), axis=1) < radius * w_eye
+    F, used = synth._keep_faces(head.F, inside[head.F].all(axis=1))
+    return Mesh(head.V[used], F)
+
+
+def run_scan(path: Path, generic, repeats: int = 1, reference=None) -> dict:
     """The pipeline on a real head, which has no ground truth: what can still be checked is that the
-    fitted model lies on the scan, has no folded triangles and covers the face, and how long it took."""
+    fitted model lies on the scan, has no folded triangles and covers the face, and how long it took.
+
+    With ``reference`` (the whole head's record), the head is cut to its :func:`face_mask` first, and the
+    mask's landmarks are compared with the whole head's (median distance, in w_eye).
+    """
     from .io import read_mesh
 
     target = read_mesh(path)
+    name = f"{path.parent.name}/{path.name}"
+    if reference is not None:
+        target = face_mask(target, reference["landmarks"], reference["w_eye"])
+        name += f", face mask ({MASK_RADIUS:g} w_eye)"
     stage_seconds = []
 
     def pipeline():
@@ -304,18 +327,23 @@ def run_scan(path: Path, generic, repeats: int = 1) -> dict:
     result, secs, _ = measure(pipeline, repeats, memory=False)
     fitted = result.fit
     covered = result.correspondence.covered
-    return {"name": f"{path.parent.name}/{path.name}", "n_vertices": target.n_vertices,
-            "seconds": {"pipeline": secs, **{k: statistics.median(t[k] for t in stage_seconds) for k in result.timings}},
-            "alignment_residual": result.landmarks.residual, "low_confidence": bool(result.landmarks.low_confidence),
-            # the generic's nostrils and inner lips have no counterpart on a closed scan: the model's distance
-            # to the scan counts them, the scan's distance to the model (where it is covered) does not
-            "residual": metrics.fit_residual(fitted.mesh, target, fitted.w_eye, NARROW_FACE),
-            "scan_to_fit": float(np.mean(result.correspondence.distance[covered]) / fitted.w_eye),
-            "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(
-                fitted.alignment.apply(generic.neutral.V))),
-            "covered_share": float(np.mean(covered)),
-            "degenerate_expression_triangles": int(sum(metrics.degenerate_triangles(X, target.F)
-                                                       for X in result.expressions.values()))}
+    rec = {"name": name, "n_vertices": target.n_vertices, "w_eye": fitted.w_eye,
+           "landmarks": result.landmarks.positions.tolist(),
+           "seconds": {"pipeline": secs, **{k: statistics.median(t[k] for t in stage_seconds) for k in result.timings}},
+           "alignment_residual": result.landmarks.residual, "low_confidence": bool(result.landmarks.low_confidence),
+           # the generic's nostrils and inner lips have no counterpart on a closed scan: the model's distance
+           # to the scan counts them, the scan's distance to the model (where it is covered) does not
+           "residual": metrics.fit_residual(fitted.mesh, target, fitted.w_eye, NARROW_FACE),
+           "scan_to_fit": float(np.mean(result.correspondence.distance[covered]) / fitted.w_eye),
+           "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(
+               fitted.alignment.apply(generic.neutral.V))),
+           "covered_share": float(np.mean(covered)),
+           "degenerate_expression_triangles": int(sum(metrics.degenerate_triangles(X, target.F)
+                                                      for X in result.expressions.values()))}
+    if reference is not None:
+        rec["landmarks_vs_whole"] = float(np.median(np.linalg.norm(
+            result.landmarks.positions - np.asarray(reference["landmarks"]), axis=1)) / reference["w_eye"])
+    return rec
 
 
 def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=(), repeats: int = 1,
@@ -336,9 +364,11 @@ def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=
         results["individuals"].append(rec)
         log(f"  [{i}/{len(specs)}] {spec.name}: {rec['n_vertices']} vertices, {time.perf_counter() - start:.1f} s")
     for path in scans:
-        rec = run_scan(Path(path), source.generic, repeats=max(repeats, 3))
-        results["scans"].append(rec)
-        log(f"  real head {rec['name']}: {rec['n_vertices']} vertices, {rec['flipped']} folded triangles")
+        whole = run_scan(Path(path), source.generic, repeats=max(repeats, 3))
+        mask = run_scan(Path(path), source.generic, repeats=max(repeats, 3), reference=whole)
+        for rec in (whole, mask):
+            results["scans"].append(rec)
+            log(f"  real head {rec['name']}: {rec['n_vertices']} vertices, {rec['flipped']} folded triangles")
     with tempfile.TemporaryDirectory() as tmp:
         generic_npz = source.generic.save(Path(tmp) / "generic.npz") if scaling else None
         for spec in scaling:
@@ -520,11 +550,12 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         sec = lambda r, key: _num(r["seconds"].get(key), "{:.2f}")
         out.append(("Real heads (no ground truth): the pipeline as users get it, seconds the median of 3 runs",
                     ["scan", "vertices", "alignment residual", "low confidence", "fit residual (narrow face)",
-                     "scan to fit (covered)", "flipped triangles", "scan vertices covered", "landmarks (first pass)",
-                     "fit",
+                     "scan to fit (covered)", "flipped triangles", "scan vertices covered",
+                     "landmarks against the whole head's (median)", "landmarks (first pass)", "fit",
                      "landmarks (refinement pass)", "transfer", "whole pipeline"],
                     [[r["name"], str(r["n_vertices"]), _pct(r["alignment_residual"]), "yes" if r["low_confidence"] else "no",
                       _pct(r["residual"]), _pct(r.get("scan_to_fit")), str(r["flipped"]), _pct(r["covered_share"]),
+                      _pct(r["landmarks_vs_whole"]) if "landmarks_vs_whole" in r else "",
                       sec(r, "landmarks (first pass)"), sec(r, "fit"), sec(r, "landmarks (refinement pass)"),
                       sec(r, "deformation transfer (53 expressions)"), sec(r, "pipeline")] for r in results["scans"]]))
 

@@ -236,6 +236,15 @@ def _rotations() -> list[np.ndarray]:
     return [np.eye(3)] + [rotation_matrix(ax, np.radians(40.0)) for ax in axes]
 
 
+#: Pre-alignment scale hypotheses, as multiples of the target's extent over the generic's (bounding-box
+#: diagonals): 1 for a target as big as the generic (a head, or the benchmark's face crops, which reach the
+#: ears: 0.8 of it), 0.6 for one that is bigger (more neck and shoulders).
+PREALIGN_SCALES = (0.6, 1.0)
+#: Tried as well only when those leave a residual above :data:`MAX_RESIDUAL`: a face mask that ends in front
+#: of the ears has 0.4-0.5 of a head's extent. Tried always, they cost landmarks on two of the benchmark's
+#: face crops (docs/method.md).
+PREALIGN_SMALL_SCALES = (1 / 0.6, 1 / 0.4)
+
 #: Pre-alignment stages: (hypotheses kept after it, sample points, k-d tree vertices (None: all), ICP iterations,
 #: trimmed fraction, distance bound in w_eye). Keeping one hypothesis after the second stage instead of two gave
 #: the same landmarks on all 34 benchmark individuals and saves a fifth of the landmark stage's time. The last
@@ -250,14 +259,27 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     """Similarity that takes the generic onto the target, and its trimmed RMS residual in w_eye.
 
     Works for any rotation up to 45 degrees, any translation and unit, and targets that are a
-    face only or a head with neck and shoulders: hypotheses of rotation (15), scale (2) and
-    placement (2) are refined by symmetric trimmed ICP in rounds of successive halving
-    (:data:`_PREALIGN_STAGES`: all of them together, briefly, on small samples and small k-d trees,
-    the best ones longer on larger ones); the lowest residual wins, and a last ICP of the generic's
-    face alone fixes the pose.
+    face only or a head with neck and shoulders: hypotheses of rotation (15), scale
+    (:data:`PREALIGN_SCALES`) and placement (2) are refined by symmetric trimmed ICP in rounds of
+    successive halving (:data:`_PREALIGN_STAGES`: all of them together, briefly, on small samples and
+    small k-d trees, the best ones longer on larger ones); the lowest residual wins, and a last ICP of
+    the generic's face alone fixes the pose. If that leaves a residual above :data:`MAX_RESIDUAL`, the
+    scales of a small face mask (:data:`PREALIGN_SMALL_SCALES`) are tried too, and kept if their residual
+    is within it.
     """
     tgt = _target or _Surface(target)
     gen = _generic or _Surface(generic.neutral)
+    T, err = _prealign(generic, target, tgt, gen, PREALIGN_SCALES)
+    if err > MAX_RESIDUAL:
+        T_small, err_small = _prealign(generic, target, tgt, gen, PREALIGN_SMALL_SCALES)
+        # taken only if it makes the target look like a face: on a strong identity (strong-1, 0.21) a shrunken
+        # generic scored lower (0.20) two eye widths from the face
+        if err_small <= MAX_RESIDUAL:
+            T, err = T_small, err_small
+    return T, err
+
+
+def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface, scales) -> tuple[Similarity, float]:
     gV = generic.neutral.V
     base = np.linalg.norm(np.ptp(target.V, axis=0)) / np.linalg.norm(np.ptp(gV, axis=0))
     t_centre = target.V.mean(axis=0)
@@ -265,7 +287,7 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     face_centre = generic.landmark_positions().mean(axis=0)
     hypotheses = []
     for R in _rotations():
-        for k in (0.6, 1.0):  # a face crop is about 0.6 of a head's extent
+        for k in scales:
             s = base * k
             for anchor in (g_centre, face_centre):  # the target's centre is the head's, or the face's
                 hypotheses.append(Similarity(s, R, t_centre - s * (R @ anchor)))

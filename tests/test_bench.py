@@ -100,7 +100,28 @@ def test_a_real_head_is_reported_by_what_can_be_checked_without_truth(ict_generi
     assert rec["flipped"] == 0 and rec["degenerate_expression_triangles"] == 0 and not rec["low_confidence"]
     assert rec["residual"] < 1e-3 and rec["scan_to_fit"] < 1e-3 and rec["covered_share"] == 1.0
     assert rec["seconds"]["pipeline"] >= rec["seconds"]["fit"] > 0
+    # cut to a face mask around its landmarks, it still finds them where the whole head has them
+    mask = bench.run_scan(path, g, reference=rec)
+    assert mask["name"] == "heads/self.ply, face mask (2.5 w_eye)"
+    assert 300 < mask["n_vertices"] < 0.5 * g.neutral.n_vertices and mask["flipped"] == 0
+    assert mask["landmarks_vs_whole"] < 0.01 and "landmarks_vs_whole" not in rec
     results = {"individuals": [], "scaling": [], "generic": {"functional": {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2,
-                                                                           "jaw_opening": 1.4}}, "scans": [rec]}
+                                                                           "jaw_opening": 1.4}}, "scans": [rec, mask]}
     title, header, body = next(t for t in bench.tables(results) if t[0].startswith("Real heads"))
     assert body[0][0] == "heads/self.ply" and body[0][header.index("flipped triangles")] == "0"
+    column = header.index("landmarks against the whole head's (median)")
+    assert body[0][column] == "" and body[1][column].endswith("%")
+
+
+def test_a_face_mask_keeps_the_triangles_near_the_landmarks():
+    from facexfer import Mesh
+    from conftest import grid_mesh
+
+    V, F = grid_mesh(6, 5)
+    centre = V.mean(axis=0)
+    mask = bench.face_mask(Mesh(V, F), centre[None], w_eye=1.0, radius=0.3)
+    inside = np.linalg.norm(V - centre, axis=1) < 0.3
+    kept = F[inside[F].all(axis=1)]
+    assert mask.n_faces == len(kept) > 0
+    assert np.allclose(np.sort(mask.V[mask.F].reshape(-1, 3), axis=0), np.sort(V[kept].reshape(-1, 3), axis=0))
+    assert mask.n_vertices == len(np.unique(kept))
