@@ -59,3 +59,10 @@ def atomic_folder(path: str | os.PathLike):
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def beside_checkout(name: str, module_file: str) -> list[Path]:
+    """``shared/data/NAME`` beside the working folder, then beside the checkout that holds the facexfer
+    module ``module_file`` (the caller's ``__file__``)."""
+    checkout = Path(module_file).resolve().parents[1]
+    return [root.parent / "shared" / "data" / name for root in (Path.cwd(), checkout)]

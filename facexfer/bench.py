@@ -259,13 +259,17 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     return rec
 
 
+def _flipped(fitted, generic) -> int:
+    """Folded triangles of a fit, against the generic in the fit's own pose (so that a rotated target's
+    normals are not counted as flips)."""
+    return metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(fitted.alignment.apply(generic.neutral.V)))
+
+
 def _fit_figures(fitted, ind, generic, seconds) -> dict:
     e = metrics.correspondence_errors(fitted.mesh.V, ind.generic_positions, ind.covered, ind.w_eye, NARROW_FACE)
     covered = NARROW_FACE[ind.covered[NARROW_FACE]]
     return {**metrics.summary(e), "residual": metrics.fit_residual(fitted.mesh, ind.target, ind.w_eye, covered),
-            # against the generic in the fit's own pose, so a rotated target's normals are not counted as flips
-            "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(
-                fitted.alignment.apply(generic.neutral.V))), "seconds": seconds}
+            "flipped": _flipped(fitted, generic), "seconds": seconds}
 
 
 #: Mesh files taken as real heads from the scans folder.
@@ -277,10 +281,10 @@ def scan_folders() -> list[Path]:
     beside the working folder or beside facexfer's own checkout (as for the ICT model)."""
     import os
 
+    from ._files import beside_checkout
+
     places = [Path(os.environ["FACEXFER_SCANS_DIR"])] if os.environ.get("FACEXFER_SCANS_DIR") else []
-    checkout = Path(__file__).resolve().parents[1]
-    places += [root.parent / "shared" / "data" / "scans" for root in (Path.cwd(), checkout)]
-    return places
+    return places + beside_checkout("scans", __file__)
 
 
 def find_scans(folder=None) -> list[Path]:
@@ -335,8 +339,7 @@ def run_scan(path: Path, generic, repeats: int = 1, reference=None) -> dict:
            # to the scan counts them, the scan's distance to the model (where it is covered) does not
            "residual": metrics.fit_residual(fitted.mesh, target, fitted.w_eye, NARROW_FACE),
            "scan_to_fit": float(np.mean(result.correspondence.distance[covered]) / fitted.w_eye),
-           "flipped": metrics.flipped_triangles(fitted.mesh, generic.neutral.with_vertices(
-               fitted.alignment.apply(generic.neutral.V))),
+           "flipped": _flipped(fitted, generic),
            "covered_share": float(np.mean(covered)),
            "degenerate_expression_triangles": int(sum(metrics.degenerate_triangles(X, target.F)
                                                       for X in result.expressions.values()))}

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _ict_manifest
+from ._files import beside_checkout
 from .errors import DownloadError, MeshFileError, ModelDataError
 from .generic import GenericModel, landmark_at_vertex
 from .io import read_mesh
@@ -324,9 +325,7 @@ def local_copies() -> list[Path]:
     places = []
     if os.environ.get("FACEXFER_ICT_DIR"):
         places.append(Path(os.environ["FACEXFER_ICT_DIR"]))
-    checkout = Path(__file__).resolve().parents[1]
-    for root in (Path.cwd(), checkout):
-        places.append(root.parent / "shared" / "data" / "ict-facekit")
+    places += beside_checkout("ict-facekit", __file__)
     places.append(default_cache_dir() / "ict-facekit" / COMMIT)
     return places
 

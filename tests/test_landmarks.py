@@ -91,14 +91,13 @@ def test_a_face_mask_that_ends_before_the_ears_is_aligned(ict_generic, scans_dir
     # the real head cut to the part within 2.5 eye widths of its landmarks (0.4 of its extent): the
     # usual scale hypotheses put the landmarks 7 eye widths off and flag it; those of a small mask, tried
     # then, find the landmarks where the whole head has them
+    from facexfer.bench import face_mask
+
     g = ict_generic
     head = read_mesh(scans_dir / "niosh" / "NIOSH_medium_20k.stl")
     whole = detect_landmarks(g, head)
     w = whole.alignment.s * g.w_eye
-    inside = np.linalg.norm(head.V - whole.positions.mean(axis=0), axis=1) < 2.5 * w
-    F = head.F[inside[head.F].all(axis=1)]
-    used = np.unique(F)
-    mask = Mesh(head.V[used], np.searchsorted(used, F))
+    mask = face_mask(head, whole.positions, w, radius=2.5)
     assert mask.n_vertices < 0.15 * head.n_vertices
     L = detect_landmarks(g, mask)
     e = np.linalg.norm(L.positions - whole.positions, axis=1) / w
