@@ -7,7 +7,7 @@ and interpolation onto the individual's own mesh.
 """
 
 from .errors import (DownloadError, FacexferError, MeshError, MeshFileError, ModelDataError, ModelFileError,
-                     NotPositiveDefiniteError, SolverError)
+                     NotPositiveDefiniteError, OutputError, SolverError)
 from .generic import GenericModel
 from .io import read_mesh, write_mesh
 from .mesh import Mesh, validate_mesh
@@ -22,5 +22,5 @@ __all__ = [
     "transfer", "TransferResult", "detect_landmarks", "Landmarks", "fit",
     "Mesh", "validate_mesh", "read_mesh", "write_mesh", "GenericModel", "CholeskySolver", "solve_spd",
     "FacexferError", "MeshError", "MeshFileError", "ModelFileError", "ModelDataError", "SolverError",
-    "NotPositiveDefiniteError", "DownloadError",
+    "NotPositiveDefiniteError", "DownloadError", "OutputError",
 ]

@@ -1,4 +1,5 @@
-"""Atomic file and folder writes: a failed write leaves nothing behind."""
+"""Atomic file and folder writes: a failed write leaves nothing behind, and nothing facexfer did not write
+is ever replaced."""
 
 from __future__ import annotations
 
@@ -8,11 +9,78 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from .errors import OutputError
+
+#: The file that marks a folder as one facexfer wrote (and so may replace as a whole).
+MARKER = ".facexfer-output"
+
 
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+def _writable_parent(path: Path) -> None:
+    """Raise OutputError unless ``path``'s folder exists or can be made, and can be written in."""
+    parent = path.parent
+    existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise OutputError(f"{path}: cannot be written: {existing} is a file, not a folder")
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot be written: no permission to write in {existing}")
+
+
+def check_output_file(path: str | os.PathLike) -> Path:
+    """Raise OutputError if a file cannot be written at ``path``; to fail before long work, not after."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; expected the path of a file to write")
+    _writable_parent(path)
+    return path
+
+
+def _written_before_the_marker(entries) -> bool:
+    """A result folder (``result.npz`` and ``landmarks.json``) or pictures folder (PNGs, ``neutral.png``
+    among them) that an earlier facexfer wrote without :data:`MARKER`."""
+    names = set(entries)
+    return {"result.npz", "landmarks.json"} <= names or ("neutral.png" in names and
+                                                         all(n.endswith(".png") for n in names))
+
+
+def check_output_folder(path: str | os.PathLike) -> Path:
+    """Raise OutputError unless ``path`` can be (re)written as a whole: it does not exist, or it is an empty
+    folder or one that facexfer wrote, and it does not hold the working folder. Call it before long work."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: is a file; expected a folder to write the results in (a new, empty or "
+                          f"earlier facexfer output folder)")
+    resolved, cwd = path.resolve(), Path.cwd().resolve()
+    if resolved == cwd or resolved in cwd.parents:
+        raise OutputError(f"{path}: is the working folder or holds it; facexfer replaces its output folder as a "
+                          f"whole, so give a folder of its own")
+    if path.is_dir():
+        entries = sorted(p.name for p in path.iterdir())
+        if entries and MARKER not in entries and not _written_before_the_marker(entries):
+            shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+            raise OutputError(f"{path}: exists and holds files facexfer did not write ({len(entries)}: {shown}); "
+                              f"facexfer replaces its output folder as a whole, so give a new or empty folder")
+    _writable_parent(path)
+    return path
+
+
+def check_not_inside(output: str | os.PathLike, *inputs) -> None:
+    """Raise OutputError if writing the folder ``output`` as a whole would replace one of ``inputs``."""
+    out = Path(output).resolve()
+    for item in inputs:
+        p = Path(item).resolve()
+        if p == out or out in p.parents:
+            raise OutputError(f"{output}: holds {item}, which this command reads; facexfer replaces its output "
+                              f"folder as a whole, so give another folder")
 
 
 @contextlib.contextmanager
@@ -22,16 +90,22 @@ def atomic_path(path: str | os.PathLike):
     The temporary file keeps the final suffix so that writers which choose a
     format by file name see the right one.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + "".join(path.suffixes),
-                               dir=path.parent)
+    path = check_output_file(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + "".join(path.suffixes),
+                                   dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
     os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give what open() would
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -40,25 +114,38 @@ def atomic_path(path: str | os.PathLike):
 def atomic_folder(path: str | os.PathLike):
     """Yield a temporary folder beside ``path``; it replaces ``path`` only on success.
 
-    An existing folder at ``path`` is replaced as a whole, so readers never see
-    a mix of old and new files.
+    An existing folder at ``path`` is replaced as a whole, so readers never see a mix of old and new
+    files; it must be empty or one that facexfer wrote (:func:`check_output_folder`: marked by
+    :data:`MARKER`), so that nothing else is ever deleted.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    path = check_output_folder(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
+    old = None
     try:
         yield tmp
+        (tmp / MARKER).write_text("written by facexfer; it replaces this folder as a whole when asked to write here\n")
         os.chmod(tmp, 0o777 & ~_umask())
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-            os.replace(path, old / path.name)
+        try:
+            if path.exists():
+                check_output_folder(path)  # nothing else has appeared there meanwhile
+                old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+                os.replace(path, old / path.name)
             os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        except OSError as exc:
+            if old is not None and (old / path.name).exists() and not path.exists():
+                os.replace(old / path.name, path)  # put the earlier folder back
+            if isinstance(exc, OutputError):
+                raise
+            raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def beside_checkout(name: str, module_file: str) -> list[Path]:

@@ -6,12 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._files import check_not_inside, check_output_file, check_output_folder
 from .errors import FacexferError
 
 
 def _ict_build(args) -> int:
     from . import ict
 
+    check_output_file(args.output)
     if args.source is not None:
         folder = ict.locate(args.source)
     else:
@@ -62,14 +64,27 @@ def _load_generic(spec: str, ict_dir):
     return GenericModel.load(spec)
 
 
+def _expression_list(text):
+    """``--expressions``: comma-separated names, spaces around them ignored; None for all."""
+    if text is None:
+        return None
+    names = [n.strip() for n in text.split(",")]
+    if not all(names):
+        raise FacexferError(f"--expressions {text!r}: has an empty name; expected comma-separated names such as "
+                            f"jawOpen,eyeBlink_L")
+    return names
+
+
 def _transfer(args) -> int:
     import time
 
     from .pipeline import transfer
 
     start = time.perf_counter()
+    check_output_folder(args.output)  # before the work, not after it
+    check_not_inside(args.output, args.target)
+    names = _expression_list(args.expressions)
     generic = _load_generic(args.generic, args.ict_dir)
-    names = args.expressions.split(",") if args.expressions else None
     result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True,
                       contacts=args.contacts)
     out = result.save(args.output, format=args.format)
@@ -105,6 +120,9 @@ def _demo(args) -> int:
 
     start = time.perf_counter()
     out = args.output
+    check_output_file(out / "individual.obj")
+    for sub in ("expressions", "pictures"):
+        check_output_folder(out / sub)
     generic, folder = _ict_generic(args.ict_dir, identities=True)
     source = synth.Source(generic, ict.load_identity_modes(folder))
     spec = synth.Spec("demo", seed=7, sigma=1.2, remesh="retriangulate", vertices=20000, rotation_deg=25.0,
@@ -165,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("transfer", help="give a face mesh the generic's expressions")
     tr.add_argument("generic", help="a generic-model .npz, or 'ict' for the ICT Face Model")
     tr.add_argument("target", type=Path, help="the individual's neutral face (OBJ, PLY, STL, OFF, .gz)")
-    tr.add_argument("-o", "--output", type=Path, required=True, help="output folder (replaced atomically)")
+    tr.add_argument("-o", "--output", type=Path, required=True,
+                    help="output folder: new, empty or an earlier facexfer output (replaced atomically)")
     tr.add_argument("--expressions", default=None, help="comma-separated names (default: all)")
     tr.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "off", "glb"],
                     help="per-expression mesh files (glb: only the glTF with morph targets)")

@@ -521,7 +521,7 @@ class DeformableModel:
                  normal_weight: float = 0.0, rest_normals=None):
         self.generic, self.target = generic, target
         if landmarks is not None:
-            P = np.asarray(getattr(landmarks, "positions", landmarks), dtype=np.float64)
+            P = generic.check_landmarks(landmarks)
             self.alignment = fit_similarity(generic.landmark_positions(), P) if alignment is None else alignment
             w_eye = generic.eye_width(P)
         elif alignment is not None:  # no landmarks (the landmark stage's template fit)

@@ -35,5 +35,10 @@ class NotPositiveDefiniteError(SolverError):
     """The matrix given to the Cholesky solver is not symmetric positive definite."""
 
 
+class OutputError(FacexferError, OSError):
+    """An output path cannot be written: its folder is not writable, or something that facexfer did not
+    write is in the way."""
+
+
 class DownloadError(FacexferError, OSError):
     """A download failed, or what arrived does not match its checksum."""

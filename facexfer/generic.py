@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import atomic_path
-from .errors import ModelDataError, ModelFileError
+from .errors import FacexferError, ModelDataError, ModelFileError
 from .mesh import Mesh
 
 __all__ = ["GenericModel", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex"]
@@ -149,6 +149,28 @@ class GenericModel:
         return float(np.mean([np.linalg.norm(P[self.landmark_index(a)] - P[self.landmark_index(b)])
                               for a, b in EYE_CORNERS]))
 
+    def check_landmarks(self, positions) -> np.ndarray:
+        """Landmark positions given for a target, as a (k, 3) float64 array in this model's landmark order.
+
+        Raises
+        ------
+        FacexferError
+            Not one finite point per landmark, or the eye corners coincide (no eye width to measure by).
+        """
+        P = np.asarray(getattr(positions, "positions", positions), dtype=np.float64)
+        k = len(self.landmark_names)
+        if P.shape != (k, 3):
+            raise FacexferError(f"landmarks must have shape ({k}, 3) (one per generic landmark: "
+                                f"{', '.join(self.landmark_names)}); got {P.shape}")
+        bad = np.flatnonzero(~np.isfinite(P).all(axis=1))
+        if len(bad):
+            raise FacexferError(f"landmarks must be finite; {len(bad)} are not, first {self.landmark_names[bad[0]]} "
+                                f"at {P[bad[0]].tolist()}")
+        if not self.eye_width(P) > 0:
+            raise FacexferError("landmarks must have distinct eye corners (they define the eye width, facexfer's unit "
+                                "of length); " + ", ".join(f"{a} and {b}" for a, b in EYE_CORNERS) + " coincide")
+        return P
+
     @property
     def w_eye(self) -> float:
         """Mean eye width (outer to inner corner) of the neutral: facexfer's unit of length."""
@@ -190,6 +212,9 @@ class GenericModel:
         path = Path(path)
         if not path.is_file():
             raise ModelFileError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
+        if not zipfile.is_zipfile(path):
+            raise ModelFileError(f"{path}: not a readable facexfer model (.npz archive truncated, corrupt or of "
+                                 f"another kind: it is not a zip archive); build one with `facexfer ict build`")
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {key: z[key] for key in z.files}
@@ -199,7 +224,11 @@ class GenericModel:
         if _MARKER not in arrays:
             raise ModelFileError(f"{path}: not a facexfer generic model (no '{_MARKER}' entry); "
                                  f"build one with `facexfer ict build`")
-        version = int(arrays[_MARKER])
+        try:
+            version = int(arrays[_MARKER])
+        except (TypeError, ValueError):
+            raise ModelFileError(f"{path}: damaged file: its '{_MARKER}' entry is not a version number "
+                                 f"(got {arrays[_MARKER]!r})") from None
         if version != FORMAT_VERSION:
             age = "older" if version < FORMAT_VERSION else "newer"
             raise ModelFileError(f"{path}: generic-model format version {version} is {age} than the version "
@@ -209,8 +238,11 @@ class GenericModel:
         absent = [key for key in required if key not in arrays]
         if absent:
             raise ModelFileError(f"{path}: missing entries {', '.join(absent)} (truncated or damaged file)")
-        names = [str(s) for s in arrays["expression_names"]]
-        stack = arrays["expressions"]
+        names, stack = arrays["expression_names"], arrays["expressions"]
+        if names.ndim != 1 or stack.ndim != 3:
+            raise ModelFileError(f"{path}: damaged file: expression_names must be 1-d and expressions 3-d; got "
+                                 f"{names.ndim}-d and {stack.ndim}-d")
+        names = [str(s) for s in names]
         if stack.shape[0] != len(names):
             raise ModelFileError(f"{path}: {len(names)} expression names but {stack.shape[0]} expression arrays")
         try:

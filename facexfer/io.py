@@ -9,9 +9,11 @@ kept within each run of equal-sized polygons.
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import io
 import os
+import re
 import tempfile
 import zlib
 from pathlib import Path
@@ -64,13 +66,38 @@ def _triangulate(cells, source: str) -> np.ndarray:
     return np.concatenate(blocks)
 
 
+#: OBJ lines that meshio does not read but the format allows: a vertex with more than three numbers (a colour
+#: or a weight after x y z), a face with relative (negative) indices, a comment after a vertex or a face.
+_OBJ_NEEDS_CARE = re.compile(r"^v[ \t]+\S+[ \t]+\S+[ \t]+\S+[ \t]+\S|^f[ \t][^\n]*[ \t]-\d|^[vf][ \t][^\n#]*#",
+                             re.MULTILINE)
+
+
 def _read_obj_text(text: str):
     import meshio
 
     # Texture coordinates and normals are not needed, and meshio refuses files
     # whose vt count differs from the v count (ICT-FaceKit's do), so drop them.
-    kept = "".join(line for line in text.splitlines(True) if not line.startswith(("vt", "vn")))
-    return meshio.read(io.StringIO(kept), file_format="obj")
+    lines = [line for line in text.splitlines(True) if not line.startswith(("vt", "vn"))]
+    if _OBJ_NEEDS_CARE.search(text):
+        lines = _plain_obj_lines(lines)
+    return meshio.read(io.StringIO("".join(lines)), file_format="obj")
+
+
+def _plain_obj_lines(lines) -> list[str]:
+    """The same OBJ with x y z only on vertex lines, absolute vertex indices only on face lines, and no
+    comments after either (vertex and face order unchanged)."""
+    out, n_vertices = [], 0
+    for line in lines:
+        if line.startswith(("v ", "v\t", "f ", "f\t")):
+            parts = line.split("#", 1)[0].split()
+            if parts[0] == "v":
+                n_vertices += 1
+                line = " ".join(parts[:4]) + "\n"
+            else:
+                idx = [int(t.split("/")[0]) for t in parts[1:]]
+                line = "f " + " ".join(str(i if i > 0 else n_vertices + i + 1) for i in idx) + "\n"
+        out.append(line)
+    return out
 
 
 def _read_raw(path: Path) -> bytes:
@@ -94,6 +121,13 @@ def _decompress(raw: bytes, path: Path) -> bytes:
 def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
     import meshio
 
+    if fmt == "ply" and data.startswith(b"ply") and b"end_header" not in data[:1 << 20]:
+        raise MeshFileError(f"{path}: malformed PLY: its header has no end_header line")  # meshio would loop forever
+    if fmt == "stl" and len(data) >= 84 and not data.lstrip().startswith(b"solid"):
+        n = int.from_bytes(data[80:84], "little")  # binary STL: 80-byte header, count, 50 bytes a triangle
+        if len(data) != 84 + 50 * n:
+            raise MeshFileError(f"{path}: malformed binary STL: {n} triangles need {84 + 50 * n} bytes, the file "
+                                f"has {len(data)} (truncated?)")
     if fmt == "obj":
         return _read_obj_text(data.decode("utf-8", errors="replace"))
     if not compressed:
@@ -132,12 +166,16 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     fmt, compressed = _format_of(path)
     raw = _read_raw(path)
     data = _decompress(raw, path) if compressed else raw
+    said = io.StringIO()
     try:
-        m = _meshio_read(data, fmt, path, compressed)
+        # meshio prints its complaints, and for some malformed PLY and OFF files calls sys.exit
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+            m = _meshio_read(data, fmt, path, compressed)
     except MeshFileError:
         raise
-    except Exception as exc:  # meshio's parsers raise many types; all mean "malformed"
-        raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {exc}") from None
+    except (Exception, SystemExit) as exc:  # meshio's parsers raise many types; all mean "malformed"
+        detail = "; ".join(said.getvalue().split("\n")[:1]).strip() if isinstance(exc, SystemExit) else exc
+        raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
     F = _triangulate(m.cells, str(path))
     V, F = validate_mesh(m.points, F, source=str(path))
     return Mesh(V, F)

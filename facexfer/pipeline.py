@@ -65,7 +65,8 @@ class TransferResult:
     generic: GenericModel | None = field(default=None, repr=False)
 
     def save(self, folder: str | os.PathLike, format: str = "obj") -> Path:
-        """Write the individual's expressions to ``folder`` (replaced atomically as a whole).
+        """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,
+        empty, or one facexfer wrote, else :class:`facexfer.OutputError` and nothing is touched).
 
         Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology
         and vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb``
@@ -131,11 +132,18 @@ def precompute(generic: GenericModel) -> bool:
 def _as_generic(generic) -> GenericModel:
     if isinstance(generic, GenericModel):
         return generic
+    if not isinstance(generic, (str, os.PathLike)):
+        raise TypeError(f"generic must be a GenericModel or the path of its .npz; got {type(generic).__name__}")
     return GenericModel.load(generic)
 
 
 def _as_mesh(target) -> Mesh:
-    return target if isinstance(target, Mesh) else read_mesh(target)
+    if isinstance(target, Mesh):
+        return target
+    if not isinstance(target, (str, os.PathLike)):
+        raise TypeError(f"target must be a facexfer.Mesh or the path of a mesh file; got {type(target).__name__} "
+                        f"(for arrays V, F: facexfer.Mesh(V, F))")
+    return read_mesh(target)
 
 
 def transfer(generic, target, expressions=None, refine_landmarks: bool = True, progress=False,
@@ -147,8 +155,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     generic : GenericModel or path to its .npz
     target : Mesh or path to a mesh file
         The individual's neutral face: any topology, pose and unit.
-    expressions : list of str, optional
-        Expression names (default: all of the generic's).
+    expressions : list of str or str, optional
+        Expression names, or one name (default: all of the generic's).
     refine_landmarks : bool
         Run the second landmark pass on the fitted model, which refits it (the paper's Fig. 5). Without
         it (or with ``landmarks`` given), the fit is still continued without its landmark term
@@ -170,7 +178,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     prog = as_progress(progress)
     generic = _as_generic(generic)
     target = _as_mesh(target)
-    names = generic.expression_names if expressions is None else list(expressions)
+    names = (generic.expression_names if expressions is None else
+             [expressions] if isinstance(expressions, str) else list(expressions))
     unknown = [n for n in names if n not in generic.expressions]
     if unknown:
         raise FacexferError(f"unknown expressions {', '.join(unknown)}; the generic has "
@@ -218,10 +227,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
 def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:
     from .geometry import closest_points, fit_similarity
 
-    P = np.asarray(positions, dtype=np.float64)
-    if P.shape != (len(generic.landmark_names), 3):
-        raise FacexferError(f"landmarks must have shape ({len(generic.landmark_names)}, 3) "
-                            f"(one per generic landmark: {', '.join(generic.landmark_names)}); got {P.shape}")
+    P = generic.check_landmarks(positions)
     hit = closest_points(P, target)
     return Landmarks(names=list(generic.landmark_names), positions=hit.points, faces=hit.faces, barycentric=hit.bary,
                      errors=np.zeros(len(P)), alignment=fit_similarity(generic.landmark_positions(), P), residual=0.0)

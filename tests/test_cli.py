@@ -5,6 +5,7 @@ import numpy as np
 
 from facexfer import GenericModel, ict
 from facexfer.cli import main
+from facexfer._files import MARKER
 
 
 def test_ict_build_from_source(ict_dir, ict_generic, tmp_path, capsys):
@@ -59,7 +60,7 @@ def test_transfer_command(ict_dir, ict_generic, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "jawOpen,eyeBlink_L",
                  "--format", "ply"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["expressions.glb", "eyeBlink_L.ply", "jawOpen.ply",
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "expressions.glb", "eyeBlink_L.ply", "jawOpen.ply",
                                                       "landmarks.json", "neutral.ply", "result.npz"]
     err = capsys.readouterr().err
     for stage in ("landmarks (first pass)", "fit", "deformation transfer (2 expressions)", "interpolation"):
@@ -75,3 +76,36 @@ def test_transfer_command_failure_is_one_line(ict_generic, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"facexfer: error: {tmp_path / 'missing.obj'}: no such file"] and not out.exists()
     assert main(["transfer", str(model), str(model), "-o", str(out), "--expressions", "frown"]) == 1
+
+
+def test_transfer_refuses_an_output_folder_it_would_wipe_before_any_work(ict_generic, tmp_path, capsys):
+    from facexfer import write_mesh
+    from facexfer._files import atomic_folder
+
+    model = ict_generic.save(tmp_path / "generic.npz")
+    scans = tmp_path / "scans"
+    head = write_mesh(ict_generic.neutral, scans / "head.obj")
+    assert main(["transfer", str(model), str(head), "-o", str(scans)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds files facexfer did not write (1: head.obj)" in err[0]
+    # an earlier output folder may be replaced, but not when it holds the target itself
+    with atomic_folder(tmp_path / "earlier") as tmp:
+        write_mesh(ict_generic.neutral, tmp / "head.obj")
+    assert main(["transfer", str(model), str(tmp_path / "earlier" / "head.obj"), "-o", str(tmp_path / "earlier")]) == 1
+    assert "which this command reads" in capsys.readouterr().err
+    assert (scans / "head.obj").is_file() and (tmp_path / "earlier" / "head.obj").is_file()
+    assert main(["ict", "build", "--source", str(tmp_path), "-o", str(scans)]) == 1  # a folder, not a file
+    assert "scans: is a folder; expected the path of a file" in capsys.readouterr().err
+
+
+def test_expression_names_on_the_command_line():
+    import pytest
+
+    from facexfer import FacexferError
+    from facexfer.cli import _expression_list
+
+    assert _expression_list(None) is None
+    assert _expression_list("jawOpen, eyeBlink_L") == ["jawOpen", "eyeBlink_L"]
+    for text in ("jawOpen,", "", " , "):
+        with pytest.raises(FacexferError, match="has an empty name"):
+            _expression_list(text)

@@ -174,3 +174,14 @@ def test_landmark_at_unused_vertex():
     mesh = Mesh(np.vstack([V, [[5, 5, 5]]]), F)
     with pytest.raises(ModelDataError, match="landmark vertex 9 belongs to no face"):
         landmark_at_vertex(mesh, 9)
+
+
+@pytest.mark.parametrize("entries, message", [
+    ({"facexfer_generic_model": np.array("one")}, r"its 'facexfer_generic_model' entry is not a version number"),
+    ({"expression_names": np.array("jawOpen")}, r"expression_names must be 1-d and expressions 3-d; got 0-d and 3-d"),
+])
+def test_load_damaged_entries(tmp_path, entries, message):
+    path = small_model().save(tmp_path / "g.npz")
+    _rewrite(path, **entries)
+    with pytest.raises(ModelFileError, match=message):
+        GenericModel.load(path)

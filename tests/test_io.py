@@ -161,3 +161,35 @@ def test_failed_write_leaves_nothing_and_keeps_old_file(grid, tmp_path, monkeypa
             write_mesh(grid, target)
     assert path.read_text() == "old contents"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.obj"]
+
+
+def test_obj_with_vertex_colours_relative_indices_and_comments(tmp_path):
+    # all valid OBJ that meshio alone does not read: x y z then a colour, indices counted back from the
+    # last vertex read so far, comments after a vertex or a face
+    path = tmp_path / "scan.obj"
+    path.write_text("# exported\nv 0 0 0 0.5 0.5 0.5\nv 1 0 0 0.5 0.5 0.5 # colour\nv 0 1 0 1 0 0\n"
+                    "f -3 -2 -1 # first\nv 0 0 1 0 0 1\nf 1/1/1 2/2/2 -1/4/4\nf 1 -2 4\n")
+    m = read_mesh(path)
+    assert m.V.tolist() == [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    assert m.F.tolist() == [[0, 1, 2], [0, 1, 3], [0, 2, 3]]
+
+
+@pytest.mark.parametrize("contents, said", [
+    (b"", "could not be read as PLY: Expected ply"),  # meshio calls sys.exit here
+    (b"ply\nformat ascii 1.0\nelement vertex 3\n", "malformed PLY: its header has no end_header line"),
+])
+def test_ply_that_meshio_would_exit_or_hang_on(tmp_path, contents, said):
+    path = tmp_path / "bad.ply"
+    path.write_bytes(contents)
+    with pytest.raises(MeshFileError, match=rf"bad\.ply: {said}"):
+        read_mesh(path)
+
+
+def test_truncated_binary_stl(grid, tmp_path):
+    path = write_mesh(grid, tmp_path / "g.stl")
+    data = path.read_bytes()
+    path.write_bytes(data[:-7])
+    n = grid.n_faces
+    with pytest.raises(MeshFileError, match=rf"g\.stl: malformed binary STL: {n} triangles need {84 + 50 * n} bytes, "
+                                            rf"the file has {len(data) - 7}"):
+        read_mesh(path)

@@ -10,6 +10,7 @@ from facexfer import FacexferError, Mesh, metrics, synth
 from facexfer.geometry import Similarity, closest_points, rotation_matrix
 from facexfer import gltf
 from facexfer.gltf import read_glb
+from facexfer._files import MARKER
 
 NAMES = ["jawOpen", "eyeBlink_L", "eyeBlink_R", "mouthSmile_L", "mouthClose"]
 
@@ -112,7 +113,7 @@ def test_save_writes_every_output_atomically(ict_generic, tmp_path, monkeypatch)
     g = ict_generic
     r = facexfer.transfer(g, g.neutral, expressions=["jawOpen", "mouthClose"], landmarks=g.landmark_positions())
     out = r.save(tmp_path / "out")
-    assert sorted(p.name for p in out.iterdir()) == ["expressions.glb", "jawOpen.obj", "landmarks.json",
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "expressions.glb", "jawOpen.obj", "landmarks.json",
                                                       "mouthClose.obj", "neutral.obj", "result.npz"]
     jaw = facexfer.read_mesh(out / "jawOpen.obj")
     assert np.array_equal(jaw.V, r.expressions["jawOpen"]) and np.array_equal(jaw.F, g.neutral.F)
@@ -157,3 +158,26 @@ def test_bad_inputs(ict_generic, tmp_path):
     r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
     with pytest.raises(FacexferError, match="unknown output format 'fbx'"):
         r.save(tmp_path / "x", format="fbx")
+
+
+def test_bad_landmarks_and_arguments_are_named(ict_generic):
+    g = ict_generic
+    P = g.landmark_positions()
+    nan = P.copy()
+    nan[3] = np.nan
+    same = P.copy()
+    same[g.landmark_index("eye_inner_r")] = same[g.landmark_index("eye_outer_r")]
+    same[g.landmark_index("eye_inner_l")] = same[g.landmark_index("eye_outer_l")]
+    for call in (lambda L: facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=L),
+                 lambda L: facexfer.fit(g, g.neutral, L)):
+        with pytest.raises(FacexferError, match=rf"landmarks must be finite; 1 are not, first {g.landmark_names[3]}"):
+            call(nan)
+        with pytest.raises(FacexferError, match="landmarks must have distinct eye corners"):
+            call(same)
+    with pytest.raises(TypeError, match=r"target must be a facexfer.Mesh or the path of a mesh file; got tuple"):
+        facexfer.transfer(g, (g.neutral.V, g.neutral.F))
+    with pytest.raises(TypeError, match=r"generic must be a GenericModel or the path of its .npz; got NoneType"):
+        facexfer.transfer(None, g.neutral)
+    # one name as a string is that expression, not its letters
+    r = facexfer.transfer(g, g.neutral, expressions="jawOpen", landmarks=P)
+    assert list(r.expressions) == ["jawOpen"]

@@ -102,3 +102,12 @@ def test_window_controls_headless(saved):
     ps.frame_tick()
     ps.clear_user_callback()
     ps.remove_all_structures()
+
+
+def test_render_refuses_to_write_over_the_result_it_renders(saved):
+    r, folder = saved
+    before = sorted(p.name for p in folder.iterdir())
+    for out in (folder, folder.parent):
+        with pytest.raises(facexfer.OutputError, match="which this command reads"):
+            viewer.render(folder, out, backend="openGL_mock")
+    assert sorted(p.name for p in folder.iterdir()) == before

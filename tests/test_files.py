@@ -1,0 +1,98 @@
+"""Output safety: atomic writes that never replace what facexfer did not write."""
+
+import os
+
+import pytest
+
+from facexfer import OutputError
+from facexfer._files import (MARKER, atomic_folder, atomic_path, check_not_inside, check_output_file,
+                             check_output_folder)
+
+
+def _write(folder, name="a.txt"):
+    with atomic_folder(folder) as tmp:
+        (tmp / name).write_text("x")
+
+
+def test_a_folder_facexfer_wrote_is_replaced_whole_and_marked(tmp_path):
+    out = tmp_path / "out"
+    _write(out, "first.txt")
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "first.txt"]
+    _write(out, "second.txt")
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "second.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary or old folder left
+
+
+def test_an_empty_folder_and_earlier_outputs_without_the_marker_are_replaced(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "result").mkdir()
+    for name in ("result.npz", "landmarks.json", "jawOpen.obj"):
+        (tmp_path / "result" / name).write_text("x")
+    (tmp_path / "pictures").mkdir()
+    for name in ("neutral.png", "jawOpen.png"):
+        (tmp_path / "pictures" / name).write_text("x")
+    for name in ("empty", "result", "pictures"):
+        _write(tmp_path / name)
+        assert sorted(p.name for p in (tmp_path / name).iterdir()) == [MARKER, "a.txt"]
+
+
+def test_a_folder_with_other_files_is_refused_before_anything_is_written(tmp_path):
+    out = tmp_path / "scans"
+    out.mkdir()
+    (out / "head.obj").write_text("v 0 0 0")
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "me.png").write_text("x")  # PNGs, but not a pictures folder facexfer wrote
+    for folder in (out, tmp_path / "photos"):
+        with pytest.raises(OutputError, match=r"exists and holds files facexfer did not write \(1: (head\.obj|me\.png)\)"):
+            with atomic_folder(folder):
+                raise AssertionError("the body must not run")
+    assert (out / "head.obj").read_text() == "v 0 0 0"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["photos", "scans"]
+
+
+def test_a_file_or_the_working_folder_is_refused_as_an_output_folder(tmp_path, monkeypatch):
+    (tmp_path / "f.txt").write_text("keep")
+    with pytest.raises(OutputError, match=r"f\.txt: is a file; expected a folder"):
+        check_output_folder(tmp_path / "f.txt")
+    with pytest.raises(OutputError, match=r"cannot be written: .*f\.txt is a file, not a folder"):
+        check_output_folder(tmp_path / "f.txt" / "out")
+    (tmp_path / "work").mkdir()
+    monkeypatch.chdir(tmp_path / "work")
+    for path in (".", tmp_path):
+        with pytest.raises(OutputError, match="is the working folder or holds it"):
+            check_output_folder(path)
+    assert (tmp_path / "f.txt").read_text() == "keep"
+
+
+def test_output_files_are_checked_before_the_work(tmp_path):
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OutputError, match=r"d: is a folder; expected the path of a file"):
+        check_output_file(tmp_path / "d")
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(OutputError, match=r"f is a file, not a folder"):
+        with atomic_path(tmp_path / "f" / "g.npz"):
+            raise AssertionError("the body must not run")
+    assert check_output_file(tmp_path / "new" / "g.npz") == tmp_path / "new" / "g.npz"
+
+
+def test_an_output_must_not_hold_what_the_command_reads(tmp_path):
+    check_not_inside(tmp_path / "out", tmp_path / "head.obj")
+    for inside in (tmp_path / "out", tmp_path / "out" / "head.obj", tmp_path / "out" / "a" / "b"):
+        with pytest.raises(OutputError, match="which this command reads"):
+            check_not_inside(tmp_path / "out", inside)
+
+
+def test_a_failed_move_into_place_is_an_output_error_and_keeps_the_old_folder(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    _write(out, "old.txt")
+    real = os.replace
+
+    def failing(src, dst):
+        if str(src).endswith(".tmp"):
+            raise OSError(28, "No space left on device")
+        return real(src, dst)
+    monkeypatch.setattr(os, "replace", failing)
+    with pytest.raises(OutputError, match=r"out: cannot be written \(No space left on device\)"):
+        _write(out, "new.txt")
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
