@@ -4,6 +4,7 @@ is ever replaced."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -11,7 +12,8 @@ from pathlib import Path
 
 from .errors import OutputError
 
-#: The file that marks a folder as one facexfer wrote (and so may replace as a whole).
+#: The file that marks a folder as one facexfer wrote, listing what it wrote there (so that the folder
+#: may be replaced as a whole while it holds nothing else).
 MARKER = ".facexfer-output"
 
 
@@ -44,6 +46,25 @@ def check_output_file(path: str | os.PathLike) -> Path:
     return path
 
 
+def _manifest(folder: Path) -> set | None:
+    """The names facexfer wrote in ``folder``, from its :data:`MARKER`; None if it has no readable one."""
+    try:
+        return set(json.loads((folder / MARKER).read_text())["written"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _foreign(folder: Path, entries) -> list[str]:
+    """The entries of ``folder`` that facexfer did not write: not in its marker's list, nor folders that are
+    facexfer's own outputs (such as pictures rendered into a result folder). Everything, without a marker,
+    unless it is an output from before the marker."""
+    written = _manifest(folder)
+    if written is None:
+        return [] if _written_before_the_marker(entries) else list(entries)
+    return [e for e in entries if e != MARKER and e not in written
+            and not ((folder / e).is_dir() and not _foreign(folder / e, sorted(p.name for p in (folder / e).iterdir())))]
+
+
 def _written_before_the_marker(entries) -> bool:
     """A result folder (``result.npz`` and ``landmarks.json``) or pictures folder (PNGs, ``neutral.png``
     among them) that an earlier facexfer wrote without :data:`MARKER`."""
@@ -54,8 +75,11 @@ def _written_before_the_marker(entries) -> bool:
 
 def check_output_folder(path: str | os.PathLike) -> Path:
     """Raise OutputError unless ``path`` can be (re)written as a whole: it does not exist, or it is an empty
-    folder or one that facexfer wrote, and it does not hold the working folder. Call it before long work."""
+    folder or holds only what facexfer wrote there, and it does not hold the working folder. Call it before
+    long work."""
     path = Path(path)
+    if path.is_symlink() and not path.exists():
+        raise OutputError(f"{path}: is a symbolic link to nothing; expected a folder to write the results in")
     if path.exists() and not path.is_dir():
         raise OutputError(f"{path}: is a file; expected a folder to write the results in (a new, empty or "
                           f"earlier facexfer output folder)")
@@ -64,11 +88,13 @@ def check_output_folder(path: str | os.PathLike) -> Path:
         raise OutputError(f"{path}: is the working folder or holds it; facexfer replaces its output folder as a "
                           f"whole, so give a folder of its own")
     if path.is_dir():
-        entries = sorted(p.name for p in path.iterdir())
-        if entries and MARKER not in entries and not _written_before_the_marker(entries):
-            shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
-            raise OutputError(f"{path}: exists and holds files facexfer did not write ({len(entries)}: {shown}); "
+        foreign = _foreign(path, sorted(p.name for p in path.iterdir()))
+        if foreign:
+            shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+            raise OutputError(f"{path}: exists and holds files facexfer did not write ({len(foreign)}: {shown}); "
                               f"facexfer replaces its output folder as a whole, so give a new or empty folder")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise OutputError(f"{path}: cannot be written: no permission to write in it")
     _writable_parent(path)
     return path
 
@@ -115,8 +141,8 @@ def atomic_folder(path: str | os.PathLike):
     """Yield a temporary folder beside ``path``; it replaces ``path`` only on success.
 
     An existing folder at ``path`` is replaced as a whole, so readers never see a mix of old and new
-    files; it must be empty or one that facexfer wrote (:func:`check_output_folder`: marked by
-    :data:`MARKER`), so that nothing else is ever deleted.
+    files; it must be empty or hold only what facexfer wrote there (:func:`check_output_folder`: listed in
+    its :data:`MARKER`), so that nothing else is ever deleted.
     """
     path = check_output_folder(path)
     try:
@@ -127,7 +153,9 @@ def atomic_folder(path: str | os.PathLike):
     old = None
     try:
         yield tmp
-        (tmp / MARKER).write_text("written by facexfer; it replaces this folder as a whole when asked to write here\n")
+        written = sorted(p.name for p in tmp.iterdir())
+        (tmp / MARKER).write_text(json.dumps({"written": written, "note": "written by facexfer, which replaces this "
+                                              "folder as a whole if nothing else has been put in it"}) + "\n")
         os.chmod(tmp, 0o777 & ~_umask())
         try:
             if path.exists():

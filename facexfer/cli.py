@@ -82,7 +82,8 @@ def _transfer(args) -> int:
 
     start = time.perf_counter()
     check_output_folder(args.output)  # before the work, not after it
-    check_not_inside(args.output, args.target)
+    check_not_inside(args.output, args.target, *([] if args.generic == "ict" else [args.generic]),
+                     *([args.ict_dir] if args.ict_dir else []))
     names = _expression_list(args.expressions)
     generic = _load_generic(args.generic, args.ict_dir)
     result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True,

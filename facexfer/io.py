@@ -123,6 +123,8 @@ def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
 
     if fmt == "ply" and data.startswith(b"ply") and b"end_header" not in data[:1 << 20]:
         raise MeshFileError(f"{path}: malformed PLY: its header has no end_header line")  # meshio would loop forever
+    if fmt == "off" and len([ln for ln in data[:1 << 16].splitlines() if ln.strip() and not ln.lstrip().startswith(b"#")]) < 2:
+        raise MeshFileError(f"{path}: malformed OFF: no vertex and face counts after its header")  # meshio would loop
     if fmt == "stl" and len(data) >= 84 and not data.lstrip().startswith(b"solid"):
         n = int.from_bytes(data[80:84], "little")  # binary STL: 80-byte header, count, 50 bytes a triangle
         if len(data) != 84 + 50 * n:

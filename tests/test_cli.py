@@ -93,7 +93,12 @@ def test_transfer_refuses_an_output_folder_it_would_wipe_before_any_work(ict_gen
         write_mesh(ict_generic.neutral, tmp / "head.obj")
     assert main(["transfer", str(model), str(tmp_path / "earlier" / "head.obj"), "-o", str(tmp_path / "earlier")]) == 1
     assert "which this command reads" in capsys.readouterr().err
+    with atomic_folder(tmp_path / "models") as tmp:
+        ict_generic.save(tmp / "generic.npz")
+    assert main(["transfer", str(tmp_path / "models" / "generic.npz"), str(head), "-o", str(tmp_path / "models")]) == 1
+    assert "which this command reads" in capsys.readouterr().err  # nor the generic
     assert (scans / "head.obj").is_file() and (tmp_path / "earlier" / "head.obj").is_file()
+    assert (tmp_path / "models" / "generic.npz").is_file()
     assert main(["ict", "build", "--source", str(tmp_path), "-o", str(scans)]) == 1  # a folder, not a file
     assert "scans: is a folder; expected the path of a file" in capsys.readouterr().err
 

@@ -96,3 +96,21 @@ def test_a_failed_move_into_place_is_an_output_error_and_keeps_the_old_folder(tm
         _write(out, "new.txt")
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "old.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_what_is_put_in_an_output_folder_afterwards_keeps_it_from_being_replaced(tmp_path):
+    out = tmp_path / "out"
+    _write(out, "result.txt")
+    _write(out / "views", "front.png")  # facexfer's own output inside it, as `render RES -o RES/views` makes
+    _write(out, "again.txt")  # still only facexfer's: replaced
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "again.txt"]
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match=r"holds files facexfer did not write \(1: notes\.txt\)"):
+        _write(out)
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_a_dangling_link_is_refused(tmp_path):
+    (tmp_path / "link").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(OutputError, match="is a symbolic link to nothing"):
+        check_output_folder(tmp_path / "link")

@@ -177,11 +177,13 @@ def test_obj_with_vertex_colours_relative_indices_and_comments(tmp_path):
 @pytest.mark.parametrize("contents, said", [
     (b"", "could not be read as PLY: Expected ply"),  # meshio calls sys.exit here
     (b"ply\nformat ascii 1.0\nelement vertex 3\n", "malformed PLY: its header has no end_header line"),
+    (b"OFF\n# nothing else\n", "malformed OFF: no vertex and face counts after its header"),
 ])
-def test_ply_that_meshio_would_exit_or_hang_on(tmp_path, contents, said):
-    path = tmp_path / "bad.ply"
+def test_ply_and_off_that_meshio_would_exit_or_hang_on(tmp_path, contents, said):
+    suffix = "off" if contents.startswith(b"OFF") else "ply"
+    path = tmp_path / f"bad.{suffix}"
     path.write_bytes(contents)
-    with pytest.raises(MeshFileError, match=rf"bad\.ply: {said}"):
+    with pytest.raises(MeshFileError, match=rf"bad\.{suffix}: {said}"):
         read_mesh(path)
 
 
