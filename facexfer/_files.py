@@ -54,15 +54,16 @@ def _manifest(folder: Path) -> set | None:
         return None
 
 
-def _foreign(folder: Path, entries) -> list[str]:
+def _foreign(folder: Path) -> list[str]:
     """The entries of ``folder`` that facexfer did not write: not in its marker's list, nor folders that are
     facexfer's own outputs (such as pictures rendered into a result folder). Everything, without a marker,
     unless it is an output from before the marker."""
+    entries = sorted(p.name for p in folder.iterdir())
     written = _manifest(folder)
     if written is None:
-        return [] if _written_before_the_marker(entries) else list(entries)
-    return [e for e in entries if e != MARKER and e not in written
-            and not ((folder / e).is_dir() and not _foreign(folder / e, sorted(p.name for p in (folder / e).iterdir())))]
+        return [] if _written_before_the_marker(entries) else entries
+    return [e for e in entries
+            if e != MARKER and e not in written and not ((folder / e).is_dir() and not _foreign(folder / e))]
 
 
 def _written_before_the_marker(entries) -> bool:
@@ -88,7 +89,7 @@ def check_output_folder(path: str | os.PathLike) -> Path:
         raise OutputError(f"{path}: is the working folder or holds it; facexfer replaces its output folder as a "
                           f"whole, so give a folder of its own")
     if path.is_dir():
-        foreign = _foreign(path, sorted(p.name for p in path.iterdir()))
+        foreign = _foreign(path)
         if foreign:
             shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
             raise OutputError(f"{path}: exists and holds files facexfer did not write ({len(foreign)}: {shown}); "

@@ -118,18 +118,26 @@ def _decompress(raw: bytes, path: Path) -> bytes:
         raise MeshFileError(f"{path}: not a valid gzip file ({exc})") from None
 
 
-def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
-    import meshio
-
+def _check_header(data: bytes, fmt: str, path: Path) -> None:
+    """Raise MeshFileError for the malformed files that meshio would loop forever on (a PLY header without
+    its end, an OFF file without counts) or misreport (a truncated binary STL, read as text)."""
     if fmt == "ply" and data.startswith(b"ply") and b"end_header" not in data[:1 << 20]:
-        raise MeshFileError(f"{path}: malformed PLY: its header has no end_header line")  # meshio would loop forever
-    if fmt == "off" and len([ln for ln in data[:1 << 16].splitlines() if ln.strip() and not ln.lstrip().startswith(b"#")]) < 2:
-        raise MeshFileError(f"{path}: malformed OFF: no vertex and face counts after its header")  # meshio would loop
+        raise MeshFileError(f"{path}: malformed PLY: its header has no end_header line")
+    if fmt == "off":
+        lines = [ln for ln in data[:1 << 16].splitlines() if ln.strip() and not ln.lstrip().startswith(b"#")]
+        if len(lines) < 2:
+            raise MeshFileError(f"{path}: malformed OFF: no vertex and face counts after its header")
     if fmt == "stl" and len(data) >= 84 and not data.lstrip().startswith(b"solid"):
         n = int.from_bytes(data[80:84], "little")  # binary STL: 80-byte header, count, 50 bytes a triangle
         if len(data) != 84 + 50 * n:
             raise MeshFileError(f"{path}: malformed binary STL: {n} triangles need {84 + 50 * n} bytes, the file "
                                 f"has {len(data)} (truncated?)")
+
+
+def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
+    import meshio
+
+    _check_header(data, fmt, path)
     if fmt == "obj":
         return _read_obj_text(data.decode("utf-8", errors="replace"))
     if not compressed:
