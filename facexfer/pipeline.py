@@ -20,7 +20,7 @@ from .errors import FacexferError
 from .generic import GenericModel
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_mesh
-from .landmarks import Landmarks, detect_landmarks, patches
+from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
 from .mesh import Mesh
 from .progress import as_progress
 from .transfer import DeformationTransfer, generic_anchors, transfer_generic_expressions
@@ -177,7 +177,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     """
     prog = as_progress(progress)
     generic = _as_generic(generic)
-    target = _as_mesh(target)
+    source, target = target, _as_mesh(target)
     names = (generic.expression_names if expressions is None else
              [expressions] if isinstance(expressions, str) else list(expressions))
     unknown = [n for n in names if n not in generic.expressions]
@@ -187,7 +187,12 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     # 1. landmarks
     with prog.stage("landmarks (first pass)"):
         if landmarks is None:
-            first = detect_landmarks(generic, target)
+            try:
+                first = detect_landmarks(generic, target)
+            except LandmarkError as exc:  # say which file, when it came from one
+                if isinstance(source, Mesh):
+                    raise
+                raise LandmarkError(f"{source}: {exc}") from None
         else:
             first = _given_landmarks(generic, target, landmarks)
     # 2. elastic deformable model

@@ -1,6 +1,7 @@
 """The whole job: identities, equivariance, outputs, robustness to topology, inputs left unchanged."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -181,3 +182,15 @@ def test_bad_landmarks_and_arguments_are_named(ict_generic):
     # one name as a string is that expression, not its letters
     r = facexfer.transfer(g, g.neutral, expressions="jawOpen", landmarks=P)
     assert list(r.expressions) == ["jawOpen"]
+
+
+def test_a_target_read_from_a_file_is_named_when_it_cannot_hold_the_landmarks(ict_generic, tmp_path):
+    from facexfer import write_mesh
+    from facexfer.landmarks import LandmarkError
+
+    tet = Mesh(np.eye(4, 3), np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]]))
+    path = write_mesh(tet, tmp_path / "tet.obj")
+    with pytest.raises(LandmarkError, match=rf"^{re.escape(str(path))}: target has only 4 vertices"):
+        facexfer.transfer(ict_generic, path)
+    with pytest.raises(LandmarkError, match=r"^target has only 4 vertices"):
+        facexfer.transfer(ict_generic, tet)
