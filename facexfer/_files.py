@@ -23,8 +23,8 @@ def _umask() -> int:
     return mask
 
 
-def _reason(exc: OSError) -> str:
-    return exc.strerror or str(exc)
+def _cannot_write(path: Path, exc: OSError) -> OutputError:
+    return OutputError(f"{path}: cannot be written ({exc.strerror or exc})")
 
 
 def _writable_parent(path: Path) -> None:
@@ -123,7 +123,7 @@ def atomic_path(path: str | os.PathLike):
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + "".join(path.suffixes),
                                    dir=path.parent)
     except OSError as exc:
-        raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
+        raise _cannot_write(path, exc) from None
     os.close(fd)
     tmp = Path(tmp)
     try:
@@ -132,7 +132,7 @@ def atomic_path(path: str | os.PathLike):
         try:
             os.replace(tmp, path)
         except OSError as exc:
-            raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
+            raise _cannot_write(path, exc) from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -150,7 +150,7 @@ def atomic_folder(path: str | os.PathLike):
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     except OSError as exc:
-        raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
+        raise _cannot_write(path, exc) from None
     old = None
     try:
         yield tmp
@@ -169,7 +169,7 @@ def atomic_folder(path: str | os.PathLike):
                 os.replace(old / path.name, path)  # put the earlier folder back
             if isinstance(exc, OutputError):
                 raise
-            raise OutputError(f"{path}: cannot be written ({_reason(exc)})") from None
+            raise _cannot_write(path, exc) from None
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

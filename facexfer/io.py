@@ -184,7 +184,7 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     except MeshFileError:
         raise
     except (Exception, SystemExit) as exc:  # meshio's parsers raise many types; all mean "malformed"
-        detail = "; ".join(said.getvalue().split("\n")[:1]).strip() if isinstance(exc, SystemExit) else exc
+        detail = said.getvalue().split("\n")[0].strip() if isinstance(exc, SystemExit) else exc
         raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
     F = _triangulate(m.cells, str(path))
     V, F = validate_mesh(m.points, F, source=str(path))

@@ -66,7 +66,8 @@ class TransferResult:
 
     def save(self, folder: str | os.PathLike, format: str = "obj") -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,
-        empty, or one facexfer wrote, else :class:`facexfer.OutputError` and nothing is touched).
+        empty, or hold only what facexfer wrote there, else :class:`facexfer.OutputError` and nothing is
+        touched).
 
         Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology
         and vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb``
