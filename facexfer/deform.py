@@ -368,7 +368,8 @@ class _TargetIndex:
         self.tree.init(self.V, self.F)
         self.boundary = boundary_vertices(self.F, len(self.V))
         self.face_normals = face_normals(self.V, self.F)
-        self._vertex_normals = self._area = self._kd = self._segments = None
+        self.vertex_normals = target.matching_normals()  # averaged further on a noisy target
+        self._area = self._kd = self._segments = None
         self._kd6 = (None, None)
         self._near_boundary = None
 
@@ -418,12 +419,6 @@ class _TargetIndex:
             near[self.F[self.boundary[self.F].any(axis=1)].ravel()] = True
             self._near_boundary = near
         return self._near_boundary
-
-    @property
-    def vertex_normals(self):
-        if self._vertex_normals is None:
-            self._vertex_normals = vertex_normals(self.V, self.F)
-        return self._vertex_normals
 
     @property
     def area(self):
@@ -953,7 +948,7 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
     beta = NORMAL_WEIGHT if normal_weight is None else normal_weight
     sqd, faces, C = igl.point_mesh_squared_distance(target.V, fitted.V, fitted.F)
     faces = faces.astype(np.int64)
-    vn, tn = fitted.vertex_normals(), target.vertex_normals()
+    vn, tn = fitted.vertex_normals(), target.matching_normals()
     bary = _bary(C, fitted, faces)
     cos = np.einsum("ij,ij->i", _unit(interpolate(vn, fitted.F, faces, bary)), tn)
     redo = np.flatnonzero(cos < np.cos(np.radians(14.0))) if beta > 0 else np.zeros(0, dtype=np.int64)

@@ -125,7 +125,7 @@ class _Surface:
 
         self.mesh = mesh
         if _parts is None:
-            _parts = mesh.V, mesh.vertex_normals(), boundary_vertices(mesh.F, mesh.n_vertices)
+            _parts = mesh.V, mesh.matching_normals(), boundary_vertices(mesh.F, mesh.n_vertices)
         self.V, self.vn, self.boundary = _parts
         self.kd = cKDTree(self.V)
 

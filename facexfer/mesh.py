@@ -10,7 +10,15 @@ import numpy as np
 
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals"]
+__all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
+           "surface_noise", "smoothed_vertex_normals", "NOISY", "NOISY_RINGS"]
+
+#: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
+#: 0.005-0.032; Gaussian vertex noise of 1% of the eye width on a 20k-vertex head 0.078-0.089).
+NOISY = 0.05
+
+#: Rings over which :meth:`Mesh.matching_normals` averages the normals of a noisy mesh.
+NOISY_RINGS = 2
 
 # A face whose doubled area is below this fraction of the squared bounding-box
 # diagonal has no usable normal or cotangent weights.
@@ -111,13 +119,85 @@ def face_normals(V, F, normalize: bool = True) -> np.ndarray:
     return n
 
 
-def vertex_normals(V, F) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3); zero for vertices in no face."""
+def _area_normals(V, F) -> np.ndarray:
+    """Each vertex's sum of its faces' normals, 2 x area long (n, 3)."""
     fn = face_normals(V, F, normalize=False)
     corners = np.asarray(F).T.ravel()  # each face's normal goes to its three corners (bincount: no np.add.at)
-    vn = np.stack([np.bincount(corners, weights=np.tile(fn[:, c], 3), minlength=len(V)) for c in range(3)], axis=1)
-    norm = np.linalg.norm(vn, axis=1, keepdims=True)
-    return np.divide(vn, norm, out=np.zeros_like(vn), where=norm > 0)
+    return np.stack([np.bincount(corners, weights=np.tile(fn[:, c], 3), minlength=len(V)) for c in range(3)], axis=1)
+
+
+def _unit_rows(X: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(X, axis=1, keepdims=True)
+    return np.divide(X, norm, out=np.zeros_like(X), where=norm > 0)
+
+
+def vertex_normals(V, F) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3); zero for vertices in no face."""
+    return _unit_rows(_area_normals(V, F))
+
+
+def _adjacency(F, n: int):
+    """Vertex adjacency (n, n), CSR: for each edge of triangles F, how many triangles have it (1 on
+    the boundary, 2 inside)."""
+    import scipy.sparse as sp
+
+    F = np.asarray(F, dtype=np.int64)
+    i = np.concatenate([F[:, 0], F[:, 1], F[:, 2], F[:, 1], F[:, 2], F[:, 0]])
+    j = np.concatenate([F[:, 1], F[:, 2], F[:, 0], F[:, 0], F[:, 1], F[:, 2]])
+    return sp.csr_matrix((np.ones(len(i)), (i, j)), shape=(n, n))  # duplicates summed: the counts
+
+
+def surface_noise(V, F) -> float:
+    """How rough a mesh is at its own resolution, as a fraction of its median edge length.
+
+    Each vertex's height above the mean of its neighbours, along its normal, measures the surface's
+    curvature plus its noise. Curvature changes little from one vertex to the next, noise does not,
+    so what is left after subtracting the neighbours' mean height is the noise: the median of its
+    size over the vertices away from the boundary reads about ``sigma / edge`` for Gaussian vertex
+    noise of standard deviation ``sigma``. It is in edge lengths because that is what sets how far
+    the noise turns the normals. 0 for a mesh without interior vertices.
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+    F : (m, 3) array_like of int
+
+    Returns
+    -------
+    float
+    """
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    n = len(V)
+    A = _adjacency(F, n)
+    rows = np.repeat(np.arange(n), np.diff(A.indptr))
+    inner = np.diff(A.indptr) > 0
+    inner[rows[A.data == 1]] = False  # on a boundary edge
+    A.data[:] = 1.0
+    inner &= (A @ (~inner).astype(float)) == 0  # the boundary's neighbours have one-sided rings
+    if not inner.any():
+        return 0.0
+    degree = np.maximum(np.diff(A.indptr), 1).astype(float)
+    height = np.einsum("ij,ij->i", V - (A @ V) / degree[:, None], vertex_normals(V, F))
+    rough = np.abs(height - (A @ height) / degree)[inner]
+    edge = float(np.median(np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)))  # each edge about twice
+    return float(np.median(rough) / edge) if edge > 0 else 0.0
+
+
+def smoothed_vertex_normals(V, F, rings: int) -> np.ndarray:
+    """Unit vertex normals (n, 3) from the area-weighted face normals summed over ``rings`` rings of
+    neighbours (repeated 1-ring sums, each vertex counting itself); ``rings=0`` gives
+    :func:`vertex_normals`."""
+    import scipy.sparse as sp
+
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    vn = _area_normals(V, F)
+    if rings > 0:
+        A = _adjacency(F, len(V))
+        A.data[:] = 1.0
+        A = A + sp.identity(len(V), format="csr")
+        for _ in range(rings):
+            vn = A @ vn
+    return _unit_rows(vn)
 
 
 def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -226,6 +306,23 @@ class Mesh:
             vn.flags.writeable = False
             self._cache["vertex_normals"] = vn
         return self._cache["vertex_normals"]
+
+    def surface_noise(self) -> float:
+        """:func:`surface_noise` of this mesh (cached)."""
+        if "surface_noise" not in self._cache:
+            self._cache["surface_noise"] = surface_noise(self.V, self.F)
+        return self._cache["surface_noise"]
+
+    def matching_normals(self) -> np.ndarray:
+        """The normals the fit compares with, (n, 3): :meth:`vertex_normals`, or on a noisy mesh
+        (:meth:`surface_noise` above :data:`NOISY`) the normals averaged over :data:`NOISY_RINGS`
+        rings, so that the noise does not turn them (cached)."""
+        if "matching_normals" not in self._cache:
+            vn = (smoothed_vertex_normals(self.V, self.F, NOISY_RINGS) if self.surface_noise() > NOISY
+                  else self.vertex_normals())
+            vn.flags.writeable = False
+            self._cache["matching_normals"] = vn
+        return self._cache["matching_normals"]
 
     def bounding_box_diagonal(self) -> float:
         """Length of the axis-aligned bounding box diagonal."""

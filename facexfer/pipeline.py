@@ -21,7 +21,7 @@ from .generic import GenericModel
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_mesh
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
-from .mesh import Mesh
+from .mesh import NOISY, NOISY_RINGS, Mesh
 from .progress import as_progress
 from .transfer import DeformationTransfer, generic_anchors, transfer_generic_expressions
 
@@ -185,6 +185,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     if unknown:
         raise FacexferError(f"unknown expressions {', '.join(unknown)}; the generic has "
                             f"{', '.join(generic.expression_names)}")
+    if target.surface_noise() > NOISY:  # said, since it changes the normals every stage compares with
+        prog.say(f"the target is noisy ({target.surface_noise():.3f} of an edge length, above {NOISY}): its "
+                 f"normals are averaged over {NOISY_RINGS} rings")
     # 1. landmarks
     with prog.stage("landmarks (first pass)"):
         if landmarks is None:

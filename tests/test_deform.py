@@ -375,3 +375,17 @@ def test_where_a_cut_target_has_no_data_nothing_pulls(ict_generic, weight):
     schedule = dataclasses.replace(Schedule.default(), coarse_normal_weight=weight)
     r = fit(g, cut, g.landmark_positions(), schedule=schedule)
     assert np.abs(r.mesh.V - V).max() <= 1e-9 * np.abs(V).max()
+
+
+def test_the_fit_compares_with_a_noisy_targets_averaged_normals(ict_generic):
+    import facexfer.deform as deform
+    from facexfer.mesh import NOISY
+
+    V = ict_generic.neutral.V
+    edge = np.median(np.linalg.norm(V[ict_generic.neutral.F[:, 0]] - V[ict_generic.neutral.F[:, 1]], axis=1))
+    noisy = Mesh(V + 0.15 * edge * np.random.default_rng(3).standard_normal(V.shape), ict_generic.neutral.F)
+    assert noisy.surface_noise() > NOISY
+    assert not np.allclose(noisy.matching_normals(), noisy.vertex_normals())
+    assert deform._target_index(noisy).vertex_normals is noisy.matching_normals()
+    clean = ict_generic.neutral
+    assert deform._target_index(clean).vertex_normals is clean.vertex_normals()

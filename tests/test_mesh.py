@@ -144,3 +144,61 @@ def test_closest_on_segments_by_hand():
     # broadcasting: every point against two segments at once
     Q = closest_on_segments(P[:, None], np.array([A, A + [0, 0, 1]])[None], np.array([B, B + [0, 0, 1]])[None])
     assert Q.shape == (4, 2, 3) and np.allclose(Q[:, 1], closest_on_segments(P, A, B) + [0, 0, 1])
+
+
+def _flat_grid(n=40):
+    x, y = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    V = np.column_stack([x.ravel(), y.ravel(), np.zeros(n * n)])
+    F = [[j * n + i, j * n + i + 1, (j + 1) * n + i + 1] for j in range(n - 1) for i in range(n - 1)]
+    F += [[j * n + i, (j + 1) * n + i + 1, (j + 1) * n + i] for j in range(n - 1) for i in range(n - 1)]
+    return V, np.array(F, dtype=np.int64)
+
+
+def _sphere(subdivisions=4):
+    import igl
+
+    V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
+    F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    V, F = igl.upsample(V, F, subdivisions)
+    return V / np.linalg.norm(V, axis=1, keepdims=True), F.astype(np.int64)
+
+
+def test_surface_noise_reads_the_noise_in_edge_lengths_not_the_curvature():
+    from facexfer.mesh import surface_noise
+
+    V, F = _flat_grid()  # edge length 1 (the diagonals are longer, the median is 1)
+    assert surface_noise(V, F) == 0.0
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal(len(V))
+    readings = [surface_noise(V + np.c_[0 * noise, 0 * noise, s * noise], F) for s in (0.02, 0.04, 0.08)]
+    assert np.allclose(np.array(readings) / readings[0], [1, 2, 4], rtol=0.05)  # linear in the noise
+    assert 0.5 * 0.04 < readings[1] < 1.5 * 0.04  # and about sigma / edge
+    S, G = _sphere()  # curved but clean: far below a noisy reading, and the same at any size
+    assert surface_noise(S, G) < 0.002
+    assert surface_noise(1000.0 * S, G) == pytest.approx(surface_noise(S, G), rel=1e-9)
+
+
+def test_smoothed_normals_zero_rings_are_the_vertex_normals_and_more_rings_undo_noise():
+    from facexfer.mesh import smoothed_vertex_normals, vertex_normals
+
+    S, F = _sphere()
+    np.testing.assert_array_equal(smoothed_vertex_normals(S, F, 0), vertex_normals(S, F))
+    noisy = S * (1 + 0.01 * np.random.default_rng(1).standard_normal((len(S), 1)))
+    angle = lambda N: np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", N, S), -1, 1)))  # S: true normals
+    plain, smoothed = angle(vertex_normals(noisy, F)), angle(smoothed_vertex_normals(noisy, F, 2))
+    assert np.median(smoothed) < 0.5 * np.median(plain)
+    assert np.allclose(np.linalg.norm(smoothed_vertex_normals(noisy, F, 2), axis=1), 1.0)
+
+
+def test_matching_normals_are_the_vertex_normals_unless_the_mesh_is_noisy():
+    from facexfer.mesh import NOISY, NOISY_RINGS, smoothed_vertex_normals
+
+    S, F = _sphere()
+    clean = Mesh(S, F)
+    assert clean.surface_noise() < NOISY
+    assert clean.matching_normals() is clean.vertex_normals()
+    edge = np.linalg.norm(S[F[0, 0]] - S[F[0, 1]])
+    noisy = Mesh(S * (1 + 0.1 * edge * np.random.default_rng(2).standard_normal((len(S), 1))), F)
+    assert noisy.surface_noise() > NOISY
+    np.testing.assert_allclose(noisy.matching_normals(), smoothed_vertex_normals(noisy.V, F, NOISY_RINGS))
+    assert not noisy.matching_normals().flags.writeable

@@ -194,3 +194,17 @@ def test_a_target_read_from_a_file_is_named_when_it_cannot_hold_the_landmarks(ic
         facexfer.transfer(ict_generic, path)
     with pytest.raises(LandmarkError, match=r"^target has only 4 vertices"):
         facexfer.transfer(ict_generic, tet)
+
+
+def test_a_noisy_target_is_said_to_be_noisy_and_still_gets_its_expressions(ict_generic, capsys):
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    edge = np.median(np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1))
+    noisy = Mesh(V + 0.15 * edge * np.random.default_rng(5).standard_normal(V.shape), F)
+    r = facexfer.transfer(g, noisy, expressions=["jawOpen"], landmarks=g.landmark_positions(), progress=True)
+    said = capsys.readouterr().err
+    assert "the target is noisy" in said and "averaged over 2 rings" in said
+    error = metrics.relative_l2(r.expressions["jawOpen"] - noisy.V, g.expressions["jawOpen"] - V)
+    assert error < 0.1, error
+    facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions(), progress=True)
+    assert "noisy" not in capsys.readouterr().err
