@@ -44,7 +44,7 @@ PAPER = {"seconds": "120-180 s per individual (2.2 GHz Core 2 Duo, ~3.8k vertice
 # -- the suite ---------------------------------------------------------------
 
 def suite() -> list[synth.Spec]:
-    """The full benchmark suite: 35 individuals, every variation, each tagged with its row.
+    """The full benchmark suite: 36 individuals, every variation, each tagged with its row.
 
     Every target is re-triangulated (about 20k vertices) unless its row is about topology: a target
     that kept the generic's own tessellation would hand vertex-matching methods the answer.
@@ -77,6 +77,8 @@ def suite() -> list[synth.Spec]:
         out.append(S(f"m-{i}", seed=1100 + i, unit="m", rotation_deg=20.0, translation=(0.3, 1.6, 0.1), row="metres"))
     for i in range(2):
         out.append(S(f"noisy-{i}", seed=1200 + i, noise=0.01, row="noisy"))
+    for i in range(2):  # above mesh.NOISY, where the normals are averaged
+        out.append(S(f"noisier-{i}", seed=1210 + i, noise=0.02, row="noisy, twice the noise"))
     for i in range(2):
         out.append(S(f"holed-{i}", seed=1300 + i, holes=3, row="holes"))
     for i in range(2):

@@ -14,8 +14,9 @@ __all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_no
            "surface_noise", "smoothed_vertex_normals", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
-#: 0.005-0.032; Gaussian vertex noise of 1% of the eye width on a 20k-vertex head 0.078-0.089).
-NOISY = 0.05
+#: 0.005-0.032; Gaussian vertex noise of 1% of the eye width 0.06-0.09, of 2% 0.11-0.16: averaging
+#: the normals paid off at 2%, not at 1%, docs/method.md).
+NOISY = 0.1
 
 #: Rings over which :meth:`Mesh.matching_normals` averages the normals of a noisy mesh.
 NOISY_RINGS = 2

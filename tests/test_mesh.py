@@ -198,7 +198,7 @@ def test_matching_normals_are_the_vertex_normals_unless_the_mesh_is_noisy():
     assert clean.surface_noise() < NOISY
     assert clean.matching_normals() is clean.vertex_normals()
     edge = np.linalg.norm(S[F[0, 0]] - S[F[0, 1]])
-    noisy = Mesh(S * (1 + 0.1 * edge * np.random.default_rng(2).standard_normal((len(S), 1))), F)
+    noisy = Mesh(S * (1 + 0.2 * edge * np.random.default_rng(2).standard_normal((len(S), 1))), F)
     assert noisy.surface_noise() > NOISY
     np.testing.assert_allclose(noisy.matching_normals(), smoothed_vertex_normals(noisy.V, F, NOISY_RINGS))
     assert not noisy.matching_normals().flags.writeable
