@@ -367,8 +367,10 @@ class _TargetIndex:
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
         self.boundary = boundary_vertices(self.F, len(self.V))
-        self.face_normals = face_normals(self.V, self.F)
         self.vertex_normals = target.matching_normals()  # averaged further on a noisy target
+        # a noisy target's 60 degree test of exact closest points: the averaged normals of the face's corners
+        self.face_normals = (_unit(self.vertex_normals[self.F].sum(axis=1)) if target.is_noisy()
+                             else face_normals(self.V, self.F))
         self._area = self._kd = self._segments = None
         self._kd6 = (None, None)
         self._near_boundary = None

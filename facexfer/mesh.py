@@ -14,7 +14,7 @@ __all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_no
            "surface_noise", "smoothed_vertex_normals", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
-#: 0.005-0.032; Gaussian vertex noise of 1% of the eye width 0.06-0.09, of 2% 0.11-0.16: averaging
+#: 0.005-0.031; Gaussian vertex noise of 1% of the eye width 0.057-0.087, of 2% 0.107-0.153: averaging
 #: the normals paid off at 2%, not at 1%, docs/method.md).
 NOISY = 0.1
 
@@ -154,18 +154,21 @@ def surface_noise(V, F) -> float:
     Each vertex's height above the mean of its neighbours, along its normal, measures the surface's
     curvature plus its noise. Curvature changes little from one vertex to the next, noise does not,
     so what is left after subtracting the neighbours' mean height is the noise: the median of its
-    size over the vertices away from the boundary reads about ``sigma / edge`` for Gaussian vertex
-    noise of standard deviation ``sigma``. It is in edge lengths because that is what sets how far
-    the noise turns the normals. 0 for a mesh without interior vertices.
+    size over the vertices at least two rings from the boundary reads about ``sigma / edge`` for
+    Gaussian vertex noise of standard deviation ``sigma``. It is in edge lengths because that is what
+    sets how far the noise turns the normals.
 
     Parameters
     ----------
     V : (n, 3) array_like of float
+        Vertex positions.
     F : (m, 3) array_like of int
+        Triangles (any corner order: the reading does not depend on it).
 
     Returns
     -------
     float
+        The roughness in median edge lengths; 0 when no vertex is two rings from the boundary.
     """
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
     n = len(V)
@@ -180,16 +183,34 @@ def surface_noise(V, F) -> float:
     degree = np.maximum(np.diff(A.indptr), 1).astype(float)
     height = np.einsum("ij,ij->i", V - (A @ V) / degree[:, None], vertex_normals(V, F))
     rough = np.abs(height - (A @ height) / degree)[inner]
-    edge = float(np.median(np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)))  # each edge about twice
+    edge = float(np.median(np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2)))  # inner edges twice
     return float(np.median(rough) / edge) if edge > 0 else 0.0
 
 
 def smoothed_vertex_normals(V, F, rings: int) -> np.ndarray:
-    """Unit vertex normals (n, 3) from the area-weighted face normals summed over ``rings`` rings of
-    neighbours (repeated 1-ring sums, each vertex counting itself); ``rings=0`` gives
-    :func:`vertex_normals`."""
+    """Vertex normals averaged over ``rings`` rings of neighbours.
+
+    The area-weighted face normals at each vertex are summed, then summed again over each vertex's
+    1-ring (itself included) ``rings`` times, and normalised.
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+        Vertex positions.
+    F : (m, 3) array_like of int
+        Triangles.
+    rings : int
+        At least 0; 0 gives :func:`vertex_normals`.
+
+    Returns
+    -------
+    (n, 3) ndarray of float64
+        Unit normals; zero for vertices in no face.
+    """
     import scipy.sparse as sp
 
+    if isinstance(rings, bool) or not isinstance(rings, (int, np.integer)) or rings < 0:
+        raise ValueError(f"rings must be an integer of at least 0; got {rings!r}")
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
     vn = _area_normals(V, F)
     if rings > 0:
@@ -314,13 +335,16 @@ class Mesh:
             self._cache["surface_noise"] = surface_noise(self.V, self.F)
         return self._cache["surface_noise"]
 
+    def is_noisy(self) -> bool:
+        """Whether :meth:`surface_noise` is above :data:`NOISY`."""
+        return self.surface_noise() > NOISY
+
     def matching_normals(self) -> np.ndarray:
         """The normals the fit compares with, (n, 3): :meth:`vertex_normals`, or on a noisy mesh
         (:meth:`surface_noise` above :data:`NOISY`) the normals averaged over :data:`NOISY_RINGS`
         rings, so that the noise does not turn them (cached)."""
         if "matching_normals" not in self._cache:
-            vn = (smoothed_vertex_normals(self.V, self.F, NOISY_RINGS) if self.surface_noise() > NOISY
-                  else self.vertex_normals())
+            vn = smoothed_vertex_normals(self.V, self.F, NOISY_RINGS) if self.is_noisy() else self.vertex_normals()
             vn.flags.writeable = False
             self._cache["matching_normals"] = vn
         return self._cache["matching_normals"]

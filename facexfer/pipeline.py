@@ -185,7 +185,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     if unknown:
         raise FacexferError(f"unknown expressions {', '.join(unknown)}; the generic has "
                             f"{', '.join(generic.expression_names)}")
-    if target.surface_noise() > NOISY:  # said, since it changes the normals every stage compares with
+    if target.is_noisy():  # said, since it changes the normals every stage compares with
         prog.say(f"the target is noisy ({target.surface_noise():.3f} of an edge length, above {NOISY}): its "
                  f"normals are averaged over {NOISY_RINGS} rings")
     # 1. landmarks

@@ -386,6 +386,11 @@ def test_the_fit_compares_with_a_noisy_targets_averaged_normals(ict_generic):
     noisy = Mesh(V + 0.15 * edge * np.random.default_rng(3).standard_normal(V.shape), ict_generic.neutral.F)
     assert noisy.surface_noise() > NOISY
     assert not np.allclose(noisy.matching_normals(), noisy.vertex_normals())
-    assert deform._target_index(noisy).vertex_normals is noisy.matching_normals()
+    index = deform._target_index(noisy)
+    assert index.vertex_normals is noisy.matching_normals()
+    corners = noisy.matching_normals()[noisy.F].sum(axis=1)  # the exact closest points' 60 degree test
+    np.testing.assert_allclose(index.face_normals, corners / np.linalg.norm(corners, axis=1, keepdims=True))
     clean = ict_generic.neutral
-    assert deform._target_index(clean).vertex_normals is clean.vertex_normals()
+    index = deform._target_index(clean)
+    assert index.vertex_normals is clean.vertex_normals()
+    np.testing.assert_array_equal(index.face_normals, clean.face_normals())

@@ -176,6 +176,10 @@ def test_surface_noise_reads_the_noise_in_edge_lengths_not_the_curvature():
     S, G = _sphere()  # curved but clean: far below a noisy reading, and the same at any size
     assert surface_noise(S, G) < 0.002
     assert surface_noise(1000.0 * S, G) == pytest.approx(surface_noise(S, G), rel=1e-9)
+    # the order in which a face lists its corners does not matter
+    noisy = V + np.c_[0 * noise, 0 * noise, 0.04 * noise]
+    assert surface_noise(noisy, np.roll(F, 1, axis=1)) == pytest.approx(readings[1], rel=1e-12)
+    assert surface_noise(noisy, F[:, ::-1]) == pytest.approx(readings[1], rel=1e-12)
 
 
 def test_smoothed_normals_zero_rings_are_the_vertex_normals_and_more_rings_undo_noise():
@@ -188,6 +192,9 @@ def test_smoothed_normals_zero_rings_are_the_vertex_normals_and_more_rings_undo_
     plain, smoothed = angle(vertex_normals(noisy, F)), angle(smoothed_vertex_normals(noisy, F, 2))
     assert np.median(smoothed) < 0.5 * np.median(plain)
     assert np.allclose(np.linalg.norm(smoothed_vertex_normals(noisy, F, 2), axis=1), 1.0)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="rings must be an integer of at least 0"):
+            smoothed_vertex_normals(S, F, bad)
 
 
 def test_matching_normals_are_the_vertex_normals_unless_the_mesh_is_noisy():
@@ -196,9 +203,9 @@ def test_matching_normals_are_the_vertex_normals_unless_the_mesh_is_noisy():
     S, F = _sphere()
     clean = Mesh(S, F)
     assert clean.surface_noise() < NOISY
-    assert clean.matching_normals() is clean.vertex_normals()
+    assert clean.matching_normals() is clean.vertex_normals() and not clean.is_noisy()
     edge = np.linalg.norm(S[F[0, 0]] - S[F[0, 1]])
-    noisy = Mesh(S * (1 + 0.2 * edge * np.random.default_rng(2).standard_normal((len(S), 1))), F)
-    assert noisy.surface_noise() > NOISY
+    noisy = Mesh(S * (1 + 0.3 * edge * np.random.default_rng(2).standard_normal((len(S), 1))), F)
+    assert noisy.surface_noise() > NOISY and noisy.is_noisy()
     np.testing.assert_allclose(noisy.matching_normals(), smoothed_vertex_normals(noisy.V, F, NOISY_RINGS))
     assert not noisy.matching_normals().flags.writeable
