@@ -52,7 +52,7 @@ import scipy.sparse as sp
 from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles,
                        closest_points, fit_similarity, interpolate, onto_vertex_planes)
-from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals, vertex_normals
+from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, edge_counts, face_normals, vertex_normals
 from .solver import CholeskySolver
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
@@ -915,10 +915,6 @@ def _updates(model: DeformableModel, X, w, iterations: int, schedule: Schedule) 
 def _bary(P, mesh, faces):
     b = np.clip(barycentric(P, mesh, faces), 0, 1)
     return b / np.maximum(b.sum(axis=1, keepdims=True), 1e-300)
-
-
-def _unit(n):
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def _turn(r, a, b):

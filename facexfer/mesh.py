@@ -110,14 +110,17 @@ def _check_manifold_edges(F: np.ndarray, source: str | None) -> None:
                             f"first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces")
 
 
+def _unit(X: np.ndarray) -> np.ndarray:
+    """Rows of X (k, 3) scaled to unit length; zero rows stay zero."""
+    return X / np.maximum(np.linalg.norm(X, axis=1, keepdims=True), 1e-300)
+
+
 def face_normals(V, F, normalize: bool = True) -> np.ndarray:
     """Normals (m, 3) of triangles F of vertices V, right-handed; unnormalised ones are 2 x area long."""
     V = np.asarray(V)
     F = np.asarray(F)
     n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    if normalize:
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-    return n
+    return _unit(n) if normalize else n
 
 
 def _area_normals(V, F) -> np.ndarray:
@@ -127,14 +130,9 @@ def _area_normals(V, F) -> np.ndarray:
     return np.stack([np.bincount(corners, weights=np.tile(fn[:, c], 3), minlength=len(V)) for c in range(3)], axis=1)
 
 
-def _unit_rows(X: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(X, axis=1, keepdims=True)
-    return np.divide(X, norm, out=np.zeros_like(X), where=norm > 0)
-
-
 def vertex_normals(V, F) -> np.ndarray:
     """Area-weighted unit vertex normals (n, 3); zero for vertices in no face."""
-    return _unit_rows(_area_normals(V, F))
+    return _unit(_area_normals(V, F))
 
 
 def _adjacency(F, n: int):
@@ -219,7 +217,7 @@ def smoothed_vertex_normals(V, F, rings: int) -> np.ndarray:
         A = A + sp.identity(len(V), format="csr")
         for _ in range(rings):
             vn = A @ vn
-    return _unit_rows(vn)
+    return _unit(vn)
 
 
 def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
