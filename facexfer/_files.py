@@ -110,6 +110,12 @@ def check_not_inside(output: str | os.PathLike, *inputs) -> None:
                               f"folder as a whole, so give another folder")
 
 
+def _through_link(path: Path) -> Path:
+    """Where a write to ``path`` goes: the file or folder a symbolic link points to, so that the link is
+    kept and the results land where it leads (replacing the link itself would leave them beside it)."""
+    return path.resolve() if path.is_symlink() else path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
     """Yield a temporary path beside ``path``; move it into place only on success.
@@ -117,7 +123,7 @@ def atomic_path(path: str | os.PathLike):
     The temporary file keeps the final suffix so that writers which choose a
     format by file name see the right one.
     """
-    path = check_output_file(path)
+    path = _through_link(check_output_file(path))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + "".join(path.suffixes),
@@ -145,7 +151,7 @@ def atomic_folder(path: str | os.PathLike):
     files; it must be empty or hold only what facexfer wrote there (:func:`check_output_folder`: listed in
     its :data:`MARKER`), so that nothing else is ever deleted.
     """
-    path = check_output_folder(path)
+    path = _through_link(check_output_folder(path))
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))

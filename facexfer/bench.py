@@ -242,6 +242,12 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
         "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + pipe[n], F, locate, ind.w_eye),
         "flipped_or_degenerate": int(sum(metrics.degenerate_triangles(result.expressions[n], F) for n in names))}
     rec["transfer"]["pipeline"]["mean_rel_l2"] = float(np.mean(list(rec["transfer"]["pipeline"]["rel_l2"].values())))
+    # the same fitted generic's displacements carried to the target by the true correspondence instead of the
+    # pipeline's own: what is left is the transfer on the fitted shape; the difference is where the fit put
+    # the target's points along the surface
+    sampled = sampled_at_truth(ind, {n: result.generic_expressions[n] for n in names}, truth)
+    rec["transfer"]["pipeline"]["true_correspondence"] = {"rel_l2": sampled,
+                                                          "mean_rel_l2": float(np.mean(list(sampled.values())))}
 
     # contacts kept (transfer(..., contacts=True), off by default): the oracle, the pipeline as users get it,
     # and the pipeline given the true landmarks
@@ -259,6 +265,16 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
             "mean_rel_l2": float(np.mean(errors)),
             "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + D[n], F, locate, ind.w_eye)}
     return rec
+
+
+def sampled_at_truth(ind: synth.Individual, displacements: dict, truth: dict) -> dict:
+    """name -> relative L2 error of fitted-generic displacements (n, 3) carried to the target's vertices by
+    the individual's true correspondence (``Individual.to_target``) instead of the pipeline's own.
+
+    It splits the pipeline's error in two: what remains here comes from the transfer on the fitted shape;
+    the rest of the pipeline's error comes from where the dense correspondence samples those displacements.
+    """
+    return {n: metrics.relative_l2(ind.to_target(D), truth[n]) for n, D in displacements.items()}
 
 
 def _flipped(fitted, generic) -> int:
@@ -525,15 +541,18 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
 
         def jaw(fs):
             return _num(_mean([f.get("jaw_opening") for f in fs]))
+        sampled = [r["transfer"]["pipeline"].get("true_correspondence") for r in recs]
         body.append([row, _pct(_mean([r["transfer"]["naive"]["mean_rel_l2"] for r in recs])),
                      _pct(_mean([r["transfer"]["oracle"]["mean_rel_l2"] for r in recs])),
                      _pct(_mean([r["transfer"]["pipeline"]["mean_rel_l2"] for r in recs])),
+                     ABSENT if None in sampled else _pct(_mean([s["mean_rel_l2"] for s in sampled])),
                      _eyelid(naive_f), _eyelid(oracle_f), _eyelid(ict_f), _eyelid(pipe_f),
                      jaw(naive_f), jaw(oracle_f), jaw(ict_f), jaw(pipe_f)])
     out.append((f"Transfer: expression error (relative L2 of displacement against the ICT composition) and "
                 f"functional checks (generic: eyelid ratio {ref['eyelid_ratio_L']:.3f}/{ref['eyelid_ratio_R']:.3f}, "
                 f"jaw opening {ref['jaw_opening']:.2f} w_eye)",
-                ["row", "naive: error", "oracle: error", "pipeline: error", "naive: eyelid ratio",
+                ["row", "naive: error", "oracle: error", "pipeline: error",
+                 "pipeline's transfer at the true correspondence: error", "naive: eyelid ratio",
                  "oracle: eyelid ratio", "ICT composition: eyelid ratio", "pipeline: eyelid ratio",
                  "naive: jaw", "oracle: jaw", "ICT composition: jaw", "pipeline: jaw"], body))
 

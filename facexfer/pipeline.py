@@ -181,10 +181,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     source, target = target, _as_mesh(target)
     names = (generic.expression_names if expressions is None else
              [expressions] if isinstance(expressions, str) else list(expressions))
-    unknown = [n for n in names if n not in generic.expressions]
-    if unknown:
-        raise FacexferError(f"unknown expressions {', '.join(unknown)}; the generic has "
-                            f"{', '.join(generic.expression_names)}")
+    _check_expression_names(names, generic.expression_names)
     if target.is_noisy():  # said, since it changes the normals every stage compares with
         prog.say(f"the target is noisy ({target.surface_noise():.3f} of an edge length, above {NOISY}): its "
                  f"normals are averaged over {NOISY_RINGS} rings")
@@ -231,6 +228,25 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     return TransferResult(target=target, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic)
+
+
+def _check_expression_names(names, known) -> None:
+    """Raise FacexferError naming each unknown expression with the known names closest to it (a case or
+    spelling slip is the usual cause), and how many the generic has."""
+    import difflib
+
+    unknown = [n for n in names if n not in known]
+    if not unknown:
+        return
+    by_case = {k.lower(): k for k in known}
+    said = []
+    for n in unknown:
+        close = ([by_case[n.lower()]] if n.lower() in by_case else
+                 difflib.get_close_matches(n, known, n=3, cutoff=0.6))
+        said.append(f"{n!r}" + (f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""))
+    shown = ", ".join(known[:6]) + (", ..." if len(known) > 6 else "")
+    raise FacexferError(f"unknown expression{'s' if len(unknown) > 1 else ''} {', '.join(said)}; the generic has "
+                        f"{len(known)}: {shown} (GenericModel.expression_names lists them all)")
 
 
 def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:

@@ -39,6 +39,8 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
         assert 0 < ideal["median"] < 0.5 and len(ideal["per_landmark"]) == 20
         assert rec["transfer"]["oracle"]["mean_rel_l2"] < rec["transfer"]["naive"]["mean_rel_l2"]
         assert rec["seconds"]["synth"] > 0
+        split = rec["transfer"]["pipeline"]["true_correspondence"]
+        assert set(split["rel_l2"]) == set(rec["transfer"]["pipeline"]["rel_l2"]) and 0 < split["mean_rel_l2"] < 1
         kept = rec["transfer"]["contacts"]
         assert set(kept) == {"oracle", "pipeline", "pipeline_true_landmarks"}
         assert all(0 < k["mean_rel_l2"] < 1 and "eyelid_ratio_L" in k["functional"] for k in kept.values())
@@ -52,6 +54,20 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
     assert "](benchmarks_landmarks.png)" in page
     chart = np.asarray(Image.open(tmp_path / "benchmarks_landmarks.png").convert("L"))
     assert chart.shape[0] > 300 and chart.std() > 10  # drawn, not blank
+
+
+def test_the_transfer_at_the_true_correspondence_is_measured_against_the_truth(ict_dir):
+    from facexfer import synth
+
+    ind = synth.make_individual(synth.Spec("s", seed=5, remesh="decimate", vertices=2000), synth.Source.from_ict(ict_dir))
+    names = ["jawOpen", "eyeBlink_L"]
+    truth = {n: ind.expression_displacement(n) for n in names}
+    rest = ind.pose.apply(ind.individual)
+    exact = {n: ind.generic_truth_expression(n) - rest for n in names}  # the truth, in the generic's topology
+    assert all(e < 1e-12 for e in bench.sampled_at_truth(ind, exact, truth).values())
+    for scale in (0.0, 0.5, 2.0):  # carried linearly: a scaled truth is off by |1 - scale|
+        errors = bench.sampled_at_truth(ind, {n: scale * D for n, D in exact.items()}, truth)
+        assert np.allclose(list(errors.values()), abs(1 - scale))
 
 
 def test_report_rewrites_the_page_from_json(tmp_path):

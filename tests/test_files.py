@@ -114,3 +114,21 @@ def test_a_dangling_link_is_refused(tmp_path):
     (tmp_path / "link").symlink_to(tmp_path / "nowhere")
     with pytest.raises(OutputError, match="is a symbolic link to nothing"):
         check_output_folder(tmp_path / "link")
+
+
+def test_a_linked_output_folder_or_file_is_written_where_the_link_leads(tmp_path):
+    (tmp_path / "disk").mkdir()
+    (tmp_path / "out").symlink_to(tmp_path / "disk")
+    _write(tmp_path / "out", "first.txt")
+    _write(tmp_path / "out", "second.txt")  # replaced as a whole, still through the link
+    assert (tmp_path / "out").is_symlink() and (tmp_path / "out").resolve() == (tmp_path / "disk").resolve()
+    assert sorted(p.name for p in (tmp_path / "disk").iterdir()) == [MARKER, "second.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["disk", "out"]  # no temporary or old folder left
+    (tmp_path / "disk" / "mine.txt").write_text("mine")  # the folder it leads to is guarded as any other
+    with pytest.raises(OutputError, match=r"holds files facexfer did not write \(1: mine\.txt\)"):
+        _write(tmp_path / "out")
+    (tmp_path / "real.txt").write_text("old")
+    (tmp_path / "file.txt").symlink_to(tmp_path / "real.txt")
+    with atomic_path(tmp_path / "file.txt") as tmp:
+        tmp.write_text("new")
+    assert (tmp_path / "file.txt").is_symlink() and (tmp_path / "real.txt").read_text() == "new"

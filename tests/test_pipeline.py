@@ -150,8 +150,12 @@ def test_glb_is_valid_gltf(tmp_path):
 
 def test_bad_inputs(ict_generic, tmp_path):
     g = ict_generic
-    with pytest.raises(FacexferError, match="unknown expressions frown"):
+    with pytest.raises(FacexferError, match=r"unknown expression 'frown'; the generic has 53: browDown_L, "):
         facexfer.transfer(g, g.neutral, expressions=["frown"])
+    # a case or spelling slip is answered with the names it was probably meant as
+    with pytest.raises(FacexferError, match=r"unknown expressions 'eyeblink_l' \(did you mean 'eyeBlink_L'\?\), "
+                                            r"'jawOpn' \(did you mean 'jawOpen'\?\); the generic has 53"):
+        facexfer.transfer(g, g.neutral, expressions=["jawOpen", "eyeblink_l", "jawOpn"])
     with pytest.raises(FacexferError, match=r"landmarks must have shape \(20, 3\)"):
         facexfer.transfer(g, g.neutral, landmarks=np.zeros((3, 3)))
     with pytest.raises(facexfer.MeshFileError, match="no such file"):
