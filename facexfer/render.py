@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._files import atomic_folder
+from ._files import atomic_folder, check_output_folder
 
 __all__ = ["render_result", "init_headless", "DEFAULT_EXPRESSIONS"]
 
@@ -30,6 +30,11 @@ def init_headless(backend: str = "openGL3_egl"):
         ps.set_program_name("facexfer")
         ps.set_verbosity(0)
         ps.init(backend)
+        # Dear ImGui saves its window layout to imgui.ini in the working folder at exit: pictures have no
+        # layout to keep, and the user's folder should not get a stray file (an empty name turns it off)
+        import polyscope.imgui as gui
+
+        gui.GetIO().IniFilename = ""
         ps.set_ground_plane_mode("none")
         ps.set_window_size(900, 900)
         _started = True
@@ -45,6 +50,7 @@ def render_result(result, folder, expressions=DEFAULT_EXPRESSIONS, backend: str 
 
     Returns the paths written (the folder is replaced atomically).
     """
+    check_output_folder(folder)  # refused before polyscope starts, not after
     ps = init_headless(backend)
     R = result.landmarks.alignment.R
     centre = result.landmarks.positions.mean(axis=0)

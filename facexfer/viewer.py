@@ -206,10 +206,11 @@ def _from_result(result) -> ResultView:
 
 def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "eyeBlink_L", "mouthSmile_L")) -> list:
     """Write every view of a saved result as a PNG into ``out`` (replaced atomically); returns the paths."""
-    from ._files import atomic_folder, check_not_inside
+    from ._files import atomic_folder, check_not_inside, check_output_folder
     from .render import init_headless
 
     check_not_inside(out, folder)
+    check_output_folder(out)  # refused before the result is read and polyscope starts
     rv = load(folder)
     ps = init_headless(backend)
     out = Path(out)

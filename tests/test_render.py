@@ -26,3 +26,25 @@ def test_render_shows_the_face_and_its_expression(ict_generic, tmp_path):
         assert 0.05 < 1 - background.mean() < 0.9  # a mesh fills part of the picture, not all, not none
     changed = np.abs(images[0] - images[1]).max(axis=2) > 0.1
     assert changed.mean() > 0.002  # the open mouth shows
+
+
+def test_pictures_leave_no_window_layout_file_in_the_working_folder(tmp_path):
+    pytest.importorskip("polyscope")
+    import subprocess
+    import sys
+
+    # imgui would write imgui.ini when the process ends, so the pictures are taken in a process of their own
+    code = ("import numpy as np; from facexfer.render import init_headless; ps = init_headless(); "
+            "ps.register_surface_mesh('m', np.eye(3), np.array([[0, 1, 2]])); ps.screenshot('shot.png', False)")
+    subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=True, timeout=300)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["shot.png"]
+
+
+def test_a_refused_picture_folder_is_refused_before_polyscope_starts(tmp_path, monkeypatch):
+    from facexfer import OutputError, render
+
+    (tmp_path / "pics").mkdir()
+    (tmp_path / "pics" / "mine.txt").write_text("mine")
+    monkeypatch.setattr(render, "init_headless", lambda *a: pytest.fail("polyscope started"))
+    with pytest.raises(OutputError, match="holds files facexfer did not write"):
+        render.render_result(None, tmp_path / "pics")
