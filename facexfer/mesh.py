@@ -52,6 +52,10 @@ def _as_faces(F, source: str | None) -> np.ndarray:
         raise _fail(source, f"F must be an integer array of shape (m, 3); got dtype {arr.dtype}")
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise _fail(source, f"F must have shape (m, 3) (triangles); got shape {arr.shape}")
+    if arr.dtype.kind == "u" and arr.size and arr.max() > np.iinfo(np.int64).max:  # would wrap to negative
+        f = int(np.argmax((arr > np.iinfo(np.int64).max).any(axis=1)))
+        raise _fail(source, f"F refers to vertex {int(arr.max())}, beyond any mesh's vertices (indices must be "
+                            f"0 or more and less than the vertex count); first at face {f}: {arr[f].tolist()}")
     return np.ascontiguousarray(arr, dtype=np.int64)
 
 

@@ -65,6 +65,8 @@ def test_bounding_box_diagonal():
     (np.array([[0, 0, 0], [1, 0, 0], [0, np.inf, 0]]), TRI_F, r"NaN or inf coordinates; first at vertex 2"),
     (TRI_V, np.array([[0, -1, 2]]), r"F has negative vertex indices; first at face 0: \[0, -1, 2\]"),
     (TRI_V, np.array([[0, 1, 3]]), r"F refers to vertex 3 but the mesh has only 3 vertices"),
+    (TRI_V, np.array([[0, 1, 2**64 - 1]], dtype=np.uint64),  # not reported as the -1 it would wrap to
+     r"F refers to vertex 18446744073709551615, beyond any mesh's vertices .* first at face 0"),
     (TRI_V, np.array([[0, 1, 1]]), r"1 degenerate faces repeat a vertex; first at face 0: \[0, 1, 1\]"),
     (np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), TRI_F, r"1 degenerate faces have zero area"),
 ])
