@@ -245,7 +245,7 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     # the same fitted generic's displacements carried to the target by the true correspondence instead of the
     # pipeline's own: what is left is the transfer on the fitted shape; the difference is where the fit put
     # the target's points along the surface
-    sampled = sampled_at_truth(ind, {n: result.generic_expressions[n] for n in names}, truth)
+    sampled = sampled_at_truth(ind, result.generic_expressions, truth)
     rec["transfer"]["pipeline"]["true_correspondence"] = {"rel_l2": sampled,
                                                           "mean_rel_l2": float(np.mean(list(sampled.values())))}
 
