@@ -245,9 +245,12 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     # the same fitted generic's displacements carried to the target by the true correspondence instead of the
     # pipeline's own: what is left is the transfer on the fitted shape; the difference is where the fit put
     # the target's points along the surface
-    sampled = sampled_at_truth(ind, result.generic_expressions, truth)
-    rec["transfer"]["pipeline"]["true_correspondence"] = {"rel_l2": sampled,
-                                                          "mean_rel_l2": float(np.mean(list(sampled.values())))}
+    carried = carried_at_truth(ind, result.generic_expressions)
+    sampled = sampled_at_truth(ind, result.generic_expressions, truth, carried)
+    rec["transfer"]["pipeline"]["true_correspondence"] = {
+        "rel_l2": sampled, "mean_rel_l2": float(np.mean(list(sampled.values()))),
+        "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + carried[n], F, locate,
+                                                ind.w_eye)}
 
     # contacts kept (transfer(..., contacts=True), off by default): the oracle, the pipeline as users get it,
     # and the pipeline given the true landmarks
@@ -267,14 +270,54 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     return rec
 
 
-def sampled_at_truth(ind: synth.Individual, displacements: dict, truth: dict) -> dict:
+#: The animator's checks pass within this fraction of the generic's own figure (issue #6).
+FUNCTIONAL_BAND = 0.15
+#: Columns of the functional-bar table: label -> the path of a record's functional checks under "transfer".
+FUNCTIONAL_SOURCES = (("naive", ("naive",)), ("oracle", ("oracle",)), ("ICT composition", ("ict_composition",)),
+                      ("pipeline", ("pipeline",)),
+                      ("pipeline's transfer at the true correspondence", ("pipeline", "true_correspondence")),
+                      ("contacts: oracle", ("contacts", "oracle")), ("contacts: pipeline", ("contacts", "pipeline")),
+                      ("contacts: pipeline, true landmarks", ("contacts", "pipeline_true_landmarks")))
+
+
+def _functional_bar(results) -> list:
+    """Rows of the functional-bar table: how many eyes and jaws pass within FUNCTIONAL_BAND, per source."""
+    ref = results["generic"]["functional"]
+    checks = (("eyelid ratio: eyes", ("eyelid_ratio_L", "eyelid_ratio_R")), ("jaw opening: individuals", ("jaw_opening",)))
+    rows = []
+    for label, keys in checks:
+        cells = [label]
+        for _, path in FUNCTIONAL_SOURCES:
+            passed = total = 0
+            for rec in results["individuals"]:
+                node = rec.get("transfer")
+                for key in path:
+                    node = node.get(key) if isinstance(node, dict) else None
+                found = node.get("functional") if isinstance(node, dict) else None
+                for k in keys:
+                    if isinstance(found, dict) and k in found:
+                        total += 1
+                        passed += abs(found[k] / ref[k] - 1) <= FUNCTIONAL_BAND
+            cells.append(f"{passed} of {total}" if total else ABSENT)
+        rows.append(cells)
+    return rows if any(c != ABSENT for r in rows for c in r[1:]) else []
+
+
+def carried_at_truth(ind: synth.Individual, displacements: dict) -> dict:
+    """name -> fitted-generic displacements (n, 3) carried to the target's vertices (n_target, 3) by the
+    individual's true correspondence (``Individual.to_target``) instead of the pipeline's own."""
+    return {n: ind.to_target(D) for n, D in displacements.items()}
+
+
+def sampled_at_truth(ind: synth.Individual, displacements: dict, truth: dict, carried: dict | None = None) -> dict:
     """name -> relative L2 error of fitted-generic displacements (n, 3) carried to the target's vertices by
-    the individual's true correspondence (``Individual.to_target``) instead of the pipeline's own.
+    the individual's true correspondence (:func:`carried_at_truth`, or ``carried`` if already done).
 
     It splits the pipeline's error in two: what remains here comes from the transfer on the fitted shape;
     the rest of the pipeline's error comes from where the dense correspondence samples those displacements.
     """
-    return {n: metrics.relative_l2(ind.to_target(D), truth[n]) for n, D in displacements.items()}
+    carried = carried_at_truth(ind, displacements) if carried is None else carried
+    return {n: metrics.relative_l2(carried[n], truth[n]) for n in displacements}
 
 
 def _flipped(fitted, generic) -> int:
@@ -547,6 +590,8 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                      _pct(_mean([r["transfer"]["pipeline"]["mean_rel_l2"] for r in recs])),
                      ABSENT if None in sampled else _pct(_mean([s["mean_rel_l2"] for s in sampled])),
                      _eyelid(naive_f), _eyelid(oracle_f), _eyelid(ict_f), _eyelid(pipe_f),
+                     ABSENT if None in sampled or any("functional" not in s for s in sampled)
+                     else _eyelid([s["functional"] for s in sampled]),
                      jaw(naive_f), jaw(oracle_f), jaw(ict_f), jaw(pipe_f)])
     out.append((f"Transfer: expression error (relative L2 of displacement against the ICT composition) and "
                 f"functional checks (generic: eyelid ratio {ref['eyelid_ratio_L']:.3f}/{ref['eyelid_ratio_R']:.3f}, "
@@ -554,7 +599,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                 ["row", "naive: error", "oracle: error", "pipeline: error",
                  "pipeline's transfer at the true correspondence: error", "naive: eyelid ratio",
                  "oracle: eyelid ratio", "ICT composition: eyelid ratio", "pipeline: eyelid ratio",
-                 "naive: jaw", "oracle: jaw", "ICT composition: jaw", "pipeline: jaw"], body))
+                 "pipeline's transfer at the true correspondence: eyelid ratio", "naive: jaw", "oracle: jaw", "ICT composition: jaw", "pipeline: jaw"], body))
 
     body = []
     for row, recs in rows.items():
@@ -569,6 +614,12 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         out.append(("Transfer with the contacts kept (transfer(..., contacts=True), off by default): error and eyelid "
                     "ratio", ["row", "oracle: error", "eyelid ratio", "pipeline: error", "eyelid ratio",
                               "pipeline, true landmarks: error", "eyelid ratio"], body))
+
+    bar = _functional_bar(results)
+    if bar:
+        out.append((f"Functional checks against the bar (within {FUNCTIONAL_BAND:.0%} of the generic's eyelid ratio and "
+                    "jaw opening), counted eye by eye and individual by individual over every row",
+                    ["check"] + [label for label, _ in FUNCTIONAL_SOURCES], bar))
 
     if results.get("scans"):
         sec = lambda r, key: _num(r["seconds"].get(key), "{:.2f}")

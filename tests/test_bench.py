@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from facexfer import bench
+from facexfer import bench, metrics
 from facexfer.cli import main
 
 
@@ -41,6 +41,7 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
         assert rec["seconds"]["synth"] > 0
         split = rec["transfer"]["pipeline"]["true_correspondence"]
         assert set(split["rel_l2"]) == set(rec["transfer"]["pipeline"]["rel_l2"]) and 0 < split["mean_rel_l2"] < 1
+        assert set(split["functional"]) == set(rec["transfer"]["pipeline"]["functional"])
         kept = rec["transfer"]["contacts"]
         assert set(kept) == {"oracle", "pipeline", "pipeline_true_landmarks"}
         assert all(0 < k["mean_rel_l2"] < 1 and "eyelid_ratio_L" in k["functional"] for k in kept.values())
@@ -59,12 +60,24 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
 def test_the_transfer_at_the_true_correspondence_is_measured_against_the_truth(ict_dir):
     from facexfer import synth
 
-    ind = synth.make_individual(synth.Spec("s", seed=5, remesh="decimate", vertices=2000), synth.Source.from_ict(ict_dir))
+    src = synth.Source.from_ict(ict_dir)
+    ind = synth.make_individual(synth.Spec("s", seed=5, remesh="decimate", vertices=2000), src)
     names = ["jawOpen", "eyeBlink_L"]
     truth = {n: ind.expression_displacement(n) for n in names}
     rest = ind.pose.apply(ind.individual)
     exact = {n: ind.generic_truth_expression(n) - rest for n in names}  # the truth, in the generic's topology
     assert all(e < 1e-12 for e in bench.sampled_at_truth(ind, exact, truth).values())
+    # carried exactly, the truth passes the animator's checks as the ICT composition itself does
+    carried = bench.carried_at_truth(ind, exact)
+    locate = bench._locator(ind, src.generic)
+    checks = {k: c for k, c in metrics.FUNCTIONAL_CHECKS.items() if c[0] in names}
+
+    def checked(D):
+        return metrics.functional_checks(ind.target.V, lambda n: ind.target.V + D[n], ind.target.F, locate,
+                                         ind.w_eye, checks)
+    got, want = checked(carried), checked(truth)
+    assert set(got) == {"eyelid_ratio_L", "jaw_opening"} and all(np.isclose(got[k], want[k], rtol=1e-9) for k in want)
+    assert not np.isclose(checked({n: 0.5 * D for n, D in carried.items()})["eyelid_ratio_L"], want["eyelid_ratio_L"])
     for scale in (0.0, 0.5, 2.0):  # carried linearly: a scaled truth is off by |1 - scale|
         errors = bench.sampled_at_truth(ind, {n: scale * D for n, D in exact.items()}, truth)
         assert np.allclose(list(errors.values()), abs(1 - scale))
@@ -80,6 +93,25 @@ def test_report_rewrites_the_page_from_json(tmp_path):
     path.write_text(json.dumps(results))
     assert bench.main(["report", str(path), "--doc", str(tmp_path / "b.md")]) == 0
     assert "Run on 2026-01-01" in (tmp_path / "b.md").read_text()
+
+
+def test_the_functional_bar_counts_each_eye_and_jaw_within_the_band():
+    ref = {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.25, "jaw_opening": 1.4}
+
+    def rec(eye_l, eye_r, jaw):
+        f = {"eyelid_ratio_L": eye_l, "eyelid_ratio_R": eye_r, "jaw_opening": jaw}
+        return {"transfer": {"naive": {"functional": f}, "pipeline": {"functional": f, "true_correspondence": {}}}}
+    # 15% band: 0.2 * 1.14 passes, 0.2 * 0.8 fails; 0.25 * 0.86 passes, 0.25 * 1.2 fails; jaw 1.4 * 1.16 fails
+    results = {"generic": {"functional": ref},
+               "individuals": [rec(0.228, 0.3, 1.4), rec(0.16, 0.215, 1.624), {"transfer": "absent"}]}
+    rows = bench._functional_bar(results)
+    labels = [label for label, _ in bench.FUNCTIONAL_SOURCES]
+    eyes, jaws = (dict(zip(labels, r[1:])) for r in rows)
+    assert rows[0][0].startswith("eyelid") and rows[1][0].startswith("jaw")
+    assert eyes["naive"] == eyes["pipeline"] == "2 of 4" and jaws["pipeline"] == "1 of 2"
+    # a source a record does not have (or has without checks) is absent, not counted as failing
+    assert eyes["oracle"] == eyes["pipeline's transfer at the true correspondence"] == "absent"
+    assert bench._functional_bar({"generic": {"functional": ref}, "individuals": []}) == []
 
 
 def test_the_whole_job_is_measured_in_a_process_of_its_own(ict_generic, ict_dir, tmp_path):
