@@ -8,7 +8,7 @@ and interpolation onto the individual's own mesh.
 
 from .errors import (DownloadError, FacexferError, MeshError, MeshFileError, ModelDataError, ModelFileError,
                      NotPositiveDefiniteError, OutputError, SolverError)
-from .generic import GenericModel
+from .generic import GenericModel, build_generic
 from .io import read_mesh, write_mesh
 from .mesh import Mesh, validate_mesh
 from .solver import CholeskySolver, solve_spd
@@ -20,7 +20,7 @@ __version__ = "0.1.0.dev0"
 
 __all__ = [
     "transfer", "TransferResult", "detect_landmarks", "Landmarks", "fit",
-    "Mesh", "validate_mesh", "read_mesh", "write_mesh", "GenericModel", "CholeskySolver", "solve_spd",
+    "Mesh", "validate_mesh", "read_mesh", "write_mesh", "GenericModel", "build_generic", "CholeskySolver", "solve_spd",
     "FacexferError", "MeshError", "MeshFileError", "ModelFileError", "ModelDataError", "SolverError",
     "NotPositiveDefiniteError", "DownloadError", "OutputError",
 ]

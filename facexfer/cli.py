@@ -25,6 +25,23 @@ def _ict_build(args) -> int:
     return 0
 
 
+def _generic_build(args) -> int:
+    from .generic import build_generic
+
+    check_output_file(args.output)
+    out = args.output.resolve()
+    for item in (args.neutral, args.landmarks, *args.expressions):
+        if item.resolve() == out:
+            raise FacexferError(f"-o {args.output}: is {item}, one of this command's inputs; give the path of a "
+                                f"new .npz")
+    sources = args.expressions[0] if len(args.expressions) == 1 and args.expressions[0].is_dir() else args.expressions
+    model = build_generic(args.neutral, sources, args.landmarks)
+    _precompute(model)
+    model.save(args.output)
+    print(f"wrote {args.output}: {model!r} from {args.neutral}")
+    return 0
+
+
 def _precompute(model) -> None:
     """Store what every transfer needs of the model in it, so no target pays for it."""
     from .pipeline import precompute
@@ -167,6 +184,20 @@ def build_parser() -> argparse.ArgumentParser:
     fetch.add_argument("--no-identities", action="store_true", help="skip the 20 identity modes")
     fetch.add_argument("--base-url", default=None, help="serve the repository files from elsewhere")
     fetch.set_defaults(func=_ict_fetch)
+
+    gen_p = sub.add_parser("generic", help="your own generic model: build it from its meshes and landmarks")
+    gen_sub = gen_p.add_subparsers(dest="generic_command", required=True)
+    gbuild = gen_sub.add_parser("build", help="build a generic-model .npz from a neutral mesh, its expression "
+                                "meshes and its landmarks")
+    gbuild.add_argument("neutral", type=Path, help="the neutral face (OBJ, PLY, STL, OFF, .gz)")
+    gbuild.add_argument("--expressions", type=Path, nargs="+", required=True,
+                        help="a folder of expression meshes (each named for its file: jawOpen.obj is jawOpen), or "
+                             "the files; each the neutral's mesh moved, same vertices in the same order")
+    gbuild.add_argument("--landmarks", type=Path, required=True,
+                        help="a JSON object of landmark name -> vertex index or [x, y, z] on the neutral; must "
+                             "include eye_outer_r, eye_inner_r, eye_inner_l, eye_outer_l")
+    gbuild.add_argument("-o", "--output", type=Path, required=True, help="the .npz to write")
+    gbuild.set_defaults(func=_generic_build)
 
     bench = sub.add_parser("bench", help="the benchmark: accuracy and speed on individuals with known answers")
     from .bench import build_parser as bench_parser

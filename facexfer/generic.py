@@ -14,7 +14,8 @@ from ._files import atomic_path
 from .errors import FacexferError, ModelDataError, ModelFileError
 from .mesh import Mesh
 
-__all__ = ["GenericModel", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex"]
+__all__ = ["GenericModel", "build_generic", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex",
+           "LANDMARK_SNAP"]
 
 #: Version of the .npz layout written by :meth:`GenericModel.save`.
 FORMAT_VERSION = 1
@@ -22,6 +23,8 @@ _MARKER = "facexfer_generic_model"
 
 #: The landmarks that define the eye width ``w_eye``: (outer, inner) per eye.
 EYE_CORNERS = (("eye_outer_r", "eye_inner_r"), ("eye_inner_l", "eye_outer_l"))
+#: A landmark given as a point must lie within this many w_eye of the neutral's surface (it is snapped onto it).
+LANDMARK_SNAP = 0.05
 
 
 def landmark_at_vertex(mesh: Mesh, vertex: int) -> tuple[int, np.ndarray]:
@@ -214,7 +217,7 @@ class GenericModel:
             raise ModelFileError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
         if not zipfile.is_zipfile(path):
             raise ModelFileError(f"{path}: not a readable facexfer model (.npz archive truncated, corrupt or of "
-                                 f"another kind: it is not a zip archive); build one with `facexfer ict build`")
+                                 f"another kind: it is not a zip archive); build one with `facexfer generic build` or `facexfer ict build`")
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {key: z[key] for key in z.files}
@@ -223,7 +226,7 @@ class GenericModel:
                                  f"of another kind: {exc})") from None
         if _MARKER not in arrays:
             raise ModelFileError(f"{path}: not a facexfer generic model (no '{_MARKER}' entry); "
-                                 f"build one with `facexfer ict build`")
+                                 f"build one with `facexfer generic build` or `facexfer ict build`")
         try:
             version = int(arrays[_MARKER])
         except (TypeError, ValueError):
@@ -232,7 +235,7 @@ class GenericModel:
         if version != FORMAT_VERSION:
             age = "older" if version < FORMAT_VERSION else "newer"
             raise ModelFileError(f"{path}: generic-model format version {version} is {age} than the version "
-                                 f"this facexfer reads ({FORMAT_VERSION}); rebuild it with `facexfer ict build`")
+                                 f"this facexfer reads ({FORMAT_VERSION}); rebuild it with `facexfer generic build` or `facexfer ict build`")
         required = ["V", "F", "expression_names", "expressions", "landmark_names", "landmark_faces",
                     "landmark_bary", "source_index", "metadata"]
         absent = [key for key in required if key not in arrays]
@@ -258,3 +261,188 @@ class GenericModel:
             )
         except (ModelDataError, ValueError) as exc:
             raise ModelFileError(f"{path}: inconsistent contents: {exc}") from None
+
+
+# -- a generic model from the user's own meshes ------------------------------------------------------------
+
+
+def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericModel:
+    """A generic model from a neutral mesh, its expression meshes and its landmarks.
+
+    Parameters
+    ----------
+    neutral : Mesh or path
+        The neutral face (any mesh file :func:`facexfer.read_mesh` reads).
+    expressions : folder, list of paths, or dict of str -> Mesh, path or (n, 3) array
+        The expressions: the neutral's mesh moved, the same vertices in the same order (vertex order
+        is the correspondence). A folder gives every mesh file in it (the neutral's file excepted),
+        each named for its file (``jawOpen.obj`` is ``jawOpen``), in name order; a list of files is
+        taken in its order.
+    landmarks : dict of str -> int or (3,) point, or path of a JSON file holding one
+        Each landmark as a vertex index of the neutral, or as a point near its surface (within
+        :data:`LANDMARK_SNAP` w_eye), which is snapped onto it. Must include the four eye corners of
+        :data:`EYE_CORNERS`, which define the unit of length; facexfer's landmark stage uses all of
+        them (the ICT model's 20 are listed in ``facexfer.ict.LANDMARKS``).
+    metadata : dict, optional
+        JSON-serialisable facts to keep with the model (source, units, license).
+
+    Returns
+    -------
+    GenericModel
+        Save it with :meth:`GenericModel.save`; ``facexfer generic build`` also precomputes what every
+        transfer needs of it (:func:`facexfer.pipeline.precompute`).
+
+    Raises
+    ------
+    ModelDataError
+        An expression is not the neutral's mesh moved (vertex count or faces differ), two expressions
+        share a name, no expression is found, or a landmark is not a vertex or a point on the surface.
+    MeshFileError, MeshError
+        A mesh file cannot be read.
+    """
+    from .io import read_mesh
+
+    neutral_source = str(neutral) if isinstance(neutral, (str, os.PathLike)) else "the neutral mesh"
+    if isinstance(neutral, (str, os.PathLike)):
+        neutral = read_mesh(neutral)
+    elif not isinstance(neutral, Mesh):
+        raise ModelDataError(f"neutral must be a facexfer.Mesh or the path of a mesh file; got "
+                             f"{type(neutral).__name__}")
+    found = _expression_sources(expressions, neutral_source)
+    exprs = {name: _expression_positions(name, src, neutral, neutral_source, read_mesh) for name, src in found}
+    names, faces, bary = _place_landmarks(landmarks, neutral)
+    info = {"source": "facexfer.build_generic", "neutral": neutral_source}
+    info.update(metadata or {})
+    return GenericModel(neutral=neutral, expressions=exprs, landmark_names=names, landmark_faces=faces,
+                        landmark_bary=bary, metadata=info)
+
+
+def _mesh_stem(path: Path) -> str | None:
+    """The expression name a mesh file gives (its name without the mesh suffixes), or None if not a mesh."""
+    from .io import MESH_FORMATS
+
+    name = path.name
+    if name.lower().endswith(".gz"):
+        name = name[:-3]
+    suffix = Path(name).suffix.lower()
+    return name[: -len(suffix)] if suffix in MESH_FORMATS and len(name) > len(suffix) else None
+
+
+def _expression_sources(expressions, neutral_source: str) -> list:
+    """(name, source) pairs from a folder, a list of files, or a dict."""
+    if isinstance(expressions, dict):
+        pairs = list(expressions.items())
+    elif isinstance(expressions, (str, os.PathLike)) and Path(expressions).is_dir():
+        folder = Path(expressions)
+        skip = Path(neutral_source).resolve() if neutral_source != "the neutral mesh" else None
+        pairs = sorted((_mesh_stem(p), p) for p in folder.iterdir()
+                       if p.is_file() and _mesh_stem(p) and p.resolve() != skip)
+        if not pairs:
+            raise ModelDataError(f"{folder}: no expression meshes in it (expected .obj, .ply, .stl or .off files, "
+                                 f"optionally .gz, one per expression and named for it)")
+    elif isinstance(expressions, (str, os.PathLike)):
+        raise ModelDataError(f"{expressions}: no such folder (expressions: a folder of mesh files, a list of "
+                             f"them, or a dict of name -> mesh)")
+    else:
+        pairs = []
+        for p in expressions:
+            stem = _mesh_stem(Path(p))
+            if stem is None:
+                raise ModelDataError(f"{p}: not a mesh file name (expected .obj, .ply, .stl or .off, optionally "
+                                     f".gz); the expression is named for its file")
+            pairs.append((stem, Path(p)))
+        if not pairs:
+            raise ModelDataError("no expressions given (a folder of mesh files, a list of them, or a dict)")
+    seen = {}
+    for name, src in pairs:
+        if name in seen:
+            raise ModelDataError(f"two expressions named {name!r}: {seen[name]} and {src} (one file per expression)")
+        seen[name] = src
+    return pairs
+
+
+def _expression_positions(name, src, neutral: Mesh, neutral_source: str, read_mesh) -> np.ndarray:
+    """One expression's (n, 3) positions, checked to be the neutral's mesh moved."""
+    where = f"expression {name!r}" + (f" ({src})" if isinstance(src, (str, os.PathLike)) else "")
+    if isinstance(src, (str, os.PathLike)):
+        src = read_mesh(src)
+    if isinstance(src, Mesh):
+        if src.n_vertices != neutral.n_vertices:
+            raise ModelDataError(f"{where}: {src.n_vertices} vertices, but {neutral_source} has "
+                                 f"{neutral.n_vertices}: an expression must be the neutral's mesh moved, the same "
+                                 f"vertices in the same order")
+        if src.F.shape != neutral.F.shape or not np.array_equal(src.F, neutral.F):
+            k = (int(np.flatnonzero((src.F != neutral.F).any(axis=1))[0]) if src.F.shape == neutral.F.shape
+                 else None)
+            detail = (f"face {k} is {src.F[k].tolist()} against {neutral.F[k].tolist()}" if k is not None else
+                      f"{src.n_faces} faces against {neutral.n_faces}")
+            raise ModelDataError(f"{where}: its faces differ from those of {neutral_source} ({detail}): an "
+                                 f"expression must be the neutral's mesh moved, with the same faces")
+        return src.V
+    return src  # an array: GenericModel checks its shape and values
+
+
+def _place_landmarks(landmarks, neutral: Mesh) -> tuple[list, np.ndarray, np.ndarray]:
+    """Landmark names and (face, barycentric) on the neutral, from vertices or points near its surface."""
+    source = "landmarks"
+    if isinstance(landmarks, (str, os.PathLike)):
+        source = str(landmarks)
+        try:
+            landmarks = json.loads(Path(landmarks).read_text())
+        except FileNotFoundError:
+            raise ModelDataError(f"{source}: no such file (landmarks: a JSON object of name -> vertex index "
+                                 f"or [x, y, z])") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ModelDataError(f"{source}: not readable as JSON ({exc})") from None
+    if not isinstance(landmarks, dict) or not landmarks:
+        raise ModelDataError(f"{source}: expected an object of landmark name -> vertex index or [x, y, z]; got "
+                             f"{type(landmarks).__name__}" + ("" if landmarks else " (empty)"))
+    missing = [nm for pair in EYE_CORNERS for nm in pair if nm not in landmarks]
+    if missing:
+        raise ModelDataError(f"{source}: missing the eye corners {', '.join(missing)} (the four eye corners "
+                             f"define w_eye, facexfer's unit of length)")
+    n = neutral.n_vertices
+    names, faces, bary, points = [], [], [], {}
+    for name, value in landmarks.items():
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            if not 0 <= value < n:
+                raise ModelDataError(f"{source}: landmark {name!r} is vertex {value}, outside the neutral's "
+                                     f"{n} vertices (0 to {n - 1})")
+            f, b = landmark_at_vertex(neutral, int(value))
+            faces.append(f)
+            bary.append(b)
+        else:
+            try:
+                point = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                point = None
+            if point is None or point.shape != (3,) or not np.isfinite(point).all():
+                raise ModelDataError(f"{source}: landmark {name!r} is {value!r}; expected a vertex index of the "
+                                     f"neutral or a finite point [x, y, z]")
+            points[len(names)] = point
+            faces.append(-1)
+            bary.append(np.zeros(3))
+        names.append(str(name))
+    hit = None
+    if points:
+        from .geometry import closest_points
+
+        idx = sorted(points)
+        hit = closest_points(np.array([points[i] for i in idx]), neutral)
+        for j, i in enumerate(idx):
+            faces[i], bary[i] = int(hit.faces[j]), hit.bary[j]
+    placed = np.einsum("kc,kcd->kd", np.asarray(bary), neutral.V[neutral.F[np.asarray(faces)]])
+    w = float(np.mean([np.linalg.norm(placed[names.index(a)] - placed[names.index(b)]) for a, b in EYE_CORNERS]))
+    if not w > 0:
+        raise ModelDataError(f"{source}: the eye corners coincide ({', '.join(a + ' and ' + b for a, b in EYE_CORNERS)}"
+                             f"): they define w_eye, facexfer's unit of length")
+    if hit is not None:
+        far = [(names[i], hit.distance[j]) for j, i in enumerate(idx) if not hit.distance[j] <= LANDMARK_SNAP * w]
+        if far:
+            name, d = max(far, key=lambda t: t[1])
+            raise ModelDataError(f"{source}: landmark {name!r} lies {d / w:.3g} w_eye from the neutral's surface "
+                                 f"(at most {LANDMARK_SNAP} expected: a landmark is a point on the face; is it in the "
+                                 f"neutral's frame and unit?)" + (f"; {len(far)} landmarks are that far" if len(far) > 1
+                                                                  else ""))
+    return names, np.array(faces, dtype=np.int64), np.array(bary, dtype=np.float64)
+

@@ -18,3 +18,22 @@ def test_ci_runs_the_readme_test_command():
     ci = (REPO / ".ci" / "run").read_text()
     assert "./run.sh test" in readme
     assert [line for line in ci.splitlines() if line and not line.startswith(("#", "set ", "cd "))] == ["./run.sh test"]
+
+
+def test_every_command_in_the_readme_parses():
+    # the shell lines users copy: each must be a command the CLI accepts (parsed, not run)
+    import shlex
+
+    import pytest
+
+    from facexfer.cli import build_parser
+
+    lines = [line.split("#")[0].strip() for line in (REPO / "README.md").read_text().splitlines()
+             if line.startswith(".venv/bin/facexfer ")]
+    assert len(lines) >= 8
+    parser = build_parser()
+    for line in lines:
+        try:
+            parser.parse_args(shlex.split(line)[1:])
+        except SystemExit:
+            pytest.fail(f"README command does not parse: {line}")

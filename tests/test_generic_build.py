@@ -1,0 +1,180 @@
+"""A generic model built from the user's own meshes and landmarks (facexfer.build_generic, `facexfer generic build`)."""
+
+import json
+
+import numpy as np
+import pytest
+
+import facexfer
+from facexfer import GenericModel, Mesh, ModelDataError, build_generic, write_mesh
+from facexfer.cli import main
+
+from conftest import grid_mesh
+
+EYES = ["eye_outer_r", "eye_inner_r", "eye_inner_l", "eye_outer_l"]
+
+
+def flat_grid():
+    V, F = grid_mesh(6, 5)
+    V[:, 2] = 0.0  # flat: a point above it is exactly its height off the surface
+    return Mesh(V, F)
+
+
+def write_model(folder, mesh, expressions, landmarks):
+    """The files a user brings: neutral.obj, expressions/NAME.obj, landmarks.json."""
+    (folder / "expressions").mkdir(parents=True)
+    write_mesh(mesh, folder / "neutral.obj")
+    for name, X in expressions.items():
+        write_mesh(mesh.with_vertices(X), folder / "expressions" / f"{name}.obj")
+    (folder / "landmarks.json").write_text(json.dumps(landmarks))
+    return folder / "neutral.obj", folder / "expressions", folder / "landmarks.json"
+
+
+def test_a_model_built_from_files_is_the_model_they_were_written_from(ict_generic, tmp_path):
+    from facexfer import ict
+
+    g = ict_generic
+    names = ["mouthSmile_L", "eyeBlink_L", "jawOpen"]
+    neutral, folder, lm = write_model(tmp_path, g.neutral, {n: g.expressions[n] for n in names},
+                                      {name: v for name, v in ict.LANDMARKS})
+    built = build_generic(neutral, folder, lm)
+    assert np.array_equal(built.neutral.V, g.neutral.V) and np.array_equal(built.neutral.F, g.neutral.F)
+    assert built.expression_names == sorted(names)  # a folder is taken in name order
+    assert all(np.array_equal(built.expressions[n], g.expressions[n]) for n in names)
+    assert built.landmark_names == g.landmark_names
+    assert np.array_equal(built.landmark_positions(), g.landmark_positions()) and built.w_eye == g.w_eye
+    # a list of files is taken in its order; the neutral's own file in the folder is not an expression
+    write_mesh(g.neutral, folder / "neutral.obj")
+    listed = build_generic(folder / "neutral.obj", [folder / "jawOpen.obj", folder / "eyeBlink_L.obj"], lm)
+    assert listed.expression_names == ["jawOpen", "eyeBlink_L"]
+    assert build_generic(folder / "neutral.obj", folder, lm).expression_names == sorted(names)
+
+
+def test_landmarks_given_as_points_are_snapped_onto_the_surface():
+    mesh = flat_grid()
+    V = mesh.V
+    # eye corners as vertices 0, 2, 3, 5; a landmark as a point inside triangle 7, 1e-3 above the plane
+    inside = V[mesh.F[7]].T @ np.array([0.2, 0.3, 0.5])
+    lm = {**dict(zip(EYES, (0, 2, 3, 5))), "mid": (inside + [0, 0, 1e-3]).tolist()}
+    g = build_generic(mesh, {"up": V + [0, 0, 0.1]}, lm)
+    P = g.landmark_positions()
+    assert np.allclose(P[4], inside, atol=1e-12) and g.landmark_faces[4] == 7
+    assert np.allclose(g.landmark_bary[4], [0.2, 0.3, 0.5], atol=1e-12)
+    assert np.array_equal(P[:4], V[[0, 2, 3, 5]])  # vertex landmarks are exact
+    # a point off the surface by more than LANDMARK_SNAP w_eye is refused, with its distance
+    off = {**lm, "mid": (inside + [0, 0, 0.2 * g.w_eye]).tolist()}
+    with pytest.raises(ModelDataError, match=r"landmark 'mid' lies 0.2 w_eye from the neutral's surface"):
+        build_generic(mesh, {"up": V}, off)
+
+
+def test_the_built_model_transfers_its_expressions_onto_its_own_neutral(ict_generic, tmp_path):
+    from facexfer import ict
+
+    g = ict_generic
+    neutral, folder, lm = write_model(tmp_path / "in", g.neutral, {"jawOpen": g.expressions["jawOpen"]},
+                                      {name: v for name, v in ict.LANDMARKS})
+    out = tmp_path / "generic.npz"
+    assert main(["generic", "build", str(neutral), "--expressions", str(folder), "--landmarks", str(lm),
+                 "-o", str(out)]) == 0
+    built = GenericModel.load(out)
+    assert set(ict_generic_cache_keys(g)) <= set(built.cache)  # precomputed as `ict build` does
+    D = g.expressions["jawOpen"] - g.neutral.V
+    # given its own landmarks, the transfer onto the model's own neutral is its expression (the identity)
+    r = facexfer.transfer(built, built.neutral, landmarks=built.landmark_positions())
+    assert np.linalg.norm(r.expressions["jawOpen"] - g.neutral.V - D) < 1e-6 * np.linalg.norm(D)
+    # and the command, which detects them, comes close (detection on the generic itself is not exact)
+    assert main(["transfer", str(out), str(neutral), "-o", str(tmp_path / "res")]) == 0
+    got = facexfer.read_mesh(tmp_path / "res" / "jawOpen.obj").V
+    assert np.linalg.norm(got - g.neutral.V - D) < 1e-2 * np.linalg.norm(D)
+
+
+def ict_generic_cache_keys(g):
+    from facexfer.pipeline import precompute
+
+    model = GenericModel(neutral=g.neutral, expressions={"jawOpen": g.expressions["jawOpen"]},
+                         landmark_names=g.landmark_names, landmark_faces=g.landmark_faces,
+                         landmark_bary=g.landmark_bary)
+    precompute(model)
+    return model.cache
+
+
+def _files(tmp_path, mesh=None, expressions=None, landmarks=None):
+    mesh = mesh or flat_grid()
+    exprs = {"up": mesh.V + [0, 0, 0.1]} if expressions is None else expressions
+    lm = dict(zip(EYES, (0, 2, 3, 5))) if landmarks is None else landmarks
+    return write_model(tmp_path, mesh, exprs, lm)
+
+
+def test_every_error_names_its_input(tmp_path):
+    mesh = flat_grid()
+    neutral, folder, lm = _files(tmp_path)
+    V = mesh.V
+    # an expression with other vertices, or other faces
+    write_mesh(Mesh(V[:-1], mesh.F[:-4]), folder / "short.obj")
+    with pytest.raises(ModelDataError, match=r"expression 'short' \(.*short.obj\): 29 vertices, but .*neutral.obj "
+                                             r"has 30"):
+        build_generic(neutral, folder, lm)
+    (folder / "short.obj").unlink()
+    F2 = mesh.F.copy()
+    F2[3] = F2[3][[0, 2, 1]]
+    write_mesh(Mesh(V, F2), folder / "turned.obj")
+    with pytest.raises(ModelDataError, match=r"expression 'turned'.*faces differ.*face 3 is"):
+        build_generic(neutral, folder, lm)
+    (folder / "turned.obj").unlink()
+    # two files, one name; an empty folder; no folder; a list entry that is not a mesh file
+    write_mesh(mesh.with_vertices(V), folder / "up.ply")
+    with pytest.raises(ModelDataError, match=r"two expressions named 'up'"):
+        build_generic(neutral, folder, lm)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("x")
+    with pytest.raises(ModelDataError, match=r"empty: no expression meshes in it"):
+        build_generic(neutral, empty, lm)
+    with pytest.raises(ModelDataError, match=r"missing: no such folder"):
+        build_generic(neutral, tmp_path / "missing", lm)
+    with pytest.raises(ModelDataError, match=r"notes.txt: not a mesh file name"):
+        build_generic(neutral, [empty / "notes.txt"], lm)
+    with pytest.raises(ModelDataError, match=r"no expressions given"):
+        build_generic(neutral, [], lm)
+    with pytest.raises(ModelDataError, match=r"neutral must be a facexfer.Mesh or the path"):
+        build_generic(V, {"up": V}, lm)
+
+
+@pytest.mark.parametrize("landmarks, message", [
+    ({"eye_outer_r": 0, "eye_inner_r": 2, "eye_inner_l": 3}, r"missing the eye corners eye_outer_l"),
+    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": 30}, r"landmark 'chin' is vertex 30, outside the neutral's 30 "
+                                                     r"vertices \(0 to 29\)"),
+    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": "tip"}, r"landmark 'chin' is 'tip'; expected a vertex index"),
+    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": [1, 2]}, r"landmark 'chin' is \[1, 2\]; expected"),
+    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": True}, r"landmark 'chin' is True; expected"),
+    (dict(zip(EYES, (0, 0, 3, 3))), r"the eye corners coincide"),
+    ([0, 2, 3, 5], r"expected an object of landmark name -> vertex index or \[x, y, z\]; got list"),
+    ({}, r"expected an object .*; got dict \(empty\)"),
+])
+def test_landmark_errors(tmp_path, landmarks, message):
+    mesh = flat_grid()
+    path = tmp_path / "lm.json"
+    path.write_text(json.dumps(landmarks))
+    with pytest.raises(ModelDataError, match=r"lm.json: " + message):
+        build_generic(mesh, {"up": mesh.V}, path)
+
+
+def test_landmark_file_errors(tmp_path):
+    mesh = flat_grid()
+    with pytest.raises(ModelDataError, match=r"nothing.json: no such file"):
+        build_generic(mesh, {"up": mesh.V}, tmp_path / "nothing.json")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ModelDataError, match=r"bad.json: not readable as JSON"):
+        build_generic(mesh, {"up": mesh.V}, tmp_path / "bad.json")
+
+
+def test_the_command_refuses_to_write_over_its_input(tmp_path, capsys):
+    neutral, folder, lm = _files(tmp_path)
+    assert main(["generic", "build", str(neutral), "--expressions", str(folder), "--landmarks", str(lm),
+                 "-o", str(lm)]) == 1
+    assert "one of this command's inputs" in capsys.readouterr().err and json.loads(lm.read_text())["eye_outer_r"] == 0  # untouched
+    assert main(["generic", "build", str(neutral), "--expressions", str(folder / "up.obj"), "--landmarks",
+                 str(tmp_path / "none.json"), "-o", str(tmp_path / "g.npz")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("facexfer: error:") and "none.json: no such file" in err
+    assert not (tmp_path / "g.npz").exists()
