@@ -15,7 +15,7 @@ from .errors import FacexferError, ModelDataError, ModelFileError
 from .mesh import Mesh
 
 __all__ = ["GenericModel", "build_generic", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex",
-           "LANDMARK_SNAP"]
+           "LANDMARK_SNAP", "MIN_LANDMARK_SPREAD"]
 
 #: Version of the .npz layout written by :meth:`GenericModel.save`.
 FORMAT_VERSION = 1
@@ -25,6 +25,11 @@ _MARKER = "facexfer_generic_model"
 EYE_CORNERS = (("eye_outer_r", "eye_inner_r"), ("eye_inner_l", "eye_outer_l"))
 #: A landmark given as a point must lie within this many w_eye of the neutral's surface (it is snapped onto it).
 LANDMARK_SNAP = 0.05
+#: The landmarks' spread across their main line, over their spread along it, must be at least this: landmarks on
+#: one line (the four eye corners alone read 0.09) leave the face's rotation about it to chance. Measured: the
+#: ICT generic with its eye corners alone missed two of four individuals (expression errors 0.43 and 0.78,
+#: against 0.11 and 0.16 with all 20 landmarks, which read 0.71); eye corners and nasion read 0.26.
+MIN_LANDMARK_SPREAD = 0.2
 
 
 def landmark_at_vertex(mesh: Mesh, vertex: int) -> tuple[int, np.ndarray]:
@@ -41,6 +46,14 @@ def landmark_at_vertex(mesh: Mesh, vertex: int) -> tuple[int, np.ndarray]:
     bary = np.zeros(3)
     bary[corners[k]] = 1.0
     return int(rows[k]), bary
+
+
+def _spread(P) -> float:
+    """Second over first singular value of the centred points (k, 3): 0 for points on a line."""
+    if len(P) < 3:
+        return 0.0
+    s = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    return float(s[1] / s[0]) if s[0] > 0 else 0.0
 
 
 def _as_expressions(expressions, n: int) -> dict[str, np.ndarray]:
@@ -116,6 +129,13 @@ class GenericModel:
         if missing:
             raise ModelDataError(f"the landmarks must include the eye corners that define w_eye; missing: "
                                  f"{', '.join(missing)}")
+        spread = _spread(self.landmark_positions())
+        if not spread >= MIN_LANDMARK_SPREAD:
+            raise ModelDataError(f"the {k} landmarks ({', '.join(self.landmark_names)}) lie nearly on one line (their "
+                                 f"spread across it is {spread:.2f} of their spread along it, at least "
+                                 f"{MIN_LANDMARK_SPREAD} expected): they cannot fix the face's rotation about it; add "
+                                 f"landmarks away from the line between the eyes, such as the nose tip, the mouth "
+                                 f"corners and the chin")
         if self.source_index is None:
             self.source_index = np.arange(n, dtype=np.int64)
         self.source_index = np.asarray(self.source_index, dtype=np.int64)

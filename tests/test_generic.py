@@ -22,7 +22,7 @@ def small_model(**overrides):
         neutral=mesh,
         expressions={"smile": V + [0, 0, 0.1], "blink": V * 1.01},
         landmark_names=EYES + ["mid"],
-        landmark_faces=[f for f, _ in placed] + [0],
+        landmark_faces=[f for f, _ in placed] + [39],  # the last face: off the eyes' line
         landmark_bary=[b for _, b in placed] + [[1 / 3, 1 / 3, 1 / 3]],
         metadata={"source": "test"},
         cache={"patch/eye_outer_r": np.arange(4)},
@@ -39,7 +39,7 @@ def test_landmarks_and_w_eye_hand_computed():
     expected = np.mean([np.linalg.norm(P[0] - P[1]), np.linalg.norm(P[2] - P[3])])
     assert g.w_eye == pytest.approx(expected) and g.w_eye == pytest.approx(0.4, abs=5e-3)
     V, F = g.neutral.V, g.neutral.F
-    assert np.allclose(P[4], V[F[0]].mean(axis=0))  # the centroid landmark
+    assert np.allclose(P[4], V[F[39]].mean(axis=0))  # the centroid landmark
     assert np.allclose(g.landmark_positions(2 * V), 2 * P)
 
 
@@ -167,6 +167,15 @@ def test_failed_save_leaves_no_file(tmp_path, monkeypatch):
 def test_construction_errors(overrides, message):
     with pytest.raises(ModelDataError, match=message):
         small_model(**overrides)
+
+
+def test_landmarks_on_one_line_are_refused():
+    # the fifth landmark next to the eye corners' line (the centroid of face 0): the face could turn about it
+    g = small_model()
+    with pytest.raises(ModelDataError, match=r"the 5 landmarks \(eye_outer_r, .*, mid\) lie nearly on one line "
+                                             r"\(their spread across it is 0\.\d\d of their spread along it, at "
+                                             r"least 0\.2 expected\)"):
+        small_model(landmark_faces=list(g.landmark_faces[:4]) + [0])
 
 
 def test_landmark_at_unused_vertex():

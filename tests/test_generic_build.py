@@ -12,6 +12,8 @@ from facexfer.cli import main
 from conftest import grid_mesh
 
 EYES = ["eye_outer_r", "eye_inner_r", "eye_inner_l", "eye_outer_l"]
+#: On flat_grid: eye corners on its first row (vertices 0, 2, 3, 5) and one landmark on its last row, off their line.
+BASE = {**dict(zip(EYES, (0, 2, 3, 5))), "top": 27}
 
 
 def flat_grid():
@@ -55,7 +57,7 @@ def test_landmarks_given_as_points_are_snapped_onto_the_surface():
     V = mesh.V
     # eye corners as vertices 0, 2, 3, 5; a landmark as a point inside triangle 7, 1e-3 above the plane
     inside = V[mesh.F[7]].T @ np.array([0.2, 0.3, 0.5])
-    lm = {**dict(zip(EYES, (0, 2, 3, 5))), "mid": (inside + [0, 0, 1e-3]).tolist()}
+    lm = {**dict(zip(EYES, (0, 2, 3, 5))), "mid": (inside + [0, 0, 1e-3]).tolist(), "top": 27}
     g = build_generic(mesh, {"up": V + [0, 0, 0.1]}, lm)
     P = g.landmark_positions()
     assert np.allclose(P[4], inside, atol=1e-12) and g.landmark_faces[4] == 7
@@ -101,7 +103,7 @@ def ict_generic_cache_keys(g):
 def _files(tmp_path, mesh=None, expressions=None, landmarks=None):
     mesh = mesh or flat_grid()
     exprs = {"up": mesh.V + [0, 0, 0.1]} if expressions is None else expressions
-    lm = dict(zip(EYES, (0, 2, 3, 5))) if landmarks is None else landmarks
+    lm = BASE if landmarks is None else landmarks
     return write_model(tmp_path, mesh, exprs, lm)
 
 
@@ -142,12 +144,12 @@ def test_every_error_names_its_input(tmp_path):
 
 @pytest.mark.parametrize("landmarks, message", [
     ({"eye_outer_r": 0, "eye_inner_r": 2, "eye_inner_l": 3}, r"missing the eye corners eye_outer_l"),
-    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": 30}, r"landmark 'chin' is vertex 30, outside the neutral's 30 "
+    ({**BASE, "chin": 30}, r"landmark 'chin' is vertex 30, outside the neutral's 30 "
                                                      r"vertices \(0 to 29\)"),
-    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": "tip"}, r"landmark 'chin' is 'tip'; expected a vertex index"),
-    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": [1, 2]}, r"landmark 'chin' is \[1, 2\]; expected"),
-    ({**dict(zip(EYES, (0, 2, 3, 5))), "chin": True}, r"landmark 'chin' is True; expected"),
-    (dict(zip(EYES, (0, 0, 3, 3))), r"the eye corners coincide"),
+    ({**BASE, "chin": "tip"}, r"landmark 'chin' is 'tip'; expected a vertex index"),
+    ({**BASE, "chin": [1, 2]}, r"landmark 'chin' is \[1, 2\]; expected"),
+    ({**BASE, "chin": True}, r"landmark 'chin' is True; expected"),
+    ({**dict(zip(EYES, (0, 0, 3, 3))), "top": 27}, r"the eye corners coincide"),
     ([0, 2, 3, 5], r"expected an object of landmark name -> vertex index or \[x, y, z\]; got list"),
     ({}, r"expected an object .*; got dict \(empty\)"),
 ])
@@ -157,6 +159,15 @@ def test_landmark_errors(tmp_path, landmarks, message):
     path.write_text(json.dumps(landmarks))
     with pytest.raises(ModelDataError, match=r"lm.json: " + message):
         build_generic(mesh, {"up": mesh.V}, path)
+
+
+def test_landmarks_on_one_line_are_refused():
+    # the eye corners alone cannot fix the face's rotation about the line through them
+    mesh = flat_grid()
+    with pytest.raises(ModelDataError, match=r"lie nearly on one line .* add landmarks away from the line between "
+                                             r"the eyes"):
+        build_generic(mesh, {"up": mesh.V}, dict(zip(EYES, (0, 2, 3, 5))))
+    assert build_generic(mesh, {"up": mesh.V}, BASE).landmark_names == EYES + ["top"]
 
 
 def test_landmark_file_errors(tmp_path):
