@@ -42,7 +42,8 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from .geometry import Similarity, fit_similarity
-from .mesh import Mesh, edge_counts
+from .errors import MeshError
+from .mesh import Mesh, edge_counts, validate_mesh
 from .solver import CholeskySolver
 
 __all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions",
@@ -228,6 +229,25 @@ def _gradient_operator(F: np.ndarray, frames: np.ndarray, n: int) -> sp.csr_matr
     return sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * m, n + m))
 
 
+def _checked_inputs(generic_V, F, fitted_V, anchors):
+    """The transfer's inputs as float64 / int64 arrays, or a MeshError naming the one that is wrong: each triangle
+    needs a frame on both meshes (no zero-area triangles), and the fitted neutral is the generic's vertices moved."""
+    V, F = validate_mesh(generic_V, F, source="generic_V, F (the generic's neutral)")
+    X = np.asarray(fitted_V, dtype=np.float64)
+    if X.shape != V.shape:
+        raise MeshError(f"fitted_V: must have the generic's shape {V.shape} (the generic's vertices moved onto the "
+                        f"individual); got shape {X.shape}")
+    X, _ = validate_mesh(X, F, source="fitted_V (the fitted neutral, with the generic's triangles)")
+    if anchors is not None:
+        anchors = np.asarray(anchors).reshape(-1)
+        if len(anchors) and (not np.issubdtype(anchors.dtype, np.integer) or anchors.min() < 0
+                             or anchors.max() >= len(V)):
+            raise MeshError(f"anchors: must be vertex indices in 0..{len(V) - 1}; got {anchors.dtype} values in "
+                            f"[{anchors.min()}, {anchors.max()}]")
+        anchors = anchors.astype(np.int64)
+    return V, F, X, anchors
+
+
 class DeformationTransfer:
     """Factor the transfer system for one fitted neutral; transfer any number of expressions.
 
@@ -256,14 +276,12 @@ class DeformationTransfer:
     """
 
     def __init__(self, generic_V, F, fitted_V, anchors=None, backend: str = "auto", w_eye: float | None = None):
-        self.generic_V = np.asarray(generic_V, dtype=np.float64)
+        self.generic_V, self.F, fitted_V, anchors = _checked_inputs(generic_V, F, fitted_V, anchors)
         self.w_eye = w_eye
-        self.F = np.asarray(F, dtype=np.int64)
-        fitted_V = np.asarray(fitted_V, dtype=np.float64)
         n, m = len(self.generic_V), len(self.F)
         self.frame = fit_similarity(self.generic_V, fitted_V)
         self.rest = self.frame.inverse().apply(fitted_V)  # the fitted neutral in the generic's frame
-        anchors = np.array([0]) if anchors is None or len(anchors) == 0 else np.unique(np.asarray(anchors))
+        anchors = np.array([0]) if anchors is None or len(anchors) == 0 else np.unique(anchors)
         self.anchors = anchors
         self._source_inv = self._H = None
         frames = triangle_frames(self.rest, self.F)

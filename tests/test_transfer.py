@@ -174,3 +174,32 @@ def test_transfer_rejects_bad_input(ict_generic, call, message):
     dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=generic_anchors(g), w_eye=g.w_eye)
     with pytest.raises(ValueError, match=message):
         call(dt, g)
+
+
+@pytest.mark.parametrize("args, message", [
+    (lambda g: (g.neutral.V[:, :2], g.neutral.F, g.neutral.V), r"generic_V, F \(the generic's neutral\): V must"),
+    (lambda g: (g.neutral.V, g.neutral.F + 20000, g.neutral.V), r"generic_V, F .*F refers to vertex"),
+    (lambda g: (g.neutral.V, g.neutral.F, g.neutral.V[:-1]),
+     r"fitted_V: must have the generic's shape \(11248, 3\) .*; got shape \(11247, 3\)"),
+    (lambda g: (g.neutral.V, g.neutral.F, np.where(np.arange(11248)[:, None] == 7, np.nan, g.neutral.V)),
+     r"fitted_V \(the fitted neutral, with the generic's triangles\): V has 1 vertices with NaN"),
+    (lambda g: (g.neutral.V, g.neutral.F, collapsed(g)),
+     r"fitted_V \(the fitted neutral.*\): 1 degenerate faces have zero area.*first at face 0"),
+    (lambda g: (g.neutral.V, g.neutral.F, g.neutral.V, np.array([3, 11248])), r"anchors: must be vertex indices in "
+                                                                             r"0\.\.11247"),
+    (lambda g: (g.neutral.V, g.neutral.F, g.neutral.V, np.array([0.5])), r"anchors: must be vertex indices"),
+], ids=["generic shape", "faces", "fitted shape", "fitted NaN", "fitted collapsed", "anchor range", "anchor dtype"])
+def test_the_solver_names_the_input_that_is_wrong(ict_generic, args, message):
+    from facexfer import MeshError
+
+    with pytest.raises(MeshError, match=message):
+        DeformationTransfer(*args(ict_generic))
+
+
+def collapsed(g):
+    """The generic with its first triangle collapsed onto a line (a fit that folded it flat)."""
+    V = g.neutral.V.copy()
+    a, b, c = g.neutral.F[0]
+    V[c] = 0.5 * (V[a] + V[b])
+    return V
+
