@@ -79,6 +79,12 @@ OPENING_WEIGHT = 16.0
 _COS_45 = np.cos(np.radians(45.0))
 
 
+#: The per-step weights of a :class:`Schedule`.
+_WEIGHTS = ("ks", "kb", "km", "kc", "kc_back", "max_distance")
+#: A coarse generic needs enough triangles to keep the face's shape (the default uses 2,000).
+MIN_COARSE_FACES = 100
+
+
 @dataclass(frozen=True)
 class Schedule:
     """Weights of each annealing step (arrays of equal length).
@@ -145,9 +151,32 @@ class Schedule:
     reuse_factor: bool = False
 
     def __post_init__(self):
-        lengths = {len(getattr(self, f)) for f in ("ks", "kb", "km", "kc", "kc_back", "max_distance")}
+        for f in _WEIGHTS:
+            values = getattr(self, f)
+            if isinstance(values, (str, bytes)) or not hasattr(values, "__len__"):
+                raise ValueError(f"Schedule.{f} must be a sequence, one value per step; got {values!r}")
+            try:
+                values = tuple(float(v) for v in values)
+            except (TypeError, ValueError):
+                raise ValueError(f"Schedule.{f} must hold numbers; got {getattr(self, f)!r}") from None
+            if not all(np.isfinite(values)) or min(values, default=0.0) < 0:
+                raise ValueError(f"Schedule.{f} must be finite and at least 0 at every step; got {values}")
+            object.__setattr__(self, f, values)  # frozen: the checked values, as plain floats
+        lengths = {len(getattr(self, f)) for f in _WEIGHTS}
         if len(lengths) != 1:
             raise ValueError(f"Schedule arrays must have one length; got lengths {sorted(lengths)}")
+        if not len(self.ks):
+            raise ValueError("a Schedule needs at least one step; got none")
+        if min(self.max_distance) <= 0:
+            raise ValueError(f"Schedule.max_distance must be above 0 at every step (w_eye); got {self.max_distance}")
+        for f, least in (("iterations", 1), ("coarse_faces", MIN_COARSE_FACES)):
+            value = getattr(self, f)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+                raise ValueError(f"Schedule.{f} must be an integer of at least {least}; got {value!r}")
+        if self.coarse_iterations is not None and (isinstance(self.coarse_iterations, bool) or not isinstance(
+                self.coarse_iterations, (int, np.integer)) or self.coarse_iterations < 1):
+            raise ValueError(f"Schedule.coarse_iterations must be None or an integer of at least 1; got "
+                             f"{self.coarse_iterations!r}")
         if not 0 <= self.coarse_steps <= len(self.ks):
             raise ValueError(f"coarse_steps must be between 0 and the {len(self.ks)} steps; got {self.coarse_steps}")
         if not 0 < self.relaxation < 2:
@@ -163,8 +192,8 @@ class Schedule:
     def tail(self, steps: int) -> "Schedule":
         """The last ``steps`` steps, all at full resolution: to continue a fit from where it ended
         (``fit(..., initial=...)``), as the pipeline's refit after the refinement pass does."""
-        if not 1 <= steps <= len(self):
-            raise ValueError(f"tail needs between 1 and {len(self)} steps; got {steps}")
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= len(self):
+            raise ValueError(f"tail needs an integer between 1 and {len(self)} steps; got {steps!r}")
         cut = {f: getattr(self, f)[-steps:] for f in ("ks", "kb", "km", "kc", "kc_back", "max_distance")}
         return replace(self, **cut, coarse_steps=0)
 
@@ -172,6 +201,8 @@ class Schedule:
     def paper(cls, steps: int = 10) -> "Schedule":
         """The paper's schedule, linear over 10 solves: ks 1 to 1e-3, kb 1e-9 to 1e-12, km 100 to 1000,
         kc 0 to 3000; one-sided closest points, no distance tightening beyond 1 w_eye, no opening pairs."""
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"Schedule.paper needs an integer number of steps of at least 1; got {steps!r}")
         return cls(ks=tuple(np.linspace(1.0, 1e-3, steps)), kb=tuple(np.linspace(1e-9, 1e-12, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
                    kc_back=(0.0,) * steps, max_distance=(1.0,) * steps, opening_weight=0.0)
@@ -742,6 +773,18 @@ class _Tri:
         self.V, self.F = V, F
 
 
+def _check_fit_inputs(generic, target, schedule=None, alignment=None) -> None:
+    """TypeError naming the argument that is not what the stages take (before anything deep fails on it)."""
+    for name, value, kind in (("generic", generic, GenericModel), ("target", target, Mesh)):
+        if not isinstance(value, kind):
+            raise TypeError(f"{name} must be a facexfer.{kind.__name__}; got {type(value).__name__}"
+                            + (" (for arrays V, F: facexfer.Mesh(V, F))" if kind is Mesh else ""))
+    if schedule is not None and not isinstance(schedule, Schedule):
+        raise TypeError(f"schedule must be a facexfer.deform.Schedule or None; got {type(schedule).__name__}")
+    if alignment is not None and not isinstance(alignment, Similarity):
+        raise TypeError(f"alignment must be a facexfer.geometry.Similarity or None; got {type(alignment).__name__}")
+
+
 def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule | None = None,
         backend: str = "auto", alignment: Similarity | None = None, initial=None) -> FitResult:
     """Fit the generic onto the target (the paper's elastic deformable model).
@@ -769,7 +812,8 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         ``mesh`` in the generic's vertex order, the target's shape and frame; ``steps`` with each
         annealing step's positions (full resolution, also for coarse steps) and weights.
     """
-    schedule = schedule or Schedule.default()
+    _check_fit_inputs(generic, target, schedule, alignment)
+    schedule = Schedule.default() if schedule is None else schedule
     bending = any(k > 0 for k in schedule.kb)
     model = DeformableModel(generic, target, landmarks, backend=backend, bending=bending, alignment=alignment,
                             approximate=schedule.approximate, opening_weight=schedule.opening_weight)
@@ -783,6 +827,9 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         initial = np.asarray(initial, dtype=np.float64)
         if initial.shape != X.shape:
             raise ValueError(f"initial positions must have the generic's shape {X.shape}; got {initial.shape}")
+        if not np.isfinite(initial).all():
+            raise ValueError(f"initial positions must be finite; {int((~np.isfinite(initial).all(axis=1)).sum())} "
+                             f"vertices are NaN or inf")
         X = (initial - model.origin) / model.w_eye
     if schedule.coarse_steps:
         # the first, stiff steps on the coarse generic, in the same frame and from the same similarity
@@ -835,6 +882,7 @@ def release_landmarks(generic: GenericModel, target: Mesh, fitted, steps: int = 
     FitResult
         The continued fit; its ``steps`` are the continuation's only.
     """
+    _check_fit_inputs(generic, target)
     V = getattr(getattr(fitted, "mesh", fitted), "V", fitted)
     V = np.asarray(V, dtype=np.float64)
     if V.shape != generic.neutral.V.shape:
@@ -943,6 +991,14 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
     import igl
     from scipy.spatial import cKDTree
 
+    for name, value in (("fitted", fitted), ("target", target)):
+        if not isinstance(value, Mesh):
+            raise TypeError(f"{name} must be a facexfer.Mesh; got {type(value).__name__}")
+    for name, value in (("w_eye", w_eye), ("max_distance", max_distance)):
+        if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a finite number above 0; got {value!r}")
+    if normal_weight is not None and not (np.isfinite(normal_weight) and normal_weight >= 0):
+        raise ValueError(f"normal_weight must be a finite number of at least 0; got {normal_weight!r}")
     beta = NORMAL_WEIGHT if normal_weight is None else normal_weight
     sqd, faces, C = igl.point_mesh_squared_distance(target.V, fitted.V, fitted.F)
     faces = faces.astype(np.int64)

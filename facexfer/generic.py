@@ -152,6 +152,12 @@ class GenericModel:
         self.source_index = np.asarray(self.source_index, dtype=np.int64)
         if self.source_index.shape != (n,):
             raise ModelDataError(f"source_index must have shape ({n},); got {self.source_index.shape}")
+        if not isinstance(self.metadata, dict):
+            raise ModelDataError(f"metadata must be a dict of JSON-serialisable facts; got {type(self.metadata).__name__}")
+        try:
+            json.dumps(self.metadata)
+        except (TypeError, ValueError) as exc:  # found now, not when the model is saved
+            raise ModelDataError(f"metadata must be JSON-serialisable (it is saved with the model): {exc}") from None
         self.metadata = dict(self.metadata)
         self.cache = {str(key): np.asarray(val) for key, val in dict(self.cache).items()}
 
@@ -191,8 +197,12 @@ class GenericModel:
         FacexferError
             Not one finite point per landmark, or the eye corners coincide (no eye width to measure by).
         """
-        P = np.asarray(getattr(positions, "positions", positions), dtype=np.float64)
         k = len(self.landmark_names)
+        try:
+            P = np.asarray(getattr(positions, "positions", positions), dtype=np.float64)
+        except (TypeError, ValueError):
+            raise FacexferError(f"landmarks must be ({k}, 3) numbers, one point per generic landmark; got "
+                                f"{type(positions).__name__} {str(positions)[:60]!r}") from None
         if P.shape != (k, 3):
             raise FacexferError(f"landmarks must have shape ({k}, 3) (one per generic landmark: "
                                 f"{', '.join(self.landmark_names)}); got {P.shape}")
@@ -342,6 +352,8 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     found = _expression_sources(expressions, neutral_source)
     exprs = {name: _expression_positions(name, src, neutral, neutral_source, read_mesh) for name, src in found}
     names, faces, bary = _place_landmarks(landmarks, neutral)
+    if metadata is not None and not isinstance(metadata, dict):
+        raise ModelDataError(f"metadata must be a dict; got {type(metadata).__name__}")
     info = {"source": "facexfer.build_generic", "neutral": neutral_source}
     info.update(metadata or {})
     return GenericModel(neutral=neutral, expressions=exprs, landmark_names=names, landmark_faces=faces,
@@ -374,9 +386,15 @@ def _expression_sources(expressions, neutral_source: str) -> list:
     elif isinstance(expressions, (str, os.PathLike)):
         raise ModelDataError(f"{expressions}: no such folder (expressions: a folder of mesh files, a list of "
                              f"them, or a dict of name -> mesh)")
+    elif expressions is None or isinstance(expressions, np.ndarray) or not hasattr(expressions, "__iter__"):
+        raise ModelDataError(f"expressions must be a folder of mesh files, a list of them, or a dict of name -> "
+                             f"mesh, path or (n, 3) array; got {type(expressions).__name__}")
     else:
         pairs = []
         for p in expressions:
+            if not isinstance(p, (str, os.PathLike)):
+                raise ModelDataError(f"a list of expressions must hold mesh file paths (named for their files); got "
+                                     f"{type(p).__name__} (for arrays, give a dict of name -> array)")
             stem = _mesh_stem(Path(p))
             if stem is None:
                 raise ModelDataError(f"{p}: not a mesh file name (expected .obj, .ply, .stl or .off, optionally "

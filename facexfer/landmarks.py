@@ -333,6 +333,11 @@ def _nearest_vertex(generic: GenericModel, k: int) -> int:
     return int(generic.neutral.F[f][np.argmax(generic.landmark_bary[k])])
 
 
+#: The patch radius (w_eye) a landmark's neighbourhood may have: smaller holds too few triangles of a face mesh
+#: to register, larger is most of the face (and slow to compute exactly).
+MIN_RADIUS, MAX_RADIUS = 0.1, 2.0
+
+
 def patches(generic: GenericModel, radius: float = DEFAULT_RADIUS) -> list[np.ndarray]:
     """Vertex indices of each landmark's geodesic neighbourhood (radius in w_eye), cached in the generic.
 
@@ -350,6 +355,10 @@ def patches(generic: GenericModel, radius: float = DEFAULT_RADIUS) -> list[np.nd
             src = _nearest_vertex(generic, k)
             near = np.linalg.norm(V - V[src], axis=1) <= r * 1.01
             faces = np.flatnonzero(near[F].all(axis=1))
+            if not (F[faces] == src).any():  # not one whole triangle at the landmark: libigl would fail on it
+                raise LandmarkError(f"the patch of landmark {generic.landmark_names[k]!r} ({radius} w_eye) holds no "
+                                    f"whole triangle of the generic around its vertex {src}: its triangles are larger "
+                                    f"than the patch; use a larger radius")
             sub_v = np.unique(F[faces])
             remap = np.full(len(V), -1)
             remap[sub_v] = np.arange(len(sub_v))
@@ -469,6 +478,16 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     ValueError
         ``fitted`` is not in the generic's vertex count.
     """
+    from .deform import _check_fit_inputs
+
+    _check_fit_inputs(generic, target, alignment=alignment)
+    if not (isinstance(radius, (int, float, np.number)) and MIN_RADIUS <= radius <= MAX_RADIUS):
+        raise ValueError(f"radius must be a number of eye widths in [{MIN_RADIUS}, {MAX_RADIUS}] (default "
+                         f"{DEFAULT_RADIUS}); got {radius!r}")
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+        raise ValueError(f"iterations must be an integer of at least 1; got {iterations!r}")
+    if not (isinstance(accept, (int, float, np.number)) and 0 < accept <= 1):
+        raise ValueError(f"accept must be a number in (0, 1]; got {accept!r}")
     if target.n_vertices < MIN_VERTICES:
         raise LandmarkError(f"target has only {target.n_vertices} vertices: far too few to hold the landmark "
                             f"patches (at least {MIN_VERTICES} expected; a face scan has thousands)")

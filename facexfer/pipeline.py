@@ -180,7 +180,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     generic = _as_generic(generic)
     source, target = target, _as_mesh(target)
     names = (generic.expression_names if expressions is None else
-             [expressions] if isinstance(expressions, str) else list(expressions))
+             [expressions] if isinstance(expressions, str) else _name_list(expressions))
     _check_expression_names(names, generic.expression_names)
     if target.is_noisy():  # said, since it changes the normals every stage compares with
         prog.say(f"the target is noisy ({target.surface_noise():.3f} of an edge length, above {NOISY}): its "
@@ -230,6 +230,27 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                           generic_expressions=displacements, generic=generic)
 
 
+def _name_list(expressions) -> list:
+    """``expressions`` as a list of names, or a FacexferError saying what it got."""
+    try:
+        names = list(expressions)
+    except TypeError:
+        raise FacexferError(f"expressions must be None (all), a name, or a list of names; got "
+                            f"{type(expressions).__name__}") from None
+    bad = [n for n in names if not isinstance(n, str)]
+    if bad:
+        raise FacexferError(f"expressions must be names (strings); got {bad[0]!r} ({type(bad[0]).__name__})")
+    return names
+
+
+#: Given landmarks must lie this close to the target (w_eye of their own eye corners) ...
+GIVEN_SNAP = 0.25
+#: ... and in the generic's arrangement: the RMS distance after the best similarity, in w_eye, at most this. The
+#: true landmarks of 43 benchmark and held-out individuals read 0.04-0.23 (sigma 2 the most); the generic's
+#: own in reverse order 1.24, left and right swapped 1.09, two of them swapped 0.18-0.63.
+GIVEN_ARRANGEMENT = 0.5
+
+
 def _check_expression_names(names, known) -> None:
     """Raise FacexferError naming each unknown expression with the known names closest to it (a case or
     spelling slip is the usual cause), and how many the generic has."""
@@ -253,6 +274,19 @@ def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmark
     from .geometry import closest_points, fit_similarity
 
     P = generic.check_landmarks(positions)
+    w = generic.eye_width(P)
+    S = fit_similarity(generic.landmark_positions(), P)
+    rms = float(np.sqrt(np.mean(np.sum((S.apply(generic.landmark_positions()) - P) ** 2, axis=1)))) / w
+    if rms > GIVEN_ARRANGEMENT:
+        raise LandmarkError(f"the given landmarks are not in the generic's arrangement: {rms:.2f} w_eye apart (RMS) "
+                            f"after the best similarity, at most {GIVEN_ARRANGEMENT} expected; check their order, "
+                            f"which must be the generic's: {', '.join(generic.landmark_names)}")
     hit = closest_points(P, target)
+    far = np.flatnonzero(hit.distance > GIVEN_SNAP * w)
+    if len(far):
+        k = int(far[np.argmax(hit.distance[far])])
+        raise LandmarkError(f"the given landmark {generic.landmark_names[k]} lies {hit.distance[k] / w:.2f} w_eye from "
+                            f"the target's surface (at most {GIVEN_SNAP} expected; {len(far)} of {len(P)} are that "
+                            f"far): are the landmarks in the target's frame and unit?")
     return Landmarks(names=list(generic.landmark_names), positions=hit.points, faces=hit.faces, barycentric=hit.bary,
                      errors=np.zeros(len(P)), alignment=fit_similarity(generic.landmark_positions(), P), residual=0.0)

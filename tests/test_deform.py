@@ -195,17 +195,55 @@ def test_release_from_wrong_landmarks_lets_the_surface_correct_them(ict_generic)
      "needs a schedule without coarse steps"),
     (lambda g: fit(g, g.neutral, g.landmark_positions(), schedule=Schedule.default().tail(1), initial=g.neutral.V[:5]),
      r"initial positions must have the generic's shape \(11248, 3\); got \(5, 3\)"),
-    (lambda g: Schedule.default().tail(0), "tail needs between 1 and 20 steps; got 0"),
+    (lambda g: Schedule.default().tail(0), "tail needs an integer between 1 and 20 steps; got 0"),
+    (lambda g: Schedule.default().tail(1.5), "tail needs an integer between 1 and 20 steps; got 1.5"),
+    (lambda g: release_landmarks(g, g.neutral, g.neutral.V, steps=1.5), "tail needs an integer"),
+    (lambda g: Schedule.paper(0), "Schedule.paper needs an integer number of steps of at least 1; got 0"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), kc=(0.0, -3000.0)),
+     r"Schedule.kc must be finite and at least 0 at every step; got \(0.0, -3000.0\)"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), ks=(1.0, float("nan"))), r"Schedule.ks must be finite"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), ks=1.0), r"Schedule.ks must be a sequence, one value per step"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), ks="ab"), r"Schedule.ks must be a sequence"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), kb=("a", "b")), r"Schedule.kb must hold numbers"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), max_distance=(1.0, 0.0)),
+     r"Schedule.max_distance must be above 0 at every step"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), iterations=0), r"Schedule.iterations must be an integer of at "
+                                                                     r"least 1; got 0"),
+    (lambda g: dataclasses.replace(Schedule.paper(2), iterations=1.5), r"Schedule.iterations must be an integer"),
+    (lambda g: dataclasses.replace(Schedule.default(), coarse_faces=10), r"Schedule.coarse_faces must be an integer "
+                                                                         r"of at least 100; got 10"),
+    (lambda g: dataclasses.replace(Schedule.default(), coarse_iterations=0), r"coarse_iterations must be None or"),
+    (lambda g: fit(g, g.neutral, g.landmark_positions(), schedule=Schedule.default().tail(1),
+                   initial=np.full_like(g.neutral.V, np.nan)), r"initial positions must be finite; 11248 vertices"),
     (lambda g: _one_step(2, 2.0), r"relaxation must be in \(0, 2\); got 2.0"),
     (lambda g: dataclasses.replace(Schedule.default(), opening_weight=-1.0),
      "opening_weight must be at least 0; got -1.0"),
     (lambda g: dataclasses.replace(Schedule.default(), coarse_normal_weight=-0.5),
      "coarse_normal_weight must be at least 0; got -0.5"),
-], ids=["release-shape", "initial-with-coarse-steps", "initial-shape", "tail-length", "relaxation", "opening-weight",
-        "coarse-normal-weight"])
+], ids=["release-shape", "initial-with-coarse-steps", "initial-shape", "tail-length", "tail-float", "release-steps",
+        "paper-steps", "negative-weight", "nan-weight", "scalar-weight", "string-weight", "text-weights",
+        "zero-distance", "iterations", "float-iterations", "coarse-faces", "coarse-iterations", "initial-nan",
+        "relaxation", "opening-weight", "coarse-normal-weight"])
 def test_fit_options_reject_bad_values(ict_generic, call, message):
     with pytest.raises(ValueError, match=message):
         call(ict_generic)
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda g: fit(g, {"V": 1}, g.landmark_positions()), r"target must be a facexfer.Mesh; got dict \(for arrays"),
+    (lambda g: fit(None, g.neutral, g.landmark_positions()), r"generic must be a facexfer.GenericModel; got NoneType"),
+    (lambda g: fit(g, g.neutral, g.landmark_positions(), schedule={}), r"schedule must be a facexfer.deform.Schedule"),
+    (lambda g: fit(g, g.neutral, alignment="x"), r"alignment must be a facexfer.geometry.Similarity or None; got str"),
+    (lambda g: release_landmarks(g, g.neutral.V, g.neutral.V), r"target must be a facexfer.Mesh; got ndarray"),
+], ids=["target", "generic", "schedule", "alignment", "release-target"])
+def test_fit_names_an_argument_of_the_wrong_kind(ict_generic, call, message):
+    with pytest.raises(TypeError, match=message):
+        call(ict_generic)
+
+
+def test_an_empty_schedule_is_refused_not_replaced_by_the_default():
+    with pytest.raises(ValueError, match="a Schedule needs at least one step; got none"):
+        Schedule(ks=(), kb=(), km=(), kc=(), kc_back=(), max_distance=())
 
 
 def test_correspondence_tells_touching_sheets_apart_by_their_normals():
@@ -394,3 +432,16 @@ def test_the_fit_compares_with_a_noisy_targets_averaged_normals(ict_generic):
     index = deform._target_index(clean)
     assert index.vertex_normals is clean.vertex_normals()
     np.testing.assert_array_equal(index.face_normals, clean.face_normals())
+
+
+@pytest.mark.parametrize("call, error, message", [
+    (lambda g: correspond(g.neutral.V, g.neutral, 1.0), TypeError, r"fitted must be a facexfer.Mesh; got ndarray"),
+    (lambda g: correspond(g.neutral, g.neutral, 0.0), ValueError, r"w_eye must be a finite number above 0; got 0.0"),
+    (lambda g: correspond(g.neutral, g.neutral, float("nan")), ValueError, r"w_eye must be a finite number above 0"),
+    (lambda g: correspond(g.neutral, g.neutral, 1.0, max_distance=-1), ValueError, r"max_distance must be a finite"),
+    (lambda g: correspond(g.neutral, g.neutral, 1.0, normal_weight=-1), ValueError, r"normal_weight must be a finite"),
+], ids=["fitted", "zero w_eye", "nan w_eye", "max_distance", "normal_weight"])
+def test_correspondence_checks_its_arguments(ict_generic, call, error, message):
+    # each of these once returned every target vertex uncovered, without a word
+    with pytest.raises(error, match=message):
+        call(ict_generic)

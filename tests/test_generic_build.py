@@ -189,3 +189,18 @@ def test_the_command_refuses_to_write_over_its_input(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("facexfer: error:") and "none.json: no such file" in err
     assert not (tmp_path / "g.npz").exists()
+
+
+def test_arguments_of_the_wrong_kind_are_named():
+    mesh = flat_grid()
+    with pytest.raises(ModelDataError, match=r"expressions must be a folder of mesh files, a list of them, or a dict"
+                                             r".*; got NoneType"):
+        build_generic(mesh, None, BASE)
+    with pytest.raises(ModelDataError, match=r"got ndarray"):
+        build_generic(mesh, np.zeros((2, 30, 3)), BASE)
+    with pytest.raises(ModelDataError, match=r"a list of expressions must hold mesh file paths .*; got ndarray"):
+        build_generic(mesh, [mesh.V], BASE)
+    with pytest.raises(ModelDataError, match=r"metadata must be a dict; got list"):
+        build_generic(mesh, {"up": mesh.V}, BASE, metadata=[1])
+    with pytest.raises(ModelDataError, match=r"metadata must be JSON-serialisable \(it is saved with the model\)"):
+        build_generic(mesh, {"up": mesh.V}, BASE, metadata={"when": object()})

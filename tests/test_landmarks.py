@@ -187,3 +187,26 @@ def test_refinement_pass_rejects_a_model_of_another_size(ict_generic):
     with pytest.raises(ValueError, match=r"fitted model must have the generic's 11248 vertices, shape \(11248, 3\); "
                                          r"got shape \(5, 3\)"):
         detect_landmarks(ict_generic, ict_generic.neutral, ict_generic.neutral.V[:5])
+
+
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(radius=0), ValueError, r"radius must be a number of eye widths in \[0\.1, 2\.0\] \(default 0\.5\); got 0"),
+    (dict(radius=float("nan")), ValueError, r"radius must be a number of eye widths"),
+    (dict(radius=100), ValueError, r"radius must be a number of eye widths .*got 100"),
+    (dict(radius=0.1), LandmarkError, r"the patch of landmark 'brow_outer_r' \(0\.1 w_eye\) holds no whole triangle"),
+    (dict(iterations=0), ValueError, r"iterations must be an integer of at least 1; got 0"),
+    (dict(accept=0), ValueError, r"accept must be a number in \(0, 1\]; got 0"),
+    (dict(alignment="x"), TypeError, r"alignment must be a facexfer.geometry.Similarity or None"),
+], ids=["zero radius", "nan radius", "huge radius", "radius under the triangles", "iterations", "accept", "alignment"])
+def test_detection_options_are_checked(ict_generic, kwargs, error, message):
+    # radius 0 once crashed the interpreter inside libigl's exact geodesics (an empty patch)
+    g = ict_generic
+    with pytest.raises(error, match=message):
+        detect_landmarks(g, g.neutral, **kwargs)
+
+
+def test_detection_names_an_argument_of_the_wrong_kind(ict_generic):
+    with pytest.raises(TypeError, match=r"target must be a facexfer.Mesh; got dict"):
+        detect_landmarks(ict_generic, {})
+    with pytest.raises(TypeError, match=r"generic must be a facexfer.GenericModel; got dict"):
+        detect_landmarks({}, ict_generic.neutral)

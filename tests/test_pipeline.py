@@ -212,3 +212,27 @@ def test_a_noisy_target_is_said_to_be_noisy_and_still_gets_its_expressions(ict_g
     assert error < 0.1, error
     facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions(), progress=True)
     assert "noisy" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("landmarks, message", [
+    (lambda g: g.landmark_positions()[::-1], r"not in the generic's arrangement: 1\.2\d w_eye apart \(RMS\) after the "
+                                             r"best similarity, at most 0\.5 expected; check their order"),
+    (lambda g: g.landmark_positions() + [0.0, 0.0, 3.0 * g.w_eye], r"the given landmark \w+ lies 3\.0\d w_eye from the "
+                                                                 r"target's surface .*20 of 20 are that far"),
+    (lambda g: "abc", r"landmarks must be \(20, 3\) numbers, one point per generic landmark; got str"),
+], ids=["reversed", "off the surface", "text"])
+def test_given_landmarks_that_cannot_be_right_are_refused(ict_generic, landmarks, message):
+    g = ict_generic
+    with pytest.raises(FacexferError, match=message):
+        facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=landmarks(g))
+
+
+@pytest.mark.parametrize("expressions, message", [
+    (5, r"expressions must be None \(all\), a name, or a list of names; got int"),
+    ([5], r"expressions must be names \(strings\); got 5 \(int\)"),
+    (["jawOpen", None], r"expressions must be names \(strings\); got None"),
+])
+def test_expressions_of_the_wrong_kind_are_named(ict_generic, expressions, message):
+    g = ict_generic
+    with pytest.raises(FacexferError, match=message):
+        facexfer.transfer(g, g.neutral, expressions=expressions)
