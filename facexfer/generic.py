@@ -56,18 +56,22 @@ def _spread(P) -> float:
     return float(s[1] / s[0]) if s[0] > 0 else 0.0
 
 
+def check_expression_name(name) -> None:
+    """ModelDataError unless ``name`` can name an expression's output file (EXPRESSION.obj beside neutral.obj)."""
+    if not isinstance(name, str) or not name:
+        raise ModelDataError(f"expression names must be non-empty strings; got {name!r}")
+    if name in (".", "..") or any(c in name for c in "/\\") or any(ord(c) < 32 for c in name):
+        raise ModelDataError(f"expression name {name!r} cannot be a file name (the outputs write one file per "
+                             f"expression, named for it): no path separators, control characters, '.' or '..'")
+    if name.lower() == "neutral":
+        raise ModelDataError(f"expression name {name!r} is taken: the outputs write the neutral as neutral.obj "
+                             f"(an expression equal to the neutral is not needed)")
+
+
 def _as_expressions(expressions, n: int) -> dict[str, np.ndarray]:
     out, folded = {}, {}
     for name, X in dict(expressions).items():
-        if not isinstance(name, str) or not name:
-            raise ModelDataError(f"expression names must be non-empty strings; got {name!r}")
-        # each name becomes an output file's name (EXPRESSION.obj beside neutral.obj)
-        if name in (".", "..") or any(c in name for c in "/\\") or any(ord(c) < 32 for c in name):
-            raise ModelDataError(f"expression name {name!r} cannot be a file name (the outputs write one file per "
-                                 f"expression, named for it): no path separators, control characters, '.' or '..'")
-        if name.lower() == "neutral":
-            raise ModelDataError(f"expression name {name!r} is taken: the outputs write the neutral as neutral.obj "
-                                 f"(an expression equal to the neutral is not needed)")
+        check_expression_name(name)
         if name.lower() in folded:
             raise ModelDataError(f"expression names {folded[name.lower()]!r} and {name!r} differ only in case: their "
                                  f"output files would be one on a case-insensitive file system")

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import json
 import struct
+from pathlib import Path
 
 import numpy as np
+
+from .errors import MeshError, MeshFileError
 
 __all__ = ["write_glb", "read_glb"]
 
@@ -25,6 +28,16 @@ def _pad(b: bytes, fill: bytes = b"\x00") -> bytes:
 
 def glb_bytes(V, F, targets: dict, name: str = "facexfer") -> bytes:
     """The .glb file contents for neutral (V, F) and morph targets {name: (n, 3) displacement}."""
+    from .mesh import validate_mesh
+
+    V, F = validate_mesh(V, F, source="glTF mesh")  # uint32 would wrap a negative index into a valid-looking one
+    if not isinstance(targets, dict):
+        raise MeshError(f"glTF morph targets must be a dict of name -> (n, 3) displacement; got {type(targets).__name__}")
+    for k, D in targets.items():
+        D = np.asarray(D)
+        if D.shape != V.shape or not np.isfinite(D).all():
+            raise MeshError(f"glTF morph target {k!r} must be a finite displacement of shape {V.shape} like the "
+                            f"mesh; got shape {D.shape}" + ("" if D.shape != V.shape else " with NaN or inf"))
     V = np.ascontiguousarray(V, dtype=np.float32)
     F = np.ascontiguousarray(F, dtype=np.uint32)
     blobs, views, accessors = [], [], []
@@ -82,15 +95,28 @@ def read_glb(path) -> dict:
         ``positions`` (n, 3) float32, ``indices`` (m, 3), ``targets`` {name: (n, 3) float32},
         ``json`` (the glTF document).
     """
-    data = open(path, "rb").read()
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise MeshFileError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        return _parse_glb(data, path)
+    except MeshFileError:
+        raise
+    except (struct.error, ValueError, KeyError, IndexError, TypeError) as exc:  # truncated or not what it says
+        raise MeshFileError(f"{path}: not a readable glTF binary with one mesh and its morph targets "
+                            f"({type(exc).__name__}: {exc})") from None
+
+
+def _parse_glb(data: bytes, path) -> dict:
     magic, version, length = struct.unpack_from("<III", data, 0)
     if magic != 0x46546C67 or version != 2 or length != len(data):
-        raise ValueError(f"{path}: not a glTF 2.0 binary (magic {magic:#x}, version {version}, length {length})")
+        raise MeshFileError(f"{path}: not a glTF 2.0 binary (magic {magic:#x}, version {version}, length {length})")
     jlen, jtype = struct.unpack_from("<II", data, 12)
     doc = json.loads(data[20:20 + jlen])
     blen, btype = struct.unpack_from("<II", data, 20 + jlen)
     if jtype != 0x4E4F534A or btype != 0x004E4942:
-        raise ValueError(f"{path}: chunks are not JSON then BIN")
+        raise MeshFileError(f"{path}: chunks are not JSON then BIN")
     binary = data[28 + jlen:28 + jlen + blen]
 
     def accessor(i):

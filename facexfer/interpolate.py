@@ -22,20 +22,43 @@ __all__ = ["coverage_weights", "interpolate_displacements"]
 
 def coverage_weights(distance, near: float, far: float) -> np.ndarray:
     """Per target vertex: 1 within ``near`` of the fitted generic, 0 beyond ``far``, C1 smoothstep between."""
-    t = np.clip((np.asarray(distance) - near) / max(far - near, 1e-300), 0.0, 1.0)
+    if not (np.isfinite(near) and np.isfinite(far) and 0 <= near < far):
+        raise ValueError(f"coverage weights need 0 <= near < far, both finite; got near={near!r}, far={far!r}")
+    distance = np.asarray(distance, dtype=np.float64)
+    if not np.isfinite(distance).all() or (distance < 0).any():
+        raise ValueError("distance must be finite and at least 0 at every vertex")
+    t = np.clip((distance - near) / (far - near), 0.0, 1.0)
     return 1.0 - t * t * (3.0 - 2.0 * t)
 
 
 def interpolate_displacements(displacements: dict, F, correspondence: Correspondence, weights=None) -> dict:
     """name -> (n_target, 3): each displacement field (n, 3) on the fitted generic, at the target's vertices."""
     c = correspondence
-    w = np.ones(len(c.faces)) if weights is None else np.asarray(weights)
+    if not isinstance(c, Correspondence):
+        raise TypeError(f"correspondence must be a facexfer.deform.Correspondence (from correspond); got "
+                        f"{type(c).__name__}")
+    if not isinstance(displacements, dict):
+        raise TypeError(f"displacements must be a dict of name -> (n, 3) array; got {type(displacements).__name__}")
+    w = np.ones(len(c.faces)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (len(c.faces),):
+        raise ValueError(f"weights must have one value per target vertex, shape ({len(c.faces)},); got {w.shape}")
     if not displacements:
         return {}
     names = list(displacements)
-    n = len(next(iter(displacements.values())))
+    fields = {k: np.asarray(displacements[k], dtype=np.float64) for k in names}
+    n = len(fields[names[0]])
+    wrong = [k for k in names if fields[k].shape != (n, 3)]
+    if wrong:
+        raise ValueError(f"displacements must all be (n, 3) arrays on the fitted generic's n vertices; {wrong[0]!r} has "
+                         f"shape {fields[wrong[0]].shape}, {names[0]!r} ({n}, 3)" if fields[names[0]].shape == (n, 3)
+                         else f"displacements must be (n, 3) arrays; {names[0]!r} has shape {fields[names[0]].shape}")
+    F = np.asarray(F)
+    if F.ndim != 2 or F.shape[1] != 3 or (len(F) and (F.min() < 0 or F.max() >= n)) or \
+            (len(c.faces) and (c.faces.min() < 0 or c.faces.max() >= len(F))):
+        raise ValueError(f"F must be the fitted generic's (m, 3) triangles on its {n} vertices, and the "
+                         f"correspondence's faces must index them; got F of shape {F.shape}")
     # one sparse (n_target, n) map, weights folded in, applied to every field at once
     W = sp.csr_matrix(((c.bary * w[:, None]).ravel(), (np.repeat(np.arange(len(c.faces)), 3),
-                                                       np.asarray(F)[c.faces].ravel())), shape=(len(c.faces), n))
-    moved = W @ np.concatenate([np.asarray(displacements[k], dtype=np.float64) for k in names], axis=1)
+                                                       F[c.faces].ravel())), shape=(len(c.faces), n))
+    moved = W @ np.concatenate([fields[k] for k in names], axis=1)
     return {k: moved[:, 3 * i:3 * i + 3] for i, k in enumerate(names)}

@@ -17,7 +17,7 @@ import numpy as np
 from ._files import atomic_folder
 from .deform import Correspondence, FitResult, correspond, fit, release_landmarks
 from .errors import FacexferError
-from .generic import GenericModel
+from .generic import GenericModel, check_expression_name
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_mesh
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
@@ -77,6 +77,10 @@ class TransferResult:
         """
         from .gltf import write_glb
 
+        if not isinstance(format, str):
+            raise FacexferError(f"format must be a string such as 'obj' or 'glb'; got {type(format).__name__}")
+        for name in self.expressions:  # each becomes a file name in the folder
+            check_expression_name(name)
         fmt = format.lower().lstrip(".")
         if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "

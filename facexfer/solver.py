@@ -54,9 +54,15 @@ def _resolve_backend(backend: str) -> str:
     return backend
 
 
+#: CHOLMOD's fill-reducing orderings (sksparse's ``ordering_method``).
+ORDERINGS = ("default", "natural", "amd", "metis", "nesdis", "colamd", "best")
+
+
 def _check_matrix(A, name: str) -> sp.csc_matrix:
     if not sp.issparse(A):
         raise SolverError(f"{name} must be a scipy.sparse matrix; got {type(A).__name__}")
+    if np.iscomplexobj(A.data):
+        raise SolverError(f"{name} must be real; got {A.dtype} entries")
     if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
         raise SolverError(f"{name} must be square and non-empty; got shape {A.shape}")
     A = sp.csc_matrix(A, dtype=np.float64)
@@ -106,6 +112,10 @@ class CholeskySolver:
     """
 
     def __init__(self, A, backend: str = "auto", ordering: str = "default", mode: str = "simplicial"):
+        if ordering not in ORDERINGS:
+            raise SolverError(f"ordering must be one of {', '.join(ORDERINGS)}; got {ordering!r}")
+        if mode not in ("simplicial", "supernodal", "auto"):
+            raise SolverError(f"mode must be 'simplicial', 'supernodal' or 'auto'; got {mode!r}")
         self.backend = _resolve_backend(backend)
         A = _check_matrix(A, "A")
         self.n = A.shape[0]
@@ -155,7 +165,7 @@ class CholeskySolver:
         symmetry and finiteness checks, for callers that build ``A`` symmetric
         in canonical CSC form by construction (positive definiteness is always checked).
         """
-        A = _check_matrix(A, "A") if check else A
+        A = _check_matrix(A, "A") if check or not sp.isspmatrix_csc(A) else A
         indptr, indices = self._pattern
         if A.shape[0] != self.n or not (np.array_equal(A.indptr, indptr) and np.array_equal(A.indices, indices)):
             raise SolverError("refactor needs a matrix with the same sparsity pattern as the one analysed; "
@@ -165,7 +175,12 @@ class CholeskySolver:
 
     def solve(self, b) -> np.ndarray:
         """Solve ``A x = b`` for ``b`` of shape (n,) or (n, k); returns the same shape."""
-        b = np.asarray(b, dtype=np.float64)
+        if np.iscomplexobj(b):
+            raise SolverError("right-hand side must be real; got complex entries")
+        try:
+            b = np.asarray(b, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SolverError(f"right-hand side must be an array of numbers; got {type(b).__name__}") from None
         if b.ndim not in (1, 2) or b.shape[0] != self.n:
             raise SolverError(f"right-hand side must have shape ({self.n},) or ({self.n}, k); got {b.shape}")
         if not np.isfinite(b).all():

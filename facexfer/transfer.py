@@ -129,8 +129,14 @@ def contact_pairs(neutral_V, F, expression_V, w_eye: float) -> tuple[np.ndarray,
     ratios : (p,) float64
         Gap in the expression over gap in the neutral, per pair.
     """
-    V = np.asarray(neutral_V, dtype=np.float64)
-    return _contact_pairs(V, np.asarray(expression_V, dtype=np.float64), w_eye, _edge_graph(V, F))
+    V, F = validate_mesh(neutral_V, F, source="neutral_V, F")
+    X = np.asarray(expression_V, dtype=np.float64)
+    if X.shape != V.shape or not np.isfinite(X).all():
+        raise MeshError(f"expression_V must be finite positions of the neutral's shape {V.shape}; got shape {X.shape}"
+                        + (" with NaN or inf" if X.shape == V.shape else ""))
+    if not (isinstance(w_eye, (int, float, np.number)) and np.isfinite(w_eye) and w_eye > 0):
+        raise ValueError(f"w_eye must be a finite number above 0 (the generic's eye width); got {w_eye!r}")
+    return _contact_pairs(V, X, w_eye, _edge_graph(V, F))
 
 
 def _edge_graph(V, F) -> sp.csr_matrix:
@@ -245,6 +251,9 @@ def _checked_inputs(generic_V, F, fitted_V, anchors):
             raise MeshError(f"anchors: must be vertex indices in 0..{len(V) - 1}; got {anchors.dtype} values in "
                             f"[{anchors.min()}, {anchors.max()}]")
         anchors = anchors.astype(np.int64)
+        if len(np.unique(anchors)) >= len(V):
+            raise MeshError(f"anchors: all {len(V)} vertices are anchored, so nothing is left to transfer; anchor "
+                            f"the vertices no expression moves (facexfer.transfer.static_vertices)")
     return V, F, X, anchors
 
 
@@ -325,7 +334,14 @@ class DeformationTransfer:
         per expression (None or ``(pairs, ratios)`` as :func:`contact_pairs` gives), closes each pair's gap
         to that fraction of its gap on the fitted neutral (:meth:`keep_contacts`).
         """
-        expressions = [np.asarray(X, dtype=np.float64) for X in expressions]
+        if isinstance(expressions, dict) or isinstance(expressions, np.ndarray) and expressions.ndim == 2:
+            raise ValueError(f"expressions must be a list of (n, 3) position arrays, one per expression; got "
+                             f"{type(expressions).__name__}" + (" (pass list(d.values()))" if isinstance(expressions, dict)
+                                                                else " (wrap one expression in a list)"))
+        try:
+            expressions = [np.asarray(X, dtype=np.float64) for X in expressions]
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"expressions must be (n, 3) arrays of numbers: {exc}") from None
         if not expressions:
             return []
         n = len(self.generic_V)
@@ -333,6 +349,9 @@ class DeformationTransfer:
         if wrong:
             raise ValueError(f"expressions must be ({n}, 3) positions of the generic's vertices; expression "
                              f"{wrong[0][0]} has shape {wrong[0][1]}")
+        bad = [i for i, X in enumerate(expressions) if not np.isfinite(X).all()]
+        if bad:
+            raise ValueError(f"expressions must be finite; expression {bad[0]} has NaN or inf positions")
         return self.transfer_positions(with_fourth_vertices(expressions, self.F), contacts)
 
     def transfer_positions(self, positions, contacts=None, source_operator=None) -> list[np.ndarray]:

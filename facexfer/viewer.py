@@ -13,6 +13,7 @@ the generic doing the same. ``facexfer render RESULT_FOLDER -o FOLDER``
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,9 +64,17 @@ def load(folder) -> ResultView:
     if not npz.is_file() or not js.is_file():
         raise FacexferError(f"{folder}: not a facexfer result folder (needs result.npz and landmarks.json, "
                             f"as written by `facexfer transfer`)")
-    with np.load(npz, allow_pickle=False) as z:
-        a = {k: z[k] for k in z.files}
-    info = json.loads(js.read_text())
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        info = json.loads(js.read_text())
+        return _view(a, info)
+    except (OSError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as exc:
+        raise FacexferError(f"{folder}: a damaged facexfer result folder ({type(exc).__name__}: {exc}); write it "
+                            f"again with `facexfer transfer`") from None
+
+
+def _view(a: dict, info: dict) -> ResultView:
     off = a["patch_offsets"]
     return ResultView(
         target_V=a["target_V"], target_F=a["target_F"], generic_V=a["generic_V"], generic_F=a["generic_F"],

@@ -236,3 +236,14 @@ def test_expressions_of_the_wrong_kind_are_named(ict_generic, expressions, messa
     g = ict_generic
     with pytest.raises(FacexferError, match=message):
         facexfer.transfer(g, g.neutral, expressions=expressions)
+
+
+def test_save_checks_its_format_and_the_names_it_makes_files_of(ict_generic, tmp_path):
+    g = ict_generic
+    r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    with pytest.raises(FacexferError, match=r"format must be a string such as 'obj' or 'glb'; got NoneType"):
+        r.save(tmp_path / "a", format=None)
+    r.expressions["../escape"] = r.expressions["jawOpen"]  # a name that would leave the folder
+    with pytest.raises(FacexferError, match=r"expression name '../escape' cannot be a file name"):
+        r.save(tmp_path / "b")
+    assert not (tmp_path / "escape.obj").exists() and not (tmp_path / "b").exists()

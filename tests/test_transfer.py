@@ -5,7 +5,7 @@ import pytest
 
 from facexfer import Mesh
 from facexfer.geometry import Similarity, rotation_matrix
-from facexfer.transfer import DeformationTransfer, generic_anchors, static_vertices, triangle_frames
+from facexfer.transfer import DeformationTransfer, contact_pairs, generic_anchors, static_vertices, triangle_frames
 
 from conftest import grid_mesh
 
@@ -203,3 +203,37 @@ def collapsed(g):
     V[c] = 0.5 * (V[a] + V[b])
     return V
 
+
+
+def test_the_solver_names_bad_expressions_and_anchors(ict_generic):
+    from facexfer import MeshError
+
+    g = ict_generic
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=generic_anchors(g))
+    X = g.expressions["jawOpen"]
+    with pytest.raises(ValueError, match=r"expressions must be a list of \(n, 3\) position arrays.*got dict \(pass "
+                                         r"list\(d.values\(\)\)\)"):
+        dt.transfer({"jawOpen": X})
+    with pytest.raises(ValueError, match=r"got ndarray \(wrap one expression in a list\)"):
+        dt.transfer(X)
+    with pytest.raises(ValueError, match=r"expressions must be finite; expression 1 has NaN"):
+        dt.transfer([X, np.where(np.arange(len(X))[:, None] == 3, np.nan, X)])
+    with pytest.raises(MeshError, match=r"anchors: all 11248 vertices are anchored, so nothing is left to transfer"):
+        DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V, anchors=np.arange(len(X)))
+
+
+@pytest.mark.parametrize("args, error, message", [
+    (lambda g: (g.neutral.V, g.neutral.F, g.expressions["eyeBlink_L"][:-1], g.w_eye), "MeshError",
+     r"expression_V must be finite positions of the neutral's shape \(11248, 3\); got shape \(11247, 3\)"),
+    (lambda g: (g.neutral.V, g.neutral.F, g.expressions["eyeBlink_L"] * np.nan, g.w_eye), "MeshError",
+     r"got shape \(11248, 3\) with NaN or inf"),
+    (lambda g: (g.neutral.V, g.neutral.F, g.expressions["eyeBlink_L"], 0.0), "ValueError",
+     r"w_eye must be a finite number above 0 \(the generic's eye width\); got 0.0"),
+    (lambda g: (g.neutral.V[:, :2], g.neutral.F, g.expressions["eyeBlink_L"], g.w_eye), "MeshError",
+     r"neutral_V, F: V must"),
+], ids=["shape", "nan", "w_eye", "neutral"])
+def test_contact_pairs_check_their_inputs(ict_generic, args, error, message):
+    import facexfer
+
+    with pytest.raises(getattr(facexfer, error, ValueError), match=message):
+        contact_pairs(*args(ict_generic))

@@ -1,0 +1,116 @@
+"""Bad input to the smaller public functions gets a facexfer error naming it, not a traceback from numpy or struct.
+
+Each case was found by probing the API with bad input (a reviewer's list); the larger stages test theirs beside
+their own tests.
+"""
+
+import numpy as np
+import pytest
+
+from facexfer import CholeskySolver, FacexferError, Mesh, MeshError, MeshFileError, SolverError, solve_spd
+from facexfer.deform import Correspondence
+from facexfer.gltf import read_glb, write_glb
+from facexfer.interpolate import coverage_weights, interpolate_displacements
+
+from conftest import grid_mesh
+
+
+def laplacian_like(n=5):
+    import scipy.sparse as sp
+
+    return sp.diags([-np.ones(n - 1), 3 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csc")
+
+
+def test_glb_writer_refuses_what_it_would_write_corrupt(tmp_path):
+    V, F = grid_mesh(4, 3)
+    with pytest.raises(MeshError, match=r"glTF mesh: F has negative vertex indices"):
+        write_glb(tmp_path / "a.glb", V, F - 1, {})  # uint32 would have wrapped -1 into a valid-looking index
+    with pytest.raises(MeshError, match=r"glTF morph target 'up' must be a finite displacement of shape \(12, 3\) "
+                                        r"like the mesh; got shape \(11, 3\)"):
+        write_glb(tmp_path / "a.glb", V, F, {"up": V[:-1]})
+    with pytest.raises(MeshError, match=r"glTF morph target 'up' .* with NaN or inf"):
+        write_glb(tmp_path / "a.glb", V, F, {"up": V * np.nan})
+    with pytest.raises(MeshError, match=r"glTF morph targets must be a dict of name -> \(n, 3\) displacement; got list"):
+        write_glb(tmp_path / "a.glb", V, F, [V])
+    assert not (tmp_path / "a.glb").exists()
+    # and what it writes reads back exactly (float32)
+    write_glb(tmp_path / "b.glb", V, F, {"up": V * 0.5})
+    got = read_glb(tmp_path / "b.glb")
+    assert np.array_equal(got["indices"], F) and np.allclose(got["targets"]["up"], (V * 0.5).astype(np.float32))
+
+
+def test_glb_reader_names_the_file_it_cannot_read(tmp_path):
+    with pytest.raises(MeshFileError, match=r"missing.glb: cannot be read"):
+        read_glb(tmp_path / "missing.glb")
+    (tmp_path / "empty.glb").write_bytes(b"")
+    with pytest.raises(MeshFileError, match=r"empty.glb: not a readable glTF binary .*requires a buffer of at least 12 bytes"):
+        read_glb(tmp_path / "empty.glb")
+    V, F = grid_mesh(4, 3)
+    write_glb(tmp_path / "c.glb", V, F, {"up": V})
+    data = bytearray((tmp_path / "c.glb").read_bytes())
+    data[20:24] = b"{{{{"  # the JSON chunk broken
+    (tmp_path / "c.glb").write_bytes(bytes(data))
+    with pytest.raises(MeshFileError, match=r"c.glb: not a readable glTF binary .*JSONDecodeError"):
+        read_glb(tmp_path / "c.glb")
+    (tmp_path / "d.glb").write_bytes(b"glTF" + bytes(20))
+    with pytest.raises(MeshFileError, match=r"d.glb: not a glTF 2.0 binary"):
+        read_glb(tmp_path / "d.glb")
+
+
+def test_coverage_weights_check_their_band():
+    with pytest.raises(ValueError, match=r"coverage weights need 0 <= near < far, both finite; got near=1.0, far=0.5"):
+        coverage_weights(np.zeros(3), 1.0, 0.5)
+    with pytest.raises(ValueError, match=r"distance must be finite and at least 0"):
+        coverage_weights(np.array([0.0, np.nan]), 0.1, 0.5)
+    assert np.allclose(coverage_weights(np.array([0.0, 0.1, 0.3, 0.5, 1.0]), 0.1, 0.5), [1, 1, 0.5, 0, 0])
+
+
+def test_interpolation_checks_its_inputs():
+    V, F = grid_mesh(4, 3)
+    c = Correspondence(faces=np.array([0, 1]), bary=np.full((2, 3), 1 / 3), covered=np.ones(2, bool),
+                       distance=np.zeros(2))
+    D = {"up": np.ones_like(V)}
+    got = interpolate_displacements(D, F, c)
+    assert np.allclose(got["up"], 1.0)  # barycentric rows sum to 1: a constant field stays constant
+    for call, error, message in [
+        (lambda: interpolate_displacements(D, F, None), TypeError, r"correspondence must be a facexfer.deform"),
+        (lambda: interpolate_displacements([V], F, c), TypeError, r"displacements must be a dict"),
+        (lambda: interpolate_displacements(D, F, c, weights=np.ones(3)), ValueError,
+         r"weights must have one value per target vertex, shape \(2,\); got \(3,\)"),
+        (lambda: interpolate_displacements({"up": V, "down": V[:-1]}, F, c), ValueError,
+         r"'down' has shape \(11, 3\), 'up' \(12, 3\)"),
+        (lambda: interpolate_displacements({"up": V[:, :2]}, F, c), ValueError, r"'up' has shape \(12, 2\)"),
+        (lambda: interpolate_displacements(D, F + 100, c), ValueError, r"F must be the fitted generic's"),
+    ]:
+        with pytest.raises(error, match=message):
+            call()
+
+
+def test_the_solver_checks_its_options_and_numbers():
+    A = laplacian_like()
+    with pytest.raises(SolverError, match=r"ordering must be one of default, natural, amd, metis, nesdis, colamd, "
+                                          r"best; got 'xyz'"):
+        CholeskySolver(A, ordering="xyz")
+    with pytest.raises(SolverError, match=r"mode must be 'simplicial', 'supernodal' or 'auto'; got 'xyz'"):
+        CholeskySolver(A, mode="xyz")
+    with pytest.raises(SolverError, match=r"A must be real; got complex128 entries"):
+        CholeskySolver(A * (1 + 1j))
+    with pytest.raises(SolverError, match=r"right-hand side must be real"):
+        solve_spd(A, np.ones(5) * 1j)
+    with pytest.raises(SolverError, match=r"right-hand side must be an array of numbers; got str"):
+        solve_spd(A, "abc")
+    s = CholeskySolver(A)
+    x = s.refactor(A.tocoo(), check=False).solve(np.ones(5))  # not CSC: converted, not an AttributeError
+    assert np.allclose(A @ x, 1.0)
+
+
+def test_a_damaged_result_folder_is_named(tmp_path):
+    from facexfer.viewer import load
+
+    (tmp_path / "result.npz").write_bytes(b"not a zip")
+    (tmp_path / "landmarks.json").write_text("{}")
+    with pytest.raises(FacexferError, match=r"a damaged facexfer result folder"):
+        load(tmp_path)
+    np.savez(tmp_path / "result.npz", target_V=np.zeros((3, 3)))
+    with pytest.raises(FacexferError, match=r"a damaged facexfer result folder \(KeyError"):
+        load(tmp_path)
