@@ -188,3 +188,11 @@ def beside_checkout(name: str, module_file: str) -> list[Path]:
     module ``module_file`` (the caller's ``__file__``)."""
     checkout = Path(module_file).resolve().parents[1]
     return [root.parent / "shared" / "data" / name for root in (Path.cwd(), checkout)]
+
+
+def as_path(path, what: str = "path") -> Path:
+    """``path`` as a Path, or a TypeError naming what it should have been (pathlib's own does not say which)."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise TypeError(f"{what} must be a str or a path-like object; got {type(path).__name__}")
+    return Path(path)
+

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._files import atomic_path
+from ._files import as_path, atomic_path
 from .errors import FacexferError, ModelDataError, ModelFileError
 from .mesh import Mesh
 
@@ -227,7 +227,7 @@ class GenericModel:
     # -- persistence -----------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write the model to one uncompressed, versioned ``.npz`` (atomically)."""
-        path = Path(path)
+        path = as_path(path, "the model file's path")
         names = self.expression_names
         n = self.neutral.n_vertices
         stack = np.stack([self.expressions[k] for k in names]) if names else np.zeros((0, n, 3))
@@ -257,7 +257,7 @@ class GenericModel:
             Missing file, not a facexfer model, truncated or corrupt, or a
             format version this facexfer does not read.
         """
-        path = Path(path)
+        path = as_path(path, "the model file's path")
         if not path.is_file():
             raise ModelFileError(f"{path}: no such file" if not path.exists() else f"{path}: not a file")
         if not zipfile.is_zipfile(path):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._files import atomic_path
+from ._files import as_path, atomic_path
 from .errors import MeshFileError
 from .mesh import Mesh, validate_mesh
 
@@ -172,7 +172,7 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     MeshError
         The contents are not a valid triangle mesh (see :func:`validate_mesh`).
     """
-    path = Path(path)
+    path = as_path(path, "the mesh file's path")
     fmt, compressed = _format_of(path)
     raw = _read_raw(path)
     data = _decompress(raw, path) if compressed else raw
@@ -211,7 +211,7 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
 
     if not isinstance(mesh, Mesh):
         raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
-    path = Path(path)
+    path = as_path(path, "the mesh file's path")
     fmt, compressed = _format_of(path)
     F = mesh.F
     if fmt == "ply" and mesh.n_vertices < 2**31:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._files import atomic_folder
+from ._files import as_path, atomic_folder
 from .deform import Correspondence, FitResult, correspond, fit, release_landmarks
 from .errors import FacexferError
 from .generic import GenericModel, check_expression_name
@@ -85,7 +85,7 @@ class TransferResult:
         if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                                 f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
-        folder = Path(folder)
+        folder = as_path(folder, "the output folder")
         with atomic_folder(folder) as tmp:
             if fmt != "glb":
                 write_mesh(self.target, tmp / f"neutral.{fmt}")

@@ -59,7 +59,9 @@ class ResultView:
 
 def load(folder) -> ResultView:
     """Read a folder written by :meth:`facexfer.TransferResult.save`."""
-    folder = Path(folder)
+    from ._files import as_path
+
+    folder = as_path(folder, "the result folder")
     npz, js = folder / "result.npz", folder / "landmarks.json"
     if not npz.is_file() or not js.is_file():
         raise FacexferError(f"{folder}: not a facexfer result folder (needs result.npz and landmarks.json, "

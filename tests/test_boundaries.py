@@ -114,3 +114,16 @@ def test_a_damaged_result_folder_is_named(tmp_path):
     np.savez(tmp_path / "result.npz", target_V=np.zeros((3, 3)))
     with pytest.raises(FacexferError, match=r"a damaged facexfer result folder \(KeyError"):
         load(tmp_path)
+
+
+def test_a_path_of_the_wrong_kind_is_named(tmp_path):
+    from facexfer import GenericModel, read_mesh, write_mesh
+    from facexfer.viewer import load
+
+    V, F = grid_mesh(4, 3)
+    for call, what in [(lambda: read_mesh(None), "the mesh file's path"), (lambda: write_mesh(Mesh(V, F), 5),
+                                                                            "the mesh file's path"),
+                       (lambda: GenericModel.load(None), "the model file's path"),
+                       (lambda: load(3.0), "the result folder")]:
+        with pytest.raises(TypeError, match=f"{what} must be a str or a path-like object; got"):
+            call()
