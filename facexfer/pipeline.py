@@ -169,7 +169,10 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     progress : bool or Progress
         Print a line per stage with its time.
     landmarks : (k, 3) array_like, optional
-        Known landmarks on the target (skips detection).
+        Known landmarks on the target (skips detection), in the generic's landmark order. Refused
+        (:class:`facexfer.landmarks.LandmarkError`) when they are not in the generic's arrangement (RMS
+        over :data:`GIVEN_ARRANGEMENT` w_eye after the best similarity: a wrong order) or one lies farther
+        than :data:`GIVEN_SNAP` w_eye from the target (another frame or unit).
     contacts : bool
         Close the gaps that the generic's expressions close across its openings (lids, lips) to the
         same fraction on the individual (:func:`facexfer.transfer.contact_pairs`). Off by default: it
