@@ -195,4 +195,3 @@ def as_path(path, what: str = "path") -> Path:
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"{what} must be a str or a path-like object; got {type(path).__name__}")
     return Path(path)
-

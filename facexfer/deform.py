@@ -49,6 +49,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
+from ._checks import is_count, is_positive
 from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles,
                        closest_points, fit_similarity, interpolate, onto_vertex_planes)
@@ -171,10 +172,9 @@ class Schedule:
             raise ValueError(f"Schedule.max_distance must be above 0 at every step (w_eye); got {self.max_distance}")
         for f, least in (("iterations", 1), ("coarse_faces", MIN_COARSE_FACES)):
             value = getattr(self, f)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            if not is_count(value, least):
                 raise ValueError(f"Schedule.{f} must be an integer of at least {least}; got {value!r}")
-        if self.coarse_iterations is not None and (isinstance(self.coarse_iterations, bool) or not isinstance(
-                self.coarse_iterations, (int, np.integer)) or self.coarse_iterations < 1):
+        if self.coarse_iterations is not None and not is_count(self.coarse_iterations, 1):
             raise ValueError(f"Schedule.coarse_iterations must be None or an integer of at least 1; got "
                              f"{self.coarse_iterations!r}")
         if not 0 <= self.coarse_steps <= len(self.ks):
@@ -192,16 +192,16 @@ class Schedule:
     def tail(self, steps: int) -> "Schedule":
         """The last ``steps`` steps, all at full resolution: to continue a fit from where it ended
         (``fit(..., initial=...)``), as the pipeline's refit after the refinement pass does."""
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= len(self):
+        if not (is_count(steps, 1) and steps <= len(self)):
             raise ValueError(f"tail needs an integer between 1 and {len(self)} steps; got {steps!r}")
-        cut = {f: getattr(self, f)[-steps:] for f in ("ks", "kb", "km", "kc", "kc_back", "max_distance")}
+        cut = {f: getattr(self, f)[-steps:] for f in _WEIGHTS}
         return replace(self, **cut, coarse_steps=0)
 
     @classmethod
     def paper(cls, steps: int = 10) -> "Schedule":
         """The paper's schedule, linear over 10 solves: ks 1 to 1e-3, kb 1e-9 to 1e-12, km 100 to 1000,
         kc 0 to 3000; one-sided closest points, no distance tightening beyond 1 w_eye, no opening pairs."""
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        if not is_count(steps, 1):
             raise ValueError(f"Schedule.paper needs an integer number of steps of at least 1; got {steps!r}")
         return cls(ks=tuple(np.linspace(1.0, 1e-3, steps)), kb=tuple(np.linspace(1e-9, 1e-12, steps)),
                    km=tuple(np.linspace(100.0, 1000.0, steps)), kc=tuple(np.linspace(0.0, 3000.0, steps)),
@@ -817,8 +817,7 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
     bending = any(k > 0 for k in schedule.kb)
     model = DeformableModel(generic, target, landmarks, backend=backend, bending=bending, alignment=alignment,
                             approximate=schedule.approximate, opening_weight=schedule.opening_weight)
-    weights = [{name: float(getattr(schedule, name)[k]) for name in ("ks", "kb", "km", "kc", "kc_back",
-                                                                     "max_distance")} for k in range(len(schedule))]
+    weights = [{name: float(getattr(schedule, name)[k]) for name in _WEIGHTS} for k in range(len(schedule))]
     steps = []
     X = model.V0
     if initial is not None:
@@ -995,7 +994,7 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
         if not isinstance(value, Mesh):
             raise TypeError(f"{name} must be a facexfer.Mesh; got {type(value).__name__}")
     for name, value in (("w_eye", w_eye), ("max_distance", max_distance)):
-        if not (isinstance(value, (int, float, np.number)) and np.isfinite(value) and value > 0):
+        if not is_positive(value):
             raise ValueError(f"{name} must be a finite number above 0; got {value!r}")
     if normal_weight is not None and not (np.isfinite(normal_weight) and normal_weight >= 0):
         raise ValueError(f"normal_weight must be a finite number of at least 0; got {normal_weight!r}")

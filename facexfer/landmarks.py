@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._checks import is_count, is_positive
 from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, release_landmarks
 from .errors import FacexferError
 from .generic import GenericModel
@@ -481,12 +482,12 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     from .deform import _check_fit_inputs
 
     _check_fit_inputs(generic, target, alignment=alignment)
-    if not (isinstance(radius, (int, float, np.number)) and MIN_RADIUS <= radius <= MAX_RADIUS):
+    if not (is_positive(radius) and MIN_RADIUS <= radius <= MAX_RADIUS):
         raise ValueError(f"radius must be a number of eye widths in [{MIN_RADIUS}, {MAX_RADIUS}] (default "
                          f"{DEFAULT_RADIUS}); got {radius!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 1:
+    if not is_count(iterations, 1):
         raise ValueError(f"iterations must be an integer of at least 1; got {iterations!r}")
-    if not (isinstance(accept, (int, float, np.number)) and 0 < accept <= 1):
+    if not (is_positive(accept) and accept <= 1):
         raise ValueError(f"accept must be a number in (0, 1]; got {accept!r}")
     if target.n_vertices < MIN_VERTICES:
         raise LandmarkError(f"target has only {target.n_vertices} vertices: far too few to hold the landmark "

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._checks import is_count
 from .errors import MeshError
 
 __all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
@@ -211,7 +212,7 @@ def smoothed_vertex_normals(V, F, rings: int) -> np.ndarray:
     """
     import scipy.sparse as sp
 
-    if isinstance(rings, bool) or not isinstance(rings, (int, np.integer)) or rings < 0:
+    if not is_count(rings, 0):
         raise ValueError(f"rings must be an integer of at least 0; got {rings!r}")
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
     vn = _area_normals(V, F)

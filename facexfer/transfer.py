@@ -41,6 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from ._checks import is_positive
 from .geometry import Similarity, fit_similarity
 from .errors import MeshError
 from .mesh import Mesh, edge_counts, validate_mesh
@@ -134,7 +135,7 @@ def contact_pairs(neutral_V, F, expression_V, w_eye: float) -> tuple[np.ndarray,
     if X.shape != V.shape or not np.isfinite(X).all():
         raise MeshError(f"expression_V must be finite positions of the neutral's shape {V.shape}; got shape {X.shape}"
                         + (" with NaN or inf" if X.shape == V.shape else ""))
-    if not (isinstance(w_eye, (int, float, np.number)) and np.isfinite(w_eye) and w_eye > 0):
+    if not is_positive(w_eye):
         raise ValueError(f"w_eye must be a finite number above 0 (the generic's eye width); got {w_eye!r}")
     return _contact_pairs(V, X, w_eye, _edge_graph(V, F))
 
