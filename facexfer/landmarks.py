@@ -334,6 +334,10 @@ def _nearest_vertex(generic: GenericModel, k: int) -> int:
     return int(generic.neutral.F[f][np.argmax(generic.landmark_bary[k])])
 
 
+#: The detected eye width over the one the pre-alignment's scale implies must lie within this factor, or the result
+#: is low confidence. Measured: 0.88-1.15 on 43 benchmark and held-out individuals, 1.00-1.03 on the NIOSH heads and
+#: their face masks; a face cut in half through the nose 0.54-0.69 (one eye's corners land on the other side).
+MAX_EYE_RATIO = 1.33
 #: The patch radius (w_eye) a landmark's neighbourhood may have: smaller holds too few triangles of a face mesh
 #: to register, larger is most of the face (and slow to compute exactly).
 MIN_RADIUS, MAX_RADIUS = 0.1, 2.0
@@ -526,6 +530,12 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     if residual > MAX_RESIDUAL:
         low, reason = True, (f"pre-alignment residual {residual:.3f} w_eye (over {MAX_RESIDUAL}): the target does "
                              f"not look like the generic's face; check the landmarks")
+    eyes = generic.eye_width(C) / w  # the eye corners found, against the eye width the face's alignment implies
+    if not 1 / MAX_EYE_RATIO <= eyes <= MAX_EYE_RATIO:
+        low, reason = True, "; ".join(filter(None, [reason, (
+            f"the eye corners found are {eyes:.2f} times as far apart as the face's alignment implies (within "
+            f"{1 / MAX_EYE_RATIO:.2f}-{MAX_EYE_RATIO:.2f} expected): part of the face may be missing, such as one "
+            f"side or the eyes; check the landmarks")]))
     return Landmarks(names=list(generic.landmark_names), positions=C, faces=faces.astype(np.int64), barycentric=bary,
                      errors=np.array(errors), alignment=alignment, residual=residual, low_confidence=low,
                      reason=reason, refit=refit, extra={"fitted": FV})

@@ -210,3 +210,19 @@ def test_detection_names_an_argument_of_the_wrong_kind(ict_generic):
         detect_landmarks(ict_generic, {})
     with pytest.raises(TypeError, match=r"generic must be a facexfer.GenericModel; got dict"):
         detect_landmarks({}, ict_generic.neutral)
+
+
+def test_half_a_face_is_flagged_low_confidence(ict_generic):
+    # one side cut away through the nose: the missing eye's corners land on the other side, so the eye width
+    # found is about half the one the face's alignment implies (0.54-0.69 measured; whole faces 0.88-1.15)
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    keep = V[F].mean(axis=1)[:, 0] > 0.0
+    used = np.unique(F[keep])
+    remap = np.full(len(V), -1)
+    remap[used] = np.arange(len(used))
+    half = Mesh(V[used], remap[F[keep]])
+    lm = detect_landmarks(g, half)
+    assert lm.low_confidence and "times as far apart as the face's alignment implies" in lm.reason
+    whole = detect_landmarks(g, g.neutral)
+    assert not whole.low_confidence and whole.reason == ""
