@@ -359,11 +359,9 @@ def patches(generic: GenericModel, radius: float = DEFAULT_RADIUS) -> list[np.nd
         for k in range(len(generic.landmark_names)):
             src = _nearest_vertex(generic, k)
             near = np.linalg.norm(V - V[src], axis=1) <= r * 1.01
-            faces = np.flatnonzero(near[F].all(axis=1))
-            if not (F[faces] == src).any():  # not one whole triangle at the landmark: libigl would fail on it
-                raise LandmarkError(f"the patch of landmark {generic.landmark_names[k]!r} ({radius} w_eye) holds no "
-                                    f"whole triangle of the generic around its vertex {src}: its triangles are larger "
-                                    f"than the patch; use a larger radius")
+            # the triangles within the radius, and always the landmark's own: on a coarse generic whose triangles
+            # are larger than the patch none may be within it, and libigl would get a source outside its mesh
+            faces = np.flatnonzero(near[F].all(axis=1) | (F == src).any(axis=1))
             sub_v = np.unique(F[faces])
             remap = np.full(len(V), -1)
             remap[sub_v] = np.arange(len(sub_v))

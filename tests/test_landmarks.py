@@ -193,11 +193,10 @@ def test_refinement_pass_rejects_a_model_of_another_size(ict_generic):
     (dict(radius=0), ValueError, r"radius must be a number of eye widths in \[0\.1, 2\.0\] \(default 0\.5\); got 0"),
     (dict(radius=float("nan")), ValueError, r"radius must be a number of eye widths"),
     (dict(radius=100), ValueError, r"radius must be a number of eye widths .*got 100"),
-    (dict(radius=0.1), LandmarkError, r"the patch of landmark 'brow_outer_r' \(0\.1 w_eye\) holds no whole triangle"),
     (dict(iterations=0), ValueError, r"iterations must be an integer of at least 1; got 0"),
     (dict(accept=0), ValueError, r"accept must be a number in \(0, 1\]; got 0"),
     (dict(alignment="x"), TypeError, r"alignment must be a facexfer.geometry.Similarity or None"),
-], ids=["zero radius", "nan radius", "huge radius", "radius under the triangles", "iterations", "accept", "alignment"])
+], ids=["zero radius", "nan radius", "huge radius", "iterations", "accept", "alignment"])
 def test_detection_options_are_checked(ict_generic, kwargs, error, message):
     # radius 0 once crashed the interpreter inside libigl's exact geodesics (an empty patch)
     g = ict_generic
@@ -226,3 +225,16 @@ def test_half_a_face_is_flagged_low_confidence(ict_generic):
     assert lm.low_confidence and "times as far apart as the face's alignment implies" in lm.reason
     whole = detect_landmarks(g, g.neutral)
     assert not whole.low_confidence and whole.reason == ""
+
+
+def test_patches_smaller_than_the_triangles_still_hold_their_landmark(ict_generic):
+    # radius 0.1 w_eye holds no whole triangle around some landmarks of the ICT skin (and a coarse generic's
+    # triangles are larger than the default patch): each patch keeps its landmark's vertex and stays within the
+    # radius, where an empty neighbourhood once crashed libigl's exact geodesics
+    from facexfer.landmarks import _nearest_vertex
+
+    g = ict_generic
+    for k, idx in enumerate(patches(g, 0.1)):
+        src = _nearest_vertex(g, k)
+        assert src in idx
+        assert np.linalg.norm(g.neutral.V[idx] - g.neutral.V[src], axis=1).max() <= 0.1 * g.w_eye * (1 + 1e-9)
