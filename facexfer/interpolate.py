@@ -46,12 +46,15 @@ def interpolate_displacements(displacements: dict, F, correspondence: Correspond
         return {}
     names = list(displacements)
     fields = {k: np.asarray(displacements[k], dtype=np.float64) for k in names}
-    n = len(fields[names[0]])
+    first = fields[names[0]]
+    if first.ndim != 2 or first.shape[1] != 3:
+        raise ValueError(f"displacements must be (n, 3) arrays on the fitted generic's vertices; {names[0]!r} has shape "
+                         f"{first.shape}")
+    n = len(first)
     wrong = [k for k in names if fields[k].shape != (n, 3)]
     if wrong:
-        raise ValueError(f"displacements must all be (n, 3) arrays on the fitted generic's n vertices; {wrong[0]!r} has "
-                         f"shape {fields[wrong[0]].shape}, {names[0]!r} ({n}, 3)" if fields[names[0]].shape == (n, 3)
-                         else f"displacements must be (n, 3) arrays; {names[0]!r} has shape {fields[names[0]].shape}")
+        raise ValueError(f"displacements must all have the shape of {names[0]!r}, ({n}, 3); {wrong[0]!r} has shape "
+                         f"{fields[wrong[0]].shape}")
     F = np.asarray(F)
     if F.ndim != 2 or F.shape[1] != 3 or (len(F) and (F.min() < 0 or F.max() >= n)) or \
             (len(c.faces) and (c.faces.min() < 0 or c.faces.max() >= len(F))):

@@ -165,7 +165,7 @@ class CholeskySolver:
         symmetry and finiteness checks, for callers that build ``A`` symmetric
         in canonical CSC form by construction (positive definiteness is always checked).
         """
-        A = _check_matrix(A, "A") if check or not sp.isspmatrix_csc(A) else A
+        A = _check_matrix(A, "A") if check or getattr(A, "format", None) != "csc" else A
         indptr, indices = self._pattern
         if A.shape[0] != self.n or not (np.array_equal(A.indptr, indptr) and np.array_equal(A.indices, indices)):
             raise SolverError("refactor needs a matrix with the same sparsity pattern as the one analysed; "

@@ -78,8 +78,9 @@ def test_interpolation_checks_its_inputs():
         (lambda: interpolate_displacements(D, F, c, weights=np.ones(3)), ValueError,
          r"weights must have one value per target vertex, shape \(2,\); got \(3,\)"),
         (lambda: interpolate_displacements({"up": V, "down": V[:-1]}, F, c), ValueError,
-         r"'down' has shape \(11, 3\), 'up' \(12, 3\)"),
-        (lambda: interpolate_displacements({"up": V[:, :2]}, F, c), ValueError, r"'up' has shape \(12, 2\)"),
+         r"displacements must all have the shape of 'up', \(12, 3\); 'down' has shape \(11, 3\)"),
+        (lambda: interpolate_displacements({"up": V[:, :2]}, F, c), ValueError,
+         r"displacements must be \(n, 3\) arrays on the fitted generic's vertices; 'up' has shape \(12, 2\)"),
         (lambda: interpolate_displacements(D, F + 100, c), ValueError, r"F must be the fitted generic's"),
     ]:
         with pytest.raises(error, match=message):
