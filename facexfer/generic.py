@@ -12,6 +12,7 @@ import numpy as np
 
 from ._files import as_path, atomic_path
 from .errors import FacexferError, ModelDataError, ModelFileError
+from .io import MESH_FORMATS, read_mesh
 from .mesh import Mesh
 
 __all__ = ["GenericModel", "build_generic", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex",
@@ -46,6 +47,17 @@ def landmark_at_vertex(mesh: Mesh, vertex: int) -> tuple[int, np.ndarray]:
     bary = np.zeros(3)
     bary[corners[k]] = 1.0
     return int(rows[k]), bary
+
+
+def _on_surface(V, F, faces, bary) -> np.ndarray:
+    """Points (k, 3) given as (face, barycentric) on (V, F)."""
+    return np.einsum("kc,kcd->kd", bary, V[F[faces]])
+
+
+def _eye_width(P, index) -> float:
+    """Mean eye width (outer to inner corner) of points ``P`` (k, 3), ``index(name)`` giving each one's row."""
+    P = np.asarray(P)
+    return float(np.mean([np.linalg.norm(P[index(a)] - P[index(b)]) for a, b in EYE_CORNERS]))
 
 
 def _spread(P) -> float:
@@ -178,8 +190,7 @@ class GenericModel:
     def landmark_positions(self, V=None) -> np.ndarray:
         """Landmark positions (k, 3) on the neutral, or on ``V`` (n, 3) of the same topology."""
         V = self.neutral.V if V is None else np.asarray(V, dtype=np.float64)
-        corners = V[self.neutral.F[self.landmark_faces]]  # (k, 3 corners, 3 coords)
-        return np.einsum("kc,kcd->kd", self.landmark_bary, corners)
+        return _on_surface(V, self.neutral.F, self.landmark_faces, self.landmark_bary)
 
     def landmark_index(self, name: str) -> int:
         try:
@@ -189,9 +200,7 @@ class GenericModel:
 
     def eye_width(self, P) -> float:
         """Mean eye width (outer to inner corner) of landmark positions ``P`` (k, 3) in this model's order."""
-        P = np.asarray(P)
-        return float(np.mean([np.linalg.norm(P[self.landmark_index(a)] - P[self.landmark_index(b)])
-                              for a, b in EYE_CORNERS]))
+        return _eye_width(P, self.landmark_index)
 
     def check_landmarks(self, positions) -> np.ndarray:
         """Landmark positions given for a target, as a (k, 3) float64 array in this model's landmark order.
@@ -345,16 +354,15 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     MeshFileError, MeshError
         A mesh file cannot be read.
     """
-    from .io import read_mesh
-
-    neutral_source = str(neutral) if isinstance(neutral, (str, os.PathLike)) else "the neutral mesh"
-    if isinstance(neutral, (str, os.PathLike)):
-        neutral = read_mesh(neutral)
+    neutral_path = Path(neutral) if isinstance(neutral, (str, os.PathLike)) else None
+    neutral_source = str(neutral_path) if neutral_path else "the neutral mesh"
+    if neutral_path:
+        neutral = read_mesh(neutral_path)
     elif not isinstance(neutral, Mesh):
         raise ModelDataError(f"neutral must be a facexfer.Mesh or the path of a mesh file; got "
                              f"{type(neutral).__name__}")
-    found = _expression_sources(expressions, neutral_source)
-    exprs = {name: _expression_positions(name, src, neutral, neutral_source, read_mesh) for name, src in found}
+    found = _expression_sources(expressions, neutral_path)
+    exprs = {name: _expression_positions(name, src, neutral, neutral_source) for name, src in found}
     names, faces, bary = _place_landmarks(landmarks, neutral)
     if metadata is not None and not isinstance(metadata, dict):
         raise ModelDataError(f"metadata must be a dict; got {type(metadata).__name__}")
@@ -366,8 +374,6 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
 
 def _mesh_stem(path: Path) -> str | None:
     """The expression name a mesh file gives (its name without the mesh suffixes), or None if not a mesh."""
-    from .io import MESH_FORMATS
-
     name = path.name
     if name.lower().endswith(".gz"):
         name = name[:-3]
@@ -375,13 +381,13 @@ def _mesh_stem(path: Path) -> str | None:
     return name[: -len(suffix)] if suffix in MESH_FORMATS and len(name) > len(suffix) else None
 
 
-def _expression_sources(expressions, neutral_source: str) -> list:
+def _expression_sources(expressions, neutral_path: Path | None) -> list:
     """(name, source) pairs from a folder, a list of files, or a dict."""
     if isinstance(expressions, dict):
         pairs = list(expressions.items())
     elif isinstance(expressions, (str, os.PathLike)) and Path(expressions).is_dir():
         folder = Path(expressions)
-        skip = Path(neutral_source).resolve() if neutral_source != "the neutral mesh" else None
+        skip = neutral_path.resolve() if neutral_path else None
         pairs = sorted((_mesh_stem(p), p) for p in folder.iterdir()
                        if p.is_file() and _mesh_stem(p) and p.resolve() != skip)
         if not pairs:
@@ -414,7 +420,7 @@ def _expression_sources(expressions, neutral_source: str) -> list:
     return pairs
 
 
-def _expression_positions(name, src, neutral: Mesh, neutral_source: str, read_mesh) -> np.ndarray:
+def _expression_positions(name, src, neutral: Mesh, neutral_source: str) -> np.ndarray:
     """One expression's (n, 3) positions, checked to be the neutral's mesh moved."""
     where = f"expression {name!r}" + (f" ({src})" if isinstance(src, (str, os.PathLike)) else "")
     if isinstance(src, (str, os.PathLike)):
@@ -484,8 +490,7 @@ def _place_landmarks(landmarks, neutral: Mesh) -> tuple[list, np.ndarray, np.nda
         hit = closest_points(np.array([points[i] for i in idx]), neutral)
         for j, i in enumerate(idx):
             faces[i], bary[i] = int(hit.faces[j]), hit.bary[j]
-    placed = np.einsum("kc,kcd->kd", np.asarray(bary), neutral.V[neutral.F[np.asarray(faces)]])
-    w = float(np.mean([np.linalg.norm(placed[names.index(a)] - placed[names.index(b)]) for a, b in EYE_CORNERS]))
+    w = _eye_width(_on_surface(neutral.V, neutral.F, np.asarray(faces), np.asarray(bary)), names.index)
     if not w > 0:
         raise ModelDataError(f"{source}: the eye corners coincide ({', '.join(a + ' and ' + b for a, b in EYE_CORNERS)}"
                              f"): they define w_eye, facexfer's unit of length")
