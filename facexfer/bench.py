@@ -30,7 +30,7 @@ import numpy as np
 
 from . import baselines, metrics, synth
 from .geometry import fit_similarity
-from .deform import fit
+from .deform import Schedule, fit
 from .pipeline import precompute, transfer
 from .transfer import DeformationTransfer, generic_anchors, generic_contacts
 
@@ -220,6 +220,7 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     fitted, secs, mem = measure(lambda: fit(generic, ind.target, ind.landmarks), repeats, memory=False)
     rec["seconds"]["fit_true_landmarks"] = secs
     rec["fit"]["ours_true_landmarks"] = _fit_figures(fitted, ind, generic, secs)
+    rec["fit"]["path"] = fit_path_figures(generic, ind, fitted)
     # ... and the whole pipeline, as users get it
     stage_seconds = []
 
@@ -331,6 +332,28 @@ def _fit_figures(fitted, ind, generic, seconds) -> dict:
     covered = NARROW_FACE[ind.covered[NARROW_FACE]]
     return {**metrics.summary(e), "residual": metrics.fit_residual(fitted.mesh, ind.target, ind.w_eye, covered),
             "flipped": _flipped(fitted, generic), "seconds": seconds}
+
+
+def fit_path_figures(generic, ind: synth.Individual, fitted) -> dict:
+    """Why the fit from the true landmarks ends where it does: is the true correspondence what its energy
+    prefers, and does the fit keep it once there?
+
+    The stretch and bend energies (:func:`metrics.smoothness_energies`, over the narrow face, in w_eye) of
+    the displacement from the true-landmark similarity that the fit's smoothness terms penalise, for the
+    true correspondence and for the fit; and the correspondence error of the fit's last step started
+    from the true correspondence (``Schedule.default().tail(1)``, ``initial=`` the truth).
+    """
+    sim = fit_similarity(generic.landmark_positions(), ind.landmarks)
+    aligned, unit = sim.apply(generic.neutral.V), sim.s * generic.w_eye
+    truth = ind.pose.apply(ind.individual)  # every generic vertex, also where the target has no data
+    out = {}
+    for key, X in (("truth", truth), ("fit", fitted.mesh.V)):
+        out["stretch_" + key], out["bend_" + key] = metrics.smoothness_energies(
+            generic.neutral.V, generic.neutral.F, (X - aligned) / unit, NARROW_FACE)
+    restarted = fit(generic, ind.target, ind.landmarks, schedule=Schedule.default().tail(1), initial=truth)
+    out["restarted_from_truth"] = metrics.summary(metrics.correspondence_errors(
+        restarted.mesh.V, ind.generic_positions, ind.covered, ind.w_eye, NARROW_FACE))
+    return out
 
 
 #: Mesh files taken as real heads from the scans folder.
@@ -562,6 +585,21 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
     out.append(("Fit: correspondence over the narrow face (mean, p95 in w_eye), residual, flipped triangles",
                 ["row", "similarity only: mean", "p95", "ours (true lm): mean", "p95", "ours (detected lm): mean",
                  "p95", "residual (true lm)", "flipped, true lm (max)", "flipped, detected lm (max)"], body))
+
+    if all("path" in r["fit"] for r in results["individuals"]):
+        body = []
+        for row, recs in rows.items():
+            paths = [r["fit"]["path"] for r in recs]
+            body.append([row, _num(_mean([p["stretch_truth"] / p["stretch_fit"] for p in paths]), "{:.2f}"),
+                         _num(_mean([p["bend_truth"] / p["bend_fit"] for p in paths]), "{:.1f}"),
+                         _pct(_mean([p["restarted_from_truth"]["mean"] for p in paths])),
+                         _pct(_mean([p["restarted_from_truth"]["p95"] for p in paths])),
+                         _pct(_mean([r["fit"]["ours_true_landmarks"]["mean"] for r in recs]))])
+        out.append(("Fit: what its energy prefers (true landmarks, narrow face): the smoothness energies of the true "
+                    "correspondence over the fit's (both on the surface), and the fit's last step started from the "
+                    "true correspondence",
+                    ["row", "stretch: truth over fit", "bend: truth over fit", "last step from the truth: mean",
+                     "p95", "ours (true lm): mean"], body))
 
     peer_rows = []
     for rec in results["individuals"]:

@@ -329,9 +329,9 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
         The neutral face (any mesh file :func:`facexfer.read_mesh` reads).
     expressions : folder, list of paths, or dict of str -> Mesh, path or (n, 3) array
         The expressions: the neutral's mesh moved, the same vertices in the same order (vertex order
-        is the correspondence). A folder gives every mesh file in it (the neutral's file excepted),
-        each named for its file (``jawOpen.obj`` is ``jawOpen``), in name order; a list of files is
-        taken in its order.
+        is the correspondence). A folder gives every mesh file in it, each named for its file
+        (``jawOpen.obj`` is ``jawOpen``), in name order; a list of files is taken in its order. The
+        neutral's own file is left out of either (``--expressions faces/*.obj`` may include it).
     landmarks : dict of str -> int or (3,) point, or path of a JSON file holding one
         Each landmark as a vertex index of the neutral, or as a point near its surface (within
         :data:`LANDMARK_SNAP` w_eye), which is snapped onto it. Must include the four eye corners of
@@ -401,7 +401,10 @@ def _expression_sources(expressions, neutral_path: Path | None) -> list:
                              f"mesh, path or (n, 3) array; got {type(expressions).__name__}")
     else:
         pairs = []
+        skip = neutral_path.resolve() if neutral_path else None
         for p in expressions:
+            if isinstance(p, (str, os.PathLike)) and skip is not None and Path(p).resolve() == skip:
+                continue  # the neutral's own file, as a shell pattern over its folder gives it: not an expression
             if not isinstance(p, (str, os.PathLike)):
                 raise ModelDataError(f"a list of expressions must hold mesh file paths (named for their files); got "
                                      f"{type(p).__name__} (for arrays, give a dict of name -> array)")

@@ -8,7 +8,8 @@ from .geometry import closest_points, interpolate
 from .mesh import Mesh, face_normals
 
 __all__ = ["landmark_errors", "correspondence_errors", "summary", "fit_residual", "relative_l2",
-           "flipped_triangles", "degenerate_triangles", "gap", "functional_checks", "FUNCTIONAL_CHECKS"]
+           "flipped_triangles", "degenerate_triangles", "gap", "functional_checks", "FUNCTIONAL_CHECKS",
+           "smoothness_energies"]
 
 #: Functional checks on ICT expressions: name -> (expression, ICT vertex a, ICT vertex b, kind).
 #: "ratio": gap in the expression over gap in the neutral; "opening": change of the distance, in w_eye;
@@ -72,6 +73,41 @@ def degenerate_triangles(V, F, rtol: float = 1e-12) -> int:
     V = np.asarray(V)
     area = np.linalg.norm(_raw_normals(V, F), axis=1)
     return int(np.sum(area <= rtol * np.sum(np.ptp(V, axis=0) ** 2)))
+
+
+def smoothness_energies(V, F, displacement, vertices=None) -> tuple[float, float]:
+    """The fit's stretch and bend energies of a displacement of the mesh (V, F), summed over ``vertices``.
+
+    Stretch is ``d . (-L d)`` and bend ``|L d|^2 / area`` per vertex (L the cotangent Laplacian, area
+    the Voronoi area of (V, F)): the terms :func:`facexfer.fit` weighs with ``ks`` and ``kb``, here
+    unweighted, so that two displacements (the fit's and the true correspondence's) can be compared.
+
+    Parameters
+    ----------
+    V : (n, 3) array
+        The rest positions the energies are measured on (the generic's neutral).
+    F : (m, 3) int array
+    displacement : (n, 3) array
+        In the units the comparison wants (the benchmark: w_eye).
+    vertices : (k,) int array, optional
+        Sum over these vertices only (default: all).
+
+    Returns
+    -------
+    stretch, bend : float
+    """
+    import igl
+
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    d = np.asarray(displacement, dtype=np.float64)
+    L = igl.cotmatrix(V, F)
+    area = igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI).diagonal()
+    Ld = L @ d
+    keep = slice(None) if vertices is None else np.asarray(vertices)
+    stretch = np.sum(-(d * Ld)[keep])
+    bend = np.sum((Ld * Ld / area[:, None])[keep])
+    return float(stretch), float(bend)
 
 
 def _raw_normals(V, F):

@@ -31,6 +31,9 @@ class Progress:
 
     def say(self, message: str) -> None:
         if self.enabled:
+            # what was printed to stdout before this line comes before it, also when stdout is a pipe
+            # (block-buffered) and both go to one file
+            sys.stdout.flush()
             print(f"[facexfer] {message}", file=self.stream or sys.stderr, flush=True)
 
     @contextlib.contextmanager

@@ -12,12 +12,20 @@ import numpy as np
 
 from ._files import atomic_folder, check_output_folder
 
-__all__ = ["render_result", "init_headless", "DEFAULT_EXPRESSIONS"]
+__all__ = ["render_result", "init_headless", "no_layout_file", "DEFAULT_EXPRESSIONS"]
 
 DEFAULT_EXPRESSIONS = ("jawOpen", "eyeBlink_L", "eyeBlink_R", "mouthSmile_L", "mouthSmile_R", "browInnerUp_L",
                        "mouthPucker", "cheekPuff_L")
 _SKIN = (0.86, 0.72, 0.64)
 _started = False
+
+
+def no_layout_file() -> None:
+    """Stop Dear ImGui saving its window layout to imgui.ini in the working folder at exit (call after
+    ``polyscope.init``): the user's folder should not get a stray file (an empty name turns it off)."""
+    import polyscope.imgui as gui
+
+    gui.GetIO().IniFilename = ""
 
 
 def init_headless(backend: str = "openGL3_egl"):
@@ -29,12 +37,9 @@ def init_headless(backend: str = "openGL3_egl"):
         ps.set_allow_headless_backends(True)
         ps.set_program_name("facexfer")
         ps.set_verbosity(0)
+        ps.set_use_prefs_file(False)
         ps.init(backend)
-        # Dear ImGui saves its window layout to imgui.ini in the working folder at exit: pictures have no
-        # layout to keep, and the user's folder should not get a stray file (an empty name turns it off)
-        import polyscope.imgui as gui
-
-        gui.GetIO().IniFilename = ""
+        no_layout_file()
         ps.set_ground_plane_mode("none")
         ps.set_window_size(900, 900)
         _started = True

@@ -194,12 +194,16 @@ def show(result, backend: str | None = None):  # pragma: no cover - opens a wind
     """Open the viewer on a :class:`TransferResult` or a saved result folder."""
     import polyscope as ps
 
+    from .render import no_layout_file
+
     rv = load(result) if not hasattr(result, "save") else _from_result(result)
+    ps.set_use_prefs_file(False)  # no .polyscope.ini (window position) in the working folder either
     if backend:
         ps.set_allow_headless_backends(True)
         ps.init(backend)
     else:
         ps.init()
+    no_layout_file()
     ps.set_ground_plane_mode("none")
     window = _Window(ps, rv)
     ps.set_user_callback(window.callback)

@@ -26,7 +26,8 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
     assert main(["bench", "--quick", "--ict-dir", str(ict_dir), "--json", str(out),
                  "--doc", str(tmp_path / "benchmarks.md")]) == 0
     text = capsys.readouterr().out
-    for title in ("Targets", "Landmarks", "Fit", "Transfer", "Transfer with the contacts kept", "Seconds per stage"):
+    for title in ("Targets", "Landmarks", "Fit", "Fit: what its energy prefers", "Transfer",
+                  "Transfer with the contacts kept", "Seconds per stage"):
         assert title in text
     results = json.loads(out.read_text())
     recs = results["individuals"]
@@ -42,6 +43,11 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
         split = rec["transfer"]["pipeline"]["true_correspondence"]
         assert set(split["rel_l2"]) == set(rec["transfer"]["pipeline"]["rel_l2"]) and 0 < split["mean_rel_l2"] < 1
         assert set(split["functional"]) == set(rec["transfer"]["pipeline"]["functional"])
+        # the fit's energy figures: energies of real displacements, and the last step, started from the truth,
+        # stays near it (not the aligned generic's error, which is several times larger)
+        path = rec["fit"]["path"]
+        assert min(path["stretch_truth"], path["stretch_fit"], path["bend_truth"], path["bend_fit"]) > 0
+        assert path["restarted_from_truth"]["mean"] < 0.25 * rec["fit"]["similarity_only"]["mean"]
         kept = rec["transfer"]["contacts"]
         assert set(kept) == {"oracle", "pipeline", "pipeline_true_landmarks"}
         assert all(0 < k["mean_rel_l2"] < 1 and "eyelid_ratio_L" in k["functional"] for k in kept.values())

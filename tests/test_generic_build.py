@@ -50,6 +50,12 @@ def test_a_model_built_from_files_is_the_model_they_were_written_from(ict_generi
     listed = build_generic(folder / "neutral.obj", [folder / "jawOpen.obj", folder / "eyeBlink_L.obj"], lm)
     assert listed.expression_names == ["jawOpen", "eyeBlink_L"]
     assert build_generic(folder / "neutral.obj", folder, lm).expression_names == sorted(names)
+    # so is it in a list, as a shell pattern over the folder gives it (under another spelling of its path too)
+    pattern = sorted(folder.glob("*.obj"))
+    assert folder / "neutral.obj" in pattern
+    assert build_generic(folder / "neutral.obj", pattern, lm).expression_names == sorted(names)
+    assert build_generic(folder / "neutral.obj", [folder / ".." / folder.name / "neutral.obj", folder / "jawOpen.obj"],
+                         lm).expression_names == ["jawOpen"]
 
 
 def test_landmarks_given_as_points_are_snapped_onto_the_surface():

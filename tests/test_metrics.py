@@ -64,3 +64,23 @@ def test_functional_checks_on_the_ict_generic(ict_generic):
                                                 (ict_generic.neutral.F[np.argmax((ict_generic.neutral.F == v).any(1))] == v).astype(float)),
                                      ict_generic.w_eye)
     assert same["eyelid_ratio_L"] == pytest.approx(1.0) and same["jaw_opening"] == pytest.approx(0.0)
+
+
+def test_smoothness_energies_hand_computed():
+    # a flat unit square in 8 x 8 cells: the cotangent stretch energy of d = (x, 0, 0) is the Dirichlet
+    # energy, |grad x|^2 times the area = 1; a translation costs nothing, in either energy
+    n = 9
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    V = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    q = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    F = np.r_[np.c_[q, q + 1, q + n], np.c_[q + 1, q + n + 1, q + n]]
+    stretch, bend = metrics.smoothness_energies(V, F, np.c_[V[:, 0], np.zeros((n * n, 2))])
+    assert stretch == pytest.approx(1.0)
+    assert metrics.smoothness_energies(V, F, np.tile([0.3, -2.0, 5.0], (n * n, 1))) == pytest.approx((0.0, 0.0), abs=1e-9)
+    # a bump in the middle bends; summed over a subset, only its vertices count; twice the bump, four times both
+    d = np.zeros((n * n, 3))
+    d[40, 2] = 0.1
+    s1, b1 = metrics.smoothness_energies(V, F, d)
+    s2, b2 = metrics.smoothness_energies(V, F, 2 * d)
+    assert b1 > 0 and s1 > 0 and (s2, b2) == pytest.approx((4 * s1, 4 * b1))
+    assert metrics.smoothness_energies(V, F, d, vertices=[0, 1])[1] == 0.0

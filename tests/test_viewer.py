@@ -111,3 +111,16 @@ def test_render_refuses_to_write_over_the_result_it_renders(saved):
         with pytest.raises(facexfer.OutputError, match="which this command reads"):
             viewer.render(folder, out, backend="openGL_mock")
     assert sorted(p.name for p in folder.iterdir()) == before
+
+
+def test_the_interactive_viewer_leaves_no_window_layout_file(saved, tmp_path):
+    import subprocess
+    import sys
+
+    # the window itself is replaced by a no-op (nothing to click here); the layout file imgui would write
+    # at exit is what is checked, in a process of its own
+    _, folder = saved
+    code = ("import polyscope as ps; ps.show = lambda *a, **k: None; from facexfer import viewer; "
+            f"viewer.show({str(folder)!r}, backend='openGL_mock')")
+    subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=True, timeout=300, capture_output=True)
+    assert list(tmp_path.iterdir()) == []
