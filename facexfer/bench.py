@@ -425,6 +425,7 @@ def run_scan(path: Path, generic, repeats: int = 1, reference=None) -> dict:
            "scan_to_fit": float(np.mean(result.correspondence.distance[covered]) / fitted.w_eye),
            "flipped": _flipped(fitted, generic),
            "covered_share": float(np.mean(covered)),
+           "missing_openings": list(result.missing_openings),
            "degenerate_expression_triangles": int(sum(metrics.degenerate_triangles(X, target.F)
                                                       for X in result.expressions.values()))}
     if reference is not None:
@@ -664,10 +665,11 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         out.append(("Real heads (no ground truth): the pipeline as users get it, seconds the median of 3 runs",
                     ["scan", "vertices", "alignment residual", "low confidence", "fit residual (narrow face)",
                      "scan to fit (covered)", "flipped triangles", "scan vertices covered",
-                     "landmarks against the whole head's (median)", "landmarks (first pass)", "fit",
+                     "closed where the generic opens (nearest landmark)", "landmarks against the whole head's (median)", "landmarks (first pass)", "fit",
                      "landmarks (refinement pass)", "transfer", "whole pipeline"],
                     [[r["name"], str(r["n_vertices"]), _pct(r["alignment_residual"]), "yes" if r["low_confidence"] else "no",
                       _pct(r["residual"]), _pct(r.get("scan_to_fit")), str(r["flipped"]), _pct(r["covered_share"]),
+                      ", ".join(r["missing_openings"]) if "missing_openings" in r else "",
                       _pct(r["landmarks_vs_whole"]) if "landmarks_vs_whole" in r else "",
                       sec(r, "landmarks (first pass)"), sec(r, "fit"), sec(r, "landmarks (refinement pass)"),
                       sec(r, "deformation transfer (53 expressions)"), sec(r, "pipeline")] for r in results["scans"]]))

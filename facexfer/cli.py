@@ -109,7 +109,9 @@ def _transfer(args) -> int:
     lm = result.landmarks
     print(f"wrote {len(result.expressions)} expressions for {args.target} "
           f"({result.target.n_vertices} vertices) to {out} in {time.perf_counter() - start:.1f} s"
-          + (f"; warning: {lm.reason}" if lm.low_confidence else ""))
+          + (f"; warning: {lm.reason}" if lm.low_confidence else "")
+          + (f"; the target is closed near {', '.join(result.missing_openings)}, where the generic has openings"
+             if result.missing_openings else ""))
     return 0
 
 

@@ -57,7 +57,7 @@ from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, edge_counts, fa
 from .solver import CholeskySolver
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
-           "coarse_generic", "Openings", "openings"]
+           "coarse_generic", "Openings", "openings", "missing_openings"]
 
 _COS_60 = 0.5
 
@@ -969,6 +969,55 @@ def _turn(r, a, b):
     axis = np.cross(a, b)
     c = np.einsum("ij,ij->i", a, b)[:, None]
     return r * c + np.cross(axis, r) + axis * np.einsum("ij,ij->i", axis, r)[:, None] / np.maximum(1 + c, 1e-12)
+
+
+#: An opening of the generic counts as present on the target when at least half of its loop's fitted vertices
+#: lie this close (w_eye) to a target boundary edge: the opening pairs put them on it (0.00-0.02 on the
+#: benchmark's targets), and where the target is closed the nearest boundary is the neck cut, w_eye away.
+OPENING_REACH = 0.15
+
+
+def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) -> list:
+    """The generic's openings (eye and mouth loops, see :func:`openings`) that the target does not have:
+    it is closed there (a scanned eye, lips that meet), so an expression that opens it stretches the
+    target's surface across the opening (facexfer keeps the target's topology and does not cut it).
+
+    Parameters
+    ----------
+    generic : GenericModel
+    fitted : (n, 3) array or Mesh
+        The fitted generic (generic vertex order, target frame).
+    target : Mesh
+    w_eye : float
+        The target's eye width (target units).
+
+    Returns
+    -------
+    list of str
+        Each missing opening named by the generic landmark nearest its loop's centre, in loop order.
+    """
+    import igl
+
+    V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    segments = _target_index(target).boundary_segments()
+    names = generic.landmark_names
+    P = generic.landmark_positions()
+    missing = []
+    for loop in igl.boundary_loop_all(np.ascontiguousarray(generic.neutral.F, dtype=np.int64)):
+        loop = np.asarray(loop, dtype=np.int64)
+        rim = generic.neutral.V[loop]
+        if len(loop) < 3 or np.linalg.norm(rim - np.roll(rim, -1, axis=0), axis=1).sum() >= OPENING_PERIMETER * generic.w_eye:
+            continue  # not an opening: the outer cut
+        present = False
+        if segments is not None:
+            A, B, _, tree = segments
+            near = tree.query_ball_point(V[loop], OPENING_REACH * w_eye + 0.5 * np.linalg.norm(B - A, axis=1).max())
+            close = [len(k) > 0 and np.linalg.norm(closest_on_segments(V[i], A[k], B[k]) - V[i], axis=1).min()
+                     <= OPENING_REACH * w_eye for i, k in zip(loop, near)]
+            present = np.mean(close) >= 0.5
+        if not present:
+            missing.append(names[int(np.argmin(np.linalg.norm(P - rim.mean(axis=0), axis=1)))])
+    return missing
 
 
 def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25,

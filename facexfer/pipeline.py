@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import as_path, atomic_folder
-from .deform import Correspondence, FitResult, correspond, fit, release_landmarks
+from .deform import Correspondence, FitResult, correspond, fit, missing_openings, release_landmarks
 from .errors import FacexferError
 from .generic import GenericModel, check_expression_name
 from .interpolate import coverage_weights, interpolate_displacements
@@ -51,6 +51,10 @@ class TransferResult:
         The individual's expressions, absolute positions in the target's vertex order.
     timings : dict of str -> float
         Seconds per stage.
+    missing_openings : list of str
+        The generic's openings (eyes, mouth) that the target is closed at, each named by the generic
+        landmark nearest it (:func:`facexfer.deform.missing_openings`): expressions that open them
+        stretch the target's surface across.
     """
 
     target: Mesh
@@ -63,6 +67,7 @@ class TransferResult:
     timings: dict = field(default_factory=dict)
     generic_expressions: dict = field(default_factory=dict, repr=False)
     generic: GenericModel | None = field(default=None, repr=False)
+    missing_openings: list = field(default_factory=list)
 
     def save(self, folder: str | os.PathLike, format: str = "obj") -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,
@@ -220,6 +225,12 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         with prog.stage("fit (released from the landmarks)"):
             released = release_landmarks(generic, target, fitted.mesh)
             fitted = replace(released, steps=fitted.steps + released.steps)
+    missing = missing_openings(generic, fitted.mesh, target, fitted.w_eye)
+    if missing:  # said, since what the user will see in the opening expressions comes from it
+        one = len(missing) == 1
+        prog.say(f"the target is closed where the generic has {'an opening' if one else 'openings'} (near "
+                 f"{', '.join(missing)}): expressions that open {'it' if one else 'them'} stretch the target's "
+                 f"surface across")
     # 3. deformation transfer onto the fitted generic, all expressions in one solve
     with prog.stage(f"deformation transfer ({len(names)} expressions)"):
         dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic),
@@ -234,7 +245,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         exprs = {n: target.V + D for n, D in moved_t.items()}
     return TransferResult(target=target, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
-                          generic_expressions=displacements, generic=generic)
+                          generic_expressions=displacements, generic=generic, missing_openings=missing)
 
 
 def _name_list(expressions) -> list:

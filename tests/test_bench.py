@@ -153,6 +153,7 @@ def test_a_real_head_is_reported_by_what_can_be_checked_without_truth(ict_generi
     assert rec["name"] == "heads/self.ply" and rec["n_vertices"] == g.neutral.n_vertices
     assert rec["flipped"] == 0 and rec["degenerate_expression_triangles"] == 0 and not rec["low_confidence"]
     assert rec["residual"] < 1e-3 and rec["scan_to_fit"] < 1e-3 and rec["covered_share"] == 1.0
+    assert rec["missing_openings"] == []  # the generic has its own openings
     assert rec["seconds"]["pipeline"] >= rec["seconds"]["fit"] > 0
     # cut to a face mask around its landmarks, it still finds them where the whole head has them
     mask = bench.run_scan(path, g, reference=rec)
@@ -165,6 +166,7 @@ def test_a_real_head_is_reported_by_what_can_be_checked_without_truth(ict_generi
     assert body[0][0] == "heads/self.ply" and body[0][header.index("flipped triangles")] == "0"
     column = header.index("landmarks against the whole head's (median)")
     assert body[0][column] == "" and body[1][column].endswith("%")
+    assert body[0][header.index("closed where the generic opens (nearest landmark)")] == ""
 
 
 def test_a_face_mask_keeps_the_triangles_near_the_landmarks():

@@ -69,6 +69,16 @@ def test_transfer_command(ict_dir, ict_generic, tmp_path, capsys):
     assert np.linalg.norm(jaw.V - ict_generic.neutral.V, axis=1).max() > 0.5  # the mouth opened
 
 
+def test_transfer_command_says_where_a_scan_is_closed(ict_generic, scans_dir, tmp_path, capsys):
+    model = ict_generic.save(tmp_path / "generic.npz")
+    out = tmp_path / "out"
+    assert main(["transfer", str(model), str(scans_dir / "niosh" / "NIOSH_medium_20k.stl"), "-o", str(out),
+                 "--expressions", "jawOpen"]) == 0
+    captured = capsys.readouterr()
+    assert "[facexfer] the target is closed where the generic has openings (near upper_lid_l, upper_lid_r" in captured.err
+    assert "; the target is closed near upper_lid_l, upper_lid_r" in captured.out.splitlines()[-1]
+
+
 def test_transfer_command_failure_is_one_line(ict_generic, tmp_path, capsys):
     model = ict_generic.save(tmp_path / "generic.npz")
     out = tmp_path / "out"

@@ -363,6 +363,12 @@ def test_a_closed_target_gives_the_openings_nothing_to_pair_with(ict_generic, sc
     on = fitted.mesh.V
     off = fit(g, scan, P, schedule=dataclasses.replace(Schedule.default(), opening_weight=0.0)).mesh.V
     assert np.array_equal(on, off)
+    # so it is closed at all three of the generic's openings, named by their nearest landmarks
+    from facexfer.deform import missing_openings
+
+    missing = missing_openings(g, fitted.mesh, scan, fitted.w_eye)
+    assert len(missing) == 3 and {"upper_lid_l", "upper_lid_r"} <= set(missing)
+    assert set(missing) - {"upper_lid_l", "upper_lid_r"} <= {"upper_lip", "lower_lip", "mouth_corner_l", "mouth_corner_r"}
     # its nostrils are filled in: the generic's are squeezed inside out unless the repair holds them
     # (37 folded triangles here before the repair stiffened what it releases)
     assert metrics.flipped_triangles(fitted.mesh, g.neutral.with_vertices(fitted.alignment.apply(g.neutral.V))) == 0
@@ -445,3 +451,24 @@ def test_correspondence_checks_its_arguments(ict_generic, call, error, message):
     # each of these once returned every target vertex uncovered, without a word
     with pytest.raises(error, match=message):
         call(ict_generic)
+
+
+def test_missing_openings_are_the_ones_the_target_is_closed_at(ict_generic):
+    import igl
+
+    from facexfer.deform import OPENING_PERIMETER, missing_openings
+
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    assert missing_openings(g, V, g.neutral, g.w_eye) == []  # the generic itself has every opening
+    # the mouth filled with a fan of triangles: the eyes are still open, the mouth is not
+    loops = [np.asarray(l) for l in igl.boundary_loop_all(F)]
+    perimeter = [np.linalg.norm(V[l] - V[np.roll(l, -1)], axis=1).sum() / g.w_eye for l in loops]
+    mouth = max((l for l, p in zip(loops, perimeter) if p < OPENING_PERIMETER), key=len)
+    centre = len(V)
+    fan = np.c_[np.roll(mouth, -1), mouth, np.full(len(mouth), centre)]
+    closed = Mesh(np.vstack([V, V[mouth].mean(axis=0)]), np.vstack([F, fan]))
+    missing = missing_openings(g, V, closed, g.w_eye)
+    assert len(missing) == 1 and missing[0] in {"upper_lip", "lower_lip", "mouth_corner_l", "mouth_corner_r"}
+    # the fitted positions are what is looked at: the generic moved away from the target finds no opening there
+    assert len(missing_openings(g, V + [0, 0, 0.5 * g.w_eye], g.neutral, g.w_eye)) == 3

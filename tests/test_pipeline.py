@@ -29,6 +29,7 @@ def test_transfer_onto_the_generic_itself_gives_its_expressions(ict_generic):
     g = ict_generic
     r = facexfer.transfer(g, g.neutral, landmarks=g.landmark_positions())
     assert np.abs(r.deformed.V - g.neutral.V).max() <= 1e-9 * np.abs(g.neutral.V).max()
+    assert r.missing_openings == []  # it has every opening the generic has
     for name in g.expression_names:
         assert rel(r.expressions[name], g.expressions[name], g.neutral.V) < 1e-6, name
 
