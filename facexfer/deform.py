@@ -278,17 +278,20 @@ class Openings:
         Every opening vertex.
     prev, next : (p,) int64
         Its neighbours along its loop (for the loop's direction there).
+    loop : (p,) int64
+        Which opening it belongs to (0, 1, ... in the order the loops were found).
     """
 
     vertices: np.ndarray
     prev: np.ndarray
     next: np.ndarray
+    loop: np.ndarray
 
     def __len__(self):
         return len(self.vertices)
 
 
-_NO_OPENINGS = Openings(*(np.zeros(0, dtype=np.int64),) * 3)
+_NO_OPENINGS = Openings(*(np.zeros(0, dtype=np.int64),) * 4)
 
 
 def openings(V, F, w_eye: float, max_perimeter: float = OPENING_PERIMETER) -> Openings:
@@ -312,7 +315,8 @@ def openings(V, F, w_eye: float, max_perimeter: float = OPENING_PERIMETER) -> Op
             nxt.append(np.roll(loop, -1))
     if not keep:
         return _NO_OPENINGS
-    return Openings(np.concatenate(keep), np.concatenate(prev), np.concatenate(nxt))
+    return Openings(np.concatenate(keep), np.concatenate(prev), np.concatenate(nxt),
+                    np.repeat(np.arange(len(keep)), [len(k) for k in keep]))
 
 
 def _landmark_matrix(generic: GenericModel) -> sp.csr_matrix:
@@ -971,10 +975,11 @@ def _turn(r, a, b):
     return r * c + np.cross(axis, r) + axis * np.einsum("ij,ij->i", axis, r)[:, None] / np.maximum(1 + c, 1e-12)
 
 
-#: An opening of the generic counts as present on the target when at least half of its loop's fitted vertices
-#: lie this close (w_eye) to a target boundary edge: the opening pairs put them on it (0.00-0.02 on the
-#: benchmark's targets), and where the target is closed the nearest boundary is the neck cut, w_eye away.
-OPENING_REACH = 0.15
+#: An opening of the generic counts as present on the target when an opening of the target (a boundary loop
+#: shorter than OPENING_PERIMETER w_eye) has its centre within this fraction of the fitted loop's diameter
+#: (perimeter over pi) of the fitted loop's centre. On 43 benchmark and held-out individuals the farthest
+#: reads 0.17 (a ragged crop's mouth), the eyes 0.03-0.14; a closed scan has no such loop.
+OPENING_REACH = 0.5
 
 
 def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) -> list:
@@ -996,27 +1001,20 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
     list of str
         Each missing opening named by the generic landmark nearest its loop's centre, in loop order.
     """
-    import igl
-
     V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
-    segments = _target_index(target).boundary_segments()
-    names = generic.landmark_names
+    mine = openings(generic.neutral.V, generic.neutral.F, generic.w_eye)
+    theirs = openings(target.V, target.F, w_eye)
+    centres = np.array([target.V[theirs.vertices[theirs.loop == j]].mean(axis=0)
+                        for j in range(theirs.loop.max() + 1 if len(theirs) else 0)]).reshape(-1, 3)
     P = generic.landmark_positions()
     missing = []
-    for loop in igl.boundary_loop_all(np.ascontiguousarray(generic.neutral.F, dtype=np.int64)):
-        loop = np.asarray(loop, dtype=np.int64)
-        rim = generic.neutral.V[loop]
-        if len(loop) < 3 or np.linalg.norm(rim - np.roll(rim, -1, axis=0), axis=1).sum() >= OPENING_PERIMETER * generic.w_eye:
-            continue  # not an opening: the outer cut
-        present = False
-        if segments is not None:
-            A, B, _, tree = segments
-            near = tree.query_ball_point(V[loop], OPENING_REACH * w_eye + 0.5 * np.linalg.norm(B - A, axis=1).max())
-            close = [len(k) > 0 and np.linalg.norm(closest_on_segments(V[i], A[k], B[k]) - V[i], axis=1).min()
-                     <= OPENING_REACH * w_eye for i, k in zip(loop, near)]
-            present = np.mean(close) >= 0.5
-        if not present:
-            missing.append(names[int(np.argmin(np.linalg.norm(P - rim.mean(axis=0), axis=1)))])
+    for k in range(mine.loop.max() + 1 if len(mine) else 0):
+        loop = mine.vertices[mine.loop == k]
+        X = V[loop]
+        diameter = np.linalg.norm(X - np.roll(X, -1, axis=0), axis=1).sum() / np.pi
+        if not (np.linalg.norm(centres - X.mean(axis=0), axis=1) <= OPENING_REACH * diameter).any():
+            centre = generic.neutral.V[loop].mean(axis=0)
+            missing.append(generic.landmark_names[int(np.argmin(np.linalg.norm(P - centre, axis=1)))])
     return missing
 
 

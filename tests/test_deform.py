@@ -321,6 +321,10 @@ def test_openings_are_the_eye_and_mouth_loops_of_the_ict_skin(ict_generic):
     assert all(tuple(sorted((a, b))) in rim for a, b in zip(o.vertices.tolist(), o.next.tolist()))
     prev_of = dict(zip(o.vertices.tolist(), o.prev.tolist()))
     assert all(prev_of[b] == a for a, b in zip(o.vertices.tolist(), o.next.tolist()))
+    # each vertex knows its loop: three loops, 42, 42 and 74 vertices, and a loop's next stays in it
+    loop_of = dict(zip(o.vertices.tolist(), o.loop.tolist()))
+    assert sorted(np.bincount(o.loop).tolist()) == [42, 42, 74]
+    assert all(loop_of[b] == k for b, k in zip(o.next.tolist(), o.loop.tolist()))
 
 
 def test_fit_puts_the_openings_on_the_targets_opening(ict_generic):
@@ -471,4 +475,4 @@ def test_missing_openings_are_the_ones_the_target_is_closed_at(ict_generic):
     missing = missing_openings(g, V, closed, g.w_eye)
     assert len(missing) == 1 and missing[0] in {"upper_lip", "lower_lip", "mouth_corner_l", "mouth_corner_r"}
     # the fitted positions are what is looked at: the generic moved away from the target finds no opening there
-    assert len(missing_openings(g, V + [0, 0, 0.5 * g.w_eye], g.neutral, g.w_eye)) == 3
+    assert len(missing_openings(g, V + [0, 0, 1.0 * g.w_eye], g.neutral, g.w_eye)) == 3
