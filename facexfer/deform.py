@@ -378,11 +378,20 @@ class _Operators:
         self.bend = self.pattern.values(*_Pattern.coo(K_bend)) if bending else 0.0
         self.landmark = self.pattern.values(*_Pattern.coo((self.B.T @ self.B).tocsc()))
         self.boundary = boundary_vertices(F, n)
-        self.openings = openings(V, F, generic.w_eye)
+        self.openings = _generic_openings(generic)
         self.solvers = {}  # backend -> CholeskySolver, analysed once
 
 
 _OPERATORS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _generic_openings(generic: GenericModel) -> Openings:
+    """The generic's :func:`openings`, found once per generic (the fit's operators and
+    :func:`missing_openings` share them)."""
+    memo = _OPERATORS.setdefault(generic, {})
+    if "deform/openings" not in memo:
+        memo["deform/openings"] = openings(generic.neutral.V, generic.neutral.F, generic.w_eye)
+    return memo["deform/openings"]
 
 
 def _operators(generic: GenericModel, bending: bool) -> _Operators:
@@ -1002,7 +1011,7 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
         Each missing opening named by the generic landmark nearest its loop's centre, in loop order.
     """
     V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
-    mine = openings(generic.neutral.V, generic.neutral.F, generic.w_eye)
+    mine = _generic_openings(generic)
     theirs = openings(target.V, target.F, w_eye)
     centres = np.array([target.V[theirs.vertices[theirs.loop == j]].mean(axis=0)
                         for j in range(theirs.loop.max() + 1 if len(theirs) else 0)]).reshape(-1, 3)

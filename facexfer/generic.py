@@ -382,12 +382,12 @@ def _mesh_stem(path: Path) -> str | None:
 
 
 def _expression_sources(expressions, neutral_path: Path | None) -> list:
-    """(name, source) pairs from a folder, a list of files, or a dict."""
+    """(name, source) pairs from a folder, a list of files, or a dict; the neutral's own file left out."""
+    skip = neutral_path.resolve() if neutral_path else None
     if isinstance(expressions, dict):
         pairs = list(expressions.items())
     elif isinstance(expressions, (str, os.PathLike)) and Path(expressions).is_dir():
         folder = Path(expressions)
-        skip = neutral_path.resolve() if neutral_path else None
         pairs = sorted((_mesh_stem(p), p) for p in folder.iterdir()
                        if p.is_file() and _mesh_stem(p) and p.resolve() != skip)
         if not pairs:
@@ -401,7 +401,6 @@ def _expression_sources(expressions, neutral_path: Path | None) -> list:
                              f"mesh, path or (n, 3) array; got {type(expressions).__name__}")
     else:
         pairs = []
-        skip = neutral_path.resolve() if neutral_path else None
         for p in expressions:
             if isinstance(p, (str, os.PathLike)) and skip is not None and Path(p).resolve() == skip:
                 continue  # the neutral's own file, as a shell pattern over its folder gives it: not an expression
