@@ -24,3 +24,16 @@ __all__ = [
     "FacexferError", "MeshError", "MeshFileError", "ModelFileError", "ModelDataError", "SolverError",
     "NotPositiveDefiniteError", "DownloadError", "OutputError",
 ]
+
+#: Modules loaded on first use (``facexfer.synth.make_individual`` after ``import facexfer``), so that the
+#: package itself imports only what the pipeline needs. ``facexfer.transfer`` is the pipeline function; its
+#: stage-3 module is ``from facexfer.transfer import DeformationTransfer``.
+_LAZY = ("baselines", "bench", "gltf", "ict", "metrics", "render", "synth", "viewer", "interpolate", "geometry")
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -35,6 +35,11 @@ def _writable_parent(path: Path) -> None:
         raise OutputError(f"{path}: cannot be written: {existing} is a file, not a folder")
     if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
         raise OutputError(f"{path}: cannot be written: no permission to write in {existing}")
+    if existing is not None:  # the permission bits do not tell all (root, read-only mounts, /sys): try
+        try:
+            os.rmdir(tempfile.mkdtemp(prefix=".facexfer-probe-", dir=existing))
+        except OSError as exc:
+            raise _cannot_write(path, exc) from None
 
 
 def check_output_file(path: str | os.PathLike) -> Path:

@@ -464,8 +464,9 @@ def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=
             entry = {"name": spec.name, "n_vertices": rec["n_vertices"], "seconds": rec["seconds"],
                      "memory_mb": rec["memory_mb"]}
             if process:
-                entry["process"] = measure_process(generic_npz, synth.make_individual(spec, source).target,
-                                                   Path(tmp))
+                target = synth.make_individual(spec, source).target
+                entry["process"] = measure_process(generic_npz, target, Path(tmp))
+                entry["writing"] = measure_writing(source.generic, target, Path(tmp))
             results["scaling"].append(entry)
             log(f"  scaling {spec.name}: {rec['n_vertices']} vertices")
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -513,6 +514,26 @@ def measure_process(generic_npz: Path, target, folder: Path) -> dict:
     shutil.rmtree(out)
     return {"wall_seconds": wall, "pipeline_seconds": float(sum(timings.values())),
             "peak_rss_mb": json.loads(report.read_text())["peak_rss_mb"]}
+
+
+#: Output formats whose writing the benchmark times (``TransferResult.save``'s ``format``).
+WRITE_FORMATS = ("glb", "ply", "obj")
+
+
+def measure_writing(generic, target, folder: Path) -> dict:
+    """Seconds that ``TransferResult.save`` takes for each of :data:`WRITE_FORMATS`, all expressions (one run
+    each; glb writes the glTF alone, the others a mesh file per expression and the glTF)."""
+    import shutil
+
+    result = transfer(generic, target)
+    seconds = {}
+    for fmt in WRITE_FORMATS:
+        out = folder / f"written-{fmt}"
+        start = time.perf_counter()
+        result.save(out, format=fmt)
+        seconds[fmt] = time.perf_counter() - start
+        shutil.rmtree(out)
+    return seconds
 
 
 # -- reporting ---------------------------------------------------------------
@@ -705,6 +726,13 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                         [[str(s["n_vertices"]), _num(s["process"]["wall_seconds"], "{:.2f}"),
                           _num(s["process"]["pipeline_seconds"], "{:.2f}"), _num(s["process"]["peak_rss_mb"], "{:.0f}")]
                          for s in proc]))
+        written = [s for s in results["scaling"] if "writing" in s]
+        if written:
+            out.append(("Writing the outputs (TransferResult.save, all expressions; seconds, one run each): glb is the "
+                        "glTF alone, ply and obj a mesh file per expression and the glTF (meshio writes OBJ line by "
+                        "line)", ["vertices", *WRITE_FORMATS],
+                        [[str(s["n_vertices"]), *(_num(s["writing"].get(f), "{:.2f}") for f in WRITE_FORMATS)]
+                         for s in written]))
     return out
 
 

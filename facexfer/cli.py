@@ -105,7 +105,7 @@ def _transfer(args) -> int:
     generic = _load_generic(args.generic, args.ict_dir)
     result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True,
                       contacts=args.contacts)
-    out = result.save(args.output, format=args.format)
+    out = result.save(args.output, format=args.format, progress=True)
     lm = result.landmarks
     print(f"wrote {len(result.expressions)} expressions for {args.target} "
           f"({result.target.n_vertices} vertices) to {out} in {time.perf_counter() - start:.1f} s"
@@ -151,7 +151,7 @@ def _demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_mesh(individual.target, out / "individual.obj")
     result = transfer(generic, out / "individual.obj", progress=True)
-    result.save(out / "expressions", format="obj")
+    result.save(out / "expressions", format="obj", progress=True)
     pictures = []
     try:
         from .render import render_result
@@ -235,17 +235,36 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, so that a half-written output is removed as on Ctrl-C."""
+
+
+def _terminate(signum, frame):
+    raise _Terminated
+
+
 def main(argv=None) -> int:
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live only there
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return args.func(args)
     except FacexferError as exc:
         print(f"facexfer: error: {exc}", file=sys.stderr)
         return 1
+    except _Terminated:
+        print("facexfer: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print("facexfer: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -50,6 +50,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._checks import is_count, is_positive
+from .errors import MeshError
 from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles,
                        closest_points, fit_similarity, interpolate, onto_vertex_planes)
@@ -792,6 +793,9 @@ def _check_fit_inputs(generic, target, schedule=None, alignment=None) -> None:
         if not isinstance(value, kind):
             raise TypeError(f"{name} must be a facexfer.{kind.__name__}; got {type(value).__name__}"
                             + (" (for arrays V, F: facexfer.Mesh(V, F))" if kind is Mesh else ""))
+    problem = target.surface_problem()
+    if problem:
+        raise MeshError(f"target: {problem}")
     if schedule is not None and not isinstance(schedule, Schedule):
         raise TypeError(f"schedule must be a facexfer.deform.Schedule or None; got {type(schedule).__name__}")
     if alignment is not None and not isinstance(alignment, Similarity):
@@ -814,6 +818,8 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
         a landmark-free fit, used by the landmark stage).
     schedule : Schedule, optional
         Annealing weights; default :meth:`Schedule.default`. :meth:`Schedule.paper` gives the paper's.
+    backend : str
+        The factorisation's, as for :class:`facexfer.CholeskySolver` ("auto": CHOLMOD when installed).
     initial : (n, 3) array_like, optional
         Start the closest-point updates from these positions (target frame, generic vertex order)
         instead of the aligned generic, e.g. a previous fit with :meth:`Schedule.tail`. The
@@ -1042,6 +1048,24 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
     A vertex is covered when its point is within ``max_distance`` w_eye and the normals there differ
     by less than 60 degrees. ``faces`` and ``bary`` give the point for every vertex, covered or not,
     and ``distance`` its distance (target units), so that stage 4 can fade displacements out with it.
+
+    Parameters
+    ----------
+    fitted : Mesh
+        The fitted generic (generic topology, target frame), such as ``fit(...).mesh``.
+    target : Mesh
+        The individual.
+    w_eye : float
+        The eye width in target units (``FitResult.w_eye``).
+    max_distance : float
+        Coverage bound, in w_eye.
+    normal_weight : float, optional
+        Weight of the normal term (default :data:`NORMAL_WEIGHT`; 0: the plain closest point).
+
+    Returns
+    -------
+    Correspondence
+        ``faces`` (n_target,), ``bary`` (n_target, 3), ``covered`` (n_target,), ``distance`` (n_target,).
     """
     import igl
     from scipy.spatial import cKDTree

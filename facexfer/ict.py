@@ -24,7 +24,7 @@ import numpy as np
 
 from . import _ict_manifest
 from ._files import beside_checkout
-from .errors import DownloadError, MeshFileError, ModelDataError
+from .errors import DownloadError, MeshFileError, ModelDataError, OutputError
 from .generic import GenericModel, landmark_at_vertex
 from .io import read_mesh
 from .mesh import Mesh
@@ -334,6 +334,22 @@ def locate(ict_dir: str | os.PathLike | None = None, *, identities: bool = False
            progress=False) -> Path:
     """The FaceXModel folder to use: ``ict_dir``, else a local copy, else a fresh download.
 
+    Parameters
+    ----------
+    ict_dir : str or path-like, optional
+        A FaceXModel folder (or the folder holding one) to use as it is.
+    identities : bool
+        Require the 20 identity modes too (the ground-truth individuals need them).
+    download : bool
+        When no local copy exists, download one (:func:`fetch`); otherwise raise.
+    progress : bool or Progress
+        Print a line per downloaded file.
+
+    Returns
+    -------
+    Path
+        The FaceXModel folder (the neutral, the 53 expressions, and with ``identities`` the modes).
+
     Raises
     ------
     ModelDataError
@@ -367,15 +383,30 @@ def generic_cache_path() -> Path:
     return default_cache_dir() / "ict-facekit" / COMMIT / f"generic-skin-v{FORMAT_VERSION}.npz"
 
 
+def _folder_cache_path(folder: Path) -> Path:
+    """Where :func:`generic` caches the generic built from a folder given by name: keyed by the folder's
+    place and the size and time of every file the build reads, so a changed file builds it again."""
+    import hashlib
+
+    from .generic import FORMAT_VERSION
+
+    key = hashlib.sha256(str(folder.resolve()).encode())
+    for stem in (NEUTRAL, *EXPRESSIONS):
+        st = _find(folder, stem).stat()
+        key.update(f"|{stem}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return default_cache_dir() / "ict-facekit" / "folders" / key.hexdigest()[:24] / f"generic-skin-v{FORMAT_VERSION}.npz"
+
+
 def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = False, progress=False) -> GenericModel:
     """The ICT skin generic, landmark patches precomputed, ready for :func:`facexfer.transfer`.
 
     Parameters
     ----------
     ict_dir : str or path-like, optional
-        A FaceXModel folder to build from (every call builds; nothing is cached). Default: the
-        copy :func:`locate` finds (a local copy, else a download), built once and cached at
-        :func:`generic_cache_path`; later calls load the cache (well under a second).
+        A FaceXModel folder to build from, built once and cached per folder (again when one of its
+        files changes size or time). Default: the copy :func:`locate` finds (a local copy, else a
+        download), built once and cached at :func:`generic_cache_path`. Later calls load the cache
+        (well under a second, against about 5 s to build).
     identities : bool
         When a folder has to be located, require (or download) the identity modes too.
     progress : bool or Progress
@@ -391,8 +422,9 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
     from .pipeline import precompute
 
     prog = as_progress(progress)
-    cached = generic_cache_path()
-    if ict_dir is None and cached.is_file():
+    folder = None if ict_dir is None else locate(ict_dir, identities=identities, progress=prog)
+    cached = generic_cache_path() if folder is None else _folder_cache_path(folder)
+    if cached.is_file():
         try:
             model = GenericModel.load(cached)
         except FacexferError:
@@ -401,10 +433,12 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
             if precompute(model):  # cached by an older facexfer: add what this one precomputes
                 model.save(cached)
             return model
-    folder = locate(ict_dir, identities=identities, progress=prog)
+    folder = folder or locate(ict_dir, identities=identities, progress=prog)
     model = load_generic(folder, progress=prog)
     with prog.stage("precomputing (landmark patches, coarse generic)"):
         precompute(model)
-    if ict_dir is None:
+    try:
         model.save(cached)
+    except OutputError as exc:  # a read-only cache costs the next run the build, not this one its result
+        prog.say(f"not cached: {exc}")
     return model

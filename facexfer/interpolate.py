@@ -32,7 +32,25 @@ def coverage_weights(distance, near: float, far: float) -> np.ndarray:
 
 
 def interpolate_displacements(displacements: dict, F, correspondence: Correspondence, weights=None) -> dict:
-    """name -> (n_target, 3): each displacement field (n, 3) on the fitted generic, at the target's vertices."""
+    """Each displacement field on the fitted generic, read at the target's vertices.
+
+    Parameters
+    ----------
+    displacements : dict of str -> (n, 3) array_like
+        Per fitted-generic vertex.
+    F : (m, 3) array_like of int
+        The generic's triangles (what ``correspondence.faces`` index).
+    correspondence : Correspondence
+        Where each target vertex lies on the fitted generic (:func:`facexfer.deform.correspond`).
+    weights : (n_target,) array_like, optional
+        Factor per target vertex (default 1): :func:`coverage_weights` fades to 0 where the generic does
+        not cover the target.
+
+    Returns
+    -------
+    dict of str -> (n_target, 3) ndarray of float64
+        In the target's vertex order.
+    """
     c = correspondence
     if not isinstance(c, Correspondence):
         raise TypeError(f"correspondence must be a facexfer.deform.Correspondence (from correspond); got "

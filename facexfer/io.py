@@ -55,6 +55,9 @@ def _triangulate(cells, source: str) -> np.ndarray:
             continue
         data = np.asarray(block.data, dtype=np.int64)
         k = data.shape[1]
+        if k < 3:
+            raise MeshFileError(f"{source}: has {len(data)} face(s) of {k} corner(s) (a truncated file, or an "
+                                f"edge written as a face?); every face needs at least 3")
         # fan (0, i, i+1): a quad (0,1,2,3) becomes (0,1,2), (0,2,3)
         fan = np.stack([np.stack([data[:, 0], data[:, i], data[:, i + 1]], axis=1) for i in range(1, k - 1)],
                        axis=1)
@@ -100,11 +103,15 @@ def _plain_obj_lines(lines) -> list[str]:
     return out
 
 
-def _read_raw(path: Path) -> bytes:
+def _check_exists(path: Path) -> None:
     if not path.exists():
         raise MeshFileError(f"{path}: no such file")
     if path.is_dir():
         raise MeshFileError(f"{path}: is a folder, not a mesh file")
+
+
+def _read_raw(path: Path) -> bytes:
+    _check_exists(path)
     try:
         return path.read_bytes()
     except OSError as exc:
@@ -137,12 +144,15 @@ def _check_header(data: bytes, fmt: str, path: Path) -> None:
 def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
     import meshio
 
+    bom = data.startswith(b"\xef\xbb\xbf")  # a UTF-8 mark (Notepad's): meshio would lose the first line
+    if bom:
+        data = data[3:]
     _check_header(data, fmt, path)
     if fmt == "obj":
         return _read_obj_text(data.decode("utf-8", errors="replace"))
-    if not compressed:
+    if not compressed and not bom:
         return meshio.read(path, file_format=fmt)
-    # meshio's binary readers want a real file: unpack beside nothing, in a temp folder.
+    # meshio's binary readers want a real file: unpack (or drop the mark) in a temp folder.
     with tempfile.TemporaryDirectory(prefix="facexfer-") as tmp:
         inner = Path(tmp) / f"mesh.{fmt}"
         inner.write_bytes(data)
@@ -173,6 +183,8 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
         The contents are not a valid triangle mesh (see :func:`validate_mesh`).
     """
     path = as_path(path, "the mesh file's path")
+    if path.is_dir():  # said before its name's suffix is
+        _check_exists(path)
     fmt, compressed = _format_of(path)
     raw = _read_raw(path)
     data = _decompress(raw, path) if compressed else raw

@@ -36,7 +36,7 @@ from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, rele
 from .errors import FacexferError
 from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
-from .mesh import Mesh, _LastMeshMemo, boundary_vertices
+from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
@@ -93,6 +93,9 @@ class Landmarks:
     refit : FitResult or None
         The refinement pass only: the continued fit the landmarks were read off (see
         :func:`detect_landmarks`); the pipeline's final fitted model.
+    extra : dict
+        ``"fitted"``: the model (n_generic, 3) the landmarks were read off (the template fit in the first
+        pass), for the viewer.
     """
 
     names: list
@@ -230,11 +233,28 @@ def _trimmed_rows(d, ok, trim):
     return order, np.take_along_axis(ok, order, axis=1)
 
 
-def _rotations() -> list[np.ndarray]:
-    """Rotation hypotheses: identity and 40 degrees about 14 axes (covers 45 degrees anywhere)."""
+def _rotations(turn: np.ndarray | None = None) -> list[np.ndarray]:
+    """Rotation hypotheses: identity and 40 degrees about 14 axes (covers 45 degrees anywhere), each
+    after ``turn`` if given."""
     axes = [np.eye(3)[i] * s for i in range(3) for s in (1, -1)]
     axes += [np.array([a, b, c]) / np.sqrt(3) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
-    return [np.eye(3)] + [rotation_matrix(ax, np.radians(40.0)) for ax in axes]
+    local = [np.eye(3)] + [rotation_matrix(ax, np.radians(40.0)) for ax in axes]
+    return local if turn is None else [R @ turn for R in local]
+
+
+def _quarter_turns() -> list[np.ndarray]:
+    """The 23 rotations other than the identity that take the coordinate axes onto themselves (a model
+    exported Z-up, facing another axis, or upside down)."""
+    import itertools
+
+    turns = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            R[range(3), perm] = signs
+            if np.linalg.det(R) > 0 and not np.allclose(R, np.eye(3)):
+                turns.append(R)
+    return turns
 
 
 #: Pre-alignment scale hypotheses, as multiples of the target's extent over the generic's (bounding-box
@@ -253,6 +273,8 @@ PREALIGN_SMALL_SCALES = (1 / 0.6, 1 / 0.4)
 #: for a tenth less time (the face ICP that follows converges the pose: :data:`FACE_ICP_ITERATIONS`), and the
 #: second stage's 250 points instead of 400 87.5%, for another tenth.
 _PREALIGN_STAGES = [(12, 150, 1000, 3, 0.6, 2.0), (1, 250, 3000, 10, 0.7, 1.0), (1, 1000, None, 15, 0.7, 0.5)]
+#: A target turned by more than 45 degrees: how many of the quarter turns' searches reach the last stage.
+PREALIGN_TURNS_KEPT = 3
 
 
 def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = None,
@@ -277,30 +299,44 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
         # generic scored lower (0.20) two eye widths from the face
         if err_small <= MAX_RESIDUAL:
             T, err = T_small, err_small
+    if err > MAX_RESIDUAL:
+        # a target turned by more than 45 degrees (exported Z-up, lying down, upside down): the same search
+        # around each quarter turn of the axes, taken only if it makes the target look like a face (on
+        # strong-2, 0.228, a turn scored 0.222 two eye widths off)
+        T_turn, err_turn = _prealign(generic, target, tgt, gen, PREALIGN_SCALES, _quarter_turns())
+        if err_turn <= MAX_RESIDUAL:
+            T, err = T_turn, err_turn
     return T, err
 
 
-def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface, scales) -> tuple[Similarity, float]:
+def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface, scales,
+              turns=(None,)) -> tuple[Similarity, float]:
     gV = generic.neutral.V
-    base = np.linalg.norm(np.ptp(target.V, axis=0)) / np.linalg.norm(np.ptp(gV, axis=0))
-    t_centre = target.V.mean(axis=0)
+    main = target.V[_main_part(target)]
+    base = np.linalg.norm(np.ptp(main, axis=0)) / np.linalg.norm(np.ptp(gV, axis=0))
+    t_centre = main.mean(axis=0)
     g_centre = gV.mean(axis=0)
     face_centre = generic.landmark_positions().mean(axis=0)
-    hypotheses = []
-    for R in _rotations():
-        for k in scales:
-            s = base * k
-            for anchor in (g_centre, face_centre):  # the target's centre is the head's, or the face's
-                hypotheses.append(Similarity(s, R, t_centre - s * (R @ anchor)))
+    # one group of hypotheses per turn (rotation, scale, the target's centre as the head's or the face's)
+    groups = [[Similarity(base * k, R, t_centre - base * k * (R @ anchor))
+               for R in _rotations(turn) for k in scales for anchor in (g_centre, face_centre)] for turn in turns]
     w = generic.w_eye
-    # successive halving: every hypothesis briefly on small samples and small trees, the best few longer
-    # on larger ones (a k-d query from a bad hypothesis, far from the surface, is what costs)
-    for keep, points, tree, iterations, trim, tau in _PREALIGN_STAGES:
+
+    def stage(hypotheses, keep, points, tree, iterations, trim, tau):
         g_s, t_s = (gen, tgt) if tree is None else (gen.coarse(tree), tgt.coarse(tree))
         g_idx, t_idx = _subsample(len(g_s.V), points), _subsample(len(t_s.V), points, 1)
-        scored = sorted(_icp_similarities(g_s, g_idx, t_s, t_idx, hypotheses, iterations, trim, tau * w),
-                        key=lambda e: e[0])
-        hypotheses = [T for _, T in scored[:keep]]
+        return sorted(_icp_similarities(g_s, g_idx, t_s, t_idx, hypotheses, iterations, trim, tau * w),
+                      key=lambda e: e[0])[:keep]
+
+    # successive halving: every hypothesis briefly on small samples and small trees, the best few longer
+    # on larger ones (a k-d query from a bad hypothesis, far from the surface, is what costs); with several
+    # turns, each turn's group is halved on its own, and the best turns' survivors meet in the last stage
+    *early, last = _PREALIGN_STAGES
+    scored = [[(0.0, T) for T in group] for group in groups]
+    for params in early:
+        scored = [stage([T for _, T in group], *params) for group in scored]
+    scored.sort(key=lambda group: group[0][0])
+    scored = stage([T for group in scored[:PREALIGN_TURNS_KEPT] for _, T in group], *last)
     best = scored[0]
     # last, the face alone decides: the back of the head says little about where the features are
     face = np.flatnonzero(np.linalg.norm(gV - face_centre, axis=1) < 3.0 * w)
@@ -308,6 +344,30 @@ def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface,
     T, err = best[1], best[0]
     T_face, err_face = _icp_face(gen, face, tgt, T, FACE_ICP_ITERATIONS, 0.8, 0.3 * w)
     return T_face, max(err, err_face) / w if np.isfinite(err_face) else err / w
+
+
+def _main_part(target: Mesh) -> np.ndarray:
+    """Mask of the vertices that make the target's size and centre: its largest connected part (by area) and
+    the parts near it (eyes, teeth, a torso), not a stray object far off (a marker, a pedestal left apart)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    V, F = target.V, target.F
+    E = edge_counts(F)[0]
+    count, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V),) * 2),
+                                        directed=False)
+    used = np.zeros(len(V), dtype=bool)
+    used[F.ravel()] = True
+    if count == 1:
+        return used
+    area = np.bincount(label[F[:, 0]], weights=np.linalg.norm(face_normals(V, F, normalize=False), axis=1),
+                       minlength=count)
+    big = label == np.argmax(area)
+    lo, hi = V[big].min(axis=0), V[big].max(axis=0)
+    reach = np.linalg.norm(hi - lo)  # a part whose every vertex is farther than this from the biggest's box is stray
+    gap = np.linalg.norm(np.maximum(lo - V, 0) + np.maximum(V - hi, 0), axis=1)
+    near = np.bincount(label, weights=(gap <= reach).astype(float), minlength=count) > 0
+    return used & near[label]
 
 
 def _icp_face(gen: _Surface, g_idx, tgt: _Surface, T: Similarity, iterations: int, trim: float, tau: float):

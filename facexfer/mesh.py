@@ -12,7 +12,7 @@ from ._checks import is_count
 from .errors import MeshError
 
 __all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
-           "surface_noise", "smoothed_vertex_normals", "NOISY", "NOISY_RINGS"]
+           "surface_noise", "smoothed_vertex_normals", "surface_problem", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
 #: 0.005-0.031; Gaussian vertex noise of 1% of the eye width 0.057-0.087, of 2% 0.107-0.153: averaging
@@ -21,6 +21,14 @@ NOISY = 0.1
 
 #: Rings over which :meth:`Mesh.matching_normals` averages the normals of a noisy mesh.
 NOISY_RINGS = 2
+
+#: :func:`surface_problem`: a mesh with more than this share of its edges in one face only is a triangle soup
+#: (the benchmark's targets, crops and holes included, have at most 0.036; an unwelded export has 1).
+SOUP_EDGES = 0.5
+#: ... and one whose normals point this far towards its middle (area-weighted cosine with the direction from
+#: its area centroid) is inside out: heads, faces and busts read 0.17-0.76 (0.17: a head with a box 3 m off),
+#: the same wound the other way -0.76, a flat sheet 0.
+INSIDE_OUT = -0.2
 
 # A face whose doubled area is below this fraction of the squared bounding-box
 # diagonal has no usable normal or cotangent weights.
@@ -190,6 +198,44 @@ def surface_noise(V, F) -> float:
     return float(np.median(rough) / edge) if edge > 0 else 0.0
 
 
+def surface_problem(V, F) -> str | None:
+    """Why (V, F) cannot be a face to fit, or None: its triangles share no vertices, or it is inside out.
+
+    Both pass as valid triangle meshes, and both would give wrong results, not errors: every vertex of a
+    triangle soup is on a boundary, where the fit takes no closest points, and every normal test fails on
+    a mesh wound inside out. Neither is repaired here (welding would change the vertex order).
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+    F : (m, 3) array_like of int
+
+    Returns
+    -------
+    str or None
+        The problem, said for a user (what is wrong and how to mend it).
+    """
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    if not len(F):
+        return None
+    _, counts = edge_counts(F)
+    lone = int((counts == 1).sum())
+    if lone > SOUP_EDGES * len(counts):
+        return (f"{lone} of its {len(counts)} edges belong to one triangle only: its triangles do not share "
+                f"vertices (an unwelded triangle soup, as some exporters write); weld the vertices (merge "
+                f"by distance) and export again")
+    # outward means away from the area centroid: a face, a head, a bust all point that way
+    a = face_normals(V, F, normalize=False)  # twice the area long
+    centre = V[F].mean(axis=1)
+    area = np.linalg.norm(a, axis=1)
+    offset = centre - (centre * area[:, None]).sum(axis=0) / max(area.sum(), 1e-300)
+    outward = np.einsum("ij,ij->i", a, offset).sum() / max((area * np.linalg.norm(offset, axis=1)).sum(), 1e-300)
+    if outward < INSIDE_OUT:
+        return ("it is inside out: its faces are wound so that their normals point inwards, towards its "
+                "middle; reverse the faces' winding (flip the normals) and export again")
+    return None
+
+
 def smoothed_vertex_normals(V, F, rings: int) -> np.ndarray:
     """Vertex normals averaged over ``rings`` rings of neighbours.
 
@@ -337,6 +383,12 @@ class Mesh:
         if "surface_noise" not in self._cache:
             self._cache["surface_noise"] = surface_noise(self.V, self.F)
         return self._cache["surface_noise"]
+
+    def surface_problem(self) -> str | None:
+        """:func:`surface_problem` of this mesh (cached)."""
+        if "surface_problem" not in self._cache:
+            self._cache["surface_problem"] = surface_problem(self.V, self.F)
+        return self._cache["surface_problem"]
 
     def is_noisy(self) -> bool:
         """Whether :meth:`surface_noise` is above :data:`NOISY`."""

@@ -137,6 +137,9 @@ def functional_checks(neutral, expression, F, locate, w_eye: float, checks=FUNCT
         carry that point (the check is then skipped).
     w_eye : float
         The individual's eye width.
+    checks : dict
+        name -> (expression, ICT vertex a, ICT vertex b, kind), the kinds as in :data:`FUNCTIONAL_CHECKS`
+        (its default).
 
     Returns
     -------

@@ -16,7 +16,7 @@ import numpy as np
 
 from ._files import as_path, atomic_folder
 from .deform import Correspondence, FitResult, correspond, fit, missing_openings, release_landmarks
-from .errors import FacexferError
+from .errors import FacexferError, MeshError
 from .generic import GenericModel, check_expression_name
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_mesh
@@ -55,6 +55,11 @@ class TransferResult:
         The generic's openings (eyes, mouth) that the target is closed at, each named by the generic
         landmark nearest it (:func:`facexfer.deform.missing_openings`): expressions that open them
         stretch the target's surface across.
+    generic_expressions : dict of str -> (n_generic, 3) ndarray
+        Each expression's displacement on the fitted generic (its vertex order, the target's frame and
+        unit), as stage 3 gave it and before stage 4 carried it to the target.
+    generic : GenericModel
+        The generic the result came from.
     """
 
     target: Mesh
@@ -69,7 +74,7 @@ class TransferResult:
     generic: GenericModel | None = field(default=None, repr=False)
     missing_openings: list = field(default_factory=list)
 
-    def save(self, folder: str | os.PathLike, format: str = "obj") -> Path:
+    def save(self, folder: str | os.PathLike, format: str = "obj", progress=False) -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,
         empty, or hold only what facexfer wrote there, else :class:`facexfer.OutputError` and nothing is
         touched).
@@ -78,7 +83,9 @@ class TransferResult:
         and vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb``
         (the neutral with one morph target per expression), ``landmarks.json``, and ``result.npz``
         (fit steps, correspondence, fitted generic, and the generic's neutral, landmarks, patches and
-        expression displacements: what ``facexfer view`` and ``facexfer render`` show).
+        expression displacements: what ``facexfer view`` and ``facexfer render`` show). ``progress``: a
+        line with the writing's time (OBJ, through meshio, is the slowest format: about 5 s for 54 files
+        of 10k vertices, against 0.5 s for PLY; docs/benchmarks.md).
         """
         from .gltf import write_glb
 
@@ -91,7 +98,8 @@ class TransferResult:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                                 f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
         folder = as_path(folder, "the output folder")
-        with atomic_folder(folder) as tmp:
+        files = ("" if fmt == "glb" else f"{len(self.expressions) + 1} {fmt.upper()} files, ") + "expressions.glb"
+        with as_progress(progress).stage(f"writing {files}"), atomic_folder(folder) as tmp:
             if fmt != "glb":
                 write_mesh(self.target, tmp / f"neutral.{fmt}")
                 for name, X in self.expressions.items():
@@ -144,6 +152,9 @@ def _as_generic(generic) -> GenericModel:
         return generic
     if not isinstance(generic, (str, os.PathLike)):
         raise TypeError(f"generic must be a GenericModel or the path of its .npz; got {type(generic).__name__}")
+    if str(generic) == "ict" and not Path(generic).exists():  # the command line's name for it
+        raise FacexferError("generic 'ict': in Python the ICT generic is facexfer.ict.generic() (pass the model "
+                            "it returns); 'ict' names it on the command line only")
     return GenericModel.load(generic)
 
 
@@ -191,6 +202,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     prog = as_progress(progress)
     generic = _as_generic(generic)
     source, target = target, _as_mesh(target)
+    problem = target.surface_problem()
+    if problem:  # before the stages meet it (their message could not say which file)
+        raise MeshError(f"{'target' if isinstance(source, Mesh) else source}: {problem}")
     names = (generic.expression_names if expressions is None else
              [expressions] if isinstance(expressions, str) else _name_list(expressions))
     _check_expression_names(names, generic.expression_names)
@@ -273,6 +287,7 @@ def _check_expression_names(names, known) -> None:
     """Raise FacexferError naming each unknown expression with the known names closest to it (a case or
     spelling slip is the usual cause), and how many the generic has."""
     import difflib
+    import re
 
     unknown = [n for n in names if n not in known]
     if not unknown:
@@ -280,6 +295,11 @@ def _check_expression_names(names, known) -> None:
     by_case = {k.lower(): k for k in known}
     said = []
     for n in unknown:
+        parts = [p for p in re.split(r"[\s,;]+", n) if p]
+        if len(parts) > 1 and all(p in known for p in parts):  # several names in one string
+            said.append(f"{n!r} (several names in one: give them as a list, or comma-separated on the command "
+                        f"line: {','.join(parts)})")
+            continue
         close = ([by_case[n.lower()]] if n.lower() in by_case else
                  difflib.get_close_matches(n, known, n=3, cutoff=0.6))
         said.append(f"{n!r}" + (f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""))

@@ -193,6 +193,22 @@ class CholeskySolver:
 def solve_spd(A, b, backend: str = "auto") -> np.ndarray:
     """One-off solve of ``A x = b`` with ``A`` sparse symmetric positive definite.
 
-    See :class:`CholeskySolver` for parameters and errors.
+    Parameters
+    ----------
+    A : (n, n) scipy.sparse matrix
+        Symmetric positive definite.
+    b : (n,) or (n, k) array_like
+        One right-hand side, or k of them as columns.
+    backend : str
+        As for :class:`CholeskySolver` ("auto": CHOLMOD when scikit-sparse is installed).
+
+    Returns
+    -------
+    (n,) or (n, k) ndarray of float64
+        ``x``, shaped as ``b``.
+
+    Raises
+    ------
+    See :class:`CholeskySolver`.
     """
     return CholeskySolver(A, backend=backend).solve(b)

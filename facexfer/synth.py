@@ -267,7 +267,22 @@ def _ragged(F_t: np.ndarray, keep: np.ndarray, rng, protect: np.ndarray) -> np.n
 
 
 def make_individual(spec: Spec, source: Source) -> Individual:
-    """Make the target and ground truth that ``spec`` describes (deterministic for a spec)."""
+    """Make the target and ground truth that ``spec`` describes (deterministic for a spec).
+
+    Parameters
+    ----------
+    spec : Spec
+        The identity (seed, sigma, anisotropy), the region, the remeshing, the pose and unit, and the
+        damage (noise, holes, a ragged crop).
+    source : Source
+        The generic and its identity modes.
+
+    Returns
+    -------
+    Individual
+        The target (its own topology, pose and unit) and the ground truth: where each generic vertex
+        lies on it, its true landmarks, and its expressions by the ICT model's linear composition.
+    """
     # one stream per variation, so that adding noise does not move the holes (and so on)
     rng = np.random.default_rng(spec.seed)
     stream = {k: np.random.default_rng([spec.seed, i]) for i, k in enumerate(("axis", "noise", "holes", "ragged"), 1)}

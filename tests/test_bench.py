@@ -136,6 +136,22 @@ def test_the_whole_job_is_measured_in_a_process_of_its_own(ict_generic, ict_dir,
         bench.measure_process(npz, Mesh(V, F), tmp_path)
 
 
+def test_writing_is_timed_per_format_and_leaves_nothing(ict_generic, tmp_path):
+    from facexfer import Mesh
+
+    g = ict_generic
+    small = Mesh(2.0 * g.neutral.V, g.neutral.F)
+    seconds = bench.measure_writing(g, small, tmp_path)
+    assert list(seconds) == list(bench.WRITE_FORMATS) and all(s > 0 for s in seconds.values())
+    assert list(tmp_path.iterdir()) == []
+    results = {"individuals": [], "generic": {"functional": {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2,
+                                                              "jaw_opening": 1.4}},
+               "scaling": [{"name": "s", "n_vertices": 11248, "seconds": {}, "memory_mb": {}, "writing": seconds}]}
+    title, header, body = next(t for t in bench.tables(results) if t[0].startswith("Writing the outputs"))
+    assert header == ["vertices", "glb", "ply", "obj"] and body == [["11248"] + [f"{seconds[f]:.2f}"
+                                                                              for f in ("glb", "ply", "obj")]]
+
+
 def test_a_real_head_is_reported_by_what_can_be_checked_without_truth(ict_generic, tmp_path):
     # the generic itself, turned and in millimetres, stands in for a scan: it must come out lying on
     # itself, unfolded and wholly covered; the folder's other files are not taken for heads

@@ -124,3 +124,37 @@ def test_expression_names_on_the_command_line():
     for text in ("jawOpen,", "", " , "):
         with pytest.raises(FacexferError, match="has an empty name"):
             _expression_list(text)
+
+
+def test_sigterm_while_writing_leaves_nothing_half_written(ict_generic, tmp_path, capsys, monkeypatch):
+    import os
+    import signal
+
+    import facexfer.pipeline as pipeline
+    from facexfer import write_mesh
+
+    model = ict_generic.save(tmp_path / "generic.npz")
+    target = write_mesh(ict_generic.neutral, tmp_path / "me.obj")
+    written = []
+
+    def write_then_terminated(mesh, path):  # the signal arrives after the second file, as `kill` would send it
+        written.append(write_mesh(mesh, path))
+        if len(written) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(pipeline, "write_mesh", write_then_terminated)
+    before = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "out"
+    assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "jawOpen,eyeBlink_L"]) == 143
+    assert len(written) == 2 and capsys.readouterr().err.strip().splitlines()[-1] == "facexfer: terminated"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["generic.npz", "me.obj"]  # no temp folder, no output
+    assert signal.getsignal(signal.SIGTERM) is before  # handed back
+
+
+def test_modules_load_on_first_use():
+    code = ("import sys, facexfer; assert 'facexfer.synth' not in sys.modules; facexfer.synth.make_individual; "
+            "facexfer.metrics.functional_checks; facexfer.ict.generic; print(callable(facexfer.transfer))\n"
+            "try:\n    facexfer.no_such_thing\nexcept AttributeError as e:\n    print(e)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == ["True", "module 'facexfer' has no attribute 'no_such_thing'"]

@@ -132,3 +132,20 @@ def test_a_linked_output_folder_or_file_is_written_where_the_link_leads(tmp_path
     with atomic_path(tmp_path / "file.txt") as tmp:
         tmp.write_text("new")
     assert (tmp_path / "file.txt").is_symlink() and (tmp_path / "real.txt").read_text() == "new"
+
+
+def test_a_place_that_refuses_writes_despite_its_permissions_is_found_before_the_work(tmp_path, monkeypatch):
+    import errno
+    import tempfile
+
+    # root passes every permission check; a read-only mount or /sys still refuses: the check tries
+    def refuse(*args, **kwargs):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+
+    monkeypatch.setattr(tempfile, "mkdtemp", refuse)
+    for check in (check_output_folder, check_output_file):
+        with pytest.raises(OutputError, match=r"out: cannot be written \(Read-only file system\)"):
+            check(tmp_path / "out")
+    monkeypatch.undo()
+    check_output_folder(tmp_path / "out")
+    assert list(tmp_path.iterdir()) == []  # the probe leaves nothing

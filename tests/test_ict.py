@@ -203,3 +203,26 @@ def test_generic_upgrades_a_cache_from_an_older_facexfer(ict_generic, tmp_path, 
     g = ict.generic()
     assert any(key.startswith("deform/coarse") for key in g.cache)
     assert set(GenericModel.load(ict.generic_cache_path()).cache) == set(g.cache)  # and saved
+
+
+def test_a_folder_given_by_name_is_built_once_and_cached(ict_dir, tmp_path, monkeypatch):
+    from facexfer.ict import EXPRESSIONS, NEUTRAL, _find, _folder_cache_path
+
+    monkeypatch.setenv("FACEXFER_CACHE", str(tmp_path / "cache"))
+    src = ict._model_folder(ict_dir)
+    folder = tmp_path / "FaceXModel"
+    folder.mkdir()
+    for stem in (NEUTRAL, *EXPRESSIONS):  # links to the shared files, one of them a copy we may touch
+        path = _find(src, stem)
+        (folder / path.name).symlink_to(path)
+    first = ict.generic(folder)
+    cached = _folder_cache_path(folder)
+    assert cached.is_file() and cached.is_relative_to(tmp_path / "cache")
+    monkeypatch.setattr(ict, "load_generic", lambda *a, **k: pytest.fail("built again"))
+    again = ict.generic(folder)  # loaded from the cache
+    assert np.array_equal(again.neutral.V, first.neutral.V) and again.expression_names == first.expression_names
+    assert set(again.cache) == set(first.cache)  # with what was precomputed
+    mouth = _find(folder, "jawOpen")
+    mouth.unlink()
+    mouth.write_bytes(_find(src, "jawOpen").read_bytes())  # same contents, a new file: built again
+    assert _folder_cache_path(folder) != cached

@@ -195,3 +195,34 @@ def test_truncated_binary_stl(grid, tmp_path):
     with pytest.raises(MeshFileError, match=rf"g\.stl: malformed binary STL: {n} triangles need {84 + 50 * n} bytes, "
                                             rf"the file has {len(data) - 7}"):
         read_mesh(path)
+
+
+@pytest.mark.parametrize("face", ["f 1 2", "f 3"])
+def test_a_face_of_fewer_than_three_corners_is_named(tmp_path, face):
+    # a file cut off in its last face line, or an edge written as a face
+    path = tmp_path / "short.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n" + face + "\n")
+    with pytest.raises(MeshFileError, match=r"short\.obj: has 1 face\(s\) of \d corner\(s\) .* every face needs at "
+                                            r"least 3"):
+        read_mesh(path)
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".off", ".obj.gz"])
+def test_a_byte_order_mark_keeps_every_vertex(grid, tmp_path, suffix):
+    # Notepad saves UTF-8 with a mark before the first line; meshio would read that line as something else
+    plain = write_mesh(grid, tmp_path / f"plain{suffix}")
+    data = plain.read_bytes()
+    marked = tmp_path / f"marked{suffix}"
+    text = gzip.decompress(data) if suffix.endswith(".gz") else data
+    if suffix.endswith(".obj") or suffix.endswith(".obj.gz"):
+        text = b"".join(ln for ln in text.splitlines(True) if not ln.startswith(b"#"))  # a vertex line first
+    text = b"\xef\xbb\xbf" + text
+    marked.write_bytes(gzip.compress(text) if suffix.endswith(".gz") else text)
+    m = read_mesh(marked)
+    assert np.array_equal(m.V, grid.V) and np.array_equal(m.F, grid.F)
+
+
+def test_a_folder_is_said_to_be_one_whatever_its_name(tmp_path):
+    (tmp_path / "scans").mkdir()
+    with pytest.raises(MeshFileError, match=r"scans: is a folder, not a mesh file"):
+        read_mesh(tmp_path / "scans")

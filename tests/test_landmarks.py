@@ -238,3 +238,40 @@ def test_patches_smaller_than_the_triangles_still_hold_their_landmark(ict_generi
         src = _nearest_vertex(g, k)
         assert src in idx
         assert np.linalg.norm(g.neutral.V[idx] - g.neutral.V[src], axis=1).max() <= 0.1 * g.w_eye * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("axis, degrees", [((1.0, 0.0, 0.0), 90.0), ((0.0, 1.0, 0.0), 180.0)])
+def test_a_target_turned_beyond_45_degrees_is_found(source, axis, degrees):
+    from facexfer.landmarks import MAX_RESIDUAL, PREALIGN_SCALES, _prealign, _Surface
+
+    # a head exported Z-up, one facing away: beyond what the first search covers ...
+    ind = synth.make_individual(synth.Spec("turn", seed=101, sigma=0.7, remesh="retriangulate", vertices=8000),
+                                source)
+    R = rotation_matrix(np.array(axis), np.radians(degrees))
+    turned = Mesh(ind.target.V @ R.T, ind.target.F)
+    g = source.generic
+    assert _prealign(g, turned, _Surface(turned), _Surface(g.neutral), PREALIGN_SCALES)[1] > MAX_RESIDUAL
+    # ... so the search is run again around each quarter turn of the axes
+    L = detect_landmarks(g, turned)
+    e = metrics.landmark_errors(L.positions, ind.landmarks @ R.T, ind.w_eye)
+    assert np.median(e) < 0.08 and not L.low_confidence, (np.median(e), L.reason)
+
+
+def test_a_stray_part_far_off_does_not_move_the_alignment(ict_generic):
+    from facexfer.landmarks import _main_part
+
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    size = np.linalg.norm(np.ptp(V, axis=0))
+    # a small box (a marker left in the scene) 10 head sizes away, and one just beside the head (an eyeball's
+    # place): the first is no part of the face, the second is
+    box = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]) * 0.05 * size
+    tet = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    far, near = box + V.max(axis=0) + 10 * size, box + V.mean(axis=0)
+    n = len(V)
+    scene = Mesh(np.vstack([V, far, near]), np.vstack([F, tet + n, tet + n + 4]))
+    part = _main_part(scene)
+    assert part[:n].all() and not part[n:n + 4].any() and part[n + 4:].all()
+    T, residual = prealign(g, scene)
+    lm = g.landmark_positions()
+    assert residual < 0.06 and np.linalg.norm(T.apply(lm) - lm, axis=1).max() < 0.02 * g.w_eye

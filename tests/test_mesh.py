@@ -3,6 +3,8 @@ import pytest
 
 from facexfer import Mesh, MeshError, validate_mesh
 
+from conftest import grid_mesh
+
 TRI_V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
 TRI_F = np.array([[0, 1, 2]])
 
@@ -211,3 +213,23 @@ def test_matching_normals_are_the_vertex_normals_unless_the_mesh_is_noisy():
     assert noisy.surface_noise() > NOISY and noisy.is_noisy()
     np.testing.assert_allclose(noisy.matching_normals(), smoothed_vertex_normals(noisy.V, F, NOISY_RINGS))
     assert not noisy.matching_normals().flags.writeable
+
+
+def test_surface_problem_names_a_triangle_soup_and_an_inside_out_mesh(ict_generic):
+    from facexfer.mesh import surface_problem
+
+    V, F = ict_generic.neutral.V, ict_generic.neutral.F
+    assert surface_problem(V, F) is None
+    # every triangle with corners of its own, as unwelded exporters write: same shape, no shared vertex
+    soup = surface_problem(V[F].reshape(-1, 3), np.arange(3 * len(F)).reshape(-1, 3))
+    assert soup is not None and "triangle soup" in soup and f"{3 * len(F)} of its {3 * len(F)} edges" in soup
+    inside_out = surface_problem(V, F[:, ::-1])
+    assert inside_out is not None and "inside out" in inside_out
+    # a flat sheet has no inside: either winding is fine; a closed ball is checked by hand
+    gV, gF = grid_mesh(8, 8)
+    gV[:, 2] = 0.0
+    assert surface_problem(gV, gF) is None and surface_problem(gV, gF[:, ::-1]) is None
+    ball = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
+    bF = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    assert surface_problem(ball, bF) is None and "inside out" in surface_problem(ball, bF[:, ::-1])
+    assert Mesh(V, F[:, ::-1]).surface_problem() == inside_out  # cached on the mesh

@@ -161,9 +161,43 @@ def test_bad_inputs(ict_generic, tmp_path):
         facexfer.transfer(g, g.neutral, landmarks=np.zeros((3, 3)))
     with pytest.raises(facexfer.MeshFileError, match="no such file"):
         facexfer.transfer(g, tmp_path / "nobody.obj")
+    # several names in one string: said so, not answered with look-alikes
+    with pytest.raises(FacexferError, match=r"'jawOpen,eyeBlink_L' \(several names in one: give them as a list"):
+        facexfer.transfer(g, g.neutral, expressions=["jawOpen,eyeBlink_L"])
+    with pytest.raises(FacexferError, match=r"in Python the ICT generic is facexfer.ict.generic\(\)"):
+        facexfer.transfer("ict", g.neutral)
     r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
     with pytest.raises(FacexferError, match="unknown output format 'fbx'"):
         r.save(tmp_path / "x", format="fbx")
+
+
+def test_a_soup_or_an_inside_out_target_is_refused_by_name(ict_generic, tmp_path):
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    soup = tmp_path / "soup.obj"
+    facexfer.write_mesh(Mesh(V[F].reshape(-1, 3), np.arange(3 * len(F)).reshape(-1, 3)), soup)
+    with pytest.raises(facexfer.MeshError, match=rf"^{re.escape(str(soup))}: .* \(an unwelded triangle soup"):
+        facexfer.transfer(g, soup)
+    flipped = Mesh(V, F[:, ::-1])
+    with pytest.raises(facexfer.MeshError, match=r"^target: it is inside out"):
+        facexfer.transfer(g, flipped)
+    # the stages say so too, before a normal test or a solver meets it
+    with pytest.raises(facexfer.MeshError, match=r"^target: it is inside out"):
+        facexfer.fit(g, flipped, g.landmark_positions())
+    with pytest.raises(facexfer.MeshError, match=r"^target: it is inside out"):
+        facexfer.detect_landmarks(g, flipped)
+
+
+def test_save_says_how_long_writing_took(ict_generic, tmp_path, capsys):
+    g = ict_generic
+    r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    capsys.readouterr()
+    r.save(tmp_path / "quiet")
+    assert capsys.readouterr().err == ""  # quiet by default
+    r.save(tmp_path / "said", progress=True)
+    assert re.fullmatch(r"\[facexfer\] writing 2 OBJ files, expressions.glb: \d+\.\d\d s\n", capsys.readouterr().err)
+    r.save(tmp_path / "glb", format="glb", progress=True)
+    assert capsys.readouterr().err.startswith("[facexfer] writing expressions.glb: ")
 
 
 def test_bad_landmarks_and_arguments_are_named(ict_generic):
