@@ -52,9 +52,9 @@ import scipy.sparse as sp
 from ._checks import is_count, is_positive
 from .errors import MeshError
 from .generic import GenericModel, landmark_at_vertex
-from .geometry import (Similarity, SurfacePoints, barycentric, closest_on_segments, closest_on_triangles,
+from .geometry import (Similarity, barycentric, closest_on_segments, closest_on_triangles,
                        closest_points, fit_similarity, interpolate, onto_vertex_planes)
-from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, edge_counts, face_normals, vertex_normals
+from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, face_normals, vertex_normals
 from .solver import CholeskySolver
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
@@ -411,7 +411,8 @@ class _TargetIndex:
         self.V, self.F = target.V, target.F
         self.tree = igl.AABB()
         self.tree.init(self.V, self.F)
-        self.boundary = boundary_vertices(self.F, len(self.V))
+        self.edges = target.edges()
+        self.boundary = target.boundary_mask()
         self.vertex_normals = target.matching_normals()  # averaged further on a noisy target
         # a noisy target's 60 degree test of exact closest points: the averaged normals of the face's corners
         self.face_normals = (_unit(self.vertex_normals[self.F].sum(axis=1)) if target.is_noisy()
@@ -452,7 +453,7 @@ class _TargetIndex:
         if self._segments is None:
             from scipy.spatial import cKDTree
 
-            edges, counts = edge_counts(self.F)
+            edges, counts = self.edges
             E = edges[counts == 1]
             A, B = self.V[E[:, 0]], self.V[E[:, 1]]
             self._segments = (A, B, self.vertex_normals[E[:, 0]], cKDTree(0.5 * (A + B))) if len(E) else ()

@@ -36,7 +36,7 @@ from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, rele
 from .errors import FacexferError
 from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
-from .mesh import Mesh, _LastMeshMemo, boundary_vertices, edge_counts, face_normals
+from .mesh import Mesh, _LastMeshMemo, face_normals
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
@@ -129,7 +129,7 @@ class _Surface:
 
         self.mesh = mesh
         if _parts is None:
-            _parts = mesh.V, mesh.matching_normals(), boundary_vertices(mesh.F, mesh.n_vertices)
+            _parts = mesh.V, mesh.matching_normals(), mesh.boundary_mask()
         self.V, self.vn, self.boundary = _parts
         self.kd = cKDTree(self.V)
 
@@ -353,7 +353,7 @@ def _main_part(target: Mesh) -> np.ndarray:
     from scipy.sparse.csgraph import connected_components
 
     V, F = target.V, target.F
-    E = edge_counts(F)[0]
+    E = target.edges()[0]
     count, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V),) * 2),
                                         directed=False)
     used = np.zeros(len(V), dtype=bool)

@@ -216,9 +216,12 @@ def surface_problem(V, F) -> str | None:
         The problem, said for a user (what is wrong and how to mend it).
     """
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    return _surface_problem(V, F, edge_counts(F)[1] if len(F) else None)
+
+
+def _surface_problem(V, F, counts) -> str | None:
     if not len(F):
         return None
-    _, counts = edge_counts(F)
     lone = int((counts == 1).sum())
     if lone > SOUP_EDGES * len(counts):
         return (f"{lone} of its {len(counts)} edges belong to one triangle only: its triangles do not share "
@@ -387,8 +390,26 @@ class Mesh:
     def surface_problem(self) -> str | None:
         """:func:`surface_problem` of this mesh (cached)."""
         if "surface_problem" not in self._cache:
-            self._cache["surface_problem"] = surface_problem(self.V, self.F)
+            self._cache["surface_problem"] = _surface_problem(self.V, self.F, self.edges()[1])
         return self._cache["surface_problem"]
+
+    def edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`edge_counts` of this mesh: edges (e, 2) and how many faces share each (cached)."""
+        if "edges" not in self._cache:
+            E, counts = edge_counts(self.F)
+            E.flags.writeable = counts.flags.writeable = False
+            self._cache["edges"] = (E, counts)
+        return self._cache["edges"]
+
+    def boundary_mask(self) -> np.ndarray:
+        """:func:`boundary_vertices` of this mesh, (n,) bool (cached)."""
+        if "boundary" not in self._cache:
+            E, counts = self.edges()
+            mask = np.zeros(self.n_vertices, dtype=bool)
+            mask[E[counts == 1].ravel()] = True
+            mask.flags.writeable = False
+            self._cache["boundary"] = mask
+        return self._cache["boundary"]
 
     def is_noisy(self) -> bool:
         """Whether :meth:`surface_noise` is above :data:`NOISY`."""

@@ -42,9 +42,9 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ._checks import is_positive
-from .geometry import Similarity, fit_similarity
+from .geometry import fit_similarity
 from .errors import MeshError
-from .mesh import Mesh, edge_counts, validate_mesh
+from .mesh import edge_counts, validate_mesh
 from .solver import CholeskySolver
 
 __all__ = ["DeformationTransfer", "transfer_expressions", "expression_gradients", "transfer_generic_expressions",

@@ -3,8 +3,7 @@ import gzip
 import numpy as np
 import pytest
 
-import facexfer.io as fio
-from facexfer import Mesh, MeshError, MeshFileError, read_mesh, write_mesh
+from facexfer import MeshError, MeshFileError, read_mesh, write_mesh
 
 
 @pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".obj.gz", ".ply.gz", ".off.gz"])

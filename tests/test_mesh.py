@@ -233,3 +233,17 @@ def test_surface_problem_names_a_triangle_soup_and_an_inside_out_mesh(ict_generi
     bF = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
     assert surface_problem(ball, bF) is None and "inside out" in surface_problem(ball, bF[:, ::-1])
     assert Mesh(V, F[:, ::-1]).surface_problem() == inside_out  # cached on the mesh
+
+
+def test_cached_edges_and_boundary_are_the_functions_and_frozen(grid):
+    from facexfer.mesh import boundary_vertices, edge_counts
+
+    E, counts = grid.edges()
+    E0, counts0 = edge_counts(grid.F)
+    assert np.array_equal(E, E0) and np.array_equal(counts, counts0) and grid.edges()[0] is E
+    assert np.array_equal(grid.boundary_mask(), boundary_vertices(grid.F, grid.n_vertices))
+    # a 6 x 5 grid: its 18 outer vertices are on the boundary, its 12 inner ones not
+    assert grid.boundary_mask().sum() == 18
+    for a in (E, counts, grid.boundary_mask()):
+        with pytest.raises(ValueError):
+            a[0] = 0

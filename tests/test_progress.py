@@ -3,7 +3,7 @@
 import subprocess
 import sys
 
-from facexfer.progress import Progress, as_progress
+from facexfer.progress import as_progress
 
 
 def test_quiet_by_default_and_timed_either_way(capsys):

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from facexfer import Mesh
 from facexfer.geometry import Similarity, rotation_matrix
 from facexfer.transfer import DeformationTransfer, contact_pairs, generic_anchors, static_vertices, triangle_frames
 
