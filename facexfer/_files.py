@@ -27,7 +27,7 @@ def _cannot_write(path: Path, exc: OSError) -> OutputError:
     return OutputError(f"{path}: cannot be written ({exc.strerror or exc})")
 
 
-def _writable_parent(path: Path) -> None:
+def _writable_parent(path: Path, probe: bool = True) -> None:
     """Raise OutputError unless ``path``'s folder exists or can be made, and can be written in."""
     parent = path.parent
     existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
@@ -35,19 +35,20 @@ def _writable_parent(path: Path) -> None:
         raise OutputError(f"{path}: cannot be written: {existing} is a file, not a folder")
     if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
         raise OutputError(f"{path}: cannot be written: no permission to write in {existing}")
-    if existing is not None:  # the permission bits do not tell all (root, read-only mounts, /sys): try
+    if probe and existing is not None:  # the permission bits do not tell all (root, read-only mounts, /sys): try
         try:
             os.rmdir(tempfile.mkdtemp(prefix=".facexfer-probe-", dir=existing))
         except OSError as exc:
             raise _cannot_write(path, exc) from None
 
 
-def check_output_file(path: str | os.PathLike) -> Path:
-    """Raise OutputError if a file cannot be written at ``path``; to fail before long work, not after."""
+def check_output_file(path: str | os.PathLike, probe: bool = True) -> Path:
+    """Raise OutputError if a file cannot be written at ``path``; to fail before long work, not after.
+    ``probe``: also try making a folder where it goes (what the permission bits do not say)."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: is a folder; expected the path of a file to write")
-    _writable_parent(path)
+    _writable_parent(path, probe)
     return path
 
 
@@ -79,10 +80,10 @@ def _written_before_the_marker(entries) -> bool:
                                                          all(n.endswith(".png") for n in names))
 
 
-def check_output_folder(path: str | os.PathLike) -> Path:
+def check_output_folder(path: str | os.PathLike, probe: bool = True) -> Path:
     """Raise OutputError unless ``path`` can be (re)written as a whole: it does not exist, or it is an empty
     folder or holds only what facexfer wrote there, and it does not hold the working folder. Call it before
-    long work."""
+    long work. ``probe``: also try making a folder beside it (what the permission bits do not say)."""
     path = Path(path)
     if path.is_symlink() and not path.exists():
         raise OutputError(f"{path}: is a symbolic link to nothing; expected a folder to write the results in")
@@ -101,7 +102,7 @@ def check_output_folder(path: str | os.PathLike) -> Path:
                               f"facexfer replaces its output folder as a whole, so give a new or empty folder")
         if not os.access(path, os.W_OK | os.X_OK):
             raise OutputError(f"{path}: cannot be written: no permission to write in it")
-    _writable_parent(path)
+    _writable_parent(path, probe)
     return path
 
 
@@ -128,7 +129,7 @@ def atomic_path(path: str | os.PathLike):
     The temporary file keeps the final suffix so that writers which choose a
     format by file name see the right one.
     """
-    path = _through_link(check_output_file(path))
+    path = _through_link(check_output_file(path, probe=False))  # writing it is the test
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + "".join(path.suffixes),
@@ -156,7 +157,7 @@ def atomic_folder(path: str | os.PathLike):
     files; it must be empty or hold only what facexfer wrote there (:func:`check_output_folder`: listed in
     its :data:`MARKER`), so that nothing else is ever deleted.
     """
-    path = _through_link(check_output_folder(path))
+    path = _through_link(check_output_folder(path, probe=False))  # writing it is the test
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
@@ -171,14 +172,14 @@ def atomic_folder(path: str | os.PathLike):
         os.chmod(tmp, 0o777 & ~_umask())
         try:
             if path.exists():
-                check_output_folder(path)  # nothing else has appeared there meanwhile
+                check_output_folder(path, probe=False)  # nothing else has appeared there meanwhile
                 old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
                 os.replace(path, old / path.name)
             os.replace(tmp, path)
-        except OSError as exc:
+        except BaseException as exc:  # an interrupt between the two moves too
             if old is not None and (old / path.name).exists() and not path.exists():
                 os.replace(old / path.name, path)  # put the earlier folder back
-            if isinstance(exc, OutputError):
+            if isinstance(exc, OutputError) or not isinstance(exc, OSError):
                 raise
             raise _cannot_write(path, exc) from None
     finally:

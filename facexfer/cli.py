@@ -240,6 +240,9 @@ class _Terminated(KeyboardInterrupt):
 
 
 def _terminate(signum, frame):
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
     raise _Terminated
 
 
@@ -249,8 +252,12 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    main_thread = threading.current_thread() is threading.main_thread()  # signal handlers live only there
-    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    # only where nobody else handles SIGTERM (a host program's handler, or SIG_IGN, stays), only in the main
+    # thread (where handlers live), and not in the viewer (its window's loop runs in native code)
+    ours = (threading.current_thread() is threading.main_thread() and args.command != "view"
+            and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL)
+    if ours:
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return args.func(args)
     except FacexferError as exc:
@@ -263,8 +270,8 @@ def main(argv=None) -> int:
         print("facexfer: interrupted", file=sys.stderr)
         return 130
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        if ours:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -831,6 +831,11 @@ def fit(generic: GenericModel, target: Mesh, landmarks=None, schedule: Schedule 
     FitResult
         ``mesh`` in the generic's vertex order, the target's shape and frame; ``steps`` with each
         annealing step's positions (full resolution, also for coarse steps) and weights.
+
+    Raises
+    ------
+    MeshError
+        The target is a triangle soup or inside out (:func:`facexfer.mesh.surface_problem`).
     """
     _check_fit_inputs(generic, target, schedule, alignment)
     schedule = Schedule.default() if schedule is None else schedule

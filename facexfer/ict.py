@@ -24,7 +24,7 @@ import numpy as np
 
 from . import _ict_manifest
 from ._files import beside_checkout
-from .errors import DownloadError, MeshFileError, ModelDataError, OutputError
+from .errors import DownloadError, MeshFileError, ModelDataError
 from .generic import GenericModel, landmark_at_vertex
 from .io import read_mesh
 from .mesh import Mesh
@@ -384,17 +384,35 @@ def generic_cache_path() -> Path:
 
 
 def _folder_cache_path(folder: Path) -> Path:
-    """Where :func:`generic` caches the generic built from a folder given by name: keyed by the folder's
-    place and the size and time of every file the build reads, so a changed file builds it again."""
+    """Where :func:`generic` caches the generic built from a folder given by name: one folder per place,
+    the file named for the size and time of every file the build reads, so a changed file builds it again."""
     import hashlib
 
     from .generic import FORMAT_VERSION
 
-    key = hashlib.sha256(str(folder.resolve()).encode())
-    for stem in (NEUTRAL, *EXPRESSIONS):
-        st = _find(folder, stem).stat()
-        key.update(f"|{stem}:{st.st_size}:{st.st_mtime_ns}".encode())
-    return default_cache_dir() / "ict-facekit" / "folders" / key.hexdigest()[:24] / f"generic-skin-v{FORMAT_VERSION}.npz"
+    place = hashlib.sha256(str(folder.resolve()).encode()).hexdigest()[:24]
+    files = [_find(folder, stem) for stem in (NEUTRAL, *_expression_names(folder))]
+    meta = folder / "vertex_indices.json"  # it names the expressions and their order
+    key = hashlib.sha256()
+    for path in files + ([meta] if meta.is_file() else []):
+        st = path.stat()
+        key.update(f"|{path.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return (default_cache_dir() / "ict-facekit" / "folders" / place /
+            f"generic-skin-v{FORMAT_VERSION}-{key.hexdigest()[:16]}.npz")
+
+
+def _save_cache(model: GenericModel, cached: Path, prog) -> None:
+    """Cache a built generic; a cache that cannot be written costs the next run the build, not this one its
+    result. An earlier cache of the same folder is removed."""
+    try:
+        model.save(cached)
+    except OSError as exc:  # OutputError included: a read-only or full cache folder
+        prog.say(f"not cached: {exc}")
+        return
+    if cached.parent.parent.name == "folders":
+        for old in cached.parent.glob("generic-skin-*.npz"):
+            if old != cached:
+                old.unlink(missing_ok=True)
 
 
 def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = False, progress=False) -> GenericModel:
@@ -403,8 +421,8 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
     Parameters
     ----------
     ict_dir : str or path-like, optional
-        A FaceXModel folder to build from, built once and cached per folder (again when one of its
-        files changes size or time). Default: the copy :func:`locate` finds (a local copy, else a
+        A FaceXModel folder to build from, built once and cached per folder (again when a file the
+        build reads, an expression or ``vertex_indices.json``, changes size or time). Default: the copy :func:`locate` finds (a local copy, else a
         download), built once and cached at :func:`generic_cache_path`. Later calls load the cache
         (well under a second, against about 5 s to build).
     identities : bool
@@ -431,14 +449,11 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
             pass  # unreadable or of another format: rebuild it below
         else:
             if precompute(model):  # cached by an older facexfer: add what this one precomputes
-                model.save(cached)
+                _save_cache(model, cached, prog)
             return model
     folder = folder or locate(ict_dir, identities=identities, progress=prog)
     model = load_generic(folder, progress=prog)
     with prog.stage("precomputing (landmark patches, coarse generic)"):
         precompute(model)
-    try:
-        model.save(cached)
-    except OutputError as exc:  # a read-only cache costs the next run the build, not this one its result
-        prog.say(f"not cached: {exc}")
+    _save_cache(model, cached, prog)
     return model

@@ -47,6 +47,12 @@ def _format_of(path: Path) -> tuple[str, bool]:
 
 
 def _triangulate(cells, source: str) -> np.ndarray:
+    short = [(len(b.data), np.asarray(b.data).shape[1]) for b in cells
+             if b.type in _SURFACE_CELLS and np.asarray(b.data).ndim == 2 and np.asarray(b.data).shape[1] < 3]
+    if short:
+        corners = " or ".join(sorted({str(k) for _, k in short}))
+        raise MeshFileError(f"{source}: has {sum(n for n, _ in short)} face(s) of {corners} corner(s) (a truncated "
+                            f"file, or an edge written as a face?); every face needs at least 3")
     blocks = []
     found = []
     for block in cells:
@@ -55,9 +61,6 @@ def _triangulate(cells, source: str) -> np.ndarray:
             continue
         data = np.asarray(block.data, dtype=np.int64)
         k = data.shape[1]
-        if k < 3:
-            raise MeshFileError(f"{source}: has {len(data)} face(s) of {k} corner(s) (a truncated file, or an "
-                                f"edge written as a face?); every face needs at least 3")
         # fan (0, i, i+1): a quad (0,1,2,3) becomes (0,1,2), (0,2,3)
         fan = np.stack([np.stack([data[:, 0], data[:, i], data[:, i + 1]], axis=1) for i in range(1, k - 1)],
                        axis=1)
@@ -144,7 +147,10 @@ def _check_header(data: bytes, fmt: str, path: Path) -> None:
 def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
     import meshio
 
-    bom = data.startswith(b"\xef\xbb\xbf")  # a UTF-8 mark (Notepad's): meshio would lose the first line
+    # a UTF-8 mark before a text file's first line (Notepad's): meshio would lose that line (a binary
+    # STL's free 80-byte header may start with the same bytes: it is left alone)
+    bom = data.startswith(b"\xef\xbb\xbf") and (fmt in ("obj", "off") or data[3:8] in (b"ply\n", b"ply\r")
+                                                 or data[3:].lstrip().startswith(b"solid"))
     if bom:
         data = data[3:]
     _check_header(data, fmt, path)

@@ -36,7 +36,7 @@ from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, rele
 from .errors import FacexferError
 from .generic import GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
-from .mesh import Mesh, _LastMeshMemo, face_normals
+from .mesh import Mesh, _LastMeshMemo
 
 __all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
@@ -281,14 +281,16 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
              _generic: _Surface | None = None) -> tuple[Similarity, float]:
     """Similarity that takes the generic onto the target, and its trimmed RMS residual in w_eye.
 
-    Works for any rotation up to 45 degrees, any translation and unit, and targets that are a
-    face only or a head with neck and shoulders: hypotheses of rotation (15), scale
+    Works for any rotation up to 45 degrees (beyond, see below), any translation and unit, and targets
+    that are a face only or a head with neck and shoulders: hypotheses of rotation (15), scale
     (:data:`PREALIGN_SCALES`) and placement (2) are refined by symmetric trimmed ICP in rounds of
     successive halving (:data:`_PREALIGN_STAGES`: all of them together, briefly, on small samples and
     small k-d trees, the best ones longer on larger ones); the lowest residual wins, and a last ICP of
     the generic's face alone fixes the pose. If that leaves a residual above :data:`MAX_RESIDUAL`, the
     scales of a small face mask (:data:`PREALIGN_SMALL_SCALES`) are tried too, and kept if their residual
-    is within it.
+    is within it; if still above, the search runs again around each of the 23 quarter turns of the axes
+    (a head exported Z-up, lying down, facing away: about 3 s more), kept on the same condition. The
+    first guess's size and centre are the target's main part's (:meth:`Mesh.main_part`).
     """
     tgt = _target or _Surface(target)
     gen = _generic or _Surface(generic.neutral)
@@ -312,7 +314,7 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
 def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface, scales,
               turns=(None,)) -> tuple[Similarity, float]:
     gV = generic.neutral.V
-    main = target.V[_main_part(target)]
+    main = target.V[target.main_part()]
     base = np.linalg.norm(np.ptp(main, axis=0)) / np.linalg.norm(np.ptp(gV, axis=0))
     t_centre = main.mean(axis=0)
     g_centre = gV.mean(axis=0)
@@ -344,30 +346,6 @@ def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface,
     T, err = best[1], best[0]
     T_face, err_face = _icp_face(gen, face, tgt, T, FACE_ICP_ITERATIONS, 0.8, 0.3 * w)
     return T_face, max(err, err_face) / w if np.isfinite(err_face) else err / w
-
-
-def _main_part(target: Mesh) -> np.ndarray:
-    """Mask of the vertices that make the target's size and centre: its largest connected part (by area) and
-    the parts near it (eyes, teeth, a torso), not a stray object far off (a marker, a pedestal left apart)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    V, F = target.V, target.F
-    E = target.edges()[0]
-    count, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V),) * 2),
-                                        directed=False)
-    used = np.zeros(len(V), dtype=bool)
-    used[F.ravel()] = True
-    if count == 1:
-        return used
-    area = np.bincount(label[F[:, 0]], weights=np.linalg.norm(face_normals(V, F, normalize=False), axis=1),
-                       minlength=count)
-    big = label == np.argmax(area)
-    lo, hi = V[big].min(axis=0), V[big].max(axis=0)
-    reach = np.linalg.norm(hi - lo)  # a part whose every vertex is farther than this from the biggest's box is stray
-    gap = np.linalg.norm(np.maximum(lo - V, 0) + np.maximum(V - hi, 0), axis=1)
-    near = np.bincount(label, weights=(gap <= reach).astype(float), minlength=count) > 0
-    return used & near[label]
 
 
 def _icp_face(gen: _Surface, g_idx, tgt: _Surface, T: Similarity, iterations: int, trim: float, tau: float):
@@ -538,6 +516,8 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     ------
     LandmarkError
         The target is far too small to hold the patches.
+    MeshError
+        The target is a triangle soup or inside out (:func:`facexfer.mesh.surface_problem`).
     ValueError
         ``fitted`` is not in the generic's vertex count.
     """

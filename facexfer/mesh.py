@@ -12,7 +12,7 @@ from ._checks import is_count
 from .errors import MeshError
 
 __all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
-           "surface_noise", "smoothed_vertex_normals", "surface_problem", "NOISY", "NOISY_RINGS"]
+           "surface_noise", "smoothed_vertex_normals", "surface_problem", "main_part", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
 #: 0.005-0.031; Gaussian vertex noise of 1% of the eye width 0.057-0.087, of 2% 0.107-0.153: averaging
@@ -25,9 +25,9 @@ NOISY_RINGS = 2
 #: :func:`surface_problem`: a mesh with more than this share of its edges in one face only is a triangle soup
 #: (the benchmark's targets, crops and holes included, have at most 0.036; an unwelded export has 1).
 SOUP_EDGES = 0.5
-#: ... and one whose normals point this far towards its middle (area-weighted cosine with the direction from
-#: its area centroid) is inside out: heads, faces and busts read 0.17-0.76 (0.17: a head with a box 3 m off),
-#: the same wound the other way -0.76, a flat sheet 0.
+#: ... and one whose main part's normals point this far towards its middle (area-weighted cosine with the
+#: direction from its area centroid) is inside out: heads, faces and busts read 0.46-0.76, the same wound the
+#: other way -0.76, a flat sheet 0.
 INSIDE_OUT = -0.2
 
 # A face whose doubled area is below this fraction of the squared bounding-box
@@ -216,10 +216,49 @@ def surface_problem(V, F) -> str | None:
         The problem, said for a user (what is wrong and how to mend it).
     """
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
-    return _surface_problem(V, F, edge_counts(F)[1] if len(F) else None)
+    if not len(F):
+        return None
+    E, counts = edge_counts(F)
+    return _surface_problem(V, F, counts, main_part(V, F, E))
 
 
-def _surface_problem(V, F, counts) -> str | None:
+def main_part(V, F, edges=None) -> np.ndarray:
+    """Mask (n,) of the vertices that make a scene's face: its largest connected part (by area) and the
+    parts near it (eyes, teeth, a torso: within that part's bounding-box diagonal of its box), not a
+    stray object far off (a marker, a pedestal left apart) nor an unreferenced vertex.
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+    F : (m, 3) array_like of int
+    edges : (e, 2) int array, optional
+        :func:`edge_counts` of F, if known.
+
+    Returns
+    -------
+    (n,) ndarray of bool
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    E = edge_counts(F)[0] if edges is None else edges
+    used = np.zeros(len(V), dtype=bool)
+    used[F.ravel()] = True
+    count, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V),) * 2),
+                                        directed=False)
+    if count == 1 or not len(F):
+        return used
+    area = np.bincount(label[F[:, 0]], weights=np.linalg.norm(face_normals(V, F, normalize=False), axis=1),
+                       minlength=count)
+    big = label == np.argmax(area)
+    lo, hi = V[big].min(axis=0), V[big].max(axis=0)
+    gap = np.linalg.norm(np.maximum(lo - V, 0) + np.maximum(V - hi, 0), axis=1)
+    near = np.bincount(label, weights=(gap <= np.linalg.norm(hi - lo)).astype(float), minlength=count) > 0
+    return used & near[label]
+
+
+def _surface_problem(V, F, counts, part=None) -> str | None:
     if not len(F):
         return None
     lone = int((counts == 1).sum())
@@ -227,7 +266,9 @@ def _surface_problem(V, F, counts) -> str | None:
         return (f"{lone} of its {len(counts)} edges belong to one triangle only: its triangles do not share "
                 f"vertices (an unwelded triangle soup, as some exporters write); weld the vertices (merge "
                 f"by distance) and export again")
-    # outward means away from the area centroid: a face, a head, a bust all point that way
+    # outward means away from the area centroid: a face, a head, a bust all point that way; read on the
+    # scene's main part, since a floor or a backdrop left in it faces the other way
+    F = F[part[F].all(axis=1)] if part is not None else F
     a = face_normals(V, F, normalize=False)  # twice the area long
     centre = V[F].mean(axis=1)
     area = np.linalg.norm(a, axis=1)
@@ -390,7 +431,7 @@ class Mesh:
     def surface_problem(self) -> str | None:
         """:func:`surface_problem` of this mesh (cached)."""
         if "surface_problem" not in self._cache:
-            self._cache["surface_problem"] = _surface_problem(self.V, self.F, self.edges()[1])
+            self._cache["surface_problem"] = _surface_problem(self.V, self.F, self.edges()[1], self.main_part())
         return self._cache["surface_problem"]
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
@@ -400,6 +441,14 @@ class Mesh:
             E.flags.writeable = counts.flags.writeable = False
             self._cache["edges"] = (E, counts)
         return self._cache["edges"]
+
+    def main_part(self) -> np.ndarray:
+        """:func:`main_part` of this mesh, (n,) bool (cached)."""
+        if "main_part" not in self._cache:
+            mask = main_part(self.V, self.F, self.edges()[0])
+            mask.flags.writeable = False
+            self._cache["main_part"] = mask
+        return self._cache["main_part"]
 
     def boundary_mask(self) -> np.ndarray:
         """:func:`boundary_vertices` of this mesh, (n,) bool (cached)."""

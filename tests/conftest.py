@@ -23,6 +23,15 @@ def _require(path: Path) -> Path:
     pytest.skip(message)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _own_cache(tmp_path_factory):
+    """The suite's caches (built generics, downloads) go to a folder of its own, never the user's."""
+    patch = pytest.MonkeyPatch()
+    patch.setenv("FACEXFER_CACHE", str(tmp_path_factory.mktemp("cache")))
+    yield
+    patch.undo()
+
+
 @pytest.fixture(scope="session")
 def ict_dir() -> Path:
     return _require(ICT_DIR)

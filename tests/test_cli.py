@@ -151,6 +151,31 @@ def test_sigterm_while_writing_leaves_nothing_half_written(ict_generic, tmp_path
     assert signal.getsignal(signal.SIGTERM) is before  # handed back
 
 
+def test_a_host_programs_sigterm_handler_is_left_alone(ict_generic, tmp_path, monkeypatch):
+    import signal
+
+    import facexfer.pipeline as pipeline
+
+    model = ict_generic.save(tmp_path / "generic.npz")
+    seen = []
+
+    def host(signum, frame):
+        seen.append(signum)
+
+    during = []
+    monkeypatch.setattr(pipeline, "read_mesh", lambda path: during.append(signal.getsignal(signal.SIGTERM)) or
+                        (_ for _ in ()).throw(FileNotFoundError(path)))
+    before = signal.signal(signal.SIGTERM, host)
+    try:
+        try:
+            main(["transfer", str(model), str(tmp_path / "me.obj"), "-o", str(tmp_path / "out")])
+        except FileNotFoundError:
+            pass
+        assert during == [host] and signal.getsignal(signal.SIGTERM) is host
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 def test_modules_load_on_first_use():
     code = ("import sys, facexfer; assert 'facexfer.synth' not in sys.modules; facexfer.synth.make_individual; "
             "facexfer.metrics.functional_checks; facexfer.ict.generic; print(callable(facexfer.transfer))\n"

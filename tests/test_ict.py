@@ -178,7 +178,7 @@ def test_generic_is_built_once_and_cached(ict_dir, ict_generic, tmp_path, monkey
     assert [p.tolist() for p in patches(h)] == [p.tolist() for p in patches(g)]
 
 
-def test_generic_rebuilds_a_bad_cache_and_does_not_cache_an_explicit_folder(ict_dir, tmp_path, monkeypatch, capsys):
+def test_generic_rebuilds_a_bad_cache_and_caches_an_explicit_folder_apart(ict_dir, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("FACEXFER_ICT_DIR", str(ict_dir))
     monkeypatch.setenv("FACEXFER_CACHE", str(tmp_path / "cache"))
     cached = ict.generic_cache_path()
@@ -190,6 +190,7 @@ def test_generic_rebuilds_a_bad_cache_and_does_not_cache_an_explicit_folder(ict_
     assert "read 53 ICT expressions" in err and "precomputing (landmark patches, coarse generic)" in err
     cached.unlink()
     assert ict.generic(ict_dir).neutral.n_vertices == 11248 and not cached.exists()
+    assert ict._folder_cache_path(ict._model_folder(ict_dir)).is_file()  # the folder's own cache
 
 
 def test_generic_upgrades_a_cache_from_an_older_facexfer(ict_generic, tmp_path, monkeypatch):
@@ -226,3 +227,10 @@ def test_a_folder_given_by_name_is_built_once_and_cached(ict_dir, tmp_path, monk
     mouth.unlink()
     mouth.write_bytes(_find(src, "jawOpen").read_bytes())  # same contents, a new file: built again
     assert _folder_cache_path(folder) != cached
+    monkeypatch.undo()
+    monkeypatch.setenv("FACEXFER_CACHE", str(tmp_path / "cache"))
+    built = []
+    monkeypatch.setattr(ict, "load_generic", lambda *a, **k: built.append(a) or first)
+    ict.generic(folder)
+    assert len(built) == 1 and _folder_cache_path(folder).is_file()
+    assert not cached.exists()  # the earlier cache of this folder is gone, not left to pile up

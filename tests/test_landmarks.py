@@ -258,8 +258,6 @@ def test_a_target_turned_beyond_45_degrees_is_found(source, axis, degrees):
 
 
 def test_a_stray_part_far_off_does_not_move_the_alignment(ict_generic):
-    from facexfer.landmarks import _main_part
-
     g = ict_generic
     V, F = g.neutral.V, g.neutral.F
     size = np.linalg.norm(np.ptp(V, axis=0))
@@ -270,7 +268,7 @@ def test_a_stray_part_far_off_does_not_move_the_alignment(ict_generic):
     far, near = box + V.max(axis=0) + 10 * size, box + V.mean(axis=0)
     n = len(V)
     scene = Mesh(np.vstack([V, far, near]), np.vstack([F, tet + n, tet + n + 4]))
-    part = _main_part(scene)
+    part = scene.main_part()
     assert part[:n].all() and not part[n:n + 4].any() and part[n + 4:].all()
     T, residual = prealign(g, scene)
     lm = g.landmark_positions()

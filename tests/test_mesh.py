@@ -232,7 +232,17 @@ def test_surface_problem_names_a_triangle_soup_and_an_inside_out_mesh(ict_generi
     ball = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
     bF = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
     assert surface_problem(ball, bF) is None and "inside out" in surface_problem(ball, bF[:, ::-1])
-    assert Mesh(V, F[:, ::-1]).surface_problem() == inside_out  # cached on the mesh
+    flipped = Mesh(V, F[:, ::-1])
+    assert flipped.surface_problem() == inside_out and flipped.surface_problem() is flipped.surface_problem()
+    # a floor three head sizes below, facing up, half the head's area: no part of it, so it does not make
+    # the head read inside out (read on the whole scene, it would: the floor faces the scene's middle)
+    half = 0.5 * np.sqrt(0.5 * 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1).sum())
+    c, size = V.mean(axis=0), np.ptp(V, axis=0).max()
+    floor = np.array([[-half, 0, -half], [half, 0, -half], [half, 0, half], [-half, 0, half]]) + \
+        [c[0], V[:, 1].min() - 3 * size, c[2]]
+    quad = np.array([[0, 2, 1], [0, 3, 2]]) + len(V)
+    assert np.cross(floor[2] - floor[0], floor[1] - floor[0])[1] > 0  # wound to face up, away from the head
+    assert surface_problem(np.vstack([V, floor]), np.vstack([F, quad])) is None
 
 
 def test_cached_edges_and_boundary_are_the_functions_and_frozen(grid):
