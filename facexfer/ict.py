@@ -401,18 +401,17 @@ def _folder_cache_path(folder: Path) -> Path:
             f"generic-skin-v{FORMAT_VERSION}-{key.hexdigest()[:16]}.npz")
 
 
-def _save_cache(model: GenericModel, cached: Path, prog) -> None:
+def _save_cache(model: GenericModel, cached: Path, prog, replace_others: bool) -> None:
     """Cache a built generic; a cache that cannot be written costs the next run the build, not this one its
-    result. An earlier cache of the same folder is removed."""
+    result. ``replace_others``: remove the other caches beside it (earlier builds of the same folder)."""
     try:
         model.save(cached)
     except OSError as exc:  # OutputError included: a read-only or full cache folder
         prog.say(f"not cached: {exc}")
         return
-    if cached.parent.parent.name == "folders":
-        for old in cached.parent.glob("generic-skin-*.npz"):
-            if old != cached:
-                old.unlink(missing_ok=True)
+    for old in cached.parent.glob("generic-skin-*.npz") if replace_others else ():
+        if old != cached:
+            old.unlink(missing_ok=True)
 
 
 def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = False, progress=False) -> GenericModel:
@@ -422,9 +421,10 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
     ----------
     ict_dir : str or path-like, optional
         A FaceXModel folder to build from, built once and cached per folder (again when a file the
-        build reads, an expression or ``vertex_indices.json``, changes size or time). Default: the copy :func:`locate` finds (a local copy, else a
-        download), built once and cached at :func:`generic_cache_path`. Later calls load the cache
-        (well under a second, against about 5 s to build).
+        build reads, an expression or ``vertex_indices.json``, changes size or time). Default: the
+        copy :func:`locate` finds (a local copy, else a download), built once and cached at
+        :func:`generic_cache_path`. Later calls load the cache (well under a second, against about
+        5 s to build).
     identities : bool
         When a folder has to be located, require (or download) the identity modes too.
     progress : bool or Progress
@@ -449,11 +449,11 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
             pass  # unreadable or of another format: rebuild it below
         else:
             if precompute(model):  # cached by an older facexfer: add what this one precomputes
-                _save_cache(model, cached, prog)
+                _save_cache(model, cached, prog, replace_others=folder is not None)
             return model
     folder = folder or locate(ict_dir, identities=identities, progress=prog)
     model = load_generic(folder, progress=prog)
     with prog.stage("precomputing (landmark patches, coarse generic)"):
         precompute(model)
-    _save_cache(model, cached, prog)
+    _save_cache(model, cached, prog, replace_others=folder is not None)
     return model

@@ -84,8 +84,8 @@ class TransferResult:
         (the neutral with one morph target per expression), ``landmarks.json``, and ``result.npz``
         (fit steps, correspondence, fitted generic, and the generic's neutral, landmarks, patches and
         expression displacements: what ``facexfer view`` and ``facexfer render`` show). ``progress``: a
-        line with the writing's time (OBJ, through meshio, is the slowest format: about 5 s for 54 files
-        of 10k vertices, against 0.5 s for PLY; docs/benchmarks.md).
+        line with the writing's time (OBJ, through meshio, is the slowest format: for 53 expressions 7.7 s
+        at 20k vertices and 77 s at 180k, against 0.6 and 6.5 s for PLY; docs/benchmarks.md).
         """
         from .gltf import write_glb
 
