@@ -3,8 +3,10 @@
 Vertex order is kept exactly as in the file (it is the correspondence), with
 one exception that the format forces: STL stores every triangle's corners
 separately and has no vertex list, so meshio merges bit-identical corners in
-order of first appearance. Polygons are triangulated as fans; face order is
-kept within each run of equal-sized polygons.
+order of first appearance. Polygons are triangulated as fans (face order is
+kept within each run of equal-sized polygons) for everything facexfer computes,
+and kept as ``Mesh.polygons``: a mesh read from a file is written back in its
+own polygons (OBJ, PLY), so a user's quads stay quads.
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ import numpy as np
 
 from ._files import as_path, atomic_path
 from .errors import MeshFileError
-from .mesh import Mesh, validate_mesh
+from .mesh import Mesh, fan_triangles, validate_mesh
 
 __all__ = ["read_mesh", "write_mesh", "MESH_FORMATS"]
 
 #: File suffix -> meshio format name.
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
 _SURFACE_CELLS = {"triangle", "quad", "polygon"}
+_CELL_TYPE = {3: "triangle", 4: "quad"}
 
 
 def _format_of(path: Path) -> tuple[str, bool]:
@@ -46,30 +49,20 @@ def _format_of(path: Path) -> tuple[str, bool]:
     return MESH_FORMATS[suffix], compressed
 
 
-def _triangulate(cells, source: str) -> np.ndarray:
-    short = [(len(b.data), np.asarray(b.data).shape[1]) for b in cells
-             if b.type in _SURFACE_CELLS and np.asarray(b.data).ndim == 2 and np.asarray(b.data).shape[1] < 3]
+def _surface_blocks(cells, source: str) -> list[np.ndarray]:
+    """The file's faces, (k, c) int64 blocks of equal size in file order; MeshFileError if it has none or a
+    face of fewer than 3 corners."""
+    blocks = [np.asarray(b.data, dtype=np.int64) for b in cells if b.type in _SURFACE_CELLS]
+    short = [P for P in blocks if P.ndim != 2 or P.shape[1] < 3]
     if short:
-        corners = " or ".join(sorted({str(k) for _, k in short}))
-        raise MeshFileError(f"{source}: has {sum(n for n, _ in short)} face(s) of {corners} corner(s) (a truncated "
-                            f"file, or an edge written as a face?); every face needs at least 3")
-    blocks = []
-    found = []
-    for block in cells:
-        found.append(block.type)
-        if block.type not in _SURFACE_CELLS:
-            continue
-        data = np.asarray(block.data, dtype=np.int64)
-        k = data.shape[1]
-        # fan (0, i, i+1): a quad (0,1,2,3) becomes (0,1,2), (0,2,3)
-        fan = np.stack([np.stack([data[:, 0], data[:, i], data[:, i + 1]], axis=1) for i in range(1, k - 1)],
-                       axis=1)
-        blocks.append(fan.reshape(-1, 3))
+        corners = " or ".join(sorted({str(P.shape[-1]) for P in short}))
+        raise MeshFileError(f"{source}: has {sum(len(P) for P in short)} face(s) of {corners} corner(s) (a "
+                            f"truncated file, or an edge written as a face?); every face needs at least 3")
     if not blocks:
-        kinds = ", ".join(sorted(set(found))) or "none"
+        kinds = ", ".join(sorted({b.type for b in cells})) or "none"
         raise MeshFileError(f"{source}: holds no surface faces (cell types found: {kinds}); "
                             f"expected triangles or polygons")
-    return np.concatenate(blocks)
+    return blocks
 
 
 #: OBJ lines that meshio does not read but the format allows: a vertex with more than three numbers (a colour
@@ -178,7 +171,8 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     -------
     Mesh
         ``V`` (n, 3) float64 in the file's vertex order, ``F`` (m, 3) int64 with
-        polygons triangulated.
+        polygons triangulated; ``polygons`` the file's own faces when it has
+        others than triangles (else None).
 
     Raises
     ------
@@ -204,9 +198,10 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     except (Exception, SystemExit) as exc:  # meshio's parsers raise many types; all mean "malformed"
         detail = said.getvalue().split("\n")[0].strip() if isinstance(exc, SystemExit) else exc
         raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
-    F = _triangulate(m.cells, str(path))
-    V, F = validate_mesh(m.points, F, source=str(path))
-    return Mesh(V, F)
+    blocks = _surface_blocks(m.cells, str(path))
+    V, F = validate_mesh(m.points, fan_triangles(blocks), source=str(path))  # a quad (0,1,2,3): (0,1,2), (0,2,3)
+    # the file's own polygons are kept for writing the results back in them
+    return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None)
 
 
 def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
@@ -217,8 +212,9 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
     mesh : Mesh
     path : str or path-like
         ``.obj``, ``.ply`` (binary), ``.stl`` (binary) or ``.off``, optionally
-        followed by ``.gz``. OBJ and PLY keep ``V`` and ``F`` bit for bit; STL
-        stores float32.
+        followed by ``.gz``. OBJ and PLY keep ``V`` and ``F`` bit for bit, and
+        write ``mesh.polygons`` when it has them (quads stay quads); STL stores
+        float32; STL and OFF hold triangles.
 
     Returns
     -------
@@ -231,10 +227,11 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
         raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
     path = as_path(path, "the mesh file's path")
     fmt, compressed = _format_of(path)
-    F = mesh.F
+    # the file's own polygons where the format holds them (OFF is read as triangles only, STL has no others)
+    blocks = mesh.polygons if mesh.polygons is not None and fmt in ("obj", "ply") else (mesh.F,)
     if fmt == "ply" and mesh.n_vertices < 2**31:
-        F = F.astype(np.int32)  # PLY has no 64-bit integers; meshio would cast with a warning
-    m = meshio.Mesh(points=mesh.V, cells=[("triangle", F)])
+        blocks = [P.astype(np.int32) for P in blocks]  # PLY has no 64-bit integers; meshio would cast with a warning
+    m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks])
     kwargs = {"binary": True} if fmt in ("ply", "stl") else {}
     with atomic_path(path) as tmp:
         if compressed:

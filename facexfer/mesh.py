@@ -315,6 +315,28 @@ def smoothed_vertex_normals(V, F, rings: int) -> np.ndarray:
     return _unit(vn)
 
 
+def fan_triangles(polygons) -> np.ndarray:
+    """The triangles (m, 3) of polygon blocks (each (k, c), c >= 3) as fans ``(0, i, i + 1)``, in order."""
+    out = [np.stack([P[:, [0, i, i + 1]] for i in range(1, P.shape[1] - 1)], axis=1).reshape(-1, 3)
+           for P in polygons]
+    return np.concatenate(out) if out else np.zeros((0, 3), dtype=np.int64)
+
+
+def _check_polygons(polygons, F: np.ndarray, n: int) -> tuple:
+    blocks = []
+    for P in polygons:
+        P = np.array(P, dtype=np.int64)  # a copy, frozen below
+        if P.ndim != 2 or P.shape[1] < 3 or (P.size and (P.min() < 0 or P.max() >= n)):
+            raise MeshError(f"polygons: each block must be (k, c) vertex indices in [0, {n}) with c >= 3; got "
+                            f"shape {P.shape}")
+        P.flags.writeable = False
+        blocks.append(P)
+    if not np.array_equal(fan_triangles(blocks), F):
+        raise MeshError(f"polygons: their fans must be the mesh's {len(F)} triangles in order; they give "
+                        f"{len(fan_triangles(blocks))} other ones")
+    return tuple(blocks)
+
+
 def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Check a triangle mesh and convert it to facexfer's dtypes.
 
@@ -367,6 +389,11 @@ class Mesh:
         Vertex positions (stored as float64, read-only).
     F : (m, 3) array_like of int
         Triangle vertex indices (stored as int64, read-only).
+    polygons : sequence of (k_i, c_i) int arrays, optional
+        The faces as a file had them (quads, larger polygons), in blocks of equal size, whose fans
+        ``(0, i, i + 1)`` are ``F`` in order. :func:`facexfer.read_mesh` keeps them when a file has
+        faces other than triangles, and :func:`facexfer.write_mesh` writes them back (OBJ, PLY), so
+        a user's quads stay quads. Everything else works on ``F``.
 
     Notes
     -----
@@ -377,6 +404,7 @@ class Mesh:
 
     V: np.ndarray
     F: np.ndarray
+    polygons: tuple | None = field(default=None, repr=False, compare=False)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -387,6 +415,8 @@ class Mesh:
         F.flags.writeable = False
         object.__setattr__(self, "V", V)
         object.__setattr__(self, "F", F)
+        if self.polygons is not None:
+            object.__setattr__(self, "polygons", _check_polygons(self.polygons, F, len(V)))
 
     def __repr__(self) -> str:
         return f"Mesh(n_vertices={self.n_vertices}, n_faces={self.n_faces})"
@@ -400,11 +430,13 @@ class Mesh:
         return int(self.F.shape[0])
 
     def with_vertices(self, V) -> "Mesh":
-        """The same triangles with new vertex positions ((n, 3), same n)."""
+        """The same triangles (and polygons) with new vertex positions ((n, 3), same n)."""
         V = np.asarray(V)
         if V.shape != self.V.shape:
             raise MeshError(f"with_vertices: V must have shape {self.V.shape} like the mesh; got {V.shape}")
-        return Mesh(V, self.F)
+        out = Mesh(V, self.F)
+        object.__setattr__(out, "polygons", self.polygons)  # checked and frozen already
+        return out
 
     def face_normals(self) -> np.ndarray:
         """Unit normal of each face, (m, 3), right-handed in the vertex order."""

@@ -3,7 +3,7 @@ import gzip
 import numpy as np
 import pytest
 
-from facexfer import MeshError, MeshFileError, read_mesh, write_mesh
+from facexfer import Mesh, MeshError, MeshFileError, read_mesh, write_mesh
 
 
 @pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".obj.gz", ".ply.gz", ".off.gz"])
@@ -225,3 +225,36 @@ def test_a_folder_is_said_to_be_one_whatever_its_name(tmp_path):
     (tmp_path / "scans").mkdir()
     with pytest.raises(MeshFileError, match=r"scans: is a folder, not a mesh file"):
         read_mesh(tmp_path / "scans")
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".obj.gz"])
+def test_a_files_own_polygons_are_written_back(tmp_path, suffix):
+    import meshio
+
+    # two quads, a triangle and a pentagon, interleaved: each run stays where it was
+    path = tmp_path / "mixed.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 2 0 0\nv 2 1 0\nv 3 0.5 0\nv 3 2 0\n"
+                    "f 1 2 3 4\nf 2 5 6 3\nf 5 7 6\nf 3 6 8 4\n")
+    m = read_mesh(path)
+    assert [P.shape for P in m.polygons] == [(2, 4), (1, 3), (1, 4)]
+    assert np.array_equal(m.F, [[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2], [4, 6, 5], [2, 5, 7], [2, 7, 3]])
+    moved = m.with_vertices(m.V + 1.0)
+    assert moved.polygons is m.polygons
+    back = read_mesh(write_mesh(moved, tmp_path / f"out{suffix}"))
+    assert np.array_equal(back.V, moved.V) and np.array_equal(back.F, m.F)
+    assert all(np.array_equal(a, b) for a, b in zip(back.polygons, m.polygons))
+    if suffix == ".ply":
+        assert [c.type for c in meshio.read(tmp_path / "out.ply").cells] == ["quad", "triangle", "quad"]
+    # formats that hold triangles only get the triangles; a triangle mesh has no polygons to keep
+    assert read_mesh(write_mesh(moved, tmp_path / "out.off")).polygons is None
+    assert read_mesh(write_mesh(Mesh(m.V, m.F), tmp_path / "tri.obj")).polygons is None
+
+
+def test_polygons_must_be_the_triangles(grid):
+    quads = np.array([[0, 1, 7, 6]])
+    with pytest.raises(MeshError, match=r"polygons: their fans must be the mesh's 40 triangles in order"):
+        Mesh(grid.V, grid.F, polygons=(quads,))
+    with pytest.raises(MeshError, match=r"polygons: each block must be \(k, c\) vertex indices in \[0, 30\)"):
+        Mesh(grid.V, grid.F, polygons=(np.array([[0, 1]]),))
+    with pytest.raises(MeshError, match=r"in \[0, 30\)"):
+        Mesh(grid.V, grid.F, polygons=(np.array([[0, 1, 99]]),))

@@ -282,3 +282,26 @@ def test_save_checks_its_format_and_the_names_it_makes_files_of(ict_generic, tmp
     with pytest.raises(FacexferError, match=r"expression name '../escape' cannot be a file name"):
         r.save(tmp_path / "b")
     assert not (tmp_path / "escape.obj").exists() and not (tmp_path / "b").exists()
+
+
+def test_a_quad_targets_expressions_come_back_in_its_quads(ict_generic, tmp_path):
+    g = ict_generic
+    # the ICT skin as the quads its triangles were fanned from: (a, b, c), (a, c, d) is the quad (a, b, c, d)
+    F, faces, i = g.neutral.F, [], 0
+    while i < len(F):
+        if i + 1 < len(F) and F[i, 0] == F[i + 1, 0] and F[i, 2] == F[i + 1, 1]:
+            faces.append([F[i, 0], F[i, 1], F[i, 2], F[i + 1, 2]])
+            i += 2
+        else:
+            faces.append(list(F[i]))
+            i += 1
+    runs = [[faces[0]]]
+    for f in faces[1:]:
+        (runs[-1].append(f) if len(f) == len(runs[-1][-1]) else runs.append([f]))
+    quads = Mesh(g.neutral.V, F, polygons=tuple(np.array(r) for r in runs))
+    assert sum(len(r) for r in runs if len(r[0]) == 4) > 0.9 * len(F) / 2
+    r = facexfer.transfer(g, quads, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    out = r.save(tmp_path / "out")
+    jaw = facexfer.read_mesh(out / "jawOpen.obj")
+    assert np.array_equal(jaw.V, r.expressions["jawOpen"]) and np.array_equal(jaw.F, F)
+    assert len(jaw.polygons) == len(runs) and all(np.array_equal(a, b) for a, b in zip(jaw.polygons, quads.polygons))
