@@ -71,6 +71,10 @@ _OBJ_NEEDS_CARE = re.compile(r"^v[ \t]+\S+[ \t]+\S+[ \t]+\S+[ \t]+\S|^f[ \t][^\n
                              re.MULTILINE)
 
 
+#: A vertex line with fewer than three numbers, which meshio reports as "setting an array element with a sequence".
+_OBJ_SHORT_VERTEX = re.compile(r"^v(?:[ \t]+[^\s#]+){0,2}[ \t]*(?:#.*)?$", re.MULTILINE)
+
+
 def _read_obj_text(text: str):
     import meshio
 
@@ -79,7 +83,15 @@ def _read_obj_text(text: str):
     lines = [line for line in text.splitlines(True) if not line.startswith(("vt", "vn"))]
     if _OBJ_NEEDS_CARE.search(text):
         lines = _plain_obj_lines(lines)
-    return meshio.read(io.StringIO("".join(lines)), file_format="obj")
+    try:
+        return meshio.read(io.StringIO("".join(lines)), file_format="obj")
+    except Exception:
+        short = _OBJ_SHORT_VERTEX.search(text)  # looked for only now: it costs a tenth of a second on a big file
+        if not short:
+            raise
+        line = text.count("\n", 0, short.start()) + 1
+        raise ValueError(f"line {line} is a vertex of fewer than 3 coordinates ({short.group(0).strip()!r}); "
+                         f"expected 'v x y z'") from None
 
 
 def _plain_obj_lines(lines) -> list[str]:

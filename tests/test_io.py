@@ -258,3 +258,11 @@ def test_polygons_must_be_the_triangles(grid):
         Mesh(grid.V, grid.F, polygons=(np.array([[0, 1]]),))
     with pytest.raises(MeshError, match=r"in \[0, 30\)"):
         Mesh(grid.V, grid.F, polygons=(np.array([[0, 1, 99]]),))
+
+
+def test_a_vertex_of_two_coordinates_is_named_by_its_line(tmp_path):
+    path = tmp_path / "flat.obj"
+    path.write_text("# a comment\nv 0 0 0\nv 1.0 2.0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(MeshFileError, match=r"flat\.obj: could not be read as OBJ: line 3 is a vertex of fewer than 3 "
+                                            r"coordinates \('v 1\.0 2\.0'\); expected 'v x y z'"):
+        read_mesh(path)
