@@ -730,7 +730,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         if written:
             out.append(("Writing the outputs (TransferResult.save, all expressions; seconds, one run each): glb is the "
                         "glTF alone, ply and obj a mesh file per expression and the glTF (meshio writes OBJ line by "
-                        "line)", ["vertices", *WRITE_FORMATS],
+                        "line, so its files are shared among the cores: io.write_meshes)", ["vertices", *WRITE_FORMATS],
                         [[str(s["n_vertices"]), *(_num(s["writing"].get(f), "{:.2f}") for f in WRITE_FORMATS)]
                          for s in written]))
     return out

@@ -26,7 +26,7 @@ from ._files import as_path, atomic_path
 from .errors import MeshFileError
 from .mesh import Mesh, fan_triangles, validate_mesh
 
-__all__ = ["read_mesh", "write_mesh", "MESH_FORMATS"]
+__all__ = ["read_mesh", "write_mesh", "write_meshes", "MESH_FORMATS"]
 
 #: File suffix -> meshio format name.
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
@@ -256,3 +256,56 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
         else:
             meshio.write(tmp, m, file_format=fmt, **kwargs)
     return path
+
+
+#: :func:`write_meshes` uses a process per core once there are at least this many files per process.
+PARALLEL_FILES = 8
+
+_PENDING: list = []  # the (mesh, path) jobs of write_meshes, which forked writers inherit (not pickled)
+
+
+def _write_pending(i: int) -> None:
+    write_mesh(*_PENDING[i])
+
+
+def write_meshes(jobs) -> list[Path]:
+    """:func:`write_mesh` for each ``(mesh, path)``; many OBJ files in a process per core.
+
+    meshio formats OBJ one line at a time in Python (7.7 s for 54 files of 20k vertices on one core), so
+    those files are shared among forked processes, which inherit the meshes instead of receiving them (the
+    other formats are written by numpy, faster than a process starts). Each file is written atomically as
+    by :func:`write_mesh`; the first failure is raised once all have stopped.
+
+    Parameters
+    ----------
+    jobs : iterable of (Mesh, str or path-like)
+
+    Returns
+    -------
+    list of Path
+        The paths written, in the jobs' order.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    global _PENDING
+    jobs = [(mesh, as_path(path, "the mesh file's path")) for mesh, path in jobs]
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    workers = min(cores, len(jobs) // PARALLEL_FILES)
+    obj = all(_format_of(path)[0] == "obj" for _, path in jobs)
+    if workers < 2 or not obj or "fork" not in multiprocessing.get_all_start_methods():
+        return [write_mesh(mesh, path) for mesh, path in jobs]
+    for mesh, _ in jobs:  # refused here, not in a worker
+        if not isinstance(mesh, Mesh):
+            raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
+    _PENDING = jobs
+    try:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            list(pool.map(_write_pending, range(len(jobs))))
+    finally:
+        _PENDING = []
+    return [path for _, path in jobs]
+

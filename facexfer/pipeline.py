@@ -19,7 +19,7 @@ from .deform import Correspondence, FitResult, correspond, fit, missing_openings
 from .errors import FacexferError, MeshError
 from .generic import GenericModel, check_expression_name
 from .interpolate import coverage_weights, interpolate_displacements
-from .io import MESH_FORMATS, read_mesh, write_mesh
+from .io import MESH_FORMATS, read_mesh, write_meshes
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
 from .mesh import NOISY, NOISY_RINGS, Mesh
 from .progress import as_progress
@@ -84,8 +84,9 @@ class TransferResult:
         (the neutral with one morph target per expression), ``landmarks.json``, and ``result.npz``
         (fit steps, correspondence, fitted generic, and the generic's neutral, landmarks, patches and
         expression displacements: what ``facexfer view`` and ``facexfer render`` show). ``progress``: a
-        line with the writing's time (OBJ, through meshio, is the slowest format: for 53 expressions 7.7 s
-        at 20k vertices and 77 s at 180k, against 0.6 and 6.5 s for PLY; docs/benchmarks.md).
+        line with the writing's time. OBJ, which meshio writes line by line, is the slowest format; its
+        files are shared among the cores (:func:`facexfer.io.write_meshes`; docs/benchmarks.md has the
+        seconds per format).
         """
         from .gltf import write_glb
 
@@ -101,9 +102,8 @@ class TransferResult:
         files = ("" if fmt == "glb" else f"{len(self.expressions) + 1} {fmt.upper()} files, ") + "expressions.glb"
         with as_progress(progress).stage(f"writing {files}"), atomic_folder(folder) as tmp:
             if fmt != "glb":
-                write_mesh(self.target, tmp / f"neutral.{fmt}")
-                for name, X in self.expressions.items():
-                    write_mesh(self.target.with_vertices(X), tmp / f"{name}.{fmt}")
+                write_meshes([(self.target, tmp / f"neutral.{fmt}")] +
+                             [(self.target.with_vertices(X), tmp / f"{name}.{fmt}") for name, X in self.expressions.items()])
             write_glb(tmp / "expressions.glb", self.target.V, self.target.F,
                       {name: X - self.target.V for name, X in self.expressions.items()})
             R = self.landmarks.alignment.R

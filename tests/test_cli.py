@@ -130,7 +130,7 @@ def test_sigterm_while_writing_leaves_nothing_half_written(ict_generic, tmp_path
     import os
     import signal
 
-    import facexfer.pipeline as pipeline
+    import facexfer.io as fio
     from facexfer import write_mesh
 
     model = ict_generic.save(tmp_path / "generic.npz")
@@ -142,7 +142,7 @@ def test_sigterm_while_writing_leaves_nothing_half_written(ict_generic, tmp_path
         if len(written) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
 
-    monkeypatch.setattr(pipeline, "write_mesh", write_then_terminated)
+    monkeypatch.setattr(fio, "write_mesh", write_then_terminated)  # what save's writer calls, file by file
     before = signal.getsignal(signal.SIGTERM)
     out = tmp_path / "out"
     assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "jawOpen,eyeBlink_L"]) == 143

@@ -3,7 +3,7 @@ import gzip
 import numpy as np
 import pytest
 
-from facexfer import Mesh, MeshError, MeshFileError, read_mesh, write_mesh
+from facexfer import Mesh, MeshError, MeshFileError, OutputError, read_mesh, write_mesh
 
 
 @pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".obj.gz", ".ply.gz", ".off.gz"])
@@ -266,3 +266,34 @@ def test_a_vertex_of_two_coordinates_is_named_by_its_line(tmp_path):
     with pytest.raises(MeshFileError, match=r"flat\.obj: could not be read as OBJ: line 3 is a vertex of fewer than 3 "
                                             r"coordinates \('v 1\.0 2\.0'\); expected 'v x y z'"):
         read_mesh(path)
+
+
+def test_many_obj_files_are_written_in_processes_and_come_out_the_same(grid, tmp_path, monkeypatch):
+    import concurrent.futures
+
+    import facexfer.io as fio
+
+    monkeypatch.setattr(fio.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)  # two cores, whatever runs this
+    started = []
+    real = concurrent.futures.ProcessPoolExecutor
+
+    def counted(*args, **kwargs):
+        started.append(args[0] if args else kwargs.get("max_workers"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", counted)
+    meshes = [grid.with_vertices(grid.V + k) for k in range(2 * fio.PARALLEL_FILES)]
+    paths = fio.write_meshes([(m, tmp_path / "par" / f"{k}.obj") for k, m in enumerate(meshes)])
+    assert started == [2] and paths == [tmp_path / "par" / f"{k}.obj" for k in range(len(meshes))]
+    for k, m in enumerate(meshes):  # the same bytes as one at a time
+        one = write_mesh(m, tmp_path / "one" / f"{k}.obj")
+        assert paths[k].read_bytes().splitlines()[1:] == one.read_bytes().splitlines()[1:]  # line 1: meshio's date
+    # a failure in a worker reaches the caller, named; PLY (numpy-fast) is written here, not in processes
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputError, match=r"file is a file, not a folder"):
+        fio.write_meshes([(m, tmp_path / "file" / f"{k}.obj") for k, m in enumerate(meshes)])
+    assert started == [2, 2]
+    fio.write_meshes([(m, tmp_path / "ply" / f"{k}.ply") for k, m in enumerate(meshes)])
+    assert started == [2, 2] and len(list((tmp_path / "ply").iterdir())) == len(meshes)
+    with pytest.raises(TypeError, match="expects a facexfer.Mesh"):
+        fio.write_meshes([(grid.V, tmp_path / "x" / f"{k}.obj") for k in range(len(meshes))])
