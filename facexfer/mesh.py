@@ -106,9 +106,9 @@ def edge_counts(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([keys // n, keys % n]), counts
 
 
-def boundary_vertices(F: np.ndarray, n: int) -> np.ndarray:
-    """Mask (n,) of vertices on an edge that only one face has."""
-    edges, counts = edge_counts(F)
+def boundary_vertices(F: np.ndarray, n: int, edges=None) -> np.ndarray:
+    """Mask (n,) of vertices on an edge that only one face has; ``edges``: :func:`edge_counts` of F, if known."""
+    edges, counts = edge_counts(F) if edges is None else edges
     mask = np.zeros(n, dtype=bool)
     mask[edges[counts == 1].ravel()] = True
     return mask
@@ -216,8 +216,6 @@ def surface_problem(V, F) -> str | None:
         The problem, said for a user (what is wrong and how to mend it).
     """
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
-    if not len(F):
-        return None
     E, counts = edge_counts(F)
     return _surface_problem(V, F, counts, main_part(V, F, E))
 
@@ -331,9 +329,10 @@ def _check_polygons(polygons, F: np.ndarray, n: int) -> tuple:
                             f"shape {P.shape}")
         P.flags.writeable = False
         blocks.append(P)
-    if not np.array_equal(fan_triangles(blocks), F):
+    fans = fan_triangles(blocks)
+    if not np.array_equal(fans, F):
         raise MeshError(f"polygons: their fans must be the mesh's {len(F)} triangles in order; they give "
-                        f"{len(fan_triangles(blocks))} other ones")
+                        f"{len(fans)} other ones")
     return tuple(blocks)
 
 
@@ -485,9 +484,7 @@ class Mesh:
     def boundary_mask(self) -> np.ndarray:
         """:func:`boundary_vertices` of this mesh, (n,) bool (cached)."""
         if "boundary" not in self._cache:
-            E, counts = self.edges()
-            mask = np.zeros(self.n_vertices, dtype=bool)
-            mask[E[counts == 1].ravel()] = True
+            mask = boundary_vertices(self.F, self.n_vertices, self.edges())
             mask.flags.writeable = False
             self._cache["boundary"] = mask
         return self._cache["boundary"]
