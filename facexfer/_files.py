@@ -201,3 +201,22 @@ def as_path(path, what: str = "path") -> Path:
     if not isinstance(path, (str, os.PathLike)):
         raise TypeError(f"{what} must be a str or a path-like object; got {type(path).__name__}")
     return Path(path)
+
+
+def copy_beside(files, folder: Path) -> list[str]:
+    """Copy ``files``, (absolute path, path relative to a mesh file's folder) pairs, into ``folder`` at their
+    relative paths, so that a mesh written there finds them as the original did; returns what could not be
+    copied (a path outside that folder, or a file that cannot be read), one sentence each."""
+    notes = []
+    for source, rel in files:
+        rel = Path(rel)
+        if rel.is_absolute() or ".." in rel.parts:
+            notes.append(f"{rel}: not copied beside the outputs (it is outside the mesh's folder; the outputs "
+                         f"name it as the mesh did)")
+            continue
+        try:
+            (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(source, folder / rel)
+        except OSError as exc:
+            notes.append(f"{rel}: could not be copied beside the outputs ({exc.strerror or exc})")
+    return notes

@@ -105,7 +105,8 @@ def _transfer(args) -> int:
     generic = _load_generic(args.generic, args.ict_dir)
     result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True,
                       contacts=args.contacts)
-    out = result.save(args.output, format=args.format, progress=True)
+    out = result.save(args.output, format=args.format, progress=True, names=args.names, unit=args.unit,
+                      sparse=args.sparse)
     lm = result.landmarks
     print(f"wrote {len(result.expressions)} expressions for {args.target} "
           f"({result.target.n_vertices} vertices) to {out} in {time.perf_counter() - start:.1f} s"
@@ -222,6 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--expressions", default=None, help="comma-separated names (default: all)")
     tr.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "off", "glb"],
                     help="per-expression mesh files (glb: only the glTF with morph targets)")
+    tr.add_argument("--names", default="ict", choices=["ict", "arkit", "livelink"],
+                    help="expression names: the generic's (ict), Apple's ARKit camelCase (eyeBlinkLeft) or Live Link "
+                         "Face's PascalCase (EyeBlinkLeft); names.json in the output maps them")
+    tr.add_argument("--unit", default="auto", choices=["auto", "m", "cm", "mm", "in"],
+                    help="the target's unit, for the glTF, which is in metres (auto: from the eye width)")
+    tr.add_argument("--sparse", action="store_true",
+                    help="the glTF's morph targets as sparse accessors (about half the size)")
     tr.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
     tr.add_argument("--no-refine", action="store_true", help="skip the second landmark pass")
     tr.add_argument("--contacts", action="store_true",

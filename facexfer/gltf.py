@@ -1,9 +1,14 @@
 """A glTF 2.0 binary (.glb) with one morph target per expression, and a reader for it.
 
-The file holds one mesh: the neutral (float32 positions, uint32 indices) and one
-morph target per expression (float32 position displacements), their names in
-``mesh.extras.targetNames``, which is where Blender and three.js read the
-names for their shape-key sliders. No dependency beyond numpy.
+The file holds one mesh, the neutral, with a morph target per expression: position displacements and the
+change of the normals (without it an importer lights an expression with the neutral's normals), their
+names in ``mesh.extras.targetNames`` (where Blender and three.js read them for their shape-key sliders)
+and in each primitive's extras (where other importers look), default weights 0. Where the mesh has an
+:class:`~facexfer.appearance.Appearance`, the file carries its texture coordinates (``TEXCOORD_0``), normals,
+vertex colours (``COLOR_0``) and materials with their base-colour textures, embedded; a vertex the file
+gave two texture coordinates (a UV seam) becomes two glTF vertices with the same motion. Positions are
+scaled to glTF's unit, metres, by ``scale``. ``sparse`` writes each target's moving vertices only
+(sparse accessors). No dependency beyond numpy (Pillow only to convert a texture that is not PNG or JPEG).
 """
 
 from __future__ import annotations
@@ -16,18 +21,71 @@ import numpy as np
 
 from .errors import MeshError, MeshFileError
 
-__all__ = ["write_glb", "read_glb"]
+__all__ = ["write_glb", "read_glb", "glb_bytes", "SPARSE_NORMAL"]
 
-_FLOAT, _UINT = 5126, 5125
+_FLOAT, _UINT, _USHORT, _UBYTE = 5126, 5125, 5123, 5121
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+_DTYPE = {_FLOAT: np.float32, _UINT: np.uint32, _USHORT: np.uint16, _UBYTE: np.uint8}
+
+#: With ``sparse``, a vertex whose normal turns by more than this (the length of the change of its unit
+#: normal) is written even where it does not move.
+SPARSE_NORMAL = 5e-3
 
 
 def _pad(b: bytes, fill: bytes = b"\x00") -> bytes:
     return b + fill * (-len(b) % 4)
 
 
-def glb_bytes(V, F, targets: dict, name: str = "facexfer") -> bytes:
-    """The .glb file contents for neutral (V, F) and morph targets {name: (n, 3) displacement}."""
+def _unit(X: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(X, axis=1, keepdims=True)
+    out = np.where(length > 0, X / np.maximum(length, 1e-300), 0.0)
+    out[length[:, 0] == 0] = (0.0, 0.0, 1.0)  # a vertex in no face, or a file's zero normal: any unit vector
+    return out
+
+
+class _Buffer:
+    """The binary chunk and the bufferViews and accessors that point into it."""
+
+    def __init__(self):
+        self.blobs, self.views, self.accessors, self.offset = [], [], [], 0
+
+    def view(self, raw: bytes, target=None) -> int:
+        self.views.append({"buffer": 0, "byteOffset": self.offset, "byteLength": len(raw),
+                           **({"target": target} if target else {})})
+        self.blobs.append(_pad(raw))
+        self.offset += len(self.blobs[-1])
+        return len(self.views) - 1
+
+    def accessor(self, arr: np.ndarray, type_: str, target=None, minmax=False) -> int:
+        component = {np.float32: _FLOAT, np.uint32: _UINT}[arr.dtype.type]
+        acc = {"bufferView": self.view(np.ascontiguousarray(arr).tobytes(), target), "componentType": component,
+               "count": int(arr.shape[0]), "type": type_}
+        if minmax:
+            acc["min"], acc["max"] = _bounds(arr)
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def sparse_accessor(self, rows: np.ndarray, values: np.ndarray, count: int, minmax=False) -> int:
+        """A VEC3 float accessor of ``count`` rows, zero but at ``rows`` (increasing), which hold ``values``."""
+        acc = {"componentType": _FLOAT, "count": int(count), "type": "VEC3"}
+        if len(rows):
+            acc["sparse"] = {"count": int(len(rows)),
+                             "indices": {"bufferView": self.view(rows.astype(np.uint32).tobytes()),
+                                         "componentType": _UINT},
+                             "values": {"bufferView": self.view(np.ascontiguousarray(values).tobytes())}}
+        if minmax:
+            full = values if len(rows) == count else np.vstack([values, np.zeros((1, 3), np.float32)])
+            acc["min"], acc["max"] = _bounds(full)
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+
+def _bounds(arr: np.ndarray):
+    return arr.min(axis=0).astype(float).tolist(), arr.max(axis=0).astype(float).tolist()
+
+
+def _check(V, F, targets):
     from .mesh import validate_mesh
 
     V, F = validate_mesh(V, F, source="glTF mesh")  # uint32 would wrap a negative index into a valid-looking one
@@ -38,62 +96,181 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer") -> bytes:
         if D.shape != V.shape or not np.isfinite(D).all():
             raise MeshError(f"glTF morph target {k!r} must be a finite displacement of shape {V.shape} like the "
                             f"mesh; got shape {D.shape}" + ("" if D.shape != V.shape else " with NaN or inf"))
-    V = np.ascontiguousarray(V, dtype=np.float32)
-    F = np.ascontiguousarray(F, dtype=np.uint32)
-    blobs, views, accessors = [], [], []
-    offset = 0
+    return V, F
 
-    def add(arr, target, type_, component, minmax):
-        nonlocal offset
-        raw = arr.tobytes()
-        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(raw), **({"target": target} if target else {})})
-        acc = {"bufferView": len(views) - 1, "componentType": component, "count": int(arr.shape[0]), "type": type_}
-        if minmax:
-            acc["min"] = arr.min(axis=0).astype(float).tolist()
-            acc["max"] = arr.max(axis=0).astype(float).tolist()
-        accessors.append(acc)
-        blobs.append(_pad(raw))
-        offset += len(blobs[-1])
-        return len(accessors) - 1
 
-    pos = add(V, _ARRAY_BUFFER, "VEC3", _FLOAT, True)
-    idx = add(F.reshape(-1), _ELEMENT_ARRAY_BUFFER, "SCALAR", _UINT, False)
+def _corners(F: np.ndarray, appearance):
+    """The glTF vertices: each a (position vertex, texture coordinate, normal) of some corner; returns the
+    position vertex of each (k,), its uv and normal rows (-1: none), and the triangles in them (m, 3)."""
+    cu = appearance.corner_uv if appearance is not None else None
+    cn = appearance.corner_normal if appearance is not None else None
+    if cu is None and cn is None:
+        return None
+    cols = [F.ravel(), (cu if cu is not None else np.full(F.shape, -1)).ravel() + 1,
+            (cn if cn is not None else np.full(F.shape, -1)).ravel() + 1]
+    keys, inverse = np.unique(np.column_stack(cols), axis=0, return_inverse=True)
+    return keys[:, 0], keys[:, 1] - 1, keys[:, 2] - 1, inverse.reshape(F.shape)
+
+
+def _image(path: Path):
+    """(bytes, mime type) of a texture image glTF can embed; a PNG or JPEG as it is, another format
+    converted to PNG if Pillow is installed; None with the reason otherwise."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        return None, f"texture {path} cannot be read ({exc.strerror or exc})"
+    if data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return (data, "image/png"), None
+    if data.startswith(b"\xff\xd8\xff"):
+        return (data, "image/jpeg"), None
+    try:
+        import io
+
+        from PIL import Image
+    except ImportError:
+        return None, f"texture {path} is neither PNG nor JPEG, and Pillow is not installed to convert it " \
+                     f"(pip install pillow)"
+    try:
+        buf = io.BytesIO()
+        Image.open(io.BytesIO(data)).save(buf, format="PNG")
+    except Exception as exc:  # Pillow raises many types for an image it cannot read
+        return None, f"texture {path} could not be converted to PNG ({exc})"
+    return (buf.getvalue(), "image/png"), None
+
+
+def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scale: float = 1.0,
+              sparse: float | None = None, extras: dict | None = None, notes: list | None = None) -> bytes:
+    """The .glb file contents.
+
+    Parameters
+    ----------
+    V : (n, 3) array_like of float
+        The neutral's vertices.
+    F : (m, 3) array_like of int
+        Its triangles.
+    targets : dict of str -> (n, 3) array_like
+        Each morph target's displacement of ``V``.
+    name : str
+        The mesh's and node's name.
+    appearance : facexfer.appearance.Appearance, optional
+        Texture coordinates, normals, colours, materials to carry.
+    scale : float
+        Multiplies positions and displacements: metres per unit of ``V``.
+    sparse : float, optional
+        Write each target as a sparse accessor of the vertices that move by more than this (in the units of
+        ``V``) or whose normal turns by more than :data:`SPARSE_NORMAL`; None: dense.
+    extras : dict, optional
+        JSON written as ``asset.extras``.
+    notes : list, optional
+        Appended with what could not be carried (a texture that cannot be embedded).
+    """
+    from .mesh import vertex_normals
+
+    V, F = _check(V, F, targets)
+    notes = [] if notes is None else notes
+    corners = _corners(F, appearance)
+    if corners is None:
+        src, uv_rows, n_rows, tris = np.arange(len(V)), None, None, F
+    else:
+        src, uv_rows, n_rows, tris = corners
+    base_n = vertex_normals(V, F)
+    normals = base_n[src]
+    if n_rows is not None and (n_rows >= 0).any():
+        own = n_rows >= 0
+        normals[own] = appearance.normals[n_rows[own]]
+    normals = _unit(normals)
+    buf = _Buffer()
+    attributes = {"POSITION": buf.accessor((V[src] * scale).astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
+                  "NORMAL": buf.accessor(normals.astype(np.float32), "VEC3", _ARRAY_BUFFER)}
+    if uv_rows is not None and (uv_rows >= 0).any():
+        uv = np.where(uv_rows[:, None] >= 0, appearance.uv[np.maximum(uv_rows, 0)], 0.0)
+        uv[:, 1] = 1.0 - uv[:, 1]  # OBJ's v points up from the image's lower left, glTF's down from its top left
+        attributes["TEXCOORD_0"] = buf.accessor(uv.astype(np.float32), "VEC2", _ARRAY_BUFFER)
+    if appearance is not None and appearance.colors is not None:
+        colors = np.asarray(appearance.colors, dtype=np.float64)
+        if colors.max(initial=0) > 1.0:  # 0-255 values
+            colors = colors / 255.0
+        attributes["COLOR_0"] = buf.accessor(np.clip(colors[src], 0, 1).astype(np.float32), "VEC3", _ARRAY_BUFFER)
+    morphs = []
+    for key, D in targets.items():
+        D = np.asarray(D, dtype=np.float64)
+        dn = (vertex_normals(V + D, F) - base_n)[src]
+        dp = D[src] * scale
+        if sparse is None:
+            morphs.append({"POSITION": buf.accessor(dp.astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
+                           "NORMAL": buf.accessor(dn.astype(np.float32), "VEC3", _ARRAY_BUFFER)})
+            continue
+        rows = np.flatnonzero((np.linalg.norm(D[src], axis=1) > sparse) | (np.linalg.norm(dn, axis=1) > SPARSE_NORMAL))
+        morphs.append({"POSITION": buf.sparse_accessor(rows, dp[rows].astype(np.float32), len(src), True),
+                       "NORMAL": buf.sparse_accessor(rows, dn[rows].astype(np.float32), len(src))})
+    doc_materials, images, textures = [], [], []
+    groups = [(None, np.arange(len(tris)))]
+    if appearance is not None and appearance.materials and appearance.face_material is not None:
+        fm = appearance.face_material
+        groups = [(k, np.flatnonzero(fm == k)) for k in range(-1, len(appearance.materials))]
+        groups = [(k, rows) for k, rows in groups if len(rows)]
+        for mat in appearance.materials:
+            pbr = {"baseColorFactor": [*map(float, mat.color[:3]), 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}
+            if mat.texture is not None:
+                image, why = _image(mat.texture)
+                if image is None:
+                    notes.append(why)
+                else:
+                    images.append({"bufferView": buf.view(image[0]), "mimeType": image[1]})
+                    textures.append({"source": len(images) - 1, "sampler": 0})
+                    pbr["baseColorTexture"] = {"index": len(textures) - 1}
+            doc_materials.append({"name": mat.name, "pbrMetallicRoughness": pbr})
     names = list(targets)
-    morphs = [{"POSITION": add(np.ascontiguousarray(targets[k], dtype=np.float32), _ARRAY_BUFFER, "VEC3", _FLOAT, True)}
-              for k in names]
-    primitive = {"attributes": {"POSITION": pos}, "indices": idx, "mode": 4}
-    mesh = {"name": name, "primitives": [primitive]}
+    primitives = []
+    for k, rows in groups:
+        prim = {"attributes": attributes, "indices": buf.accessor(tris[rows].reshape(-1).astype(np.uint32), "SCALAR",
+                                                                   _ELEMENT_ARRAY_BUFFER), "mode": 4}
+        if k is not None and k >= 0:
+            prim["material"] = int(k)
+        if names:
+            prim["targets"] = morphs
+            prim["extras"] = {"targetNames": names}
+        primitives.append(prim)
+    mesh = {"name": name, "primitives": primitives}
     if names:
-        primitive["targets"] = morphs
         mesh["weights"] = [0.0] * len(names)
         mesh["extras"] = {"targetNames": names}
-    doc = {"asset": {"version": "2.0", "generator": "facexfer"}, "scene": 0, "scenes": [{"nodes": [0]}],
-           "nodes": [{"mesh": 0, "name": name}], "meshes": [mesh], "accessors": accessors, "bufferViews": views,
-           "buffers": [{"byteLength": offset}]}
+    asset = {"version": "2.0", "generator": "facexfer"}
+    if extras:
+        asset["extras"] = extras
+    doc = {"asset": asset, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": name}],
+           "meshes": [mesh], "accessors": buf.accessors, "bufferViews": buf.views,
+           "buffers": [{"byteLength": buf.offset}]}
+    if doc_materials:
+        doc["materials"] = doc_materials
+    if images:
+        doc.update(images=images, textures=textures, samplers=[{"magFilter": 9729, "minFilter": 9987,
+                                                                   "wrapS": 10497, "wrapT": 10497}])
     js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
-    binary = b"".join(blobs)
+    binary = b"".join(buf.blobs)
     total = 12 + 8 + len(js) + 8 + len(binary)
     return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
             + struct.pack("<II", len(binary), 0x004E4942) + binary)
 
 
-def write_glb(path, V, F, targets: dict, name: str = "facexfer"):
-    """Write :func:`glb_bytes` to ``path`` atomically."""
+def write_glb(path, V, F, targets: dict, name: str = "facexfer", **options):
+    """Write :func:`glb_bytes` (``options`` as there) to ``path`` atomically."""
     from ._files import atomic_path
 
     with atomic_path(path) as tmp:
-        tmp.write_bytes(glb_bytes(V, F, targets, name))
+        tmp.write_bytes(glb_bytes(V, F, targets, name, **options))
     return path
 
 
 def read_glb(path) -> dict:
-    """Read a .glb written by facexfer (or any single-mesh glTF with float positions and morph targets).
+    """Read a .glb written by facexfer (or any glTF binary whose first mesh has float positions).
 
     Returns
     -------
     dict
-        ``positions`` (n, 3) float32, ``indices`` (m, 3), ``targets`` {name: (n, 3) float32},
-        ``json`` (the glTF document).
+        ``positions`` (k, 3) float32 (the first primitive's), ``indices`` (m, 3) (every primitive's, in
+        order), ``targets`` {name: (k, 3) float32 displacement}, ``target_normals`` {name: (k, 3)} (where
+        the file has them), ``normals`` and ``texcoords`` (or None), ``images`` (list of bytes), ``json``.
     """
     try:
         data = Path(path).read_bytes()
@@ -119,17 +296,38 @@ def _parse_glb(data: bytes, path) -> dict:
         raise MeshFileError(f"{path}: chunks are not JSON then BIN")
     binary = data[28 + jlen:28 + jlen + blen]
 
+    def view_bytes(i):
+        view = doc["bufferViews"][i]
+        return binary[view.get("byteOffset", 0):view.get("byteOffset", 0) + view["byteLength"]]
+
     def accessor(i):
         acc = doc["accessors"][i]
-        view = doc["bufferViews"][acc["bufferView"]]
-        dtype = {_FLOAT: np.float32, _UINT: np.uint32}[acc["componentType"]]
-        width = {"SCALAR": 1, "VEC3": 3}[acc["type"]]
-        arr = np.frombuffer(binary, dtype=dtype, count=acc["count"] * width,
-                            offset=view["byteOffset"] + acc.get("byteOffset", 0))
-        return arr.reshape(acc["count"], width) if width > 1 else arr
+        dtype, width = _DTYPE[acc["componentType"]], _WIDTH[acc["type"]]
+        if "bufferView" in acc:
+            arr = np.frombuffer(view_bytes(acc["bufferView"]), dtype=dtype, count=acc["count"] * width,
+                                offset=acc.get("byteOffset", 0)).copy()
+        else:
+            arr = np.zeros(acc["count"] * width, dtype=dtype)
+        arr = arr.reshape(acc["count"], width) if width > 1 else arr
+        sp = acc.get("sparse")
+        if sp:
+            rows = np.frombuffer(view_bytes(sp["indices"]["bufferView"]), dtype=_DTYPE[sp["indices"]["componentType"]],
+                                 count=sp["count"], offset=sp["indices"].get("byteOffset", 0))
+            vals = np.frombuffer(view_bytes(sp["values"]["bufferView"]), dtype=dtype, count=sp["count"] * width,
+                                 offset=sp["values"].get("byteOffset", 0))
+            arr[rows] = vals.reshape(sp["count"], width) if width > 1 else vals
+        return arr
 
     mesh = doc["meshes"][0]
-    prim = mesh["primitives"][0]
+    prims = mesh["primitives"]
+    attrs = prims[0]["attributes"]
     names = mesh.get("extras", {}).get("targetNames", [])
-    return {"positions": accessor(prim["attributes"]["POSITION"]), "indices": accessor(prim["indices"]).reshape(-1, 3),
-            "targets": {n: accessor(t["POSITION"]) for n, t in zip(names, prim.get("targets", []))}, "json": doc}
+    targets = prims[0].get("targets", [])
+    return {"positions": accessor(attrs["POSITION"]),
+            "indices": np.concatenate([accessor(p["indices"]).reshape(-1, 3) for p in prims]),
+            "targets": {n: accessor(t["POSITION"]) for n, t in zip(names, targets)},
+            "target_normals": {n: accessor(t["NORMAL"]) for n, t in zip(names, targets) if "NORMAL" in t},
+            "normals": accessor(attrs["NORMAL"]) if "NORMAL" in attrs else None,
+            "texcoords": accessor(attrs["TEXCOORD_0"]) if "TEXCOORD_0" in attrs else None,
+            "images": [view_bytes(im["bufferView"]) for im in doc.get("images", []) if "bufferView" in im],
+            "json": doc}

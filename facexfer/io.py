@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import as_path, atomic_path
-from .errors import MeshFileError
+from .errors import MeshError, MeshFileError
 from .mesh import Mesh, fan_triangles, validate_mesh
 
 __all__ = ["read_mesh", "write_mesh", "write_meshes", "MESH_FORMATS"]
@@ -212,69 +212,112 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
         raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
     blocks = _surface_blocks(m.cells, str(path))
     V, F = validate_mesh(m.points, fan_triangles(blocks), source=str(path))  # a quad (0,1,2,3): (0,1,2), (0,2,3)
-    # the file's own polygons are kept for writing the results back in them
-    return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None)
+    # the file's own polygons are kept for writing the results back in them, and an OBJ's text and appearance
+    template, appearance = _obj_extras(data, V, F, path) if fmt == "obj" else (None, None)
+    return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None,
+                appearance=appearance, template=template)
 
 
-def write_mesh(mesh: Mesh, path: str | os.PathLike) -> Path:
+#: An OBJ's lines that say it has more than positions and faces.
+_OBJ_APPEARANCE = re.compile(rb"^(?:vt|vn|mtllib|usemtl)[ \t]|^v[ \t]+\S+[ \t]+\S+[ \t]+\S+[ \t]+[-+.\d]", re.MULTILINE)
+
+
+def _obj_extras(data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
+    """An OBJ's :class:`~facexfer.obj.ObjTemplate` and :class:`~facexfer.appearance.Appearance` (None where it
+    has none, or where they do not match what meshio read: a warning says so)."""
+    import warnings
+
+    from .obj import ObjTemplate, read_appearance
+
+    template = ObjTemplate.from_bytes(data, V)
+    if template is None:
+        warnings.warn(f"{path}: its vertex lines could not be matched with the {len(V)} vertices read; OBJ "
+                      f"outputs are written anew, without its other lines", stacklevel=3)
+    appearance = None
+    if _OBJ_APPEARANCE.search(data):
+        appearance = read_appearance(data.decode("utf-8", errors="replace").lstrip("\ufeff"), path.parent)
+        try:
+            if appearance is not None:
+                appearance.check(len(V), len(F))
+        except MeshError as exc:
+            warnings.warn(f"{path}: its texture coordinates, normals or materials are left out ({exc})",
+                          stacklevel=3)
+            appearance = None
+    return template, appearance
+
+
+def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = None) -> Path:
     """Write a mesh atomically; the suffix chooses the format.
 
     Parameters
     ----------
     mesh : Mesh
     path : str or path-like
-        ``.obj``, ``.ply`` (binary), ``.stl`` (binary) or ``.off``, optionally
-        followed by ``.gz``. OBJ and PLY keep ``V`` and ``F`` bit for bit, and
-        write ``mesh.polygons`` when it has them (quads stay quads); STL stores
-        float32; STL and OFF hold triangles.
+        ``.obj``, ``.ply`` (binary), ``.stl`` (binary) or ``.off``, optionally followed by ``.gz``. An OBJ
+        is written by facexfer (:mod:`facexfer.obj`): a mesh read from an OBJ as that file with new ``v``
+        lines (its ``vt``, ``vn``, ``f v/vt/vn``, materials and every other line unchanged), else ``v`` and
+        ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits of the largest one
+        (the original text where the positions are the file's own). The others are written by meshio:
+        PLY keeps ``V`` bit for bit, STL stores float32; STL and OFF hold triangles, OBJ and PLY
+        ``mesh.polygons`` where it has them (quads stay quads).
+    faces_text : bytes, optional
+        The ``f`` lines of this mesh's faces (:func:`facexfer.obj.face_lines`), when many meshes of one
+        topology are written: made once.
 
     Returns
     -------
     Path
         The path written. On failure nothing is left at ``path``.
     """
-    import meshio
-
     if not isinstance(mesh, Mesh):
         raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
     path = as_path(path, "the mesh file's path")
     fmt, compressed = _format_of(path)
-    # the file's own polygons where the format holds them (OFF is read as triangles only, STL has no others)
-    blocks = mesh.polygons if mesh.polygons is not None and fmt in ("obj", "ply") else (mesh.F,)
+    with atomic_path(path) as tmp:
+        if fmt == "obj":
+            data = _obj_file(mesh, faces_text)
+            tmp.write_bytes(gzip.compress(data, mtime=0) if compressed else data)
+        else:
+            _meshio_write(mesh, tmp, fmt, compressed)
+    return path
+
+
+def _blocks(mesh: Mesh, fmt: str) -> tuple:
+    """The faces to write: the file's own polygons where the format holds them (OFF is read as triangles
+    only, STL has no others), else the triangles."""
+    return mesh.polygons if mesh.polygons is not None and fmt in ("obj", "ply") else (mesh.F,)
+
+
+def _obj_file(mesh: Mesh, faces_text: bytes | None) -> bytes:
+    from .obj import obj_bytes
+
+    if mesh.template is not None:
+        return mesh.template.render(mesh.V)
+    return obj_bytes(mesh.V, _blocks(mesh, "obj"), faces_text)
+
+
+def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
+    import meshio
+
+    blocks = _blocks(mesh, fmt)
     if fmt == "ply" and mesh.n_vertices < 2**31:
         blocks = [P.astype(np.int32) for P in blocks]  # PLY has no 64-bit integers; meshio would cast with a warning
     m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks])
     kwargs = {"binary": True} if fmt in ("ply", "stl") else {}
-    with atomic_path(path) as tmp:
-        if compressed:
-            buf_path = tmp.with_name(tmp.name[: -len(".gz")])
-            try:
-                meshio.write(buf_path, m, file_format=fmt, **kwargs)
-                tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
-            finally:
-                buf_path.unlink(missing_ok=True)
-        else:
-            meshio.write(tmp, m, file_format=fmt, **kwargs)
-    return path
-
-
-#: :func:`write_meshes` uses a process per core once there are at least this many files per process.
-PARALLEL_FILES = 8
-
-_PENDING: list = []  # the (mesh, path) jobs of write_meshes, which forked writers inherit (not pickled)
-
-
-def _write_pending(i: int) -> None:
-    write_mesh(*_PENDING[i])
+    if not compressed:
+        meshio.write(tmp, m, file_format=fmt, **kwargs)
+        return
+    buf_path = tmp.with_name(tmp.name[: -len(".gz")])
+    try:
+        meshio.write(buf_path, m, file_format=fmt, **kwargs)
+        tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
+    finally:
+        buf_path.unlink(missing_ok=True)
 
 
 def write_meshes(jobs) -> list[Path]:
-    """:func:`write_mesh` for each ``(mesh, path)``; many OBJ files in a process per core.
-
-    meshio formats OBJ one line at a time in Python (7.7 s for 54 files of 20k vertices on one core), so
-    those files are shared among forked processes, which inherit the meshes instead of receiving them (the
-    other formats are written by numpy, faster than a process starts). Each file is written atomically as
-    by :func:`write_mesh`; the first failure is raised once all have stopped.
+    """:func:`write_mesh` for each ``(mesh, path)``, in one process; the ``f`` lines of OBJ files whose
+    meshes share their faces (the expressions of one individual) are made once.
 
     Parameters
     ----------
@@ -285,27 +328,20 @@ def write_meshes(jobs) -> list[Path]:
     list of Path
         The paths written, in the jobs' order.
     """
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    from .obj import face_lines
 
-    global _PENDING
     jobs = [(mesh, as_path(path, "the mesh file's path")) for mesh, path in jobs]
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    workers = min(cores, len(jobs) // PARALLEL_FILES)
-    obj = all(_format_of(path)[0] == "obj" for _, path in jobs)
-    if workers < 2 or not obj or "fork" not in multiprocessing.get_all_start_methods():
-        return [write_mesh(mesh, path) for mesh, path in jobs]
-    for mesh, _ in jobs:  # refused here, not in a worker
+    for mesh, _ in jobs:  # refused before any file is written
         if not isinstance(mesh, Mesh):
             raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
-    _PENDING = jobs
-    try:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-            list(pool.map(_write_pending, range(len(jobs))))
-    finally:
-        _PENDING = []
-    return [path for _, path in jobs]
-
+    faces = {}  # id of a shared F -> its f lines
+    out = []
+    for mesh, path in jobs:
+        text = None
+        if _format_of(path)[0] == "obj" and mesh.template is None:
+            key = (id(mesh.F), id(mesh.polygons))
+            if key not in faces:
+                faces[key] = (face_lines(_blocks(mesh, "obj")), mesh)  # the mesh kept: its id stays its own
+            text = faces[key][0]
+        out.append(write_mesh(mesh, path, text))
+    return out

@@ -393,6 +393,12 @@ class Mesh:
         ``(0, i, i + 1)`` are ``F`` in order. :func:`facexfer.read_mesh` keeps them when a file has
         faces other than triangles, and :func:`facexfer.write_mesh` writes them back (OBJ, PLY), so
         a user's quads stay quads. Everything else works on ``F``.
+    appearance : facexfer.appearance.Appearance, optional
+        Texture coordinates, normals, colours and materials (read from the file), written with every
+        expression (OBJ, glTF).
+    template : facexfer.obj.ObjTemplate, optional
+        The OBJ file the mesh was read from, without its vertex lines: an OBJ output is that file with
+        new ``v`` lines, every other line kept byte for byte.
 
     Notes
     -----
@@ -404,6 +410,8 @@ class Mesh:
     V: np.ndarray
     F: np.ndarray
     polygons: tuple | None = field(default=None, repr=False, compare=False)
+    appearance: object = field(default=None, repr=False, compare=False)
+    template: object = field(default=None, repr=False, compare=False)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -416,6 +424,10 @@ class Mesh:
         object.__setattr__(self, "F", F)
         if self.polygons is not None:
             object.__setattr__(self, "polygons", _check_polygons(self.polygons, F, len(V)))
+        if self.appearance is not None:
+            self.appearance.check(len(V), len(F))
+        if self.template is not None and len(self.template.V) != len(V):
+            raise MeshError(f"template: written for {len(self.template.V)} vertices; the mesh has {len(V)}")
 
     def __repr__(self) -> str:
         return f"Mesh(n_vertices={self.n_vertices}, n_faces={self.n_faces})"
@@ -429,12 +441,20 @@ class Mesh:
         return int(self.F.shape[0])
 
     def with_vertices(self, V) -> "Mesh":
-        """The same triangles (and polygons) with new vertex positions ((n, 3), same n)."""
-        V = np.asarray(V)
+        """The same triangles (and polygons, appearance, template) with new vertex positions ((n, 3), same
+        n); the faces are shared, not checked again."""
+        V = _as_vertices(V, "with_vertices")
         if V.shape != self.V.shape:
             raise MeshError(f"with_vertices: V must have shape {self.V.shape} like the mesh; got {V.shape}")
-        out = Mesh(V, self.F)
-        object.__setattr__(out, "polygons", self.polygons)  # checked and frozen already
+        if not np.isfinite(V).all():
+            raise MeshError(f"with_vertices: V has {int((~np.isfinite(V).all(axis=1)).sum())} vertices with NaN "
+                            f"or inf coordinates")
+        V = V.copy()
+        V.flags.writeable = False
+        out = object.__new__(Mesh)
+        for name, value in (("V", V), ("F", self.F), ("polygons", self.polygons), ("appearance", self.appearance),
+                            ("template", self.template), ("_cache", {})):
+            object.__setattr__(out, name, value)
         return out
 
     def face_normals(self) -> np.ndarray:

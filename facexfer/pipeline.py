@@ -74,59 +74,123 @@ class TransferResult:
     generic: GenericModel | None = field(default=None, repr=False)
     missing_openings: list = field(default_factory=list)
 
-    def save(self, folder: str | os.PathLike, format: str = "obj", progress=False) -> Path:
+    def save(self, folder: str | os.PathLike, format: str = "obj", progress=False, names: str = "ict",
+             unit: str = "auto", sparse: bool = False) -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,
         empty, or hold only what facexfer wrote there, else :class:`facexfer.OutputError` and nothing is
         touched).
 
-        Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology
-        and vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb``
-        (the neutral with one morph target per expression), ``landmarks.json``, and ``result.npz``
-        (fit steps, correspondence, fitted generic, and the generic's neutral, landmarks, patches and
-        expression displacements: what ``facexfer view`` and ``facexfer render`` show). ``progress``: a
-        line with the writing's time. OBJ, which meshio writes line by line, is the slowest format; its
-        files are shared among the cores (:func:`facexfer.io.write_meshes`; docs/benchmarks.md has the
-        seconds per format).
+        Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology and
+        vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb`` (the
+        neutral with one morph target per expression), ``names.json`` (each written name and the generic's
+        shapes it is made of), ``landmarks.json``, and ``result.npz`` (fit steps, correspondence, fitted
+        generic, and the generic's neutral, landmarks, patches and expression displacements: what
+        ``facexfer view`` and ``facexfer render`` show). A target read from a file keeps what the file
+        carried: an OBJ output is the target's file with new ``v`` lines (its texture coordinates,
+        normals, materials, every other line as they were), and the materials and textures it names are
+        copied beside it; the glTF carries its texture coordinates, normals, colours and textures.
+
+        Parameters
+        ----------
+        folder : str or path-like
+        format : {"obj", "ply", "stl", "off", "glb"}
+        progress : bool or Progress
+            A line with the writing's time, and what was chosen (unit, names).
+        names : {"ict", "arkit", "livelink"}
+            The expressions' names (:func:`facexfer.names.rename`): the generic's, Apple's ARKit
+            camelCase, or Live Link Face's PascalCase.
+        unit : str
+            The target's unit, for the glTF, which is in metres: ``"auto"`` (from the fitted eye width,
+            :func:`facexfer.units.resolve_unit`) or one of ``m``, ``cm``, ``mm``, ``in``.
+        sparse : bool
+            The glTF's morph targets as sparse accessors: only the vertices that move by more than
+            :data:`SPARSE_TOLERANCE` w_eye (or whose normal turns).
         """
+        import warnings
+
+        from ._files import copy_beside
         from .gltf import write_glb
+        from .names import rename
+        from .units import resolve_unit
 
         if not isinstance(format, str):
             raise FacexferError(f"format must be a string such as 'obj' or 'glb'; got {type(format).__name__}")
-        for name in self.expressions:  # each becomes a file name in the folder
-            check_expression_name(name)
         fmt = format.lower().lstrip(".")
         if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                                 f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
+        V = self.target.V
+        shapes, manifest = rename({n: X - V for n, X in self.expressions.items()}, names)
+        for name in shapes:  # each becomes a file name in the folder
+            check_expression_name(name)
+        unit_name, scale, unit_said = resolve_unit(unit, self.fit.w_eye)
         folder = as_path(folder, "the output folder")
-        files = ("" if fmt == "glb" else f"{len(self.expressions) + 1} {fmt.upper()} files, ") + "expressions.glb"
-        with as_progress(progress).stage(f"writing {files}"), atomic_folder(folder) as tmp:
+        prog = as_progress(progress)
+        files = ("" if fmt == "glb" else f"{len(shapes) + 1} {fmt.upper()} files, ") + "expressions.glb"
+        notes = []
+        with prog.stage(f"writing {files}"), atomic_folder(folder) as tmp:
             if fmt != "glb":
                 write_meshes([(self.target, tmp / f"neutral.{fmt}")] +
-                             [(self.target.with_vertices(X), tmp / f"{name}.{fmt}") for name, X in self.expressions.items()])
-            write_glb(tmp / "expressions.glb", self.target.V, self.target.F,
-                      {name: X - self.target.V for name, X in self.expressions.items()})
+                             [(self.target.with_vertices(V + D), tmp / f"{name}.{fmt}") for name, D in shapes.items()])
+                if fmt == "obj" and self.target.template is not None and self.target.appearance is not None:
+                    notes += copy_beside(self.target.appearance.files, tmp)  # the OBJ's mtllib and its images
+            extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
+                                   "names": manifest["scheme"]}}
+            write_glb(tmp / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
+                      scale=scale, sparse=SPARSE_TOLERANCE * self.fit.w_eye if sparse else None, extras=extras,
+                      notes=notes)
+            (tmp / "names.json").write_text(json.dumps(manifest, indent=1))
             R = self.landmarks.alignment.R
             info = {"landmarks": self.landmarks.as_dict(), "landmarks_first_pass": self.landmarks_first_pass.as_dict(),
                     "timings": self.timings, "expressions": list(self.expressions), "w_eye": self.fit.w_eye,
                     "w_eye_generic": self.generic.w_eye, "view": (R @ [0.0, 0.0, 1.0]).tolist(),
-                    "up": (R @ [0.0, 1.0, 0.0]).tolist()}
+                    "up": (R @ [0.0, 1.0, 0.0]).tolist(), "unit": unit_name}
             (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
-            g = self.generic
-            flat = patches(g)
-            np.savez(tmp / "result.npz", target_V=self.target.V, target_F=self.target.F,
-                     generic_V=g.neutral.V, generic_landmarks=g.landmark_positions(),
-                     generic_displacements=np.stack([g.expressions[n] - g.neutral.V for n in self.expressions]
-                                                    ).astype(np.float32) if self.expressions else np.zeros((0, 0, 3)),
-                     patch_indices=np.concatenate(flat), patch_offsets=np.cumsum([0] + [len(p) for p in flat]),
-                     deformed_V=self.deformed.V, generic_F=self.deformed.F,
-                     steps_V=np.stack([s["V"] for s in self.fit.steps]),
-                     corr_faces=self.correspondence.faces, corr_bary=self.correspondence.bary,
-                     corr_covered=self.correspondence.covered,
-                     landmarks=self.landmarks.positions, landmarks_first_pass=self.landmarks_first_pass.positions,
-                     expression_names=np.array(list(self.expressions), dtype=np.str_),
-                     expressions=np.stack(list(self.expressions.values())) if self.expressions else np.zeros((0, 0, 3)))
+            self._save_arrays(tmp / "result.npz")
+        prog.say(f"glTF in metres; the target's unit: {unit_said}")
+        if manifest["scheme"] != "ict":
+            prog.say(naming_summary(manifest))
+        for note in notes:
+            warnings.warn(f"{folder}: {note}", stacklevel=2)
         return folder
+
+    def _save_arrays(self, path: Path) -> None:
+        g = self.generic
+        flat = patches(g)
+        np.savez(path, target_V=self.target.V, target_F=self.target.F,
+                 generic_V=g.neutral.V, generic_landmarks=g.landmark_positions(),
+                 generic_displacements=np.stack([g.expressions[n] - g.neutral.V for n in self.expressions]
+                                                ).astype(np.float32) if self.expressions else np.zeros((0, 0, 3)),
+                 patch_indices=np.concatenate(flat), patch_offsets=np.cumsum([0] + [len(p) for p in flat]),
+                 deformed_V=self.deformed.V, generic_F=self.deformed.F,
+                 steps_V=np.stack([s["V"] for s in self.fit.steps]),
+                 corr_faces=self.correspondence.faces, corr_bary=self.correspondence.bary,
+                 corr_covered=self.correspondence.covered,
+                 landmarks=self.landmarks.positions, landmarks_first_pass=self.landmarks_first_pass.positions,
+                 expression_names=np.array(list(self.expressions), dtype=np.str_),
+                 expressions=np.stack(list(self.expressions.values())) if self.expressions else np.zeros((0, 0, 3)))
+
+
+#: ``save(sparse=True)``: displacements below this (in w_eye: 0.03 mm on an adult's head, finer than scanners
+#: resolve) are left out.
+SPARSE_TOLERANCE = 1e-3
+
+
+def naming_summary(manifest: dict) -> str:
+    """One sentence on a :func:`facexfer.names.rename` manifest: how many ARKit shapes, what is missing, what
+    is not ARKit's."""
+    from .names import ARKIT
+
+    made = len(ARKIT) - len(manifest["missing"])
+    combined = [f"{k} = {' + '.join(v)}" for k, v in manifest["names"].items() if len(v) > 1]
+    parts = [f"names: {manifest['scheme']}, {made} of ARKit's {len(ARKIT)} shapes"]
+    if manifest["missing"]:
+        parts.append(f"the generic has no {', '.join(manifest['missing'])}")
+    if combined:
+        parts.append(f"summed from halves: {'; '.join(combined)}")
+    if manifest["not_arkit"]:
+        parts.append(f"not ARKit shapes, kept under the generic's names: {', '.join(manifest['not_arkit'])}")
+    return "; ".join(parts)
 
 
 def precompute(generic: GenericModel) -> bool:

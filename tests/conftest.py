@@ -69,3 +69,53 @@ def grid():
     from facexfer import Mesh
 
     return Mesh(*grid_mesh())
+
+
+def checker_png(path, size: int = 256, cells: int = 8):
+    """A colourful checker texture (each cell its own colour), written as PNG with Pillow."""
+    from PIL import Image
+
+    y, x = np.mgrid[0:size, 0:size] * cells // size
+    rgb = np.stack([(x * 37 + 40) % 256, (y * 59 + 90) % 256, ((x + y) % 2) * 200 + 30], axis=-1).astype(np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rgb).save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def textured_head(ict_dir, tmp_path_factory):
+    """A game head as users bring one: the ICT skin in millimetres, as quads with the model's own texture
+    coordinates (UV seams included), a normal per vertex (``f v/vt/vn``), an MTL with a texture image."""
+    import gzip
+
+    from facexfer.mesh import vertex_normals
+
+    text = gzip.decompress((ict_dir / "FaceXModel" / "generic_neutral_mesh.obj.gz").read_bytes()).decode()
+    skin = 11248
+    verts, uvs, faces = [], [], []
+    for line in text.splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "v" and len(verts) < skin:
+            verts.append([10.0 * float(p) for p in parts[1:4]])
+        elif parts[0] == "vt":
+            uvs.append(line)
+        elif parts[0] == "f":
+            corners = [tuple(int(i) for i in c.split("/")[:2]) for c in parts[1:]]
+            if all(v <= skin for v, _ in corners):
+                faces.append(corners)
+    V = np.array(verts)
+    tri = np.array([[f[0][0], f[i][0], f[i + 1][0]] for f in faces for i in range(1, len(f) - 1)]) - 1
+    N = vertex_normals(V, tri)
+    folder = tmp_path_factory.mktemp("textured")
+    lines = ["# a textured head for facexfer's tests", "mtllib head.mtl", "o head"]
+    lines += [f"v {x!r} {y!r} {z!r}" for x, y, z in V.tolist()]
+    lines += uvs
+    lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in N.tolist()]
+    lines += ["usemtl skin", "s 1"]
+    lines += ["f " + " ".join(f"{v}/{t}/{v}" for v, t in f) for f in faces]
+    (folder / "head.obj").write_text("\n".join(lines) + "\n")
+    (folder / "head.mtl").write_text("newmtl skin\nKd 0.9 0.8 0.7\nmap_Kd textures/skin.png\n")
+    checker_png(folder / "textures" / "skin.png")
+    return folder / "head.obj"

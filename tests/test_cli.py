@@ -61,7 +61,7 @@ def test_transfer_command(ict_dir, ict_generic, tmp_path, capsys):
     assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "jawOpen,eyeBlink_L",
                  "--format", "ply"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "expressions.glb", "eyeBlink_L.ply", "jawOpen.ply",
-                                                      "landmarks.json", "neutral.ply", "result.npz"]
+                                                      "landmarks.json", "names.json", "neutral.ply", "result.npz"]
     err = capsys.readouterr().err
     for stage in ("landmarks (first pass)", "fit", "deformation transfer (2 expressions)", "interpolation"):
         assert f"[facexfer] {stage}:" in err
@@ -137,8 +137,8 @@ def test_sigterm_while_writing_leaves_nothing_half_written(ict_generic, tmp_path
     target = write_mesh(ict_generic.neutral, tmp_path / "me.obj")
     written = []
 
-    def write_then_terminated(mesh, path):  # the signal arrives after the second file, as `kill` would send it
-        written.append(write_mesh(mesh, path))
+    def write_then_terminated(mesh, path, *rest):  # the signal arrives after the second file, as `kill` sends it
+        written.append(write_mesh(mesh, path, *rest))
         if len(written) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
 

@@ -42,7 +42,9 @@ def test_a_model_built_from_files_is_the_model_they_were_written_from(ict_generi
     built = build_generic(neutral, folder, lm)
     assert np.array_equal(built.neutral.V, g.neutral.V) and np.array_equal(built.neutral.F, g.neutral.F)
     assert built.expression_names == sorted(names)  # a folder is taken in name order
-    assert all(np.array_equal(built.expressions[n], g.expressions[n]) for n in names)
+    # OBJ keeps twelve significant digits (facexfer.obj.SIGNIFICANT)
+    assert all(np.abs(built.expressions[n] - g.expressions[n]).max() <= 1e-11 * np.abs(g.neutral.V).max()
+               for n in names)
     assert built.landmark_names == g.landmark_names
     assert np.array_equal(built.landmark_positions(), g.landmark_positions()) and built.w_eye == g.w_eye
     # a list of files is taken in its order; the neutral's own file in the folder is not an expression

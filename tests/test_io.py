@@ -6,7 +6,7 @@ import pytest
 from facexfer import Mesh, MeshError, MeshFileError, OutputError, read_mesh, write_mesh
 
 
-@pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".obj.gz", ".ply.gz", ".off.gz"])
+@pytest.mark.parametrize("suffix", [".ply", ".off", ".ply.gz", ".off.gz"])
 def test_round_trip_is_bit_exact(grid, tmp_path, suffix):
     path = write_mesh(grid, tmp_path / f"m{suffix}")
     back = read_mesh(path)
@@ -22,9 +22,26 @@ def test_stl_round_trip_keeps_triangles_in_float32(grid, tmp_path, suffix):
     assert np.allclose(back.V[back.F], grid.V[grid.F].astype(np.float32), atol=0, rtol=1e-7)
 
 
+@pytest.mark.parametrize("suffix", [".obj", ".obj.gz"])
+def test_obj_round_trip_keeps_twelve_significant_digits_and_then_every_bit(grid, tmp_path, suffix):
+    from facexfer.obj import SIGNIFICANT, format_decimals
+
+    path = write_mesh(grid, tmp_path / f"m{suffix}")
+    back = read_mesh(path)
+    d = format_decimals(grid.V)
+    assert SIGNIFICANT == 12 and d == 11  # the grid's largest coordinate is about 1
+    assert np.abs(back.V - grid.V).max() <= 0.5 * 10.0 ** -d * (1 + 1e-9)
+    assert np.abs(back.V - grid.V).max() > 0  # the grid's coordinates have more digits than that
+    assert np.array_equal(back.F, grid.F) and back.V.dtype == np.float64 and back.F.dtype == np.int64
+    # a mesh read from an OBJ is written back as its file was, bit for bit
+    again = write_mesh(back, tmp_path / f"again{suffix}")
+    unpack = gzip.decompress if suffix.endswith(".gz") else (lambda b: b)
+    assert unpack(again.read_bytes()) == unpack(path.read_bytes())
+
+
 def test_gzip_file_is_really_compressed(grid, tmp_path):
     path = write_mesh(grid, tmp_path / "m.obj.gz")
-    assert gzip.decompress(path.read_bytes()).startswith(b"# Created by meshio")
+    assert gzip.decompress(path.read_bytes()).startswith(b"v ")
 
 
 def test_polygons_are_fan_triangulated(tmp_path):
@@ -147,6 +164,8 @@ def test_write_unknown_format(grid, tmp_path):
 def test_failed_write_leaves_nothing_and_keeps_old_file(grid, tmp_path, monkeypatch):
     import meshio
 
+    import facexfer.io as fio
+
     path = tmp_path / "out.obj"
     path.write_text("old contents")
 
@@ -155,7 +174,8 @@ def test_failed_write_leaves_nothing_and_keeps_old_file(grid, tmp_path, monkeypa
             f.write("v 0 0")  # half a file, then failure
         raise OSError("disk full")
     monkeypatch.setattr(meshio, "write", broken)
-    for target in (path, tmp_path / "new.obj", tmp_path / "new.ply.gz"):
+    monkeypatch.setattr(fio.Path, "write_bytes", lambda self, data: broken(self))
+    for target in (path, tmp_path / "new.obj", tmp_path / "new.obj.gz", tmp_path / "new.ply.gz", tmp_path / "new.ply"):
         with pytest.raises(OSError, match="disk full"):
             write_mesh(grid, target)
     assert path.read_text() == "old contents"
@@ -217,8 +237,8 @@ def test_a_byte_order_mark_keeps_every_vertex(grid, tmp_path, suffix):
         text = b"".join(ln for ln in text.splitlines(True) if not ln.startswith(b"#"))  # a vertex line first
     text = b"\xef\xbb\xbf" + text
     marked.write_bytes(gzip.compress(text) if suffix.endswith(".gz") else text)
-    m = read_mesh(marked)
-    assert np.array_equal(m.V, grid.V) and np.array_equal(m.F, grid.F)
+    m, want = read_mesh(marked), read_mesh(plain)
+    assert np.array_equal(m.V, want.V) and np.array_equal(m.F, want.F) and m.n_vertices == grid.n_vertices
 
 
 def test_a_folder_is_said_to_be_one_whatever_its_name(tmp_path):
@@ -268,32 +288,23 @@ def test_a_vertex_of_two_coordinates_is_named_by_its_line(tmp_path):
         read_mesh(path)
 
 
-def test_many_obj_files_are_written_in_processes_and_come_out_the_same(grid, tmp_path, monkeypatch):
-    import concurrent.futures
-
+def test_many_obj_files_share_their_face_lines_and_come_out_as_one_at_a_time(grid, tmp_path, monkeypatch):
     import facexfer.io as fio
+    import facexfer.obj as fobj
 
-    monkeypatch.setattr(fio.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)  # two cores, whatever runs this
-    started = []
-    real = concurrent.futures.ProcessPoolExecutor
-
-    def counted(*args, **kwargs):
-        started.append(args[0] if args else kwargs.get("max_workers"))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", counted)
-    meshes = [grid.with_vertices(grid.V + k) for k in range(2 * fio.PARALLEL_FILES)]
-    paths = fio.write_meshes([(m, tmp_path / "par" / f"{k}.obj") for k, m in enumerate(meshes)])
-    assert started == [2] and paths == [tmp_path / "par" / f"{k}.obj" for k in range(len(meshes))]
+    made = []
+    real = fobj.face_lines
+    monkeypatch.setattr(fobj, "face_lines", lambda blocks: made.append(1) or real(blocks))
+    meshes = [grid.with_vertices(grid.V + k) for k in range(12)]
+    paths = fio.write_meshes([(m, tmp_path / "many" / f"{k}.obj") for k, m in enumerate(meshes)])
+    assert paths == [tmp_path / "many" / f"{k}.obj" for k in range(len(meshes))]
+    assert len(made) == 1  # one topology: its f lines made once
     for k, m in enumerate(meshes):  # the same bytes as one at a time
-        one = write_mesh(m, tmp_path / "one" / f"{k}.obj")
-        assert paths[k].read_bytes().splitlines()[1:] == one.read_bytes().splitlines()[1:]  # line 1: meshio's date
-    # a failure in a worker reaches the caller, named; PLY (numpy-fast) is written here, not in processes
+        assert paths[k].read_bytes() == write_mesh(m, tmp_path / "one" / f"{k}.obj").read_bytes()
+    # a failure reaches the caller, named; nothing is written before a bad job is refused
     (tmp_path / "file").write_text("x")
     with pytest.raises(OutputError, match=r"file is a file, not a folder"):
         fio.write_meshes([(m, tmp_path / "file" / f"{k}.obj") for k, m in enumerate(meshes)])
-    assert started == [2, 2]
-    fio.write_meshes([(m, tmp_path / "ply" / f"{k}.ply") for k, m in enumerate(meshes)])
-    assert started == [2, 2] and len(list((tmp_path / "ply").iterdir())) == len(meshes)
     with pytest.raises(TypeError, match="expects a facexfer.Mesh"):
-        fio.write_meshes([(grid.V, tmp_path / "x" / f"{k}.obj") for k in range(len(meshes))])
+        fio.write_meshes([(meshes[0], tmp_path / "x" / "0.obj"), (grid.V, tmp_path / "x" / "1.obj")])
+    assert not (tmp_path / "x").exists()

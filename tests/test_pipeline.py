@@ -116,14 +116,17 @@ def test_save_writes_every_output_atomically(ict_generic, tmp_path, monkeypatch)
     r = facexfer.transfer(g, g.neutral, expressions=["jawOpen", "mouthClose"], landmarks=g.landmark_positions())
     out = r.save(tmp_path / "out")
     assert sorted(p.name for p in out.iterdir()) == [MARKER, "expressions.glb", "jawOpen.obj", "landmarks.json",
-                                                      "mouthClose.obj", "neutral.obj", "result.npz"]
+                                                      "mouthClose.obj", "names.json", "neutral.obj", "result.npz"]
     jaw = facexfer.read_mesh(out / "jawOpen.obj")
-    assert np.array_equal(jaw.V, r.expressions["jawOpen"]) and np.array_equal(jaw.F, g.neutral.F)
+    assert np.abs(jaw.V - r.expressions["jawOpen"]).max() <= 1e-11 * np.abs(jaw.V).max()  # twelve digits
+    assert np.array_equal(jaw.F, g.neutral.F)
     glb = read_glb(out / "expressions.glb")
-    assert np.allclose(glb["positions"], g.neutral.V.astype(np.float32))
+    cm = 0.01  # the ICT model is in centimetres (found from its eye width), glTF in metres
+    assert np.allclose(glb["positions"], g.neutral.V * cm, rtol=1e-6, atol=1e-8)
     assert np.array_equal(glb["indices"], g.neutral.F)
     assert list(glb["targets"]) == ["jawOpen", "mouthClose"]
-    assert np.allclose(glb["targets"]["jawOpen"], (r.expressions["jawOpen"] - g.neutral.V).astype(np.float32), atol=1e-6)
+    assert np.allclose(glb["targets"]["jawOpen"], (r.expressions["jawOpen"] - g.neutral.V) * cm, rtol=1e-6, atol=1e-8)
+    assert glb["json"]["asset"]["extras"]["facexfer"]["unit"] == "cm"
     info = json.loads((out / "landmarks.json").read_text())
     assert info["landmarks"]["names"] == g.landmark_names and len(info["landmarks"]["positions"]) == 20
 
@@ -195,7 +198,9 @@ def test_save_says_how_long_writing_took(ict_generic, tmp_path, capsys):
     r.save(tmp_path / "quiet")
     assert capsys.readouterr().err == ""  # quiet by default
     r.save(tmp_path / "said", progress=True)
-    assert re.fullmatch(r"\[facexfer\] writing 2 OBJ files, expressions.glb: \d+\.\d\d s\n", capsys.readouterr().err)
+    assert re.fullmatch(r"\[facexfer\] writing 2 OBJ files, expressions.glb: \d+\.\d\d s\n"
+                        r"\[facexfer\] glTF in metres; the target's unit: cm, from its eye width \(2.68 cm\)\n",
+                        capsys.readouterr().err)
     r.save(tmp_path / "glb", format="glb", progress=True)
     assert capsys.readouterr().err.startswith("[facexfer] writing expressions.glb: ")
 
@@ -303,5 +308,5 @@ def test_a_quad_targets_expressions_come_back_in_its_quads(ict_generic, tmp_path
     r = facexfer.transfer(g, quads, expressions=["jawOpen"], landmarks=g.landmark_positions())
     out = r.save(tmp_path / "out")
     jaw = facexfer.read_mesh(out / "jawOpen.obj")
-    assert np.array_equal(jaw.V, r.expressions["jawOpen"]) and np.array_equal(jaw.F, F)
+    assert np.abs(jaw.V - r.expressions["jawOpen"]).max() <= 1e-11 * np.abs(jaw.V).max() and np.array_equal(jaw.F, F)
     assert len(jaw.polygons) == len(runs) and all(np.array_equal(a, b) for a, b in zip(jaw.polygons, quads.polygons))

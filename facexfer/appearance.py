@@ -1,0 +1,91 @@
+"""What a face mesh looks like beyond its shape: texture coordinates, normals, vertex colours, materials.
+
+Read from the user's file (:func:`facexfer.read_mesh`) and carried by every expression, so that the outputs
+are the asset the user brought, moved: an OBJ keeps its ``vt``/``vn`` lines and ``f v/vt/vn`` corners, and
+the glTF carries ``TEXCOORD_0``, the normals, the colours and the base-colour texture. A vertex split at a
+UV seam is one position vertex with two texture corners, so both sides move as one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Appearance", "Material"]
+
+
+@dataclass(frozen=True)
+class Material:
+    """A material: its name, base colour (linear RGB, each 0 to 1) and base-colour texture image (an
+    absolute path, None if it has none)."""
+
+    name: str
+    color: tuple = (1.0, 1.0, 1.0)
+    texture: Path | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Appearance:
+    """Surface attributes of a mesh, by corner where a file gives them by corner.
+
+    Attributes
+    ----------
+    uv : (t, 2) ndarray of float64 or None
+        Texture coordinates, OBJ's convention (v up, origin at the image's lower left).
+    corner_uv : (m, 3) ndarray of int64 or None
+        Each triangle corner's row of ``uv``, aligned with the mesh's ``F``; -1 where a corner has none.
+    normals : (k, 3) ndarray of float64 or None
+        Normals as the file has them.
+    corner_normal : (m, 3) ndarray of int64 or None
+        Each triangle corner's row of ``normals``; -1 where a corner has none.
+    colors : (n, 3) ndarray of float64 or None
+        A colour per vertex, each channel 0 to 1.
+    materials : tuple of Material
+        The materials the faces use.
+    face_material : (m,) ndarray of int64 or None
+        Each triangle's index into ``materials`` (-1: none).
+    files : tuple of (Path, Path)
+        Files the mesh's own file refers to (an OBJ's ``mtllib`` and the images its materials name), as
+        (absolute path, path relative to the mesh file's folder), to copy beside an output that names them.
+    """
+
+    uv: np.ndarray | None = None
+    corner_uv: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    corner_normal: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    materials: tuple = ()
+    face_material: np.ndarray | None = None
+    files: tuple = ()
+
+    def check(self, n_vertices: int, n_faces: int, source: str | None = None) -> None:
+        """Raise MeshError unless the arrays fit a mesh of ``n_vertices`` and ``n_faces`` triangles."""
+        from .errors import MeshError
+
+        def fail(what):
+            raise MeshError(f"{source + ': ' if source else ''}appearance: {what}")
+
+        for name, table, corners, width in (("uv", self.uv, self.corner_uv, 2),
+                                            ("normals", self.normals, self.corner_normal, 3)):
+            if (table is None) != (corners is None):
+                fail(f"{name} and corner_{'uv' if name == 'uv' else 'normal'} go together; got one of them")
+            if table is None:
+                continue
+            if table.ndim != 2 or table.shape[1] != width or not np.isfinite(table).all():
+                fail(f"{name} must be a finite ({'t' if width == 2 else 'k'}, {width}) array; got shape "
+                     f"{table.shape}")
+            if corners.shape != (n_faces, 3) or corners.min(initial=0) < -1 or corners.max(initial=-1) >= len(table):
+                fail(f"corner indices into {name} must be ({n_faces}, 3) in -1..{len(table) - 1}; got shape "
+                     f"{corners.shape}")
+        if self.colors is not None and self.colors.shape != (n_vertices, 3):
+            fail(f"colors must be ({n_vertices}, 3), one per vertex; got {self.colors.shape}")
+        if self.face_material is not None and (self.face_material.shape != (n_faces,) or
+                                               self.face_material.max(initial=-1) >= len(self.materials)):
+            fail(f"face_material must be ({n_faces},) indices into the {len(self.materials)} materials")
+
+    @property
+    def texture(self) -> Path | None:
+        """The first material's texture image that exists, or None."""
+        return next((m.texture for m in self.materials if m.texture is not None and m.texture.is_file()), None)

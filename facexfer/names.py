@@ -1,0 +1,98 @@
+"""Expression names as users' tools expect them: ARKit's, Live Link Face's, or the generic's own.
+
+The ICT model names its shapes ARKit-style with ``_L``/``_R`` for the face's own left and right
+(``eyeBlink_L`` moves the lids on the face's +x side, which is the face's left: checked on the model in
+``tests/test_names.py``), as ARKit's ``eyeBlinkLeft`` does. ARKit has one ``browInnerUp`` and one
+``cheekPuff`` where the ICT model has a left and a right half: those are written as the sum of the halves'
+displacements, and the halves are kept under the generic's names (they are not ARKit shapes). ARKit's
+``tongueOut`` has no ICT shape: it is reported missing, never made up.
+"""
+
+from __future__ import annotations
+
+__all__ = ["ARKIT", "SCHEMES", "rename", "arkit_name"]
+
+#: Apple's 52 ARKit blend shape locations, in the order Apple lists them.
+ARKIT = (
+    "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",
+    "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight",
+    "eyeSquintRight", "eyeWideRight", "jawForward", "jawLeft", "jawRight", "jawOpen", "mouthClose", "mouthFunnel",
+    "mouthPucker", "mouthLeft", "mouthRight", "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft",
+    "mouthFrownRight", "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft", "mouthStretchRight",
+    "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper", "mouthPressLeft", "mouthPressRight",
+    "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft", "mouthUpperUpRight", "browDownLeft",
+    "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight", "cheekPuff", "cheekSquintLeft",
+    "cheekSquintRight", "noseSneerLeft", "noseSneerRight", "tongueOut",
+)
+
+#: The naming schemes: the generic's own, ARKit's camelCase, Live Link Face's PascalCase.
+SCHEMES = ("ict", "arkit", "livelink")
+
+
+def arkit_name(name: str) -> str | None:
+    """The ARKit name of a generic's shape named ICT-style (``eyeBlink_L`` -> ``eyeBlinkLeft``), or None."""
+    for suffix, side in (("_L", "Left"), ("_R", "Right")):
+        if name.endswith(suffix):
+            name = name[: -len(suffix)] + side
+            break
+    return name if name in ARKIT else None
+
+
+def _spelled(arkit: str, scheme: str) -> str:
+    return arkit[0].upper() + arkit[1:] if scheme == "livelink" else arkit
+
+
+def rename(displacements: dict, scheme: str = "ict") -> tuple[dict, dict]:
+    """The shapes under ``scheme``'s names, and a manifest of what was done.
+
+    Parameters
+    ----------
+    displacements : dict of str -> (n, 3) ndarray
+        Each shape's displacement, under the generic's names.
+    scheme : {"ict", "arkit", "livelink"}
+        ``ict``: the generic's names, as they are. ``arkit``: Apple's camelCase (``eyeBlinkLeft``).
+        ``livelink``: the same in PascalCase, as Live Link Face writes them (``EyeBlinkLeft``).
+
+    Returns
+    -------
+    shapes : dict of str -> (n, 3) ndarray
+        ARKit's shapes first, in Apple's order, then the shapes that have no ARKit name under the generic's.
+    manifest : dict
+        ``scheme``; ``names``: each written name -> the generic's shapes it is made of (one, or the halves
+        summed); ``not_arkit``: the generic's shapes with no ARKit name (kept under their own);
+        ``missing``: ARKit shapes the generic cannot make (empty for ``ict``).
+    """
+    from .errors import FacexferError
+
+    if scheme not in SCHEMES:
+        raise FacexferError(f"unknown expression naming {scheme!r}; expected one of {', '.join(SCHEMES)}")
+    if scheme == "ict":
+        return dict(displacements), {"scheme": "ict", "names": {k: [k] for k in displacements}, "not_arkit": [],
+                                     "missing": []}
+    import numpy as np
+
+    sources = {}  # ARKit name -> the generic's shapes it comes from (a second one of the same name is not used)
+    for name in displacements:
+        a = arkit_name(name)
+        if a is not None and a not in sources:
+            sources[a] = [name]
+    for a in ARKIT:  # a shape ARKit has once that the generic has in halves: their sum
+        halves = [f"{a}_L", f"{a}_R"]
+        if a not in sources and all(h in displacements for h in halves):
+            sources[a] = halves
+    used = {name for names in sources.values() if len(names) == 1 for name in names}
+    shapes, names = {}, {}
+    for a in ARKIT:
+        if a in sources:
+            written = _spelled(a, scheme)
+            parts = sources[a]
+            shapes[written] = displacements[parts[0]] if len(parts) == 1 else np.sum([displacements[p] for p in parts],
+                                                                                     axis=0)
+            names[written] = list(parts)
+    not_arkit = [n for n in displacements if n not in used]
+    for n in not_arkit:
+        written = n if n not in shapes else f"{n}_generic"  # a second shape of an ARKit name: not hidden by it
+        shapes[written] = displacements[n]
+        names[written] = [n]
+    return shapes, {"scheme": scheme, "names": names, "not_arkit": not_arkit,
+                    "missing": [_spelled(a, scheme) for a in ARKIT if a not in sources]}

@@ -1,0 +1,171 @@
+"""The outputs as the tools users load them in see them: a textured game head (quads, UV seams, normals, an
+MTL with a texture) comes back with its texture coordinates, normals and texture in every output, the glTF in
+metres with ARKit names, passing the Khronos validator, loading in three.js and in Blender."""
+
+import json
+
+import numpy as np
+import pytest
+
+import facexfer
+from facexfer.gltf import read_glb
+from facexfer.names import ARKIT
+from tools import assert_valid_glb, blender_import, three_view
+
+
+@pytest.fixture(scope="module")
+def textured_result(ict_generic, textured_head):
+    return facexfer.transfer(ict_generic, textured_head)
+
+
+@pytest.fixture(scope="module")
+def saved(textured_result, tmp_path_factory):
+    out = tmp_path_factory.mktemp("saved") / "head"
+    return textured_result.save(out, names="arkit")
+
+
+def _lines(path):
+    return path.read_bytes().splitlines(True)
+
+
+def test_obj_outputs_differ_from_the_input_only_in_v_lines(saved, textured_head):
+    source = _lines(textured_head)
+    assert (saved / "neutral.obj").read_bytes() == textured_head.read_bytes()
+    objs = sorted(saved.glob("*.obj"))
+    assert len(objs) == 51 + 4 + 1  # ARKit's shapes but tongueOut, the four halves, the neutral
+    other = [i for i, ln in enumerate(source) if not ln.startswith(b"v ")]
+    vertex = sorted(set(range(len(source))) - set(other))
+    for path in objs:
+        lines = _lines(path)
+        assert len(lines) == len(source), path.name
+        assert [lines[i] for i in other] == [source[i] for i in other], path.name
+        assert all(lines[i].startswith(b"v ") for i in vertex), path.name
+    jaw = [a != b for a, b in zip(_lines(saved / "jawOpen.obj"), source)]
+    assert sum(jaw) > 1000  # the jaw's vertices moved
+    # the material and its texture are beside them, as the input had them
+    for rel in ("head.mtl", "textures/skin.png"):
+        assert (saved / rel).read_bytes() == (textured_head.parent / rel).read_bytes()
+
+
+def test_obj_outputs_read_back_as_the_expressions_with_their_appearance(saved, textured_result):
+    r = textured_result
+    back = facexfer.read_mesh(saved / "jawOpen.obj")
+    assert np.abs(back.V - r.expressions["jawOpen"]).max() <= 1e-11 * np.abs(back.V).max()
+    a, b = r.target.appearance, back.appearance
+    assert np.array_equal(a.corner_uv, b.corner_uv) and np.array_equal(a.uv, b.uv)
+    assert np.array_equal(a.corner_normal, b.corner_normal) and b.texture is not None
+    summed = facexfer.read_mesh(saved / "browInnerUp.obj").V - r.target.V
+    halves = sum(r.expressions[n] - r.target.V for n in ("browInnerUp_L", "browInnerUp_R"))
+    assert np.abs(summed - halves).max() <= 1e-10 * np.abs(r.target.V).max()
+
+
+def test_the_glb_carries_texture_coordinates_normals_and_the_texture(saved, textured_result, textured_head):
+    r = textured_result
+    g = read_glb(saved / "expressions.glb")
+    doc = g["json"]
+    assert doc["asset"]["extras"]["facexfer"]["unit"] == "mm"  # the head is in millimetres: found
+    a = r.target.appearance
+    # every corner of the input is a glTF vertex with its position (in metres) and texture coordinate
+    k = len(g["positions"])
+    assert r.target.n_vertices < k <= r.target.n_vertices + len(a.uv)  # vertices split at UV seams
+    corner_pos = (r.target.V[r.target.F] * 0.001).reshape(-1, 3)
+    corner_uv = a.uv[a.corner_uv].reshape(-1, 2) * [1, -1] + [0, 1]  # glTF's v runs down from the top
+    tri = g["indices"].reshape(-1)
+    assert np.allclose(g["positions"][tri], corner_pos, atol=1e-7)
+    assert np.allclose(g["texcoords"][tri], corner_uv, atol=1e-6)
+    assert np.allclose(np.linalg.norm(g["normals"], axis=1), 1, atol=1e-6)
+    assert np.allclose(g["normals"][tri], (a.normals[a.corner_normal].reshape(-1, 3)
+                                            / np.linalg.norm(a.normals[a.corner_normal].reshape(-1, 3), axis=1)[:, None]),
+                       atol=1e-5)
+    assert g["images"] == [(textured_head.parent / "textures" / "skin.png").read_bytes()]
+    material = doc["materials"][doc["meshes"][0]["primitives"][0]["material"]]
+    assert material["name"] == "skin" and material["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    assert doc["meshes"][0]["weights"] == [0.0] * len(g["targets"])
+    assert doc["meshes"][0]["primitives"][0]["extras"]["targetNames"] == list(g["targets"])
+    # each target: the displacement in metres and the change of the normals
+    D = (r.expressions["jawOpen"] - r.target.V) * 0.001
+    assert np.allclose(g["targets"]["jawOpen"][tri], D[r.target.F].reshape(-1, 3), atol=1e-8)
+    assert np.abs(g["target_normals"]["jawOpen"]).max() > 0.1  # the opened jaw turns normals
+
+
+def test_vertices_split_at_a_seam_move_as_one(saved):
+    g = read_glb(saved / "expressions.glb")
+    P = g["positions"]
+    _, first, inverse = np.unique(P, axis=0, return_index=True, return_inverse=True)
+    split = first[inverse.ravel()] != np.arange(len(P))
+    assert split.sum() > 300  # the ICT layout has seams
+    for name, D in g["targets"].items():
+        assert np.array_equal(D[split], D[first[inverse.ravel()]][split]), name
+
+
+def test_every_glb_passes_the_khronos_validator(saved, textured_result, tmp_path):
+    sparse = textured_result.save(tmp_path / "sparse", format="glb", sparse=True)
+    plain = facexfer.transfer(textured_result.generic, facexfer.Mesh(textured_result.target.V, textured_result.target.F),
+                              expressions=["jawOpen"], landmarks=textured_result.landmarks.positions)
+    untextured = plain.save(tmp_path / "plain", format="glb")
+    assert_valid_glb(saved / "expressions.glb", sparse / "expressions.glb", untextured / "expressions.glb")
+
+
+def test_sparse_targets_are_smaller_and_within_their_tolerance(saved, textured_result, tmp_path):
+    from facexfer.pipeline import SPARSE_TOLERANCE
+
+    out = textured_result.save(tmp_path / "sparse", format="glb", sparse=True, names="arkit")
+    dense, sparse = read_glb(saved / "expressions.glb"), read_glb(out / "expressions.glb")
+    size = (saved / "expressions.glb").stat().st_size / (out / "expressions.glb").stat().st_size
+    assert size >= 2.0, size
+    tol = SPARSE_TOLERANCE * textured_result.fit.w_eye * 0.001  # in metres, as the file is
+    for name in dense["targets"]:
+        err = np.linalg.norm(dense["targets"][name] - sparse["targets"][name], axis=1).max()
+        assert err <= tol * (1 + 1e-4), name
+
+
+def test_arkit_and_livelink_names_against_apples_list(saved, textured_result, tmp_path):
+    manifest = json.loads((saved / "names.json").read_text())
+    written = list(read_glb(saved / "expressions.glb")["targets"])
+    assert [n for n in ARKIT if n not in written] == ["tongueOut"] and manifest["missing"] == ["tongueOut"]
+    assert manifest["names"]["browInnerUp"] == ["browInnerUp_L", "browInnerUp_R"]
+    live = textured_result.save(tmp_path / "live", format="glb", names="livelink")
+    names = list(read_glb(live / "expressions.glb")["targets"])
+    pascal = [a[0].upper() + a[1:] for a in ARKIT]
+    assert [n for n in pascal if n not in names] == ["TongueOut"] and "EyeBlinkLeft" in names and "JawOpen" in names
+
+
+def test_the_unit_is_found_or_given(textured_result, tmp_path):
+    from facexfer.units import resolve_unit
+
+    out = textured_result.save(tmp_path / "cm", format="glb", unit="cm")
+    g = read_glb(out / "expressions.glb")
+    assert np.allclose(g["positions"].max(axis=0), textured_result.target.V.max(axis=0) * 0.01, rtol=1e-5)
+    assert resolve_unit("auto", 0.03)[0] == "m" and resolve_unit("auto", 1.1)[0] == "in"
+    assert resolve_unit("auto", 30.0)[0] == "mm" and resolve_unit("auto", 2.9)[0] == "cm"
+    unit, scale, said = resolve_unit("auto", 300.0)  # a giant or a toy: no human unit, written as it is
+    assert unit is None and scale == 1.0 and "--unit" in said
+    with pytest.raises(facexfer.FacexferError, match=r"unknown unit 'ft'; expected auto or one of m, cm, mm, in"):
+        resolve_unit("ft", 1.0)
+
+
+def test_three_js_lists_the_names_shows_the_texture_and_opens_the_jaw(saved):
+    seen = three_view(saved / "expressions.glb", target="jawOpen")
+    assert seen["names"] == list(read_glb(saved / "expressions.glb")["targets"])
+    assert seen["textured"] and seen["hasUv"] and seen["hasNormal"]
+    assert 0.15 < seen["size"][1] < 0.6  # metres: a head and neck, not a building
+    rest, jaw = seen["shots"]["rest"].astype(int), seen["shots"]["target"].astype(int)
+    face = rest.sum(axis=2) > 30
+    assert face.mean() > 0.1  # the head fills the picture
+    colours = {tuple(c) for c in (rest[face] // 32).tolist()}
+    assert len(colours) > 20  # the checker's colours, not one shaded grey
+    changed = np.abs(jaw - rest).sum(axis=2) > 60
+    rows = np.flatnonzero(changed.any(axis=1))
+    assert changed.sum() > 200 and rows.mean() > np.flatnonzero(face.any(axis=1)).mean()  # the lower face moved
+
+
+def test_blender_imports_shape_keys_uvs_and_material(saved):
+    got = blender_import(saved / "expressions.glb", key="jawOpen")
+    g = read_glb(saved / "expressions.glb")
+    assert got["meshes"] == 1 and got["shape_keys"] == ["Basis", *g["targets"]]
+    assert got["uv_layers"] and got["materials"] == ["skin"] and got["images"]
+    D = np.array(got["displacement"])
+    assert D.shape == g["targets"]["jawOpen"].shape
+    # Blender is Z up: its (x, y, z) is glTF's (x, -z, y)
+    want = g["targets"]["jawOpen"][:, [0, 2, 1]] * [1, -1, 1]
+    assert np.abs(D - want).max() < 1e-6

@@ -1,0 +1,158 @@
+"""The real tools users load facexfer's files in, driven from the tests: the Khronos glTF validator (npm),
+three.js in headless Chromium (Debian's package), and Blender (the ``bpy`` wheel).
+
+``./run.sh test`` installs them. Without one, its tests are skipped locally and fail on CI (``CI`` set).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+JS = Path(__file__).resolve().parent / "js"
+
+
+def require(ok: bool, what: str) -> None:
+    if ok:
+        return
+    message = f"{what} is not installed here (./run.sh test installs it)"
+    if os.environ.get("CI"):
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+def validate_glb(*paths) -> list[dict]:
+    """The Khronos glTF validator's report (numErrors, numWarnings, messages ...) for each file."""
+    require(shutil.which("node") is not None and (JS / "node_modules" / "gltf-validator").is_dir(),
+            "the Khronos glTF validator (node and tests/js/node_modules)")
+    out = subprocess.run(["node", str(JS / "validate.mjs"), *map(str, paths)], capture_output=True, text=True,
+                         timeout=300, check=True)
+    return json.loads(out.stdout)
+
+
+def assert_valid_glb(*paths) -> None:
+    """0 errors and 0 warnings from the Khronos validator on every file."""
+    for report in validate_glb(*paths):
+        assert report["numErrors"] == 0 and report["numWarnings"] == 0, (report["path"], report["messages"][:5])
+
+
+def chromium() -> str | None:
+    return next((p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and Path(p).exists()), None)
+
+
+def three_view(glb: Path, target: str | None = None, view=(0.0, 0.0, 1.0), timeout: float = 120.0) -> dict:
+    """Load ``glb`` with three.js's GLTFLoader in headless Chromium, render it at rest and with morph target
+    ``target`` at 1; returns the morph target names, whether a texture and uvs are used, and the pictures
+    (``rest``, ``target``) as (256, 256, 3) uint8 arrays."""
+    from PIL import Image
+
+    browser = chromium()
+    require(browser is not None and (JS / "node_modules" / "three").is_dir(),
+            "headless Chromium (Debian's chromium) and three.js (tests/js/node_modules)")
+    got = {}
+    done = threading.Event()
+    with tempfile.TemporaryDirectory(prefix="facexfer-three-") as tmp:
+        root = Path(tmp)
+        os.symlink(JS / "node_modules", root / "node_modules")
+        shutil.copy(JS / "view.html", root / "view.html")
+        shutil.copy(glb, root / "model.glb")
+
+        class Handler(SimpleHTTPRequestHandler):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, directory=str(root), **kwargs)
+
+            def log_message(self, *args):
+                pass
+
+            def do_POST(self):
+                got.update(json.loads(self.rfile.read(int(self.headers["Content-Length"]))))
+                self.send_response(204)
+                self.end_headers()
+                done.set()
+
+        server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        threading.Thread(target=server.serve_forever, daemon=True).start()
+        query = f"file=model.glb&view={','.join(map(str, view))}" + (f"&target={target}" if target else "")
+        url = f"http://127.0.0.1:{server.server_address[1]}/view.html?{query}"
+        profile = root / "profile"
+        proc = subprocess.Popen([browser, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
+                                 "--enable-unsafe-swiftshader", "--disable-quic", "--no-first-run",
+                                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                                 f"--user-data-dir={profile}", "--remote-debugging-port=0", url],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            finished = done.wait(timeout)
+        finally:
+            proc.kill()
+            proc.wait()
+            server.shutdown()
+            server.server_close()
+    assert finished, f"three.js did not report on {glb} within {timeout} s"
+    assert "error" not in got, got.get("error")
+    got["shots"] = {k: np.asarray(Image.open(io.BytesIO(base64.b64decode(v.split(",", 1)[1]))).convert("RGB"))
+                    for k, v in got["shots"].items()}
+    return got
+
+
+def bpy_available() -> bool:
+    try:
+        import importlib.util
+
+        return importlib.util.find_spec("bpy") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+_BLENDER_SCRIPT = r"""
+import json, sys
+import bpy
+import numpy as np
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.import_scene.gltf(filepath=sys.argv[1])
+objs = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+o = objs[0]
+me = o.data
+keys = me.shape_keys.key_blocks if me.shape_keys else []
+n = len(me.vertices)
+def co(block):
+    a = np.zeros(n * 3)
+    block.data.foreach_get("co", a)
+    return a.reshape(n, 3)
+basis = co(keys[0]) if len(keys) else None
+wanted = sys.argv[2] if len(sys.argv) > 2 else None
+out = {"meshes": len(objs), "vertices": n, "shape_keys": [k.name for k in keys],
+       "uv_layers": [u.name for u in me.uv_layers], "materials": [m.name for m in me.materials if m],
+       "images": [i.name for i in bpy.data.images],
+       "matrix_world": [list(r) for r in o.matrix_world]}
+if wanted and wanted in keys:
+    out["displacement"] = (co(keys[wanted]) - basis).tolist()
+    out["basis"] = basis.tolist()
+exporter = sys.argv[3] if len(sys.argv) > 3 else None
+if exporter:
+    bpy.ops.export_scene.fbx(filepath=exporter, use_selection=False, bake_anim=False)
+print("FACEXFER-JSON " + json.dumps(out))
+"""
+
+
+def blender_import(glb: Path, key: str | None = None) -> dict:
+    """Import ``glb`` with Blender's own glTF importer (``bpy``, in a fresh process): its mesh objects, shape
+    keys, UV layers, materials and images, and the displacement of shape key ``key`` from the basis
+    (Blender's coordinates: Z up)."""
+    require(bpy_available(), "Blender as a Python module (pip install bpy)")
+    out = subprocess.run([sys.executable, "-c", _BLENDER_SCRIPT, str(glb), key or ""], capture_output=True,
+                         text=True, timeout=600)
+    line = next((ln for ln in out.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)
+    assert line is not None, f"Blender did not import {glb}: {out.stderr[-2000:]}"
+    return json.loads(line[len("FACEXFER-JSON "):])
