@@ -2,7 +2,8 @@
 # Set up facexfer on a fresh machine (system library, virtualenv, package), then run a task.
 #
 #   ./run.sh demo [ARGS]   the main job (see README)
-#   ./run.sh test [ARGS]   the test suite (what CI runs)
+#   ./run.sh test [ARGS]   the test suite (what CI runs), with the tools it checks the outputs in: Chromium
+#                          (apt), the Khronos glTF validator and three.js (npm, tests/js), Blender (bpy wheel)
 #   ./run.sh bench [ARGS]  the full benchmark with its peers (installs the [bench] extras), writes
 #                          docs/benchmarks.md
 #   ./run.sh setup         set-up only
@@ -15,21 +16,38 @@ PYTHON=${PYTHON:-python3}
 
 say() { echo "[run.sh] $*" >&2; }
 
-system_packages() {
-  # scikit-sparse compiles against SuiteSparse's CHOLMOD headers.
-  if [ -f /usr/include/suitesparse/cholmod.h ]; then return; fi
+apt_install() {  # apt_install WHY PACKAGE...
+  local why=$1; shift
   if ! command -v apt-get >/dev/null; then
-    say "CHOLMOD headers not found and no apt-get: install SuiteSparse (cholmod.h) with your package manager"
+    say "$* not found and no apt-get: install them ($why) with your package manager"
     exit 1
   fi
   local sudo=""
   if [ "$(id -u)" != 0 ]; then sudo="sudo"; fi
-  say "installing libsuitesparse-dev (CHOLMOD for scikit-sparse)"
-  $sudo apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq libsuitesparse-dev >/dev/null
+  say "installing $* ($why)"
+  if [ -z "${APT_UPDATED:-}" ]; then $sudo apt-get update -qq; APT_UPDATED=1; fi
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "$@" >/dev/null
 }
 
-python_env() {
+system_packages() {
+  # scikit-sparse compiles against SuiteSparse's CHOLMOD headers.
+  if [ ! -f /usr/include/suitesparse/cholmod.h ]; then apt_install "CHOLMOD for scikit-sparse" libsuitesparse-dev; fi
+}
+
+test_tools() {
+  # what users load the outputs in: three.js in Chromium, the Khronos glTF validator (both through node)
+  if [ ! -x /usr/bin/chromium ]; then apt_install "three.js checks in headless Chromium" chromium; fi
+  if ! command -v npm >/dev/null; then apt_install "the glTF validator and three.js" nodejs npm; fi
+  local stamp=tests/js/node_modules/.facexfer-installed want
+  want=$(sha256sum tests/js/package-lock.json | cut -d' ' -f1)
+  if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+    say "installing the glTF validator and three.js into tests/js/node_modules"
+    npm ci --prefix tests/js --no-audit --no-fund --silent
+    echo "$want" > "$stamp"
+  fi
+}
+
+python_env() {  # python_env EXTRAS: the package with those extras (test; test,blender; test,bench)
   if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
     say "facexfer needs Python 3.11 or newer; $PYTHON is $("$PYTHON" --version 2>&1)"; exit 1
   fi
@@ -37,13 +55,18 @@ python_env() {
     say "creating virtualenv $VENV"
     "$PYTHON" -m venv "$VENV"
   fi
-  local stamp="$VENV/.facexfer-installed" want
-  want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
-  if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-    say "installing facexfer and its dependencies into $VENV"
+  local extras=${1:-test} stamp="$VENV/.facexfer-installed" hash had have=1 extra
+  hash=$(sha256sum pyproject.toml | cut -d' ' -f1)
+  had=$(cat "$stamp" 2>/dev/null || true)
+  if [ "${had%% *}" != "$hash" ]; then have=0; fi
+  for extra in ${extras//,/ }; do  # installed already with at least these extras?
+    case ",${had#* }," in *",$extra,"*) ;; *) have=0 ;; esac
+  done
+  if [ "$have" = 0 ]; then
+    say "installing facexfer and its dependencies ($extras) into $VENV"
     "$VENV/bin/python" -m pip install -q --upgrade pip
-    "$VENV/bin/python" -m pip install -q -e ".[test]"
-    echo "$want" > "$stamp"
+    "$VENV/bin/python" -m pip install -q -e ".[$extras]"
+    echo "$hash $extras" > "$stamp"
   fi
 }
 
@@ -51,7 +74,7 @@ task=${1:-}
 shift || true
 case "$task" in
   setup) system_packages; python_env ;;
-  test) system_packages; python_env; exec "$VENV/bin/python" -m pytest "$@" ;;
+  test) system_packages; test_tools; python_env test,blender; exec "$VENV/bin/python" -m pytest "$@" ;;
   demo) system_packages; python_env; exec "$VENV/bin/facexfer" demo "$@" ;;
   bench)
     system_packages; python_env

@@ -516,13 +516,15 @@ def measure_process(generic_npz: Path, target, folder: Path) -> dict:
             "peak_rss_mb": json.loads(report.read_text())["peak_rss_mb"]}
 
 
-#: Output formats whose writing the benchmark times (``TransferResult.save``'s ``format``).
-WRITE_FORMATS = ("glb", "ply", "obj")
+#: Output formats whose writing the benchmark times (``TransferResult.save``'s ``format``; glb-sparse: the glTF
+#: with ``sparse=True``).
+WRITE_FORMATS = ("glb", "glb-sparse", "ply", "obj")
 
 
 def measure_writing(generic, target, folder: Path) -> dict:
     """Seconds that ``TransferResult.save`` takes for each of :data:`WRITE_FORMATS`, all expressions (one run
-    each; glb writes the glTF alone, the others a mesh file per expression and the glTF)."""
+    each, in this process; glb writes the glTF alone, the others a mesh file per expression and the glTF),
+    and the glTF's size in MB, dense and sparse."""
     import shutil
 
     result = transfer(generic, target)
@@ -530,10 +532,26 @@ def measure_writing(generic, target, folder: Path) -> dict:
     for fmt in WRITE_FORMATS:
         out = folder / f"written-{fmt}"
         start = time.perf_counter()
-        result.save(out, format=fmt)
+        result.save(out, format=fmt.split("-")[0], sparse=fmt.endswith("sparse"))
         seconds[fmt] = time.perf_counter() - start
+        if fmt.startswith("glb"):
+            seconds[f"{fmt} MB"] = (out / "expressions.glb").stat().st_size / 1e6
         shutil.rmtree(out)
     return seconds
+
+
+def run_writing(source, log=print) -> list[dict]:
+    """:func:`measure_writing` on each individual of the scaling suite: its entries' ``writing``."""
+    import tempfile
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for spec in scaling_suite():
+            target = synth.make_individual(spec, source).target
+            out.append({"name": spec.name, "n_vertices": target.n_vertices,
+                        "writing": measure_writing(source.generic, target, Path(tmp))})
+            log(f"  writing {spec.name}: {target.n_vertices} vertices")
+    return out
 
 
 # -- reporting ---------------------------------------------------------------
@@ -728,12 +746,22 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                          for s in proc]))
         written = [s for s in results["scaling"] if "writing" in s]
         if written:
-            out.append(("Writing the outputs (TransferResult.save, all expressions; seconds, one run each): glb is the "
-                        "glTF alone, ply and obj a mesh file per expression and the glTF (meshio writes OBJ line by "
-                        "line, so its files are shared among the cores: io.write_meshes)", ["vertices", *WRITE_FORMATS],
-                        [[str(s["n_vertices"]), *(_num(s["writing"].get(f), "{:.2f}") for f in WRITE_FORMATS)]
-                         for s in written]))
+            out.append(writing_table(written))
     return out
+
+
+def writing_table(entries) -> tuple:
+    """The writing table of scaling entries that have ``writing`` figures."""
+    def ratio(w):
+        return _num(w["obj"] / w["glb"] if w.get("obj") and w.get("glb") else None, "{:.1f}")
+
+    return ("Writing the outputs (TransferResult.save, all expressions, in one process; seconds, one run each): glb "
+            "is the glTF alone (glb-sparse with sparse=True), ply and obj a mesh file per expression and the glTF "
+            "(facexfer writes OBJ itself, meshio PLY); the glTF's size in MB",
+            ["vertices", *WRITE_FORMATS, "obj / glb", "glb MB", "glb-sparse MB"],
+            [[str(s["n_vertices"]), *(_num(s["writing"].get(f), "{:.2f}") for f in WRITE_FORMATS), ratio(s["writing"]),
+              _num(s["writing"].get("glb MB"), "{:.1f}"), _num(s["writing"].get("glb-sparse MB"), "{:.1f}")]
+             for s in entries])
 
 
 def _precompute_note(loading) -> str:
@@ -741,6 +769,13 @@ def _precompute_note(loading) -> str:
         return ""
     return (f"; precomputing what the model file keeps (landmark patches, coarse generic, anchors: "
             f"facexfer.pipeline.precompute, once per generic) {loading['precompute_seconds']:.2f} s")
+
+
+def format_table(title, header, body) -> str:
+    """A table as text: its title, then aligned columns."""
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *body)]
+    return "\n".join([title, "  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths),
+                      *("  ".join(str(c).ljust(w) for c, w in zip(row, widths)) for row in body)])
 
 
 def format_text(results) -> str:
@@ -751,12 +786,7 @@ def format_text(results) -> str:
                   f"from the .npz {lo['npz_seconds']:.3f} s (median of {lo.get('repeats', 3)})"
                   + _precompute_note(lo), ""]
     for title, header, body in tables(results):
-        widths = [max(len(str(x)) for x in col) for col in zip(header, *body)]
-        lines.append(title)
-        lines.append("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-        lines.append("  ".join("-" * w for w in widths))
-        lines += ["  ".join(str(c).ljust(w) for c, w in zip(row, widths)) for row in body]
-        lines.append("")
+        lines += [format_table(title, header, body), ""]
     lines.append(f"peak process memory (RSS): {results['peak_rss_mb']:.0f} MB")
     return "\n".join(lines)
 
@@ -878,6 +908,8 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--scaling-repeats", type=int, default=3, help="timing repeats per scaling size (default 3)")
     parser.add_argument("--only", default=None, help="comma-separated individual names")
     parser.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder with identities")
+    parser.add_argument("--writing", action="store_true",
+                        help="only the writing table (the scaling sizes), merged into an existing --json's figures")
     parser.add_argument("--scans", type=Path, default=None,
                         help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
     return parser
@@ -914,6 +946,8 @@ def run_cli(args) -> int:
     start = time.perf_counter()
     print("facexfer bench: loading the ICT model and its identity modes", file=sys.stderr)
     source = synth.Source.from_ict(args.ict_dir)
+    if args.writing:
+        return _writing_only(args, source)
     loading = measure_loading(args.ict_dir, repeats=1 if args.quick else 3)
     # what `facexfer ict build` and ict.generic() store with the model: no individual pays for it
     _, loading["precompute_seconds"], _ = measure(lambda: precompute(source.generic), memory=False)
@@ -940,6 +974,26 @@ def run_cli(args) -> int:
             tmp.write_text(json.dumps(results, indent=1, default=float))
     if args.doc:
         write_doc(results, args.doc)
+    return 0
+
+
+def _writing_only(args, source) -> int:
+    """``bench --writing``: the writing table alone; merged into the scaling entries of an existing ``--json``."""
+    from ._files import atomic_path
+
+    entries = run_writing(source, log=lambda m: print(m, file=sys.stderr))
+    print(format_table(*writing_table(entries)))
+    if args.json:
+        results = json.loads(args.json.read_text()) if args.json.is_file() else {"scaling": []}
+        by_name = {s["name"]: s for s in results.get("scaling", [])}
+        for e in entries:
+            by_name.setdefault(e["name"], {"name": e["name"], "n_vertices": e["n_vertices"], "seconds": {},
+                                           "memory_mb": {}})["writing"] = e["writing"]
+        results["scaling"] = list(by_name.values())
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps(results, indent=1, default=float))
+        if args.doc:
+            write_doc(results, args.doc)
     return 0
 
 

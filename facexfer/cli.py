@@ -116,6 +116,15 @@ def _transfer(args) -> int:
     return 0
 
 
+def _export(args) -> int:
+    from .export import export_fbx
+
+    got = export_fbx(args.result, args.fbx)
+    print(f"wrote {args.fbx}: {got['meshes']} mesh with {max(len(got['shape_keys']) - 1, 0)} blend shapes "
+          f"(Blender's FBX exporter)")
+    return 0
+
+
 def _view(args) -> int:  # pragma: no cover - opens a window
     from .viewer import show
 
@@ -214,6 +223,11 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("result", type=Path, help="a folder written by `facexfer transfer`")
     render.add_argument("-o", "--output", type=Path, required=True, help="folder for the PNGs")
     render.set_defaults(func=_render)
+
+    export = sub.add_parser("export", help="a result in another engine's format, through Blender (FBX)")
+    export.add_argument("result", type=Path, help="a folder written by `facexfer transfer`, or its .glb")
+    export.add_argument("--fbx", type=Path, required=True, help="the .fbx to write (blend shapes, embedded texture)")
+    export.set_defaults(func=_export)
 
     tr = sub.add_parser("transfer", help="give a face mesh the generic's expressions")
     tr.add_argument("generic", help="a generic-model .npz, or 'ict' for the ICT Face Model")

@@ -30,7 +30,7 @@ _DTYPE = {_FLOAT: np.float32, _UINT: np.uint32, _USHORT: np.uint16, _UBYTE: np.u
 
 #: With ``sparse``, a vertex whose normal turns by more than this (the length of the change of its unit
 #: normal) is written even where it does not move.
-SPARSE_NORMAL = 5e-3
+SPARSE_NORMAL = 1e-2
 
 
 def _pad(b: bytes, fill: bytes = b"\x00") -> bytes:
@@ -66,13 +66,13 @@ class _Buffer:
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
-    def sparse_accessor(self, rows: np.ndarray, values: np.ndarray, count: int, minmax=False) -> int:
-        """A VEC3 float accessor of ``count`` rows, zero but at ``rows`` (increasing), which hold ``values``."""
+    def sparse_accessor(self, rows, values: np.ndarray, count: int, minmax=False) -> int:
+        """A VEC3 float accessor of ``count`` rows, zero but at ``rows`` ((k,) increasing, or the bufferView
+        of such indices already written, and k), which hold ``values``."""
+        view, k = rows if isinstance(rows, tuple) else (self.view(rows.astype(np.uint32).tobytes()), len(rows))
         acc = {"componentType": _FLOAT, "count": int(count), "type": "VEC3"}
-        if len(rows):
-            acc["sparse"] = {"count": int(len(rows)),
-                             "indices": {"bufferView": self.view(rows.astype(np.uint32).tobytes()),
-                                         "componentType": _UINT},
+        if k:
+            acc["sparse"] = {"count": int(k), "indices": {"bufferView": view, "componentType": _UINT},
                              "values": {"bufferView": self.view(np.ascontiguousarray(values).tobytes())}}
         if minmax:
             full = values if len(rows) == count else np.vstack([values, np.zeros((1, 3), np.float32)])
@@ -82,7 +82,8 @@ class _Buffer:
 
 
 def _bounds(arr: np.ndarray):
-    return arr.min(axis=0).astype(float).tolist(), arr.max(axis=0).astype(float).tolist()
+    cols = range(arr.shape[1])  # a column at a time: many times faster than min(axis=0) on (n, 3)
+    return [float(arr[:, i].min()) for i in cols], [float(arr[:, i].max()) for i in cols]
 
 
 def _check(V, F, targets):
@@ -97,6 +98,33 @@ def _check(V, F, targets):
             raise MeshError(f"glTF morph target {k!r} must be a finite displacement of shape {V.shape} like the "
                             f"mesh; got shape {D.shape}" + ("" if D.shape != V.shape else " with NaN or inf"))
     return V, F
+
+
+def _normals_of(F: np.ndarray, n: int):
+    """A function of positions (n, 3) -> area-weighted unit vertex normals of triangles ``F``, as
+    :func:`facexfer.mesh.vertex_normals` (zero at a vertex in no face), each face's normal summed to its
+    corners by one sparse product (for many targets of one mesh)."""
+    import scipy.sparse as sp
+
+    m = len(F)
+    A = sp.csr_matrix((np.ones(3 * m, dtype=np.float32), (F.T.ravel(), np.tile(np.arange(m), 3))), shape=(n, m))
+    f0, f1, f2 = (np.ascontiguousarray(F[:, i]) for i in range(3))
+    centre = None
+
+    def normals(X):
+        nonlocal centre
+        if centre is None:
+            centre = X.mean(axis=0)
+        # float32 (what the file stores) about the mesh's centre, where it keeps about 7 digits of each edge
+        X = (X - centre).astype(np.float32)
+        x, y, z = (np.ascontiguousarray(X[:, i]) for i in range(3))  # gathers of one coordinate: fast
+        ax, ay, az = x[f1] - x[f0], y[f1] - y[f0], z[f1] - z[f0]
+        bx, by, bz = x[f2] - x[f0], y[f2] - y[f0], z[f2] - z[f0]
+        N = A @ np.column_stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+        length = np.sqrt(np.einsum("ij,ij->i", N, N))
+        return (N / np.maximum(length, 1e-30)[:, None]).astype(np.float64)
+
+    return normals
 
 
 def _corners(F: np.ndarray, appearance):
@@ -164,8 +192,6 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
     notes : list, optional
         Appended with what could not be carried (a texture that cannot be embedded).
     """
-    from .mesh import vertex_normals
-
     V, F = _check(V, F, targets)
     notes = [] if notes is None else notes
     corners = _corners(F, appearance)
@@ -173,7 +199,8 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
         src, uv_rows, n_rows, tris = np.arange(len(V)), None, None, F
     else:
         src, uv_rows, n_rows, tris = corners
-    base_n = vertex_normals(V, F)
+    vertex_normals = _normals_of(F, len(V))
+    base_n = vertex_normals(V)
     normals = base_n[src]
     if n_rows is not None and (n_rows >= 0).any():
         own = n_rows >= 0
@@ -194,15 +221,16 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
     morphs = []
     for key, D in targets.items():
         D = np.asarray(D, dtype=np.float64)
-        dn = (vertex_normals(V + D, F) - base_n)[src]
+        dn = (vertex_normals(V + D) - base_n)[src]
         dp = D[src] * scale
         if sparse is None:
             morphs.append({"POSITION": buf.accessor(dp.astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
                            "NORMAL": buf.accessor(dn.astype(np.float32), "VEC3", _ARRAY_BUFFER)})
             continue
         rows = np.flatnonzero((np.linalg.norm(D[src], axis=1) > sparse) | (np.linalg.norm(dn, axis=1) > SPARSE_NORMAL))
-        morphs.append({"POSITION": buf.sparse_accessor(rows, dp[rows].astype(np.float32), len(src), True),
-                       "NORMAL": buf.sparse_accessor(rows, dn[rows].astype(np.float32), len(src))})
+        shared = (buf.view(rows.astype(np.uint32).tobytes()), len(rows))  # one index list for both
+        morphs.append({"POSITION": buf.sparse_accessor(shared, dp[rows].astype(np.float32), len(src), True),
+                       "NORMAL": buf.sparse_accessor(shared, dn[rows].astype(np.float32), len(src))})
     doc_materials, images, textures = [], [], []
     groups = [(None, np.arange(len(tris)))]
     if appearance is not None and appearance.materials and appearance.face_material is not None:

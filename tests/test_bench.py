@@ -142,14 +142,16 @@ def test_writing_is_timed_per_format_and_leaves_nothing(ict_generic, tmp_path):
     g = ict_generic
     small = Mesh(2.0 * g.neutral.V, g.neutral.F)
     seconds = bench.measure_writing(g, small, tmp_path)
-    assert list(seconds) == list(bench.WRITE_FORMATS) and all(s > 0 for s in seconds.values())
+    assert [k for k in seconds if not k.endswith("MB")] == list(bench.WRITE_FORMATS) and all(s > 0 for s in seconds.values())
+    assert seconds["glb MB"] > 2 * seconds["glb-sparse MB"]  # sparse targets: the moving vertices only
     assert list(tmp_path.iterdir()) == []
     results = {"individuals": [], "generic": {"functional": {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2,
                                                               "jaw_opening": 1.4}},
                "scaling": [{"name": "s", "n_vertices": 11248, "seconds": {}, "memory_mb": {}, "writing": seconds}]}
     title, header, body = next(t for t in bench.tables(results) if t[0].startswith("Writing the outputs"))
-    assert header == ["vertices", "glb", "ply", "obj"] and body == [["11248"] + [f"{seconds[f]:.2f}"
-                                                                              for f in ("glb", "ply", "obj")]]
+    assert header == ["vertices", "glb", "glb-sparse", "ply", "obj", "obj / glb", "glb MB", "glb-sparse MB"]
+    assert body == [["11248"] + [f"{seconds[f]:.2f}" for f in ("glb", "glb-sparse", "ply", "obj")]
+                    + [f"{seconds['obj'] / seconds['glb']:.1f}", f"{seconds['glb MB']:.1f}", f"{seconds['glb-sparse MB']:.1f}"]]
 
 
 def test_a_real_head_is_reported_by_what_can_be_checked_without_truth(ict_generic, tmp_path):

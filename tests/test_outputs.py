@@ -169,3 +169,39 @@ def test_blender_imports_shape_keys_uvs_and_material(saved):
     # Blender is Z up: its (x, y, z) is glTF's (x, -z, y)
     want = g["targets"]["jawOpen"][:, [0, 2, 1]] * [1, -1, 1]
     assert np.abs(D - want).max() < 1e-6
+
+
+def test_fbx_through_blender_keeps_the_blend_shapes(saved, tmp_path):
+    from facexfer.cli import main
+
+    assert main(["export", str(saved), "--fbx", str(tmp_path / "head.fbx")]) == 0
+    glb, fbx = blender_import(saved / "expressions.glb", key="jawOpen"), blender_import(tmp_path / "head.fbx",
+                                                                                          key="jawOpen")
+    assert fbx["shape_keys"] == glb["shape_keys"] and fbx["uv_layers"] and fbx["materials"] == ["skin"]
+    # the same motion, in the FBX's own frame and unit: compare after the best uniform scale
+    a, b = np.array(glb["displacement"]), np.array(fbx["displacement"])
+    assert a.shape == b.shape
+    M = np.array(fbx["matrix_world"])[:3, :3]
+    b = b @ M.T  # the object's transform puts the mesh back in the scene's frame
+    s = float(np.sum(a * b) / np.sum(b * b))
+    assert 0.9 < s < 1.1 and np.abs(a - s * b).max() < 1e-4 * np.abs(a).max() + 1e-7
+
+
+def test_export_says_what_it_needs(tmp_path, monkeypatch):
+    import facexfer.export as export
+    from facexfer import FacexferError
+
+    with pytest.raises(FacexferError, match=r"nothere: not a facexfer result"):
+        export.export_fbx(tmp_path / "nothere", tmp_path / "a.fbx")
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "expressions.glb").write_bytes(b"glTF")
+    with pytest.raises(FacexferError, match=r"a.obj: expected a path ending in .fbx"):
+        export.export_fbx(tmp_path / "r", tmp_path / "a.obj")
+    monkeypatch.setattr(export, "_bpy_missing", lambda: True)
+    with pytest.raises(FacexferError, match=r"pip install 'facexfer\[blender\]'"):
+        export.export_fbx(tmp_path / "r", tmp_path / "a.fbx")
+    monkeypatch.undo()
+    if not export._bpy_missing():  # Blender refuses a broken glTF: said, and nothing written
+        with pytest.raises(FacexferError, match=r"a.fbx: Blender could not write the FBX"):
+            export.export_fbx(tmp_path / "r", tmp_path / "a.fbx")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]

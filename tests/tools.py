@@ -116,11 +116,14 @@ def bpy_available() -> bool:
 
 
 _BLENDER_SCRIPT = r"""
-import json, sys
+import json, os, sys
 import bpy
 import numpy as np
 bpy.ops.wm.read_factory_settings(use_empty=True)
-bpy.ops.import_scene.gltf(filepath=sys.argv[1])
+if sys.argv[1].lower().endswith(".fbx"):
+    bpy.ops.import_scene.fbx(filepath=sys.argv[1])
+else:
+    bpy.ops.import_scene.gltf(filepath=sys.argv[1])
 objs = [o for o in bpy.context.scene.objects if o.type == "MESH"]
 o = objs[0]
 me = o.data
@@ -139,17 +142,15 @@ out = {"meshes": len(objs), "vertices": n, "shape_keys": [k.name for k in keys],
 if wanted and wanted in keys:
     out["displacement"] = (co(keys[wanted]) - basis).tolist()
     out["basis"] = basis.tolist()
-exporter = sys.argv[3] if len(sys.argv) > 3 else None
-if exporter:
-    bpy.ops.export_scene.fbx(filepath=exporter, use_selection=False, bake_anim=False)
-print("FACEXFER-JSON " + json.dumps(out))
+print("FACEXFER-JSON " + json.dumps(out), flush=True)
+os._exit(0)  # bpy 4.2 can crash tearing itself down at exit
 """
 
 
 def blender_import(glb: Path, key: str | None = None) -> dict:
-    """Import ``glb`` with Blender's own glTF importer (``bpy``, in a fresh process): its mesh objects, shape
-    keys, UV layers, materials and images, and the displacement of shape key ``key`` from the basis
-    (Blender's coordinates: Z up)."""
+    """Import ``glb`` (or an ``.fbx``) with Blender's own importer (``bpy``, in a fresh process): its mesh
+    objects, shape keys, UV layers, materials and images, and the displacement of shape key ``key`` from the
+    basis (Blender's coordinates: Z up)."""
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
     out = subprocess.run([sys.executable, "-c", _BLENDER_SCRIPT, str(glb), key or ""], capture_output=True,
                          text=True, timeout=600)

@@ -1,0 +1,93 @@
+"""Other engines' formats, through Blender's own importers and exporters (``bpy``, the ``blender`` extra).
+
+FBX (Unity, Unreal, Maya, Character Creator) is written by Blender's FBX exporter from the result's glTF, as
+a user would do it in Blender: import ``expressions.glb``, export FBX with its shape keys as blend shapes.
+Blender runs in a process of its own (``bpy`` is a whole Blender and keeps state), so a failure there
+cannot take the caller down.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from ._files import as_path, atomic_path, check_output_file
+from .errors import FacexferError
+
+__all__ = ["export_fbx"]
+
+_SCRIPT = r"""
+import json, os, sys
+import bpy
+source, target = sys.argv[1], sys.argv[2]
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.import_scene.gltf(filepath=source)
+meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+keys = [k.name for o in meshes if o.data.shape_keys for k in o.data.shape_keys.key_blocks]
+# FBX's shape keys as blend shapes; the mesh in its glTF frame, scaled as the importing engine expects
+bpy.ops.export_scene.fbx(filepath=target, use_selection=False, object_types={"MESH", "ARMATURE", "EMPTY"},
+                         use_mesh_modifiers=False, bake_anim=False, path_mode="COPY", embed_textures=True,
+                         add_leaf_bones=False)
+print("FACEXFER-JSON " + json.dumps({"meshes": len(meshes), "shape_keys": keys}), flush=True)
+os._exit(0)  # bpy 4.2 can crash tearing itself down at exit, after the work is done
+"""
+
+
+def _bpy_missing() -> bool:
+    import importlib.util
+
+    try:
+        return importlib.util.find_spec("bpy") is None
+    except (ImportError, ValueError):
+        return True
+
+
+def export_fbx(result, path, timeout: float = 600.0) -> dict:
+    """Write a result's expressions as an FBX with one blend shape per expression, through Blender.
+
+    Parameters
+    ----------
+    result : str or path-like
+        A folder written by :meth:`facexfer.TransferResult.save` (its ``expressions.glb`` is read), or a
+        ``.glb``.
+    path : str or path-like
+        The ``.fbx`` to write (atomically); textures are embedded.
+    timeout : float
+        Seconds Blender may take.
+
+    Returns
+    -------
+    dict
+        ``meshes`` (how many mesh objects) and ``shape_keys`` (their names, the basis first) as Blender saw
+        them.
+
+    Raises
+    ------
+    FacexferError
+        ``bpy`` is not installed (``pip install facexfer[blender]``), the source is not a result, or
+        Blender failed (its last words quoted).
+    """
+    source = as_path(result, "the result")
+    glb = source / "expressions.glb" if source.is_dir() else source
+    if not glb.is_file() or glb.suffix.lower() != ".glb":
+        raise FacexferError(f"{source}: not a facexfer result (expected a folder that `facexfer transfer` wrote, "
+                            f"with expressions.glb, or a .glb)")
+    path = check_output_file(as_path(path, "the FBX file"))
+    if path.suffix.lower() != ".fbx":
+        raise FacexferError(f"{path}: expected a path ending in .fbx")
+    if _bpy_missing():
+        raise FacexferError("FBX is written by Blender's exporter, and Blender as a Python module is not "
+                            "installed: pip install 'facexfer[blender]' (bpy, Python 3.11)")
+    with atomic_path(path) as tmp:  # its name ends in .fbx too
+        try:
+            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp)], capture_output=True,
+                                  text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise FacexferError(f"{path}: Blender did not finish the FBX within {timeout:.0f} s") from None
+        line = next((ln for ln in done.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)
+        if done.returncode != 0 or line is None or tmp.stat().st_size == 0:
+            said = (done.stderr.strip().splitlines() or ["no message"])[-1]
+            raise FacexferError(f"{path}: Blender could not write the FBX from {glb} ({said})")
+    return json.loads(line[len("FACEXFER-JSON "):])
