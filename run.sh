@@ -74,7 +74,7 @@ task=${1:-}
 shift || true
 case "$task" in
   setup) system_packages; python_env ;;
-  test) system_packages; test_tools; python_env test,blender; exec "$VENV/bin/python" -m pytest "$@" ;;
+  test) system_packages; test_tools; python_env test,gltf,blender; exec "$VENV/bin/python" -m pytest "$@" ;;
   demo) system_packages; python_env; exec "$VENV/bin/facexfer" demo "$@" ;;
   bench)
     system_packages; python_env

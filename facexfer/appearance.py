@@ -8,7 +8,7 @@ UV seam is one position vertex with two texture corners, so both sides move as o
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +18,13 @@ __all__ = ["Appearance", "Material"]
 
 @dataclass(frozen=True)
 class Material:
-    """A material: its name, base colour (linear RGB, each 0 to 1) and base-colour texture image (an
-    absolute path, None if it has none)."""
+    """A material: its name, base colour (linear RGB, each 0 to 1) and base-colour texture image: a file
+    (an absolute path) or, as a glTF embeds it, the image file's bytes (``image``); None if it has none."""
 
     name: str
     color: tuple = (1.0, 1.0, 1.0)
     texture: Path | None = None
+    image: bytes | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -49,6 +50,8 @@ class Appearance:
     files : tuple of (Path, Path)
         Files the mesh's own file refers to (an OBJ's ``mtllib`` and the images its materials name), as
         (absolute path, path relative to the mesh file's folder), to copy beside an output that names them.
+    notes : tuple of str
+        What the file had that is not kept (a glTF's skin, its own morph targets), one sentence each.
     """
 
     uv: np.ndarray | None = None
@@ -59,6 +62,7 @@ class Appearance:
     materials: tuple = ()
     face_material: np.ndarray | None = None
     files: tuple = ()
+    notes: tuple = ()
 
     def check(self, n_vertices: int, n_faces: int, source: str | None = None) -> None:
         """Raise MeshError unless the arrays fit a mesh of ``n_vertices`` and ``n_faces`` triangles."""
@@ -89,3 +93,7 @@ class Appearance:
     def texture(self) -> Path | None:
         """The first material's texture image that exists, or None."""
         return next((m.texture for m in self.materials if m.texture is not None and m.texture.is_file()), None)
+
+    def has_texture(self) -> bool:
+        """Whether a material has a texture image (a file that exists, or embedded bytes)."""
+        return any(m.image is not None or (m.texture is not None and m.texture.is_file()) for m in self.materials)

@@ -93,6 +93,7 @@ def _expression_list(text):
 
 
 def _transfer(args) -> int:
+    import json
     import time
 
     from .pipeline import transfer
@@ -108,7 +109,10 @@ def _transfer(args) -> int:
     out = result.save(args.output, format=args.format, progress=True, names=args.names, unit=args.unit,
                       sparse=args.sparse)
     lm = result.landmarks
-    print(f"wrote {len(result.expressions)} expressions for {args.target} "
+    manifest = json.loads((out / "names.json").read_text())
+    named = "" if args.names == "ict" else (f" as {len(manifest['names'])} {args.names} shapes"
+                                            + (f" (none for {', '.join(manifest['missing'])})" if manifest["missing"] else ""))
+    print(f"wrote {len(result.expressions)} expressions{named} for {args.target} "
           f"({result.target.n_vertices} vertices) to {out} in {time.perf_counter() - start:.1f} s"
           + (f"; warning: {lm.reason}" if lm.low_confidence else "")
           + (f"; the target is closed near {', '.join(result.missing_openings)}, where the generic has openings"
@@ -231,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser("transfer", help="give a face mesh the generic's expressions")
     tr.add_argument("generic", help="a generic-model .npz, or 'ict' for the ICT Face Model")
-    tr.add_argument("target", type=Path, help="the individual's neutral face (OBJ, PLY, STL, OFF, .gz)")
+    tr.add_argument("target", type=Path, help="the individual's neutral face (OBJ, PLY, STL, OFF, .gz; .glb, .gltf)")
     tr.add_argument("-o", "--output", type=Path, required=True,
                     help="output folder: new, empty or an earlier facexfer output (replaced atomically)")
     tr.add_argument("--expressions", default=None, help="comma-separated names (default: all)")

@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import MeshError, MeshFileError
 
-__all__ = ["write_glb", "read_glb", "glb_bytes", "SPARSE_NORMAL"]
+__all__ = ["write_glb", "read_glb", "glb_bytes", "read_gltf_mesh", "SPARSE_NORMAL"]
 
 _FLOAT, _UINT, _USHORT, _UBYTE = 5126, 5125, 5123, 5121
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -140,11 +140,12 @@ def _corners(F: np.ndarray, appearance):
     return keys[:, 0], keys[:, 1] - 1, keys[:, 2] - 1, inverse.reshape(F.shape)
 
 
-def _image(path: Path):
-    """(bytes, mime type) of a texture image glTF can embed; a PNG or JPEG as it is, another format
-    converted to PNG if Pillow is installed; None with the reason otherwise."""
+def _image(material):
+    """(bytes, mime type) of a material's texture image as glTF can embed it; a PNG or JPEG as it is, another
+    format converted to PNG if Pillow is installed; None with the reason otherwise."""
+    path = material.texture if material.image is None else f"of material {material.name}"
     try:
-        data = Path(path).read_bytes()
+        data = material.image if material.image is not None else Path(material.texture).read_bytes()
     except OSError as exc:
         return None, f"texture {path} cannot be read ({exc.strerror or exc})"
     if data.startswith(b"\x89PNG\r\n\x1a\n"):
@@ -239,8 +240,8 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
         groups = [(k, rows) for k, rows in groups if len(rows)]
         for mat in appearance.materials:
             pbr = {"baseColorFactor": [*map(float, mat.color[:3]), 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}
-            if mat.texture is not None:
-                image, why = _image(mat.texture)
+            if mat.texture is not None or mat.image is not None:
+                image, why = _image(mat)
                 if image is None:
                     notes.append(why)
                 else:
@@ -359,3 +360,112 @@ def _parse_glb(data: bytes, path) -> dict:
             "texcoords": accessor(attrs["TEXCOORD_0"]) if "TEXCOORD_0" in attrs else None,
             "images": [view_bytes(im["bufferView"]) for im in doc.get("images", []) if "bufferView" in im],
             "json": doc}
+
+
+def read_gltf_mesh(path):
+    """A glTF (``.glb``, or ``.gltf`` with its buffers) as a :class:`~facexfer.Mesh` with its appearance.
+
+    Read by trimesh (the ``gltf`` extra), a maintained reader: every triangle primitive of every mesh node
+    of the default scene, placed by its node's transform, in the file's order, its vertices in the file's
+    order (a glTF vertex split at a UV seam stays two vertices; the pipeline welds them for the fit).
+    Texture coordinates, the file's normals, vertex colours and each primitive's material (base colour and
+    its texture image, embedded) are kept. The file's skins and morph targets are not read; ``notes`` of
+    the returned mesh's appearance says so.
+
+    Raises
+    ------
+    MeshFileError
+        trimesh is missing, or the file is not a glTF it can read, or holds no triangles.
+    """
+    from .appearance import Appearance, Material
+    from .mesh import Mesh, validate_mesh
+
+    path = Path(path)
+    try:
+        import trimesh
+    except ImportError:
+        raise MeshFileError(f"{path}: glTF input is read with trimesh, which is not installed: "
+                            f"pip install 'facexfer[gltf]'") from None
+    try:
+        scene = trimesh.load(path, force="scene", process=False, maintain_order=True)
+        doc = _gltf_json(path)
+    except Exception as exc:  # trimesh's loaders raise many types; all mean "not a glTF it can read"
+        raise MeshFileError(f"{path}: could not be read as glTF ({type(exc).__name__}: {exc})") from None
+    Vs, Fs, uvs, normals, colours, materials, face_mat = [], [], [], [], [], [], []
+    offset = 0
+    # the file's own normals, where every primitive has them (trimesh computes them where it has none)
+    has_normals = all("NORMAL" in p.get("attributes", {}) for m in doc.get("meshes", []) for p in m.get("primitives", []))
+    for node in scene.graph.nodes_geometry:
+        T, name = scene.graph[node]
+        g = scene.geometry[name]
+        if not hasattr(g, "faces") or len(g.faces) == 0:
+            continue
+        V = trimesh.transform_points(np.asarray(g.vertices, dtype=np.float64), T)
+        n = len(V)
+        Vs.append(V)
+        Fs.append(np.asarray(g.faces, dtype=np.int64) + offset)
+        visual = g.visual
+        uv = getattr(visual, "uv", None)
+        uvs.append(np.asarray(uv, dtype=np.float64) if uv is not None and len(uv) == n else np.full((n, 2), np.nan))
+        R = np.asarray(T)[:3, :3]  # normals go by the inverse transpose: as rows, times the inverse
+        normals.append(np.asarray(g.vertex_normals) @ np.linalg.inv(R) if has_normals else np.full((n, 3), np.nan))
+        colours.append(np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
+                       if getattr(visual, "kind", None) == "vertex" else np.full((n, 3), np.nan))
+        face_mat.append(np.full(len(g.faces), len(materials)))
+        materials.append(_material(getattr(visual, "material", None), name, Material))
+        offset += n
+    if not Vs:
+        raise MeshFileError(f"{path}: holds no triangle meshes")
+    V, F = validate_mesh(np.vstack(Vs), np.vstack(Fs), source=str(path))
+    uv, nor, col = np.vstack(uvs), np.vstack(normals), np.vstack(colours)
+    known_uv, known_n = ~np.isnan(uv).any(axis=1), ~np.isnan(nor).any(axis=1)
+    appearance = Appearance(
+        uv=np.nan_to_num(uv) if known_uv.any() else None,
+        corner_uv=np.where(known_uv[F], F, -1) if known_uv.any() else None,
+        normals=np.where(known_n[:, None], nor, (0.0, 0.0, 1.0)) if known_n.any() else None,
+        corner_normal=np.where(known_n[F], F, -1) if known_n.any() else None,
+        colors=col if not np.isnan(col).any() else None,
+        materials=tuple(materials), face_material=np.concatenate(face_mat),
+        notes=tuple(_not_carried(doc, path)))
+    return Mesh(V, F, appearance=appearance)
+
+
+def _material(material, name, Material):
+    """A facexfer Material of a trimesh material (PBR or simple): its base colour and texture image bytes."""
+    import io
+
+    if material is None:
+        return Material(name)
+    factor = getattr(material, "baseColorFactor", None)
+    if factor is None:
+        factor = getattr(material, "diffuse", None)
+    color = tuple(float(c) / 255.0 for c in np.asarray(factor).ravel()[:3]) if factor is not None else (1.0, 1.0, 1.0)
+    image = getattr(material, "baseColorTexture", None)
+    if image is None:
+        image = getattr(material, "image", None)
+    data = None
+    if image is not None:
+        buf = io.BytesIO()
+        image.save(buf, format="PNG")
+        data = buf.getvalue()
+    return Material(getattr(material, "name", None) or name, color, None, data)
+
+
+def _gltf_json(path: Path) -> dict:
+    """The glTF document of a .glb or .gltf (for what trimesh does not say: skins, morph targets, normals)."""
+    data = path.read_bytes()
+    if data[:4] == b"glTF":
+        jlen = struct.unpack_from("<I", data, 12)[0]
+        return json.loads(data[20:20 + jlen])
+    return json.loads(data)
+
+
+def _not_carried(doc: dict, path: Path) -> list:
+    skins = len(doc.get("skins", []))
+    targets = sum(len(p.get("targets", [])) for m in doc.get("meshes", []) for p in m.get("primitives", []))
+    notes = []
+    if skins:
+        notes.append(f"{path.name}: its {skins} skin(s) (the rig) are not carried into facexfer's glTF")
+    if targets:
+        notes.append(f"{path.name}: its own {targets} morph target(s) are not carried into facexfer's glTF")
+    return notes

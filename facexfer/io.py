@@ -18,6 +18,7 @@ import os
 import re
 import tempfile
 import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,8 @@ __all__ = ["read_mesh", "write_mesh", "write_meshes", "MESH_FORMATS"]
 
 #: File suffix -> meshio format name.
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
+#: glTF files, read (not written) as meshes: by trimesh (:func:`facexfer.gltf.read_gltf_mesh`).
+GLTF_SUFFIXES = (".glb", ".gltf")
 _SURFACE_CELLS = {"triangle", "quad", "polygon"}
 _CELL_TYPE = {3: "triangle", 4: "quad"}
 
@@ -42,10 +45,9 @@ def _format_of(path: Path) -> tuple[str, bool]:
         suffixes = suffixes[:-1]
     suffix = suffixes[-1] if suffixes else ""
     if suffix not in MESH_FORMATS:
-        known = ", ".join(MESH_FORMATS)
+        known = ", ".join(MESH_FORMATS) + " (each optionally .gz), .glb, .gltf"
         got = f"'{suffix}'" if suffix else "no suffix"
-        raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}, "
-                            f"optionally followed by .gz")
+        raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}")
     return MESH_FORMATS[suffix], compressed
 
 
@@ -171,13 +173,14 @@ def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
 
 
 def read_mesh(path: str | os.PathLike) -> Mesh:
-    """Read a triangle mesh from an OBJ, PLY, STL or OFF file (optionally ``.gz``).
+    """Read a triangle mesh from an OBJ, PLY, STL or OFF file (optionally ``.gz``), or a glTF.
 
     Parameters
     ----------
     path : str or path-like
         The file. Its suffix chooses the format (``.obj``, ``.ply``, ``.stl``,
-        ``.off``, each optionally followed by ``.gz``).
+        ``.off``, each optionally followed by ``.gz``; ``.glb``, ``.gltf``: read by
+        :func:`facexfer.gltf.read_gltf_mesh`, with its appearance).
 
     Returns
     -------
@@ -197,6 +200,11 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     path = as_path(path, "the mesh file's path")
     if path.is_dir():  # said before its name's suffix is
         _check_exists(path)
+    if path.suffix.lower() in GLTF_SUFFIXES:
+        from .gltf import read_gltf_mesh
+
+        _check_exists(path)
+        return read_gltf_mesh(path)
     fmt, compressed = _format_of(path)
     raw = _read_raw(path)
     data = _decompress(raw, path) if compressed else raw
@@ -213,13 +221,61 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     blocks = _surface_blocks(m.cells, str(path))
     V, F = validate_mesh(m.points, fan_triangles(blocks), source=str(path))  # a quad (0,1,2,3): (0,1,2), (0,2,3)
     # the file's own polygons are kept for writing the results back in them, and an OBJ's text and appearance
-    template, appearance = _obj_extras(data, V, F, path) if fmt == "obj" else (None, None)
+    template, appearance = (_obj_extras(data, V, F, path) if fmt == "obj" else
+                            _ply_extras(m, data, V, F, path) if fmt == "ply" else (None, None))
     return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None,
                 appearance=appearance, template=template)
 
 
 #: An OBJ's lines that say it has more than positions and faces.
 _OBJ_APPEARANCE = re.compile(rb"^(?:vt|vn|mtllib|usemtl)[ \t]|^v[ \t]+\S+[ \t]+\S+[ \t]+\S+[ \t]+[-+.\d]", re.MULTILINE)
+
+
+@dataclass(frozen=True, eq=False)
+class PlyTemplate:
+    """What a PLY's vertices carry beyond x y z (colours, texture coordinates, normals, any other property),
+    as meshio read them, written again with every expression's PLY."""
+
+    V: np.ndarray = field(repr=False)
+    point_data: dict = field(repr=False)
+
+
+#: PLY vertex properties that are texture coordinates, by the names exporters use.
+_PLY_UV = (("s", "t"), ("u", "v"), ("texture_u", "texture_v"), ("texture_s", "texture_t"))
+_PLY_TEXTURE = re.compile(rb"^comment\s+TextureFile\s+(\S.*?)\s*$", re.MULTILINE)
+
+
+def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
+    """A PLY's :class:`PlyTemplate` and :class:`~facexfer.appearance.Appearance` (texture coordinates,
+    normals and colours per vertex, a MeshLab ``TextureFile`` comment's image); None where it has none."""
+    from .appearance import Appearance, Material
+
+    pd = {k: np.asarray(v) for k, v in m.point_data.items() if np.asarray(v).shape[:1] == (len(V),)}
+    if not pd:
+        return None, None
+    uv = next((np.column_stack([pd[a], pd[b]]).astype(np.float64) for a, b in _PLY_UV if a in pd and b in pd), None)
+    normals = np.column_stack([pd[k] for k in ("nx", "ny", "nz")]).astype(np.float64) \
+        if all(k in pd for k in ("nx", "ny", "nz")) else None
+    colors = None
+    if all(k in pd for k in ("red", "green", "blue")):
+        colors = np.column_stack([pd[k] for k in ("red", "green", "blue")]).astype(np.float64)
+        if any(pd[k].dtype.kind in "iu" for k in ("red", "green", "blue")):
+            colors /= 255.0
+    header = data[:data.find(b"end_header")]
+    found = _PLY_TEXTURE.search(header)
+    materials, files = (), ()
+    if found:
+        name = found.group(1).decode("utf-8", errors="replace")
+        image = (path.parent / name).resolve()
+        materials = (Material(Path(name).stem, (1.0, 1.0, 1.0), image),)
+        files = ((image, Path(name)),) if image.is_file() else ()
+    appearance = None
+    if uv is not None or normals is not None or colors is not None:
+        appearance = Appearance(uv=uv, corner_uv=F.copy() if uv is not None else None, normals=normals,
+                                corner_normal=F.copy() if normals is not None else None, colors=colors,
+                                materials=materials, face_material=np.zeros(len(F), np.int64) if materials else None,
+                                files=files)
+    return PlyTemplate(V, pd), appearance
 
 
 def _obj_extras(data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
@@ -289,11 +345,11 @@ def _blocks(mesh: Mesh, fmt: str) -> tuple:
 
 
 def _obj_file(mesh: Mesh, faces_text: bytes | None) -> bytes:
-    from .obj import obj_bytes
+    from .obj import ObjTemplate, obj_bytes
 
-    if mesh.template is not None:
+    if isinstance(mesh.template, ObjTemplate):
         return mesh.template.render(mesh.V)
-    return obj_bytes(mesh.V, _blocks(mesh, "obj"), faces_text)
+    return obj_bytes(mesh.V, _blocks(mesh, "obj"), faces_text, mesh.appearance)
 
 
 def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
@@ -302,7 +358,10 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
     blocks = _blocks(mesh, fmt)
     if fmt == "ply" and mesh.n_vertices < 2**31:
         blocks = [P.astype(np.int32) for P in blocks]  # PLY has no 64-bit integers; meshio would cast with a warning
-    m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks])
+    # a PLY's own vertex properties (colours, texture coordinates) go back into every PLY written of it
+    point_data = mesh.template.point_data if fmt == "ply" and isinstance(mesh.template, PlyTemplate) else None
+    m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks],
+                    point_data=point_data)
     kwargs = {"binary": True} if fmt in ("ply", "stl") else {}
     if not compressed:
         meshio.write(tmp, m, file_format=fmt, **kwargs)
@@ -313,6 +372,12 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
         tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
     finally:
         buf_path.unlink(missing_ok=True)
+
+
+def _has_obj_template(mesh: Mesh) -> bool:
+    from .obj import ObjTemplate
+
+    return isinstance(mesh.template, ObjTemplate)
 
 
 def write_meshes(jobs) -> list[Path]:
@@ -328,7 +393,7 @@ def write_meshes(jobs) -> list[Path]:
     list of Path
         The paths written, in the jobs' order.
     """
-    from .obj import face_lines
+    from .obj import faces_text_of
 
     jobs = [(mesh, as_path(path, "the mesh file's path")) for mesh, path in jobs]
     for mesh, _ in jobs:  # refused before any file is written
@@ -338,10 +403,10 @@ def write_meshes(jobs) -> list[Path]:
     out = []
     for mesh, path in jobs:
         text = None
-        if _format_of(path)[0] == "obj" and mesh.template is None:
-            key = (id(mesh.F), id(mesh.polygons))
+        if _format_of(path)[0] == "obj" and not _has_obj_template(mesh):
+            key = (id(mesh.F), id(mesh.polygons), id(mesh.appearance))
             if key not in faces:
-                faces[key] = (face_lines(_blocks(mesh, "obj")), mesh)  # the mesh kept: its id stays its own
+                faces[key] = (faces_text_of(_blocks(mesh, "obj"), mesh.appearance), mesh)  # kept: its ids stay its own
             text = faces[key][0]
         out.append(write_mesh(mesh, path, text))
     return out

@@ -11,7 +11,7 @@ import numpy as np
 from ._checks import is_count
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
+__all__ = ["Mesh", "validate_mesh", "weld", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
            "surface_noise", "smoothed_vertex_normals", "surface_problem", "main_part", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
@@ -526,6 +526,38 @@ class Mesh:
     def bounding_box_diagonal(self) -> float:
         """Length of the axis-aligned bounding box diagonal."""
         return float(np.linalg.norm(self.V.max(axis=0) - self.V.min(axis=0)))
+
+
+def weld(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None]:
+    """The surface a mesh describes, its vertices at one position merged, for the stages to fit.
+
+    A glTF or an OBJ exported with its vertices split at UV seams, or an unwelded triangle soup, repeats a
+    vertex where the surface goes on; fitted as it is, the surface would have cracks there. Vertices at
+    bit-identical positions are merged (the first of each in the mesh's order stands for them, in that
+    order); the faces stay as they are, in their order. Nothing of the mesh itself changes: its results
+    are carried back to every copy (``welded`` index below), so each copy moves as one.
+
+    Returns
+    -------
+    welded : Mesh
+        The merged mesh (the mesh itself where nothing repeats, or where merging would make a face
+        degenerate or an edge non-manifold: then it is fitted as it is).
+    index : (n,) ndarray of int64 or None
+        Each vertex's vertex in ``welded``; None where nothing was merged.
+    """
+    V = mesh.V
+    _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(V):
+        return mesh, None
+    order = np.argsort(first)  # the merged vertices in the order of their first copy
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    index = rank[inverse.ravel()]
+    try:
+        welded = Mesh(V[first[order]], index[mesh.F])
+    except MeshError:  # a face between copies of one vertex, or an edge that would join more than two faces
+        return mesh, None
+    return welded, index
 
 
 class _LastMeshMemo:

@@ -42,7 +42,7 @@ def _spelled(arkit: str, scheme: str) -> str:
     return arkit[0].upper() + arkit[1:] if scheme == "livelink" else arkit
 
 
-def rename(displacements: dict, scheme: str = "ict") -> tuple[dict, dict]:
+def rename(displacements: dict, scheme: str = "ict", generic_names=None) -> tuple[dict, dict]:
     """The shapes under ``scheme``'s names, and a manifest of what was done.
 
     Parameters
@@ -52,6 +52,9 @@ def rename(displacements: dict, scheme: str = "ict") -> tuple[dict, dict]:
     scheme : {"ict", "arkit", "livelink"}
         ``ict``: the generic's names, as they are. ``arkit``: Apple's camelCase (``eyeBlinkLeft``).
         ``livelink``: the same in PascalCase, as Live Link Face writes them (``EyeBlinkLeft``).
+    generic_names : list of str, optional
+        All the generic's shapes, when ``displacements`` holds some of them: ``missing`` then names what the
+        generic cannot make, not what was not asked for (default: the keys of ``displacements``).
 
     Returns
     -------
@@ -71,15 +74,7 @@ def rename(displacements: dict, scheme: str = "ict") -> tuple[dict, dict]:
                                      "missing": []}
     import numpy as np
 
-    sources = {}  # ARKit name -> the generic's shapes it comes from (a second one of the same name is not used)
-    for name in displacements:
-        a = arkit_name(name)
-        if a is not None and a not in sources:
-            sources[a] = [name]
-    for a in ARKIT:  # a shape ARKit has once that the generic has in halves: their sum
-        halves = [f"{a}_L", f"{a}_R"]
-        if a not in sources and all(h in displacements for h in halves):
-            sources[a] = halves
+    sources = _sources(list(displacements))  # a second shape of one ARKit name is not used for it
     used = {name for names in sources.values() if len(names) == 1 for name in names}
     shapes, names = {}, {}
     for a in ARKIT:
@@ -94,5 +89,19 @@ def rename(displacements: dict, scheme: str = "ict") -> tuple[dict, dict]:
         written = n if n not in shapes else f"{n}_generic"  # a second shape of an ARKit name: not hidden by it
         shapes[written] = displacements[n]
         names[written] = [n]
+    makeable = set(sources) if generic_names is None else set(_sources(list(generic_names)))
     return shapes, {"scheme": scheme, "names": names, "not_arkit": not_arkit,
-                    "missing": [_spelled(a, scheme) for a in ARKIT if a not in sources]}
+                    "missing": [_spelled(a, scheme) for a in ARKIT if a not in makeable]}
+
+
+def _sources(names: list) -> dict:
+    """ARKit name -> the generic's shapes it is made of, for a generic with shapes ``names``."""
+    sources = {}
+    for name in names:
+        a = arkit_name(name)
+        if a is not None and a not in sources:
+            sources[a] = [name]
+    for a in ARKIT:  # a shape ARKit has once that the generic has in halves: their sum
+        if a not in sources and f"{a}_L" in names and f"{a}_R" in names:
+            sources[a] = [f"{a}_L", f"{a}_R"]
+    return sources

@@ -29,7 +29,8 @@ import numpy as np
 
 from .appearance import Appearance, Material
 
-__all__ = ["ObjTemplate", "read_appearance", "obj_bytes", "vertex_lines", "face_lines", "format_decimals", "SIGNIFICANT"]
+__all__ = ["ObjTemplate", "read_appearance", "obj_bytes", "faces_text_of", "vertex_lines", "face_lines",
+           "corner_face_lines", "format_decimals", "SIGNIFICANT"]
 
 #: Significant digits, of the largest coordinate's magnitude, that written coordinates keep.
 SIGNIFICANT = 12
@@ -51,7 +52,7 @@ _INT = _slots([f"{r:04d}".encode() for r in range(10000)] + [str(r).encode() if 
 _FRAC = {w: _slots([f"{r:0{w}d}".encode() for r in range(10 ** w)]
                    + [f"{r:0{w}d}".rstrip("0").encode() for r in range(10 ** w)]) for w in (1, 2, 3, 4)}
 _SIGN, _POINT = _slots([b" ", b" -"]), _slots([b"", b"."])
-_V, _F, _NEWLINE = _slots([b"v", b"f", b"\n"])
+_V, _F, _NEWLINE, _SLASH = _slots([b"v", b"f", b"\n", b"/"])
 
 
 def format_decimals(X) -> int:
@@ -147,10 +148,76 @@ def face_lines(blocks) -> bytes:
     return b"".join(out)
 
 
-def obj_bytes(V, blocks, faces_text: bytes | None = None) -> bytes:
+def _index_slots(Q: np.ndarray, present: np.ndarray, groups: int) -> np.ndarray:
+    """(N, groups) slots of 1-based indices ``Q + 1``, blank where not ``present``."""
+    out = np.empty((len(Q), groups), dtype=np.uint32)
+    _put_integers(np.where(present, Q, 0) + 1, out, 0, groups)
+    out[~present] = 0
+    return out
+
+
+def corner_face_lines(F: np.ndarray, corner_uv=None, corner_normal=None) -> bytes:
+    """``f v/t/n ...`` lines of triangles ``F`` with each corner's texture coordinate and normal row
+    ((m, 3) each, -1 where a corner has none: ``v//n``, ``v/t`` or ``v``)."""
+    F = np.asarray(F, dtype=np.int64)
+    m = len(F)
+    if m == 0:
+        return b""
+    cu = np.full(F.shape, -1) if corner_uv is None else np.asarray(corner_uv, dtype=np.int64)
+    cn = np.full(F.shape, -1) if corner_normal is None else np.asarray(corner_normal, dtype=np.int64)
+    top = max(int(F.max()), int(cu.max()), int(cn.max())) + 1
+    g = _groups(top)
+    parts = []
+    for k in range(3):
+        v, t, n = F[:, k], cu[:, k], cn[:, k]
+        parts += [np.full((m, 1), _SIGN[0], dtype=np.uint32), _index_slots(v, np.ones(m, dtype=bool), g),
+                  np.where(((t >= 0) | (n >= 0))[:, None], _SLASH, 0).astype(np.uint32), _index_slots(t, t >= 0, g),
+                  np.where((n >= 0)[:, None], _SLASH, 0).astype(np.uint32), _index_slots(n, n >= 0, g)]
+    rows = np.concatenate([np.full((m, 1), _F, dtype=np.uint32), *parts,
+                           np.full((m, 1), _NEWLINE, dtype=np.uint32)], axis=1)
+    return _join(rows)
+
+
+def _float_lines(key: bytes, X) -> bytes:
+    """``key a b ...`` lines of the rows of ``X``."""
+    X = np.asarray(X, dtype=np.float64)
+    if len(X) == 0:
+        return b""
+    cols = number_slots(X, format_decimals(X)).reshape(len(X), -1)
+    table = np.concatenate([np.full((len(X), 1), _slots([key])[0], dtype=np.uint32), cols,
+                            np.full((len(X), 1), _NEWLINE, dtype=np.uint32)], axis=1)
+    return _join(table)
+
+
+def appearance_text(appearance) -> tuple[bytes, bytes] | None:
+    """The ``vt``/``vn`` lines and the ``f v/t/n`` lines' table for a triangle mesh's appearance, or None
+    where it has neither texture coordinates nor normals. Returns (attribute lines, a function of F)."""
+    if appearance is None or (appearance.corner_uv is None and appearance.corner_normal is None):
+        return None
+    head = b""
+    if appearance.uv is not None:
+        head += _float_lines(b"vt", appearance.uv)
+    if appearance.normals is not None:
+        head += _float_lines(b"vn", appearance.normals)
+    return head, (appearance.corner_uv, appearance.corner_normal)
+
+
+def obj_bytes(V, blocks, faces_text: bytes | None = None, appearance=None) -> bytes:
     """An OBJ file's bytes: ``v`` lines of ``V`` and ``f`` lines of the face ``blocks`` (or their text,
-    ``faces_text``, made once for many files)."""
-    return vertex_lines(V) + (face_lines(blocks) if faces_text is None else faces_text)
+    ``faces_text``, made once for many files: :func:`faces_text_of`). With an ``appearance`` by corner
+    (a triangle mesh's: ``blocks`` is its ``F`` alone), ``vt`` and ``vn`` lines and ``f v/t/n`` corners."""
+    if faces_text is None:
+        faces_text = faces_text_of(blocks, appearance)
+    return vertex_lines(V) + faces_text
+
+
+def faces_text_of(blocks, appearance=None) -> bytes:
+    """Everything of an OBJ after its ``v`` lines: the faces, and the appearance's lines where it has any."""
+    extra = appearance_text(appearance) if len(blocks) == 1 and blocks[0].shape[1] == 3 else None
+    if extra is None:
+        return face_lines(blocks)
+    head, (cu, cn) = extra
+    return head + corner_face_lines(blocks[0], cu, cn)
 
 
 # ---------------------------------------------------------------------------------------------- template

@@ -21,7 +21,7 @@ from .generic import GenericModel, check_expression_name
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_meshes
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
-from .mesh import NOISY, NOISY_RINGS, Mesh
+from .mesh import NOISY, NOISY_RINGS, Mesh, weld
 from .progress import as_progress
 from .transfer import DeformationTransfer, generic_anchors, transfer_generic_expressions
 
@@ -120,7 +120,8 @@ class TransferResult:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                                 f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
         V = self.target.V
-        shapes, manifest = rename({n: X - V for n, X in self.expressions.items()}, names)
+        shapes, manifest = rename({n: X - V for n, X in self.expressions.items()}, names,
+                                  self.generic.expression_names if self.generic is not None else None)
         for name in shapes:  # each becomes a file name in the folder
             check_expression_name(name)
         unit_name, scale, unit_said = resolve_unit(unit, self.fit.w_eye)
@@ -132,8 +133,8 @@ class TransferResult:
             if fmt != "glb":
                 write_meshes([(self.target, tmp / f"neutral.{fmt}")] +
                              [(self.target.with_vertices(V + D), tmp / f"{name}.{fmt}") for name, D in shapes.items()])
-                if fmt == "obj" and self.target.template is not None and self.target.appearance is not None:
-                    notes += copy_beside(self.target.appearance.files, tmp)  # the OBJ's mtllib and its images
+                if self.target.appearance is not None and self.target.appearance.files and fmt in ("obj", "ply"):
+                    notes += copy_beside(self.target.appearance.files, tmp)  # an OBJ's mtllib, a PLY's texture
             extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
                                    "names": manifest["scheme"]}}
             write_glb(tmp / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
@@ -150,8 +151,13 @@ class TransferResult:
         prog.say(f"glTF in metres; the target's unit: {unit_said}")
         if manifest["scheme"] != "ict":
             prog.say(naming_summary(manifest))
-        for note in notes:
-            warnings.warn(f"{folder}: {note}", stacklevel=2)
+        if self.target.appearance is not None:
+            notes += list(self.target.appearance.notes)  # what the target's file had that is not kept
+        for note in notes:  # said where the user looks: the progress lines, else a warning
+            if progress:
+                prog.say(f"note: {note}")
+            else:
+                warnings.warn(f"{folder}: {note}", stacklevel=2)
         return folder
 
     def _save_arrays(self, path: Path) -> None:
@@ -265,13 +271,17 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     """
     prog = as_progress(progress)
     generic = _as_generic(generic)
-    source, target = target, _as_mesh(target)
+    source, given = target, _as_mesh(target)
+    target, copies = weld(given)  # the stages fit the surface: a vertex split at a seam is one vertex there
     problem = target.surface_problem()
     if problem:  # before the stages meet it (their message could not say which file)
         raise MeshError(f"{'target' if isinstance(source, Mesh) else source}: {problem}")
     names = (generic.expression_names if expressions is None else
              [expressions] if isinstance(expressions, str) else _name_list(expressions))
     _check_expression_names(names, generic.expression_names)
+    if copies is not None:  # said, since the fit sees fewer vertices than the file has
+        prog.say(f"{given.n_vertices - target.n_vertices} vertices repeat another's position (split at UV seams, "
+                 f"or an unwelded export): fitted as one, each copy moves with it")
     if target.is_noisy():  # said, since it changes the normals every stage compares with
         prog.say(f"the target is noisy ({target.surface_noise():.3f} of an edge length, above {NOISY}): its "
                  f"normals are averaged over {NOISY_RINGS} rings")
@@ -320,8 +330,11 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         corr = correspond(fitted.mesh, target, fitted.w_eye)
         weights = coverage_weights(corr.distance, FALLOFF[0] * fitted.w_eye, FALLOFF[1] * fitted.w_eye)
         moved_t = interpolate_displacements(displacements, generic.neutral.F, corr, weights)
-        exprs = {n: target.V + D for n, D in moved_t.items()}
-    return TransferResult(target=target, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
+        if copies is not None:  # back to every vertex of the mesh as given
+            moved_t = {n: D[copies] for n, D in moved_t.items()}
+            corr = Correspondence(corr.faces[copies], corr.bary[copies], corr.covered[copies], corr.distance[copies])
+        exprs = {n: given.V + D for n, D in moved_t.items()}
+    return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing)
 

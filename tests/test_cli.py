@@ -69,6 +69,28 @@ def test_transfer_command(ict_dir, ict_generic, tmp_path, capsys):
     assert np.linalg.norm(jaw.V - ict_generic.neutral.V, axis=1).max() > 0.5  # the mouth opened
 
 
+def test_transfer_command_with_arkit_names_a_unit_and_sparse_targets(ict_generic, tmp_path, capsys):
+    import json
+
+    from facexfer.gltf import read_glb
+
+    from facexfer import write_mesh
+
+    model = ict_generic.save(tmp_path / "generic.npz")
+    out = tmp_path / "out"
+    target = write_mesh(ict_generic.neutral, tmp_path / "me.obj")
+    assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "jawOpen,eyeBlink_L",
+                 "--names", "arkit", "--unit", "m", "--sparse", "--format", "glb"]) == 0
+    said = capsys.readouterr()
+    assert "as 2 arkit shapes (none for tongueOut)" in said.out
+    assert "[facexfer] glTF in metres; the target's unit: m, as given" in said.err
+    glb = read_glb(out / "expressions.glb")
+    assert list(glb["targets"]) == ["eyeBlinkLeft", "jawOpen"]  # Apple's order
+    assert "sparse" in glb["json"]["accessors"][glb["json"]["meshes"][0]["primitives"][0]["targets"][0]["POSITION"]]
+    assert np.allclose(glb["positions"], ict_generic.neutral.V, atol=1e-5)  # given as metres: not scaled
+    assert json.loads((out / "names.json").read_text())["names"]["eyeBlinkLeft"] == ["eyeBlink_L"]
+
+
 def test_transfer_command_says_where_a_scan_is_closed(ict_generic, scans_dir, tmp_path, capsys):
     model = ict_generic.save(tmp_path / "generic.npz")
     out = tmp_path / "out"

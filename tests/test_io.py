@@ -112,7 +112,7 @@ def test_unreadable_file(tmp_path, monkeypatch):
 @pytest.mark.parametrize("name, got", [("m.xyz", "'.xyz'"), ("mesh", "no suffix"), ("m.gz", "no suffix")])
 def test_unknown_format(tmp_path, name, got):
     with pytest.raises(MeshFileError, match=rf"unknown mesh format \({got}\); expected one of \.obj, \.ply, "
-                                            r"\.stl, \.off, optionally followed by \.gz"):
+                                            r"\.stl, \.off \(each optionally \.gz\), \.glb, \.gltf"):
         read_mesh(tmp_path / name)
 
 
@@ -308,3 +308,28 @@ def test_many_obj_files_share_their_face_lines_and_come_out_as_one_at_a_time(gri
     with pytest.raises(TypeError, match="expects a facexfer.Mesh"):
         fio.write_meshes([(meshes[0], tmp_path / "x" / "0.obj"), (grid.V, tmp_path / "x" / "1.obj")])
     assert not (tmp_path / "x").exists()
+
+def test_a_ply_scans_colours_and_texture_coordinates_are_kept(tmp_path):
+    import meshio
+
+    from facexfer.gltf import read_glb, write_glb
+
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    F = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
+    red = np.array([255, 0, 0, 51], dtype=np.uint8)
+    pd = {"red": red, "green": np.zeros(4, np.uint8), "blue": np.full(4, 255, np.uint8),
+          "s": np.array([0, 1, 1, 0], np.float32), "t": np.array([0, 0, 1, 1], np.float32),
+          "quality": np.arange(4, dtype=np.float32)}
+    meshio.write(tmp_path / "scan.ply", meshio.Mesh(V, [("triangle", F)], point_data=pd), binary=True)
+    m = read_mesh(tmp_path / "scan.ply")
+    assert np.allclose(m.appearance.colors, np.column_stack([red / 255, np.zeros(4), np.ones(4)]))
+    assert m.appearance.uv.tolist() == [[0, 0], [1, 0], [1, 1], [0, 1]] and np.array_equal(m.appearance.corner_uv, F)
+    # an expression's PLY carries every vertex property the scan had, its OBJ the texture coordinates
+    back = meshio.read(write_mesh(m.with_vertices(2 * m.V), tmp_path / "moved.ply"))
+    assert np.array_equal(back.points, 2 * V) and all(np.array_equal(back.point_data[k], v) for k, v in pd.items())
+    assert write_mesh(m, tmp_path / "scan.obj").read_text().splitlines()[4:] == [
+        "vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1", "f 1/1 2/2 3/3", "f 1/1 3/3 4/4"]
+    # and the glTF its colours
+    write_glb(tmp_path / "scan.glb", m.V, m.F, {}, appearance=m.appearance)
+    doc = read_glb(tmp_path / "scan.glb")["json"]
+    assert "COLOR_0" in doc["meshes"][0]["primitives"][0]["attributes"]

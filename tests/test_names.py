@@ -51,6 +51,13 @@ def test_a_second_shape_of_the_same_arkit_name_is_not_summed_in():
     assert manifest["names"]["eyeBlinkLeft_generic"] == ["eyeBlinkLeft"] and manifest["not_arkit"] == ["eyeBlinkLeft"]
 
 
+def test_missing_names_what_the_generic_lacks_not_what_was_left_out(ict_generic):
+    names = ict_generic.expression_names
+    shapes, manifest = rename({"jawOpen": np.zeros((1, 3)), "cheekPuff_L": np.zeros((1, 3))}, "arkit", names)
+    assert list(shapes) == ["jawOpen", "cheekPuff_L"] and manifest["missing"] == ["tongueOut"]
+    assert manifest["not_arkit"] == ["cheekPuff_L"]  # its other half was not asked for: not summed
+
+
 def test_an_unknown_scheme_is_refused():
     with pytest.raises(FacexferError, match=r"unknown expression naming 'apple'; expected one of ict, arkit, livelink"):
         rename({}, "apple")

@@ -3,6 +3,7 @@ MTL with a texture) comes back with its texture coordinates, normals and texture
 metres with ARKit names, passing the Khronos validator, loading in three.js and in Blender."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 import facexfer
 from facexfer.gltf import read_glb
 from facexfer.names import ARKIT
-from tools import assert_valid_glb, blender_import, three_view
+from tools import assert_valid_glb, blender_import, blender_obj_to_glb, three_view
 
 
 @pytest.fixture(scope="module")
@@ -144,6 +145,7 @@ def test_the_unit_is_found_or_given(textured_result, tmp_path):
         resolve_unit("ft", 1.0)
 
 
+@pytest.mark.heavy
 def test_three_js_lists_the_names_shows_the_texture_and_opens_the_jaw(saved):
     seen = three_view(saved / "expressions.glb", target="jawOpen")
     assert seen["names"] == list(read_glb(saved / "expressions.glb")["targets"])
@@ -159,6 +161,7 @@ def test_three_js_lists_the_names_shows_the_texture_and_opens_the_jaw(saved):
     assert changed.sum() > 200 and rows.mean() > np.flatnonzero(face.any(axis=1)).mean()  # the lower face moved
 
 
+@pytest.mark.heavy
 def test_blender_imports_shape_keys_uvs_and_material(saved):
     got = blender_import(saved / "expressions.glb", key="jawOpen")
     g = read_glb(saved / "expressions.glb")
@@ -171,6 +174,7 @@ def test_blender_imports_shape_keys_uvs_and_material(saved):
     assert np.abs(D - want).max() < 1e-6
 
 
+@pytest.mark.heavy
 def test_fbx_through_blender_keeps_the_blend_shapes(saved, tmp_path):
     from facexfer.cli import main
 
@@ -205,3 +209,52 @@ def test_export_says_what_it_needs(tmp_path, monkeypatch):
         with pytest.raises(FacexferError, match=r"a.fbx: Blender could not write the FBX"):
             export.export_fbx(tmp_path / "r", tmp_path / "a.fbx")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+
+
+@pytest.fixture(scope="module")
+def glb_head(textured_head, tmp_path_factory):
+    """The textured head as a game artist exports it from Blender: a .glb, its vertices split at UV seams."""
+    return blender_obj_to_glb(textured_head, tmp_path_factory.mktemp("glb-head") / "head.glb")
+
+
+@pytest.mark.heavy
+def test_a_textured_glb_head_comes_back_textured_in_its_own_vertex_order(ict_generic, glb_head, tmp_path, capsys):
+    head = facexfer.read_mesh(glb_head)
+    a = head.appearance
+    assert a.uv is not None and a.normals is not None and a.materials[0].image is not None
+    r = facexfer.transfer(ict_generic, glb_head, expressions=["jawOpen", "eyeBlink_L"], progress=True)
+    said = capsys.readouterr().err
+    assert re.search(r"\d+ vertices repeat another's position \(split at UV seams", said)
+    out = r.save(tmp_path / "out")
+    g = read_glb(out / "expressions.glb")
+    # Blender wrote the OBJ's millimetre values as metres; facexfer reads the eye width: millimetres
+    assert g["json"]["asset"]["extras"]["facexfer"]["unit"] == "mm"
+    assert np.allclose(g["positions"], head.V * 0.001, atol=1e-7)  # one glTF vertex per vertex, in its order
+    assert np.allclose(g["texcoords"], a.uv * [1, -1] + [0, 1], atol=1e-6)
+    assert g["images"] and g["json"]["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    # the copies of a vertex at a seam move as one
+    _, first, inverse = np.unique(head.V, axis=0, return_index=True, return_inverse=True)
+    rep = first[inverse.ravel()]
+    assert (rep != np.arange(head.n_vertices)).sum() > 100
+    for name in ("jawOpen", "eyeBlink_L"):
+        D = r.expressions[name] - head.V
+        assert np.array_equal(D, D[rep]) and np.abs(D).max() > 1.0, name
+    assert_valid_glb(out / "expressions.glb")
+    # its OBJ outputs carry its texture coordinates and normals by corner
+    back = facexfer.read_mesh(out / "jawOpen.obj").appearance
+    assert np.allclose(back.uv[back.corner_uv], a.uv[a.corner_uv], atol=1e-9)
+    assert np.allclose(back.normals[back.corner_normal], a.normals[a.corner_normal], atol=1e-9)
+
+
+def test_what_a_glb_has_that_is_not_kept_is_said(saved, textured_result, tmp_path, capsys):
+    # facexfer's own output has morph targets: read as a target, they are named as not carried
+    head = facexfer.read_mesh(saved / "expressions.glb")
+    assert head.appearance.notes == ("expressions.glb: its own 55 morph target(s) are not carried into facexfer's "
+                                     "glTF",)
+    r = facexfer.transfer(textured_result.generic, head, expressions=["jawOpen"],
+                          landmarks=textured_result.landmarks.positions * 0.001)
+    capsys.readouterr()
+    r.save(tmp_path / "out", format="glb", progress=True)
+    assert "note: expressions.glb: its own 55 morph target(s) are not carried" in capsys.readouterr().err
+    with pytest.warns(UserWarning, match="its own 55 morph target"):
+        r.save(tmp_path / "quiet", format="glb")

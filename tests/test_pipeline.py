@@ -174,13 +174,28 @@ def test_bad_inputs(ict_generic, tmp_path):
         r.save(tmp_path / "x", format="fbx")
 
 
-def test_a_soup_or_an_inside_out_target_is_refused_by_name(ict_generic, tmp_path):
+def test_an_unwelded_target_is_fitted_welded_and_every_copy_moves_as_one(ict_generic, tmp_path):
     g = ict_generic
     V, F = g.neutral.V, g.neutral.F
-    soup = tmp_path / "soup.obj"
-    facexfer.write_mesh(Mesh(V[F].reshape(-1, 3), np.arange(3 * len(F)).reshape(-1, 3)), soup)
-    with pytest.raises(facexfer.MeshError, match=rf"^{re.escape(str(soup))}: .* \(an unwelded triangle soup"):
-        facexfer.transfer(g, soup)
+    soup = Mesh(V[F].reshape(-1, 3), np.arange(3 * len(F)).reshape(-1, 3))  # every corner a vertex of its own
+    names = ["jawOpen", "eyeBlink_L"]
+    got = facexfer.transfer(g, soup, expressions=names, landmarks=g.landmark_positions())
+    want = facexfer.transfer(g, g.neutral, expressions=names, landmarks=g.landmark_positions())
+    assert got.target is soup and got.correspondence.faces.shape == (soup.n_vertices,)
+    for n in names:
+        assert got.expressions[n].shape == soup.V.shape
+        assert np.abs(got.expressions[n] - want.expressions[n][F].reshape(-1, 3)).max() < 1e-6 * g.w_eye, n
+    # a soup that does not weld into a surface (its copies apart) is still refused, by name
+    apart = tmp_path / "apart.obj"
+    jitter = np.random.default_rng(0).normal(scale=1e-6 * g.w_eye, size=soup.V.shape)
+    facexfer.write_mesh(Mesh(soup.V + jitter, soup.F), apart)
+    with pytest.raises(facexfer.MeshError, match=rf"^{re.escape(str(apart))}: .* \(an unwelded triangle soup"):
+        facexfer.transfer(g, apart)
+
+
+def test_an_inside_out_target_is_refused_by_name(ict_generic, tmp_path):
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
     flipped = Mesh(V, F[:, ::-1])
     with pytest.raises(facexfer.MeshError, match=r"^target: it is inside out"):
         facexfer.transfer(g, flipped)
@@ -199,7 +214,7 @@ def test_save_says_how_long_writing_took(ict_generic, tmp_path, capsys):
     assert capsys.readouterr().err == ""  # quiet by default
     r.save(tmp_path / "said", progress=True)
     assert re.fullmatch(r"\[facexfer\] writing 2 OBJ files, expressions.glb: \d+\.\d\d s\n"
-                        r"\[facexfer\] glTF in metres; the target's unit: cm, from its eye width \(2.68 cm\)\n",
+                        r"\[facexfer\] glTF in metres; the target's unit: cm, from its eye width \(2\.\d\d cm\)\n",
                         capsys.readouterr().err)
     r.save(tmp_path / "glb", format="glb", progress=True)
     assert capsys.readouterr().err.startswith("[facexfer] writing expressions.glb: ")

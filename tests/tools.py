@@ -157,3 +157,23 @@ def blender_import(glb: Path, key: str | None = None) -> dict:
     line = next((ln for ln in out.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)
     assert line is not None, f"Blender did not import {glb}: {out.stderr[-2000:]}"
     return json.loads(line[len("FACEXFER-JSON "):])
+
+
+_BLENDER_EXPORT = r"""
+import os, sys
+import bpy
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.wm.obj_import(filepath=sys.argv[1])
+bpy.ops.export_scene.gltf(filepath=sys.argv[2], export_format="GLB", export_yup=True)
+print("FACEXFER-DONE", flush=True)
+os._exit(0)
+"""
+
+
+def blender_obj_to_glb(obj: Path, glb: Path) -> Path:
+    """Export an OBJ (with its MTL and texture) as a .glb with Blender, as a game artist would."""
+    require(bpy_available(), "Blender as a Python module (pip install bpy)")
+    out = subprocess.run([sys.executable, "-c", _BLENDER_EXPORT, str(obj), str(glb)], capture_output=True, text=True,
+                         timeout=600)
+    assert "FACEXFER-DONE" in out.stdout and glb.is_file(), out.stderr[-2000:]
+    return glb
