@@ -291,11 +291,11 @@ def _obj_extras(data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
                       f"outputs are written anew, without its other lines", stacklevel=3)
     appearance = None
     if _OBJ_APPEARANCE.search(data):
-        appearance = read_appearance(data.decode("utf-8", errors="replace").lstrip("\ufeff"), path.parent)
         try:
+            appearance = read_appearance(data.decode("utf-8", errors="replace").lstrip("\ufeff"), path.parent)
             if appearance is not None:
                 appearance.check(len(V), len(F))
-        except MeshError as exc:
+        except (MeshError, ValueError, IndexError) as exc:  # a line this reader cannot place: the mesh still is
             warnings.warn(f"{path}: its texture coordinates, normals or materials are left out ({exc})",
                           stacklevel=3)
             appearance = None

@@ -119,3 +119,39 @@ def textured_head(ict_dir, tmp_path_factory):
     (folder / "head.mtl").write_text("newmtl skin\nKd 0.9 0.8 0.7\nmap_Kd textures/skin.png\n")
     checker_png(folder / "textures" / "skin.png")
     return folder / "head.obj"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _every_glb_is_validated(tmp_path_factory):
+    """Every .glb facexfer writes during the tests goes through the Khronos glTF validator at the end: 0
+    errors and 0 warnings (those a test corrupted on purpose afterwards, no longer as written, are left out)."""
+    import hashlib
+    import shutil
+
+    from facexfer import gltf
+
+    kept = tmp_path_factory.mktemp("every-glb")
+    written = {}
+    real = gltf.write_glb
+
+    def recording(path, *args, **kwargs):
+        out = real(path, *args, **kwargs)
+        copy = kept / f"{len(written)}-{Path(path).name}"
+        try:
+            os.link(path, copy)  # kept as written, wherever its folder is moved or removed
+        except OSError:
+            shutil.copyfile(path, copy)
+        written[copy] = hashlib.sha256(copy.read_bytes()).hexdigest()
+        return out
+
+    patch = pytest.MonkeyPatch()
+    patch.setattr(gltf, "write_glb", recording)
+    yield
+    patch.undo()
+    from tools import validate_glb
+
+    same = [p for p, digest in written.items() if p.is_file() and hashlib.sha256(p.read_bytes()).hexdigest() == digest]
+    if not same:
+        return
+    bad = [r for r in validate_glb(*same) if r["numErrors"] or r["numWarnings"]]
+    assert not bad, f"{len(bad)} of the {len(same)} .glb files the tests wrote fail the Khronos validator: {bad[:3]}"

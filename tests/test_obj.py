@@ -113,3 +113,11 @@ def test_a_textured_obj_is_read_with_its_appearance_and_written_back_as_it_was(t
 def test_a_mesh_made_in_python_is_written_with_v_and_f_lines(tmp_path):
     m = Mesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.25]]), np.array([[0, 1, 2]]))
     assert write_mesh(m, tmp_path / "a.obj").read_bytes() == b"v 0 0 0\nv 1 0 0\nv 0 1 0.25\nf 1 2 3\n"
+
+
+def test_an_appearance_that_cannot_be_read_is_left_out_with_a_warning(tmp_path):
+    path = tmp_path / "odd.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt zero one\nf 1/1 2/1 3/1\n")
+    with pytest.warns(UserWarning, match=r"odd.obj: its texture coordinates, normals or materials are left out"):
+        m = read_mesh(path)
+    assert m.appearance is None and m.n_faces == 1 and m.template is not None
