@@ -29,8 +29,8 @@ import numpy as np
 
 from .appearance import Appearance, Material
 
-__all__ = ["ObjTemplate", "read_appearance", "obj_bytes", "faces_text_of", "vertex_lines", "face_lines",
-           "corner_face_lines", "format_decimals", "SIGNIFICANT"]
+__all__ = ["ObjTemplate", "read_appearance", "obj_bytes", "faces_text_of", "material_files", "vertex_lines",
+           "face_lines", "corner_face_lines", "format_decimals", "SIGNIFICANT", "MTL_NAME"]
 
 #: Significant digits, of the largest coordinate's magnitude, that written coordinates keep.
 SIGNIFICANT = 12
@@ -189,9 +189,9 @@ def _float_lines(key: bytes, X) -> bytes:
     return _join(table)
 
 
-def appearance_text(appearance) -> tuple[bytes, bytes] | None:
-    """The ``vt``/``vn`` lines and the ``f v/t/n`` lines' table for a triangle mesh's appearance, or None
-    where it has neither texture coordinates nor normals. Returns (attribute lines, a function of F)."""
+def appearance_text(appearance) -> tuple[bytes, tuple] | None:
+    """The ``vt``/``vn`` lines of a triangle mesh's appearance and its corners' rows into them,
+    ``(lines, (corner_uv, corner_normal))``; None where it has neither texture coordinates nor normals."""
     if appearance is None or (appearance.corner_uv is None and appearance.corner_normal is None):
         return None
     head = b""
@@ -212,12 +212,59 @@ def obj_bytes(V, blocks, faces_text: bytes | None = None, appearance=None) -> by
 
 
 def faces_text_of(blocks, appearance=None) -> bytes:
-    """Everything of an OBJ after its ``v`` lines: the faces, and the appearance's lines where it has any."""
-    extra = appearance_text(appearance) if len(blocks) == 1 and blocks[0].shape[1] == 3 else None
+    """Everything of an OBJ after its ``v`` lines: the faces, and the appearance's lines where it has any
+    (``vt``, ``vn``, ``f v/t/n``, and ``usemtl`` before each run of faces of one material, the materials in
+    :data:`MTL_NAME`, :func:`material_files`)."""
+    triangles = len(blocks) == 1 and blocks[0].shape[1] == 3
+    extra = appearance_text(appearance) if triangles else None
     if extra is None:
         return face_lines(blocks)
     head, (cu, cn) = extra
-    return head + corner_face_lines(blocks[0], cu, cn)
+    F = blocks[0]
+    fm = appearance.face_material if appearance.materials and appearance.face_material is not None else None
+    if fm is None:
+        return head + corner_face_lines(F, cu, cn)
+    out = [b"mtllib " + MTL_NAME.encode() + b"\n", head]
+    starts = np.flatnonzero(np.diff(fm, prepend=fm[0] - 1))  # where the material changes, in face order
+    for a, b in zip(starts, [*starts[1:], len(F)]):
+        k = int(fm[a])
+        out.append(b"usemtl " + (_material_names(appearance)[k] if k >= 0 else "none").encode() + b"\n")
+        out.append(corner_face_lines(F[a:b], None if cu is None else cu[a:b], None if cn is None else cn[a:b]))
+    return b"".join(out)
+
+
+#: The material library facexfer writes beside OBJ outputs of a mesh that was not read from an OBJ.
+MTL_NAME = "materials.mtl"
+
+
+def _material_names(appearance) -> list:
+    """Each material's name as an OBJ line can hold it (no spaces), made distinct."""
+    names = []
+    for i, m in enumerate(appearance.materials):
+        name = "_".join((m.name or f"material{i}").split()) or f"material{i}"
+        names.append(name if name not in names else f"{name}_{i}")
+    return names
+
+
+def material_files(appearance) -> dict:
+    """The files OBJ outputs of this appearance refer to (:func:`faces_text_of`): :data:`MTL_NAME` and each
+    material's texture image, as {relative path: bytes}; empty where it has no materials."""
+    if appearance is None or not appearance.materials or appearance.face_material is None:
+        return {}
+    files, lines = {}, []
+    for name, m in zip(_material_names(appearance), appearance.materials):
+        lines += [f"newmtl {name}", "Kd " + " ".join(f"{c:.6g}" for c in m.color[:3])]
+        image = m.image
+        if image is None and m.texture is not None and m.texture.is_file():
+            image = m.texture.read_bytes()
+        if image is not None:
+            suffix = ".jpg" if image.startswith(b"\xff\xd8\xff") else Path(m.texture).suffix if m.texture else ".png"
+            rel = f"textures/{name}{suffix or '.png'}"
+            files[rel] = image
+            lines.append(f"map_Kd {rel}")
+        lines.append("")
+    files[MTL_NAME] = "\n".join(lines).encode()
+    return files
 
 
 # ---------------------------------------------------------------------------------------------- template

@@ -111,6 +111,7 @@ class TransferResult:
         from ._files import copy_beside
         from .gltf import write_glb
         from .names import rename
+        from .obj import ObjTemplate, material_files
         from .units import resolve_unit
 
         if not isinstance(format, str):
@@ -133,8 +134,13 @@ class TransferResult:
             if fmt != "glb":
                 write_meshes([(self.target, tmp / f"neutral.{fmt}")] +
                              [(self.target.with_vertices(V + D), tmp / f"{name}.{fmt}") for name, D in shapes.items()])
-                if self.target.appearance is not None and self.target.appearance.files and fmt in ("obj", "ply"):
-                    notes += copy_beside(self.target.appearance.files, tmp)  # an OBJ's mtllib, a PLY's texture
+                look, own_obj = self.target.appearance, isinstance(self.target.template, ObjTemplate)
+                if look is not None and fmt == "obj" and not own_obj:  # the OBJs name the materials written here
+                    for rel, data in material_files(look).items():
+                        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+                        (tmp / rel).write_bytes(data)
+                elif look is not None and look.files and fmt in ("obj", "ply"):
+                    notes += copy_beside(look.files, tmp)  # an OBJ's own mtllib and images, a PLY's texture
             extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
                                    "names": manifest["scheme"]}}
             write_glb(tmp / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,

@@ -121,3 +121,23 @@ def test_an_appearance_that_cannot_be_read_is_left_out_with_a_warning(tmp_path):
     with pytest.warns(UserWarning, match=r"odd.obj: its texture coordinates, normals or materials are left out"):
         m = read_mesh(path)
     assert m.appearance is None and m.n_faces == 1 and m.template is not None
+
+
+def test_materials_of_a_mesh_not_read_from_an_obj_are_written_with_usemtl_runs_and_an_mtl():
+    from facexfer.appearance import Appearance, Material
+    from facexfer.obj import faces_text_of, material_files
+
+    F = np.array([[0, 1, 2], [0, 2, 3], [1, 2, 3], [0, 1, 3]])
+    png = b"\x89PNG\r\n\x1a\nfake"
+    a = Appearance(uv=np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]), corner_uv=F.copy(),
+                   materials=(Material("skin tone", (0.5, 0.25, 1.0), None, png), Material("eye")),
+                   face_material=np.array([0, 0, 1, 0]))
+    text = faces_text_of((F,), a).decode().splitlines()
+    assert text[0] == "mtllib materials.mtl" and text[1:5] == ["vt 0 0", "vt 1 0", "vt 1 1", "vt 0 1"]
+    assert text[5:] == ["usemtl skin_tone", "f 1/1 2/2 3/3", "f 1/1 3/3 4/4", "usemtl eye", "f 2/2 3/3 4/4",
+                        "usemtl skin_tone", "f 1/1 2/2 4/4"]
+    files = material_files(a)
+    assert files["textures/skin_tone.png"] == png
+    assert files["materials.mtl"].decode().splitlines() == ["newmtl skin_tone", "Kd 0.5 0.25 1",
+                                                            "map_Kd textures/skin_tone.png", "", "newmtl eye",
+                                                            "Kd 1 1 1"]

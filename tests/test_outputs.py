@@ -240,10 +240,12 @@ def test_a_textured_glb_head_comes_back_textured_in_its_own_vertex_order(ict_gen
         D = r.expressions[name] - head.V
         assert np.array_equal(D, D[rep]) and np.abs(D).max() > 1.0, name
     assert_valid_glb(out / "expressions.glb")
-    # its OBJ outputs carry its texture coordinates and normals by corner
+    # its OBJ outputs carry its texture coordinates and normals by corner, and its material with the texture
     back = facexfer.read_mesh(out / "jawOpen.obj").appearance
     assert np.allclose(back.uv[back.corner_uv], a.uv[a.corner_uv], atol=1e-9)
     assert np.allclose(back.normals[back.corner_normal], a.normals[a.corner_normal], atol=1e-9)
+    assert [m.name for m in back.materials] == [m.name for m in a.materials] and back.texture is not None
+    assert back.texture.read_bytes() == a.materials[0].image and np.array_equal(back.face_material, a.face_material)
 
 
 def test_what_a_glb_has_that_is_not_kept_is_said(saved, textured_result, tmp_path, capsys):
