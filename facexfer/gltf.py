@@ -9,19 +9,25 @@ vertex colours (``COLOR_0``) and materials with their base-colour textures, embe
 gave two texture coordinates (a UV seam) becomes two glTF vertices with the same motion. Positions are
 scaled to glTF's unit, metres, by ``scale``. ``sparse`` writes each target's moving vertices only
 (sparse accessors). No dependency beyond numpy (Pillow only to convert a texture that is not PNG or JPEG).
+
+glTF input (:func:`read_gltf_mesh`) is read by trimesh; a ``.glb`` target's own file is kept
+(:class:`GltfTemplate`) and written again with the expressions as morph targets of its own meshes, its skin,
+materials and extensions (a VRM avatar's, which gains a VRM expression per shape) as they were.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import struct
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from .errors import MeshError, MeshFileError
 
-__all__ = ["write_glb", "read_glb", "glb_bytes", "read_gltf_mesh", "SPARSE_NORMAL"]
+__all__ = ["write_glb", "read_glb", "glb_bytes", "read_gltf_mesh", "GltfTemplate", "SPARSE_NORMAL"]
 
 _FLOAT, _UINT, _USHORT, _UBYTE = 5126, 5125, 5123, 5121
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -47,8 +53,12 @@ def _unit(X: np.ndarray) -> np.ndarray:
 class _Buffer:
     """The binary chunk and the bufferViews and accessors that point into it."""
 
-    def __init__(self):
-        self.blobs, self.views, self.accessors, self.offset = [], [], [], 0
+    def __init__(self, views=None, accessors=None, offset: int = 0):
+        """A new buffer, or one that goes on after ``offset`` bytes of a document's own (its ``views`` and
+        ``accessors`` lists are appended to)."""
+        self.blobs, self.offset = [], offset
+        self.views = [] if views is None else views
+        self.accessors = [] if accessors is None else accessors
 
     def view(self, raw: bytes, target=None) -> int:
         self.views.append({"buffer": 0, "byteOffset": self.offset, "byteLength": len(raw),
@@ -369,8 +379,9 @@ def read_gltf_mesh(path):
     of the default scene, placed by its node's transform, in the file's order, its vertices in the file's
     order (a glTF vertex split at a UV seam stays two vertices; the pipeline welds them for the fit).
     Texture coordinates, the file's normals, vertex colours and each primitive's material (base colour and
-    its texture image, embedded) are kept. The file's skins and morph targets are not read; ``notes`` of
-    the returned mesh's appearance says so.
+    its texture image, embedded) are kept. A ``.glb`` with one binary buffer is kept whole as the mesh's
+    ``template`` (:class:`GltfTemplate`), so its outputs are that file with the expressions added; for
+    another (a ``.gltf``), ``notes`` of the appearance says that its skins and own morph targets are lost.
 
     Raises
     ------
@@ -395,6 +406,7 @@ def read_gltf_mesh(path):
     offset = 0
     # the file's own normals, where every primitive has them (trimesh computes them where it has none)
     has_normals = all("NORMAL" in p.get("attributes", {}) for m in doc.get("meshes", []) for p in m.get("primitives", []))
+    pieces = []  # (vertex offset, count, the transform trimesh placed it by, its local vertices)
     for node in scene.graph.nodes_geometry:
         T, name = scene.graph[node]
         g = scene.geometry[name]
@@ -402,6 +414,7 @@ def read_gltf_mesh(path):
             continue
         V = trimesh.transform_points(np.asarray(g.vertices, dtype=np.float64), T)
         n = len(V)
+        pieces.append((offset, n, np.asarray(T, dtype=np.float64), np.asarray(g.vertices, dtype=np.float64)))
         Vs.append(V)
         Fs.append(np.asarray(g.faces, dtype=np.int64) + offset)
         visual = g.visual
@@ -426,8 +439,11 @@ def read_gltf_mesh(path):
         corner_normal=np.where(known_n[F], F, -1) if known_n.any() else None,
         colors=col if not np.isnan(col).any() else None,
         materials=tuple(materials), face_material=np.concatenate(face_mat),
-        notes=tuple(_not_carried(doc, path)))
-    return Mesh(V, F, appearance=appearance)
+        notes=())
+    template = GltfTemplate.of(path, doc, pieces, len(V))
+    if template is None:
+        appearance = replace(appearance, notes=tuple(_not_carried(doc, path)))
+    return Mesh(V, F, appearance=appearance, template=template)
 
 
 def _material(material, name, Material):
@@ -469,3 +485,138 @@ def _not_carried(doc: dict, path: Path) -> list:
     if targets:
         notes.append(f"{path.name}: its own {targets} morph target(s) are not carried into facexfer's glTF")
     return notes
+
+
+@dataclass(frozen=True, eq=False)
+class GltfTemplate:
+    """A .glb as it was read, to write the expressions into as morph targets of its own meshes: its skin,
+    its own morph targets, nodes, materials and extensions (a VRM avatar's) stay as they are.
+
+    ``parts``: for each primitive the mesh's vertices came from, (vertex offset, count, mesh index,
+    primitive index, the 3x3 linear part of the transform that placed it). A primitive is found by its vertex
+    count and the bounds of its positions (glTF requires them), not by decoding it again.
+    """
+
+    doc: dict = field(repr=False)
+    binary: bytes = field(repr=False)
+    parts: tuple
+    V: np.ndarray = field(repr=False)
+
+    @property
+    def is_vrm(self) -> bool:
+        """Whether the file is a VRM avatar (0.x or 1.0)."""
+        return bool({"VRM", "VRMC_vrm"} & set(self.doc.get("extensions", {})))
+
+    @classmethod
+    def of(cls, path: Path, doc: dict, pieces: list, n_vertices: int) -> "GltfTemplate | None":
+        """The template of a .glb whose vertices trimesh read as ``pieces``; None for a .gltf, a glb with
+        more than its one binary buffer, or a piece no primitive matches."""
+        data = path.read_bytes()
+        if data[:4] != b"glTF" or len(doc.get("buffers", [])) != 1 or "uri" in doc["buffers"][0]:
+            return None
+        jlen = struct.unpack_from("<I", data, 12)[0]
+        blen = struct.unpack_from("<I", data, 20 + jlen)[0]
+        binary = data[28 + jlen:28 + jlen + blen]
+        candidates = [(mi, pi, doc["accessors"][p["attributes"]["POSITION"]])
+                      for mi, m in enumerate(doc.get("meshes", [])) for pi, p in enumerate(m.get("primitives", []))
+                      if p.get("mode", 4) == 4 and "POSITION" in p.get("attributes", {})]
+        parts, used = [], set()
+        for offset, count, T, local in pieces:
+            found = [(mi, pi) for mi, pi, acc in candidates
+                     if acc["count"] == count and "min" in acc and "max" in acc and (mi, pi) not in used
+                     and np.allclose(local.min(axis=0), acc["min"], rtol=1e-6, atol=1e-7)
+                     and np.allclose(local.max(axis=0), acc["max"], rtol=1e-6, atol=1e-7)]
+            if not found:
+                return None
+            used.add(found[0])
+            parts.append((offset, count, *found[0], T[:3, :3]))
+        if sum(p[1] for p in parts) != n_vertices:
+            return None
+        V = np.zeros((n_vertices, 3))
+        return cls(doc=doc, binary=binary, parts=tuple(parts), V=V)
+
+    def glb(self, V, F, targets: dict, sparse: float | None = None) -> bytes:
+        """The file with ``targets`` ({name: (n, 3) displacement of the mesh's vertices ``V``, triangles
+        ``F``}) appended as morph targets of the primitives the vertices came from (positions, and normals
+        where the primitive has them, in each primitive's own frame), named in each mesh's and primitive's
+        extras, weights 0; a VRM's expressions (0.x blend shape groups, 1.0 custom expressions) gain one
+        per target. ``sparse``: as :func:`glb_bytes`."""
+        doc = copy.deepcopy(self.doc)
+        buf = _Buffer(doc.setdefault("bufferViews", []), doc.setdefault("accessors", []), len(_pad(self.binary)))
+        names = list(targets)
+        normals_of = _normals_of(np.asarray(F), len(V))
+        base = normals_of(np.asarray(V, dtype=np.float64))
+        deltas = {k: (np.asarray(D, dtype=np.float64), normals_of(V + np.asarray(D)) - base) for k, D in targets.items()}
+        index = {}  # mesh index -> {name: its target's index}: a name the mesh has already is replaced, in place
+        for mi in dict.fromkeys(p[2] for p in self.parts):
+            mesh = doc["meshes"][mi]
+            had = len(mesh["primitives"][0].get("targets", []))
+            old = list((mesh.get("extras") or {}).get("targetNames") or [])[:had]
+            old += [f"target{i}" for i in range(len(old), had)]
+            final = old + [n for n in names if n not in old]
+            index[mi] = {n: final.index(n) for n in names}
+            mesh.setdefault("extras", {})["targetNames"] = final
+            mesh["weights"] = (list(mesh.get("weights") or []) + [0.0] * had)[:had] + [0.0] * (len(final) - had)
+        for offset, count, mi, pi, M in self.parts:
+            prim = doc["meshes"][mi]["primitives"][pi]
+            inv = np.linalg.inv(M)
+            own = prim.setdefault("targets", [])
+            with_normals = "NORMAL" in prim["attributes"]
+            for key in names:
+                D, N = deltas[key]
+                D, N = D[offset:offset + count] @ inv.T, N[offset:offset + count] @ M  # into its own frame
+                if sparse is None:
+                    t = {"POSITION": buf.accessor(D.astype(np.float32), "VEC3", _ARRAY_BUFFER, True)}
+                    if with_normals:
+                        t["NORMAL"] = buf.accessor(N.astype(np.float32), "VEC3", _ARRAY_BUFFER)
+                else:
+                    rows = np.flatnonzero((np.linalg.norm(D, axis=1) > sparse)
+                                          | (np.linalg.norm(N, axis=1) > SPARSE_NORMAL))
+                    shared = (buf.view(rows.astype(np.uint32).tobytes()), len(rows))
+                    t = {"POSITION": buf.sparse_accessor(shared, D[rows].astype(np.float32), count, True)}
+                    if with_normals:
+                        t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
+                k = index[mi][key]
+                if k < len(own):
+                    own[k] = t
+                else:
+                    own.append(t)
+        for mi in index:
+            mesh = doc["meshes"][mi]
+            total = len(mesh["extras"]["targetNames"])
+            for prim in mesh["primitives"]:  # every primitive of a mesh has as many targets: zero ones
+                while len(prim.setdefault("targets", [])) < total:
+                    count = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+                    doc["accessors"].append({"componentType": _FLOAT, "count": count, "type": "VEC3",
+                                             "min": [0.0] * 3, "max": [0.0] * 3})
+                    prim["targets"].append({"POSITION": len(doc["accessors"]) - 1})
+                prim.setdefault("extras", {})["targetNames"] = list(mesh["extras"]["targetNames"])
+        _vrm_expressions(doc, index, names)
+        binary = _pad(self.binary) + b"".join(buf.blobs)
+        doc["buffers"][0]["byteLength"] = len(binary)
+        js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
+        total = 12 + 8 + len(js) + 8 + len(binary)
+        return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+                + struct.pack("<II", len(binary), 0x004E4942) + binary)
+
+
+def _vrm_expressions(doc: dict, index: dict, names: list) -> None:
+    """A VRM avatar's expressions for the new morph targets (``index``: mesh -> {name: target index}): VRM
+    0.x blend shape groups (named by the shape, as "perfect sync" avatars name them), VRM 1.0 custom
+    expressions; a group or expression of that name already there is left as it is."""
+    ext = doc.get("extensions", {})
+    if "VRM" in ext:
+        groups = ext["VRM"].setdefault("blendShapeMaster", {}).setdefault("blendShapeGroups", [])
+        taken = {g.get("name") for g in groups}
+        for name in names:
+            if name not in taken:
+                groups.append({"name": name, "presetName": "unknown", "isBinary": False, "materialValues": [],
+                               "binds": [{"mesh": mi, "index": at[name], "weight": 100} for mi, at in index.items()]})
+    if "VRMC_vrm" in ext:
+        custom = ext["VRMC_vrm"].setdefault("expressions", {}).setdefault("custom", {})
+        nodes = [(i, n["mesh"]) for i, n in enumerate(doc.get("nodes", [])) if n.get("mesh") in index]
+        for name in names:
+            custom.setdefault(name, {"isBinary": False, "overrideBlink": "none", "overrideLookAt": "none",
+                                     "overrideMouth": "none",
+                                     "morphTargetBinds": [{"node": i, "index": index[mi][name], "weight": 1.0}
+                                                          for i, mi in nodes]})

@@ -109,7 +109,7 @@ class TransferResult:
         import warnings
 
         from ._files import copy_beside
-        from .gltf import write_glb
+        from .gltf import GltfTemplate, write_glb
         from .names import rename
         from .obj import ObjTemplate, material_files
         from .units import resolve_unit
@@ -141,11 +141,22 @@ class TransferResult:
                         (tmp / rel).write_bytes(data)
                 elif look is not None and look.files and fmt in ("obj", "ply"):
                     notes += copy_beside(look.files, tmp)  # an OBJ's own mtllib and images, a PLY's texture
-            extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
-                                   "names": manifest["scheme"]}}
-            write_glb(tmp / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
-                      scale=scale, sparse=SPARSE_TOLERANCE * self.fit.w_eye if sparse else None, extras=extras,
-                      notes=notes)
+            tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
+            own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
+            if own is not None:  # the target's own glTF, its skin and morph targets kept, gains the expressions
+                data = own.glb(V, self.target.F, shapes, sparse=tolerance)
+                for name in ("expressions.glb",) + (("expressions.vrm",) if own.is_vrm else ()):
+                    (tmp / name).write_bytes(data)
+                if unit_name not in (None, "m"):  # glTF is in metres; this file is not, by its eye width
+                    notes.append(f"its coordinates look like {unit_name} ({unit_said.split('(')[-1].rstrip(')')}) "
+                                 f"though glTF's unit is the metre: importers show it {1 / scale:g} times too "
+                                 f"large; its own units are kept, since its nodes and skin are in them")
+                unit_said = "kept as the file has them (its own glTF, with its nodes and skin, is written)"
+            else:
+                extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
+                                       "names": manifest["scheme"]}}
+                write_glb(tmp / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
+                          scale=scale, sparse=tolerance, extras=extras, notes=notes)
             (tmp / "names.json").write_text(json.dumps(manifest, indent=1))
             R = self.landmarks.alignment.R
             info = {"landmarks": self.landmarks.as_dict(), "landmarks_first_pass": self.landmarks_first_pass.as_dict(),
@@ -154,7 +165,8 @@ class TransferResult:
                     "up": (R @ [0.0, 1.0, 0.0]).tolist(), "unit": unit_name}
             (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
             self._save_arrays(tmp / "result.npz")
-        prog.say(f"glTF in metres; the target's unit: {unit_said}")
+        prog.say(f"glTF in metres; the target's unit: {unit_said}" if own is None else f"glTF: the target's own, "
+                 f"with {len(shapes)} morph targets more; its units {unit_said.split(' (')[0]}")
         if manifest["scheme"] != "ict":
             prog.say(naming_summary(manifest))
         if self.target.appearance is not None:

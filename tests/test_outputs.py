@@ -4,6 +4,7 @@ metres with ARKit names, passing the Khronos validator, loading in three.js and 
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -225,13 +226,14 @@ def test_a_textured_glb_head_comes_back_textured_in_its_own_vertex_order(ict_gen
     r = facexfer.transfer(ict_generic, glb_head, expressions=["jawOpen", "eyeBlink_L"], progress=True)
     said = capsys.readouterr().err
     assert re.search(r"\d+ vertices repeat another's position \(split at UV seams", said)
-    out = r.save(tmp_path / "out")
-    g = read_glb(out / "expressions.glb")
-    # Blender wrote the OBJ's millimetre values as metres; facexfer reads the eye width: millimetres
-    assert g["json"]["asset"]["extras"]["facexfer"]["unit"] == "mm"
-    assert np.allclose(g["positions"], head.V * 0.001, atol=1e-7)  # one glTF vertex per vertex, in its order
-    assert np.allclose(g["texcoords"], a.uv * [1, -1] + [0, 1], atol=1e-6)
-    assert g["images"] and g["json"]["materials"][0]["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    out = r.save(tmp_path / "out", progress=True)
+    said = capsys.readouterr().err
+    # Blender wrote the OBJ's millimetre values as metres: said, and the file's own units kept
+    assert "its coordinates look like mm" in said and "1000 times too large" in said
+    g, given = read_glb(out / "expressions.glb"), read_glb(glb_head)
+    assert np.array_equal(g["positions"], given["positions"]) and np.array_equal(g["texcoords"], given["texcoords"])
+    assert g["images"] == given["images"] and g["json"]["materials"] == given["json"]["materials"]
+    assert list(g["targets"]) == ["jawOpen", "eyeBlink_L"]
     # the copies of a vertex at a seam move as one
     _, first, inverse = np.unique(head.V, axis=0, return_index=True, return_inverse=True)
     rep = first[inverse.ravel()]
@@ -248,15 +250,117 @@ def test_a_textured_glb_head_comes_back_textured_in_its_own_vertex_order(ict_gen
     assert back.texture.read_bytes() == a.materials[0].image and np.array_equal(back.face_material, a.face_material)
 
 
-def test_what_a_glb_has_that_is_not_kept_is_said(saved, textured_result, tmp_path, capsys):
-    # facexfer's own output has morph targets: read as a target, they are named as not carried
+def test_a_glb_with_morph_targets_of_the_same_names_has_them_replaced_in_place(saved, textured_result, tmp_path):
+    # facexfer's own output as a target: its 55 morph targets are kept, the two written again replaced in place
+    given = read_glb(saved / "expressions.glb")
     head = facexfer.read_mesh(saved / "expressions.glb")
-    assert head.appearance.notes == ("expressions.glb: its own 55 morph target(s) are not carried into facexfer's "
-                                     "glTF",)
+    assert head.appearance.notes == () and head.template is not None
+    r = facexfer.transfer(textured_result.generic, head, expressions=["jawOpen", "mouthClose"],
+                          landmarks=textured_result.landmarks.positions * 0.001)
+    out = r.save(tmp_path / "out", format="glb", names="arkit")
+    got = read_glb(out / "expressions.glb")
+    assert list(got["targets"]) == list(given["targets"])  # the same 55 names, in the same order
+    assert np.array_equal(got["targets"]["eyeBlinkLeft"], given["targets"]["eyeBlinkLeft"])  # untouched
+    moved = np.abs(got["targets"]["jawOpen"] - given["targets"]["jawOpen"]).max()
+    assert moved < 0.05 * np.abs(given["targets"]["jawOpen"]).max()  # recomputed: nearly the same motion
+    assert_valid_glb(out / "expressions.glb")
+
+
+def test_what_a_gltf_has_that_is_not_kept_is_said(saved, textured_result, tmp_path, capsys):
+    import base64
+
+    # a .gltf (JSON with its buffer as a data URI) is read, but written anew: its morph targets are said lost
+    import struct
+
+    data = (saved / "expressions.glb").read_bytes()
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + jlen])
+    doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(data[28 + jlen:]).decode()
+    (tmp_path / "head.gltf").write_text(json.dumps(doc))
+    head = facexfer.read_mesh(tmp_path / "head.gltf")
+    assert head.template is None
+    assert head.appearance.notes == ("head.gltf: its own 55 morph target(s) are not carried into facexfer's glTF",)
     r = facexfer.transfer(textured_result.generic, head, expressions=["jawOpen"],
                           landmarks=textured_result.landmarks.positions * 0.001)
     capsys.readouterr()
     r.save(tmp_path / "out", format="glb", progress=True)
-    assert "note: expressions.glb: its own 55 morph target(s) are not carried" in capsys.readouterr().err
+    assert "note: head.gltf: its own 55 morph target(s) are not carried" in capsys.readouterr().err
     with pytest.warns(UserWarning, match="its own 55 morph target"):
         r.save(tmp_path / "quiet", format="glb")
+
+
+def _with_json(glb: Path, edit) -> bytes:
+    """The .glb with its JSON chunk edited by ``edit(doc)`` (a test's own file surgery)."""
+    import struct
+
+    data = glb.read_bytes()
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + jlen])
+    edit(doc)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    rest = data[20 + jlen:]
+    return struct.pack("<III", 0x46546C67, 2, 20 + len(js) + len(rest)) + struct.pack("<II", len(js), 0x4E4F534A) + js + rest
+
+
+@pytest.fixture(scope="module")
+def rigged_head(textured_head, tmp_path_factory):
+    """The textured head skinned to a two-bone armature in Blender, with a morph target of its own, as .glb,
+    and the same file as a VRM 0.x avatar (the VRM extension added)."""
+    folder = tmp_path_factory.mktemp("rigged")
+    glb = blender_obj_to_glb(textured_head, folder / "rigged.glb", rigged=True)
+
+    def vrm(doc):
+        doc.setdefault("extensionsUsed", []).append("VRM")
+        doc.setdefault("extensions", {})["VRM"] = {
+            "specVersion": "0.0", "meta": {"title": "test head"}, "humanoid": {"humanBones": []},
+            "blendShapeMaster": {"blendShapeGroups": [{"name": "Neutral", "presetName": "neutral", "binds": [],
+                                                       "materialValues": [], "isBinary": False}]}}
+    (folder / "avatar.glb").write_bytes(_with_json(glb, vrm))
+    return glb, folder / "avatar.glb"
+
+
+@pytest.mark.heavy
+def test_a_rigged_glb_keeps_its_skin_and_morph_targets_and_gains_the_expressions(ict_generic, rigged_head, tmp_path):
+    glb, _ = rigged_head
+    before = read_glb(glb)
+    r = facexfer.transfer(ict_generic, glb, expressions=["jawOpen", "eyeBlink_L"])
+    with pytest.warns(UserWarning, match=r"its coordinates look like mm .* 1000 times too large"):
+        out = r.save(tmp_path / "out", names="arkit")
+    after = read_glb(out / "expressions.glb")
+    doc, old = after["json"], before["json"]
+    assert doc["skins"] == old["skins"] and doc["nodes"] == old["nodes"] and doc["materials"] == old["materials"]
+    prim, was = doc["meshes"][0]["primitives"][0], old["meshes"][0]["primitives"][0]
+    assert {k: v for k, v in prim["attributes"].items()} == was["attributes"]  # JOINTS_0, WEIGHTS_0 as they were
+    assert doc["meshes"][0]["extras"]["targetNames"] == ["puffy", "eyeBlinkLeft", "jawOpen"]
+    assert doc["meshes"][0]["weights"] == [0.0, 0.0, 0.0]
+    assert np.array_equal(after["targets"]["puffy"], before["targets"]["puffy"])  # its own morph target, intact
+    assert np.array_equal(after["positions"], before["positions"])
+    # the expressions in the mesh's own frame: the node Blender placed it by is undone (lengths are kept)
+    D = r.expressions["jawOpen"] - r.target.V
+    assert np.allclose(np.linalg.norm(after["targets"]["jawOpen"], axis=1), np.linalg.norm(D, axis=1), atol=1e-4)
+    assert np.abs(after["target_normals"]["jawOpen"]).max() > 0.1
+    # no issue the input did not have (Blender's export puts the skinned mesh under its armature: a warning)
+    from tools import validate_glb
+    new, orig = validate_glb(out / "expressions.glb", glb)
+    assert new["numErrors"] == 0 and {m["code"] for m in new["messages"]} <= {m["code"] for m in orig["messages"]}
+    got = blender_import(out / "expressions.glb", key="jawOpen")
+    assert got["shape_keys"] == ["Basis", "puffy", "eyeBlinkLeft", "jawOpen"] and got["uv_layers"]
+    assert np.allclose(np.linalg.norm(got["displacement"], axis=1), np.linalg.norm(D, axis=1), atol=1e-4)
+
+
+@pytest.mark.heavy
+def test_a_vrm_avatar_gains_its_expressions_as_vrm_blend_shape_groups(ict_generic, rigged_head, tmp_path):
+    _, avatar = rigged_head
+    r = facexfer.transfer(ict_generic, avatar, expressions=["jawOpen", "eyeBlink_L"])
+    with pytest.warns(UserWarning, match=r"its coordinates look like mm"):
+        out = r.save(tmp_path / "out", names="livelink", format="glb")
+    assert (out / "expressions.vrm").read_bytes() == (out / "expressions.glb").read_bytes()
+    doc = read_glb(out / "expressions.vrm")["json"]
+    groups = doc["extensions"]["VRM"]["blendShapeMaster"]["blendShapeGroups"]
+    assert [g["name"] for g in groups] == ["Neutral", "EyeBlinkLeft", "JawOpen"]  # as perfect-sync avatars name them
+    assert groups[2]["binds"] == [{"mesh": 0, "index": 2, "weight": 100}]  # after the avatar's own "puffy"
+    assert doc["extensions"]["VRM"]["meta"] == {"title": "test head"}
+    from tools import validate_glb
+    new, orig = validate_glb(out / "expressions.vrm", avatar)
+    assert new["numErrors"] == 0 and {m["code"] for m in new["messages"]} <= {m["code"] for m in orig["messages"]}

@@ -164,16 +164,37 @@ import os, sys
 import bpy
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.wm.obj_import(filepath=sys.argv[1])
+if sys.argv[3] == "rigged":  # a neck bone and a head bone, the head skinned to them, one morph target of its own
+    head = [o for o in bpy.context.scene.objects if o.type == "MESH"][0]
+    size = max(head.dimensions)
+    bpy.ops.object.armature_add(location=(0, 0, 0))
+    rig = bpy.context.object
+    bpy.ops.object.mode_set(mode="EDIT")
+    bone = rig.data.edit_bones[0]
+    bone.head, bone.tail = (0, 0, -0.6 * size), (0, 0, 0)
+    tip = rig.data.edit_bones.new("head")
+    tip.head, tip.tail, tip.parent = (0, 0, 0), (0, 0, 0.6 * size), bone
+    bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.ops.object.select_all(action="DESELECT")
+    head.select_set(True)
+    rig.select_set(True)
+    bpy.context.view_layer.objects.active = rig
+    bpy.ops.object.parent_set(type="ARMATURE_AUTO")
+    head.shape_key_add(name="Basis")
+    own = head.shape_key_add(name="puffy")
+    for v in own.data:
+        v.co = v.co * 1.01
 bpy.ops.export_scene.gltf(filepath=sys.argv[2], export_format="GLB", export_yup=True)
 print("FACEXFER-DONE", flush=True)
 os._exit(0)
 """
 
 
-def blender_obj_to_glb(obj: Path, glb: Path) -> Path:
-    """Export an OBJ (with its MTL and texture) as a .glb with Blender, as a game artist would."""
+def blender_obj_to_glb(obj: Path, glb: Path, rigged: bool = False) -> Path:
+    """Export an OBJ (with its MTL and texture) as a .glb with Blender, as a game artist would; ``rigged``:
+    skinned to a two-bone armature, with a morph target of its own."""
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
-    out = subprocess.run([sys.executable, "-c", _BLENDER_EXPORT, str(obj), str(glb)], capture_output=True, text=True,
-                         timeout=600)
+    out = subprocess.run([sys.executable, "-c", _BLENDER_EXPORT, str(obj), str(glb), "rigged" if rigged else "plain"],
+                         capture_output=True, text=True, timeout=600)
     assert "FACEXFER-DONE" in out.stdout and glb.is_file(), out.stderr[-2000:]
     return glb
