@@ -364,3 +364,31 @@ def test_a_vrm_avatar_gains_its_expressions_as_vrm_blend_shape_groups(ict_generi
     from tools import validate_glb
     new, orig = validate_glb(out / "expressions.vrm", avatar)
     assert new["numErrors"] == 0 and {m["code"] for m in new["messages"]} <= {m["code"] for m in orig["messages"]}
+
+
+def test_a_vrm_1_avatar_gains_custom_expressions_bound_to_its_mesh_node(tmp_path):
+    from facexfer.gltf import write_glb
+
+    V = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0.0]])
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    write_glb(tmp_path / "plain.glb", V, F, {"smile": np.tile([0, 0, 0.01], (4, 1))})
+
+    def vrm1(doc):
+        doc.setdefault("extensionsUsed", []).append("VRMC_vrm")
+        doc.setdefault("extensions", {})["VRMC_vrm"] = {"specVersion": "1.0", "meta": {"name": "quad"},
+                                                        "expressions": {"preset": {"happy": {}}}}
+    (tmp_path / "avatar.glb").write_bytes(_with_json(tmp_path / "plain.glb", vrm1))
+    mesh = facexfer.read_mesh(tmp_path / "avatar.glb")
+    assert mesh.template is not None and mesh.template.is_vrm
+    D = np.tile([0, 0.02, 0], (4, 1))
+    (tmp_path / "out.vrm").write_bytes(mesh.template.glb(mesh.V, mesh.F, {"jawOpen": D, "smile": 2 * D}))
+    got = read_glb(tmp_path / "out.vrm")
+    assert list(got["targets"]) == ["smile", "jawOpen"]  # its own first; "smile" replaced in place
+    assert np.allclose(got["targets"]["smile"], 2 * D) and np.allclose(got["targets"]["jawOpen"], D)
+    custom = got["json"]["extensions"]["VRMC_vrm"]["expressions"]["custom"]
+    assert custom["jawOpen"]["morphTargetBinds"] == [{"node": 0, "index": 1, "weight": 1.0}]
+    assert custom["smile"]["morphTargetBinds"] == [{"node": 0, "index": 0, "weight": 1.0}]
+    assert got["json"]["extensions"]["VRMC_vrm"]["expressions"]["preset"] == {"happy": {}}
+    from tools import validate_glb
+    report = validate_glb(tmp_path / "out.vrm")[0]
+    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
