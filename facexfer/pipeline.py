@@ -108,10 +108,8 @@ class TransferResult:
         """
         import warnings
 
-        from ._files import copy_beside
         from .gltf import GltfTemplate, write_glb
         from .names import rename
-        from .obj import ObjTemplate, material_files
         from .units import resolve_unit
 
         if not isinstance(format, str):
@@ -134,13 +132,7 @@ class TransferResult:
             if fmt != "glb":
                 write_meshes([(self.target, tmp / f"neutral.{fmt}")] +
                              [(self.target.with_vertices(V + D), tmp / f"{name}.{fmt}") for name, D in shapes.items()])
-                look, own_obj = self.target.appearance, isinstance(self.target.template, ObjTemplate)
-                if look is not None and fmt == "obj" and not own_obj:  # the OBJs name the materials written here
-                    for rel, data in material_files(look).items():
-                        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-                        (tmp / rel).write_bytes(data)
-                elif look is not None and look.files and fmt in ("obj", "ply"):
-                    notes += copy_beside(look.files, tmp)  # an OBJ's own mtllib and images, a PLY's texture
+                notes += self._write_materials(tmp, fmt)
             tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
             own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
             if own is not None:  # the target's own glTF, its skin and morph targets kept, gains the expressions
@@ -148,10 +140,9 @@ class TransferResult:
                 for name in ("expressions.glb",) + (("expressions.vrm",) if own.is_vrm else ()):
                     (tmp / name).write_bytes(data)
                 if unit_name not in (None, "m"):  # glTF is in metres; this file is not, by its eye width
-                    notes.append(f"its coordinates look like {unit_name} ({unit_said.split('(')[-1].rstrip(')')}) "
-                                 f"though glTF's unit is the metre: importers show it {1 / scale:g} times too "
+                    notes.append(f"its coordinates look like {unit_name} (its eye width is {self.fit.w_eye:.3g} "
+                                 f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
                                  f"large; its own units are kept, since its nodes and skin are in them")
-                unit_said = "kept as the file has them (its own glTF, with its nodes and skin, is written)"
             else:
                 extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
                                        "names": manifest["scheme"]}}
@@ -165,8 +156,8 @@ class TransferResult:
                     "up": (R @ [0.0, 1.0, 0.0]).tolist(), "unit": unit_name}
             (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
             self._save_arrays(tmp / "result.npz")
-        prog.say(f"glTF in metres; the target's unit: {unit_said}" if own is None else f"glTF: the target's own, "
-                 f"with {len(shapes)} morph targets more; its units {unit_said.split(' (')[0]}")
+        prog.say(f"glTF in metres; the target's unit: {unit_said}" if own is None else
+                 f"glTF: the target's own, with {len(shapes)} morph targets more, in its own units")
         if manifest["scheme"] != "ict":
             prog.say(naming_summary(manifest))
         if self.target.appearance is not None:
@@ -177,6 +168,23 @@ class TransferResult:
             else:
                 warnings.warn(f"{folder}: {note}", stacklevel=2)
         return folder
+
+    def _write_materials(self, folder: Path, fmt: str) -> list:
+        """The files the mesh outputs in ``folder`` refer to: an OBJ's own MTL and images, a PLY's texture
+        (copied), or the MTL and images facexfer writes for OBJs of a mesh not read from an OBJ; returns what
+        could not be copied."""
+        from ._files import copy_beside
+        from .obj import ObjTemplate, material_files
+
+        look = self.target.appearance
+        if look is None:
+            return []
+        if fmt == "obj" and not isinstance(self.target.template, ObjTemplate):
+            for rel, data in material_files(look).items():
+                (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+                (folder / rel).write_bytes(data)
+            return []
+        return copy_beside(look.files, folder) if look.files and fmt in ("obj", "ply") else []
 
     def _save_arrays(self, path: Path) -> None:
         g = self.generic
