@@ -43,6 +43,48 @@ def _pad(b: bytes, fill: bytes = b"\x00") -> bytes:
     return b + fill * (-len(b) % 4)
 
 
+def _pack_glb(doc: dict, binary: bytes) -> bytes:
+    """A glTF binary container: the 12-byte header, the JSON chunk, the BIN chunk."""
+    js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
+    total = 12 + 8 + len(js) + 8 + len(binary)
+    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+
+
+def _unpack_glb(data: bytes) -> tuple[dict, bytes | None, int]:
+    """The JSON document and BIN chunk (None where the file has none) of a glTF binary container whose
+    header the caller has checked, and the JSON chunk's type."""
+    jlen, jtype = struct.unpack_from("<II", data, 12)
+    doc = json.loads(data[20:20 + jlen])
+    if len(data) < 28 + jlen:
+        return doc, None, jtype
+    blen, btype = struct.unpack_from("<II", data, 20 + jlen)
+    return doc, (data[28 + jlen:28 + jlen + blen] if btype == 0x004E4942 else None), jtype
+
+
+def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, sparse: float | None,
+                      moved: np.ndarray | None = None) -> dict:
+    """A morph target's accessors: positions ``D`` and normal changes ``N`` ((count, 3) each, ``N`` None
+    where the primitive has no normals), dense, or with ``sparse`` the rows that move by more than it
+    (``moved``: the lengths to compare, default ``D``'s) or whose normal turns by more than
+    :data:`SPARSE_NORMAL`, the two sharing one index list."""
+    if sparse is None:
+        t = {"POSITION": buf.accessor(D.astype(np.float32), "VEC3", _ARRAY_BUFFER, True)}
+        if N is not None:
+            t["NORMAL"] = buf.accessor(N.astype(np.float32), "VEC3", _ARRAY_BUFFER)
+        return t
+    keep = np.linalg.norm(D, axis=1) if moved is None else moved
+    keep = keep > sparse
+    if N is not None:
+        keep |= np.linalg.norm(N, axis=1) > SPARSE_NORMAL
+    rows = np.flatnonzero(keep)
+    shared = (buf.view(rows.astype(np.uint32).tobytes()), len(rows))  # one index list for both
+    t = {"POSITION": buf.sparse_accessor(shared, D[rows].astype(np.float32), count, True)}
+    if N is not None:
+        t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
+    return t
+
+
 def _unit(X: np.ndarray) -> np.ndarray:
     length = np.linalg.norm(X, axis=1, keepdims=True)
     out = np.where(length > 0, X / np.maximum(length, 1e-300), 0.0)
@@ -233,15 +275,9 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
     for key, D in targets.items():
         D = np.asarray(D, dtype=np.float64)
         dn = (vertex_normals(V + D) - base_n)[src]
-        dp = D[src] * scale
-        if sparse is None:
-            morphs.append({"POSITION": buf.accessor(dp.astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
-                           "NORMAL": buf.accessor(dn.astype(np.float32), "VEC3", _ARRAY_BUFFER)})
-            continue
-        rows = np.flatnonzero((np.linalg.norm(D[src], axis=1) > sparse) | (np.linalg.norm(dn, axis=1) > SPARSE_NORMAL))
-        shared = (buf.view(rows.astype(np.uint32).tobytes()), len(rows))  # one index list for both
-        morphs.append({"POSITION": buf.sparse_accessor(shared, dp[rows].astype(np.float32), len(src), True),
-                       "NORMAL": buf.sparse_accessor(shared, dn[rows].astype(np.float32), len(src))})
+        # sparse compares the motion in the mesh's units, before the scale to metres
+        moved = np.linalg.norm(D[src], axis=1) if sparse is not None else None
+        morphs.append(_target_accessors(buf, D[src] * scale, dn, len(src), sparse, moved))
     doc_materials, images, textures = [], [], []
     groups = [(None, np.arange(len(tris)))]
     if appearance is not None and appearance.materials and appearance.face_material is not None:
@@ -285,11 +321,7 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
     if images:
         doc.update(images=images, textures=textures, samplers=[{"magFilter": 9729, "minFilter": 9987,
                                                                    "wrapS": 10497, "wrapT": 10497}])
-    js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
-    binary = b"".join(buf.blobs)
-    total = 12 + 8 + len(js) + 8 + len(binary)
-    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
-            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+    return _pack_glb(doc, b"".join(buf.blobs))
 
 
 def write_glb(path, V, F, targets: dict, name: str = "facexfer", **options):
@@ -328,12 +360,9 @@ def _parse_glb(data: bytes, path) -> dict:
     magic, version, length = struct.unpack_from("<III", data, 0)
     if magic != 0x46546C67 or version != 2 or length != len(data):
         raise MeshFileError(f"{path}: not a glTF 2.0 binary (magic {magic:#x}, version {version}, length {length})")
-    jlen, jtype = struct.unpack_from("<II", data, 12)
-    doc = json.loads(data[20:20 + jlen])
-    blen, btype = struct.unpack_from("<II", data, 20 + jlen)
-    if jtype != 0x4E4F534A or btype != 0x004E4942:
+    doc, binary, jtype = _unpack_glb(data)
+    if jtype != 0x4E4F534A or binary is None:
         raise MeshFileError(f"{path}: chunks are not JSON then BIN")
-    binary = data[28 + jlen:28 + jlen + blen]
 
     def view_bytes(i):
         view = doc["bufferViews"][i]
@@ -398,8 +427,16 @@ def read_gltf_mesh(path):
         raise MeshFileError(f"{path}: glTF input is read with trimesh, which is not installed: "
                             f"pip install 'facexfer[gltf]'") from None
     try:
-        scene = trimesh.load(path, force="scene", process=False, maintain_order=True)
-        doc = _gltf_json(path)
+        data = path.read_bytes()
+    except OSError as exc:
+        raise MeshFileError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        import io
+
+        # a .glb from the bytes read once (also kept to write it again); a .gltf by path, for its buffer files
+        source = (io.BytesIO(data), "glb") if data[:4] == b"glTF" else (path, None)
+        scene = trimesh.load(source[0], file_type=source[1], force="scene", process=False, maintain_order=True)
+        doc, binary = _gltf_json(data)
     except Exception as exc:  # trimesh's loaders raise many types; all mean "not a glTF it can read"
         raise MeshFileError(f"{path}: could not be read as glTF ({type(exc).__name__}: {exc})") from None
     Vs, Fs, uvs, normals, colours, materials, face_mat = [], [], [], [], [], [], []
@@ -440,7 +477,7 @@ def read_gltf_mesh(path):
         colors=col if not np.isnan(col).any() else None,
         materials=tuple(materials), face_material=np.concatenate(face_mat),
         notes=())
-    template = GltfTemplate.of(path, doc, pieces, len(V))
+    template = GltfTemplate.of(doc, binary, pieces, len(V))
     if template is None:
         appearance = replace(appearance, notes=tuple(_not_carried(doc, path)))
     return Mesh(V, F, appearance=appearance, template=template)
@@ -467,13 +504,13 @@ def _material(material, name, Material):
     return Material(getattr(material, "name", None) or name, color, None, data)
 
 
-def _gltf_json(path: Path) -> dict:
-    """The glTF document of a .glb or .gltf (for what trimesh does not say: skins, morph targets, normals)."""
-    data = path.read_bytes()
+def _gltf_json(data: bytes) -> tuple[dict, bytes | None]:
+    """The glTF document of a .glb or .gltf's bytes (for what trimesh does not say: skins, morph targets,
+    normals, and to write a .glb again), and a .glb's BIN chunk (None for a .gltf)."""
     if data[:4] == b"glTF":
-        jlen = struct.unpack_from("<I", data, 12)[0]
-        return json.loads(data[20:20 + jlen])
-    return json.loads(data)
+        doc, binary, _ = _unpack_glb(data)
+        return doc, binary
+    return json.loads(data), None
 
 
 def _not_carried(doc: dict, path: Path) -> list:
@@ -500,7 +537,7 @@ class GltfTemplate:
     doc: dict = field(repr=False)
     binary: bytes = field(repr=False)
     parts: tuple
-    V: np.ndarray = field(repr=False)
+    n_vertices: int
 
     @property
     def is_vrm(self) -> bool:
@@ -508,15 +545,12 @@ class GltfTemplate:
         return bool({"VRM", "VRMC_vrm"} & set(self.doc.get("extensions", {})))
 
     @classmethod
-    def of(cls, path: Path, doc: dict, pieces: list, n_vertices: int) -> "GltfTemplate | None":
-        """The template of a .glb whose vertices trimesh read as ``pieces``; None for a .gltf, a glb with
-        more than its one binary buffer, or a piece no primitive matches."""
-        data = path.read_bytes()
-        if data[:4] != b"glTF" or len(doc.get("buffers", [])) != 1 or "uri" in doc["buffers"][0]:
+    def of(cls, doc: dict, binary: bytes | None, pieces: list, n_vertices: int) -> "GltfTemplate | None":
+        """The template of a .glb (``binary``: its BIN chunk) whose vertices trimesh read as ``pieces``; None
+        for a .gltf (no ``binary``), a glb with more than its one binary buffer, or a piece no primitive
+        matches."""
+        if binary is None or len(doc.get("buffers", [])) != 1 or "uri" in doc["buffers"][0]:
             return None
-        jlen = struct.unpack_from("<I", data, 12)[0]
-        blen = struct.unpack_from("<I", data, 20 + jlen)[0]
-        binary = data[28 + jlen:28 + jlen + blen]
         candidates = [(mi, pi, doc["accessors"][p["attributes"]["POSITION"]])
                       for mi, m in enumerate(doc.get("meshes", [])) for pi, p in enumerate(m.get("primitives", []))
                       if p.get("mode", 4) == 4 and "POSITION" in p.get("attributes", {})]
@@ -532,8 +566,7 @@ class GltfTemplate:
             parts.append((offset, count, *found[0], T[:3, :3]))
         if sum(p[1] for p in parts) != n_vertices:
             return None
-        V = np.zeros((n_vertices, 3))
-        return cls(doc=doc, binary=binary, parts=tuple(parts), V=V)
+        return cls(doc=doc, binary=binary, parts=tuple(parts), n_vertices=n_vertices)
 
     def glb(self, V, F, targets: dict, sparse: float | None = None) -> bytes:
         """The file with ``targets`` ({name: (n, 3) displacement of the mesh's vertices ``V``, triangles
@@ -565,17 +598,7 @@ class GltfTemplate:
             for key in names:
                 D, N = deltas[key]
                 D, N = D[offset:offset + count] @ inv.T, N[offset:offset + count] @ M  # into its own frame
-                if sparse is None:
-                    t = {"POSITION": buf.accessor(D.astype(np.float32), "VEC3", _ARRAY_BUFFER, True)}
-                    if with_normals:
-                        t["NORMAL"] = buf.accessor(N.astype(np.float32), "VEC3", _ARRAY_BUFFER)
-                else:
-                    rows = np.flatnonzero((np.linalg.norm(D, axis=1) > sparse)
-                                          | (np.linalg.norm(N, axis=1) > SPARSE_NORMAL))
-                    shared = (buf.view(rows.astype(np.uint32).tobytes()), len(rows))
-                    t = {"POSITION": buf.sparse_accessor(shared, D[rows].astype(np.float32), count, True)}
-                    if with_normals:
-                        t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
+                t = _target_accessors(buf, D, N if with_normals else None, count, sparse)
                 k = index[mi][key]
                 if k < len(own):
                     own[k] = t
@@ -594,10 +617,7 @@ class GltfTemplate:
         _vrm_expressions(doc, index, names)
         binary = _pad(self.binary) + b"".join(buf.blobs)
         doc["buffers"][0]["byteLength"] = len(binary)
-        js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
-        total = 12 + 8 + len(js) + 8 + len(binary)
-        return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
-                + struct.pack("<II", len(binary), 0x004E4942) + binary)
+        return _pack_glb(doc, binary)
 
 
 def _vrm_expressions(doc: dict, index: dict, names: list) -> None:

@@ -236,7 +236,7 @@ class PlyTemplate:
     """What a PLY's vertices carry beyond x y z (colours, texture coordinates, normals, any other property),
     as meshio read them, written again with every expression's PLY."""
 
-    V: np.ndarray = field(repr=False)
+    n_vertices: int
     point_data: dict = field(repr=False)
 
 
@@ -275,7 +275,7 @@ def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
                                 corner_normal=F.copy() if normals is not None else None, colors=colors,
                                 materials=materials, face_material=np.zeros(len(F), np.int64) if materials else None,
                                 files=files)
-    return PlyTemplate(V, pd), appearance
+    return PlyTemplate(len(V), pd), appearance
 
 
 def _obj_extras(data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
@@ -345,9 +345,9 @@ def _blocks(mesh: Mesh, fmt: str) -> tuple:
 
 
 def _obj_file(mesh: Mesh, faces_text: bytes | None) -> bytes:
-    from .obj import ObjTemplate, obj_bytes
+    from .obj import obj_bytes
 
-    if isinstance(mesh.template, ObjTemplate):
+    if _has_obj_template(mesh):
         return mesh.template.render(mesh.V)
     return obj_bytes(mesh.V, _blocks(mesh, "obj"), faces_text, mesh.appearance)
 

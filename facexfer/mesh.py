@@ -396,9 +396,11 @@ class Mesh:
     appearance : facexfer.appearance.Appearance, optional
         Texture coordinates, normals, colours and materials (read from the file), written with every
         expression (OBJ, glTF).
-    template : facexfer.obj.ObjTemplate, optional
-        The OBJ file the mesh was read from, without its vertex lines: an OBJ output is that file with
-        new ``v`` lines, every other line kept byte for byte.
+    template : optional
+        The file the mesh was read from, for writing the results back in it: an OBJ's
+        (:class:`facexfer.obj.ObjTemplate`: each OBJ output is that file with new ``v`` lines), a PLY's
+        vertex properties (:class:`facexfer.io.PlyTemplate`), a ``.glb`` (:class:`facexfer.gltf.GltfTemplate`:
+        the glTF output is that file with the expressions as its morph targets). Each has ``n_vertices``.
 
     Notes
     -----
@@ -426,8 +428,8 @@ class Mesh:
             object.__setattr__(self, "polygons", _check_polygons(self.polygons, F, len(V)))
         if self.appearance is not None:
             self.appearance.check(len(V), len(F))
-        if self.template is not None and len(self.template.V) != len(V):
-            raise MeshError(f"template: written for {len(self.template.V)} vertices; the mesh has {len(V)}")
+        if self.template is not None and self.template.n_vertices != len(V):
+            raise MeshError(f"template: written for {self.template.n_vertices} vertices; the mesh has {len(V)}")
 
     def __repr__(self) -> str:
         return f"Mesh(n_vertices={self.n_vertices}, n_faces={self.n_faces})"

@@ -316,6 +316,10 @@ class ObjTemplate:
         return cls(chunks=tuple(chunks), runs=tuple(runs), tails=None if plain else tuple(tails),
                    newline=newline, original=data, V=V)
 
+    @property
+    def n_vertices(self) -> int:
+        return len(self.V)
+
     def render(self, V) -> bytes:
         """The file with the vertex positions ``V`` (n, 3)."""
         V = np.asarray(V)
