@@ -15,11 +15,13 @@ from .solver import CholeskySolver, solve_spd
 from .landmarks import Landmarks, detect_landmarks
 from .deform import fit
 from .pipeline import TransferResult, transfer
+from .capture import Capture, read_capture
+from .animation import Animation, animate
 
 __version__ = "0.1.0.dev0"
 
 __all__ = [
-    "transfer", "TransferResult", "detect_landmarks", "Landmarks", "fit",
+    "transfer", "TransferResult", "animate", "Animation", "read_capture", "Capture", "detect_landmarks", "Landmarks", "fit",
     "Mesh", "validate_mesh", "read_mesh", "write_mesh", "GenericModel", "build_generic", "CholeskySolver", "solve_spd",
     "FacexferError", "MeshError", "MeshFileError", "ModelFileError", "ModelDataError", "SolverError",
     "NotPositiveDefiniteError", "DownloadError", "OutputError",

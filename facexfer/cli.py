@@ -129,19 +129,66 @@ def _export(args) -> int:
     return 0
 
 
+def _prepare(args) -> dict:
+    """The capture options shared by animate, view and render, as :meth:`Capture.prepared` takes them."""
+    return {"neutral_frame": args.neutral_frame, "smooth": args.smooth, "fps": args.fps, "start": args.start,
+            "end": args.end}
+
+
+def _capture(args):
+    from .capture import read_capture
+
+    return read_capture(args.capture, fps=args.capture_fps)
+
+
+def _animate(args) -> int:
+    from .animation import animate
+
+    got = animate(args.result, _capture(args), args.output, head=not args.no_head, progress=True, **_prepare(args))
+    print(f"wrote {args.output}: {got.summary()}")
+    return 0
+
+
 def _view(args) -> int:  # pragma: no cover - opens a window
     from .viewer import show
 
-    show(args.result)
+    if args.capture is None:
+        show(args.result)
+    else:
+        show(args.result, capture=_capture(args), head=not args.no_head, **_prepare(args))
     return 0
 
 
 def _render(args) -> int:
-    from .viewer import render
+    from .viewer import render, render_capture
 
-    paths = render(args.result, args.output)
-    print(f"wrote {len(paths)} pictures to {args.output}")
+    if args.capture is None:
+        paths = render(args.result, args.output)
+        print(f"wrote {len(paths)} pictures to {args.output}")
+        return 0
+    render_capture(args.result, _capture(args), args.output, frames=args.frames, head=not args.no_head,
+                   **_prepare(args))
+    print(f"wrote {args.output}: {args.capture} played on {args.result}")
     return 0
+
+
+def _capture_options(p, required: bool) -> None:
+    """The options of a command that plays a capture."""
+    if required:
+        p.add_argument("capture", type=Path, help="a Live Link Face CSV, or MediaPipe blendshapes (CSV or JSON)")
+    else:
+        p.add_argument("--capture", type=Path, default=None,
+                       help="play a Live Link Face CSV or MediaPipe blendshapes (CSV or JSON)")
+    p.add_argument("--neutral-frame", type=int, default=None, metavar="K",
+                   help="subtract frame K's weights and rotations (a capture that does not start at rest)")
+    p.add_argument("--smooth", type=int, nargs="?", const=5, default=None, metavar="N",
+                   help="Savitzky-Golay filter over N frames (odd; 5 if no N)")
+    p.add_argument("--fps", type=float, default=None, help="resample at this rate (default: the capture's frames)")
+    p.add_argument("--start", type=float, default=None, help="seconds from the capture's first frame")
+    p.add_argument("--end", type=float, default=None, help="seconds from the capture's first frame")
+    p.add_argument("--capture-fps", type=float, default=None,
+                   help="the rate a Live Link Face timecode counts in (default: inferred from its frame numbers)")
+    p.add_argument("--no-head", action="store_true", help="do not turn the head with the capture's head rotation")
 
 
 def _demo(args) -> int:
@@ -222,11 +269,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     view = sub.add_parser("view", help="open the polyscope viewer on a result folder")
     view.add_argument("result", type=Path, help="a folder written by `facexfer transfer`")
+    _capture_options(view, required=False)
     view.set_defaults(func=_view)
-    render = sub.add_parser("render", help="write the viewer's views of a result folder as PNGs (headless)")
+    render = sub.add_parser("render", help="write the viewer's views of a result folder as PNGs (headless), or a "
+                            "capture played on it as a frame strip or video")
     render.add_argument("result", type=Path, help="a folder written by `facexfer transfer`")
-    render.add_argument("-o", "--output", type=Path, required=True, help="folder for the PNGs")
+    render.add_argument("-o", "--output", type=Path, required=True,
+                        help="folder for the PNGs; with --capture, a .png (frame strip) or .mp4 (video)")
+    render.add_argument("--frames", type=int, default=8, help="with --capture and a .png: frames in the strip (8)")
+    _capture_options(render, required=False)
     render.set_defaults(func=_render)
+
+    anim = sub.add_parser("animate", help="play a recorded performance (Live Link Face CSV, MediaPipe "
+                          "blendshapes) on a result: a .glb with its animation")
+    anim.add_argument("result", type=Path, help="a folder written by `facexfer transfer`")
+    _capture_options(anim, required=True)
+    anim.add_argument("-o", "--output", type=Path, required=True, help="the .glb to write")
+    anim.set_defaults(func=_animate)
 
     export = sub.add_parser("export", help="a result in another engine's format, through Blender (FBX)")
     export.add_argument("result", type=Path, help="a folder written by `facexfer transfer`, or its .glb")

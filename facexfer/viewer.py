@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import FacexferError
 
-__all__ = ["ResultView", "load", "show", "render", "chessboard"]
+__all__ = ["ResultView", "load", "show", "render", "render_capture", "playback", "chessboard"]
 
 _SKIN = (0.86, 0.72, 0.64)
 
@@ -145,16 +145,64 @@ def _look(ps, rv: ResultView, centre, distance=11.0):
     ps.look_at_dir(tuple(centre + rv.view * distance * rv.w_eye), tuple(centre), tuple(rv.up))
 
 
+def _frame(rv: ResultView) -> np.ndarray:
+    """The generic's axes (x the face's left, y up, z forward) in the result's frame."""
+    left = np.cross(rv.up, rv.view)
+    return np.column_stack([left / np.linalg.norm(left), rv.up / np.linalg.norm(rv.up),
+                            rv.view / np.linalg.norm(rv.view)])
+
+
+def playback(rv: ResultView, capture, head: bool = True, **prepare):
+    """A :class:`facexfer.animation.Playback` of ``capture`` (a Capture or its file; ``prepare`` as
+    :meth:`Capture.prepared`) on the result's expressions."""
+    from .animation import Playback
+    from .capture import Capture, read_capture
+
+    cap = capture if isinstance(capture, Capture) else read_capture(capture)
+    return Playback(cap.prepared(**prepare), rv.names, _frame(rv), rv.landmarks.mean(axis=0), rv.w_eye, head=head)
+
+
 class _Window:
     """The interactive window's state and what each control does (the polyscope callback reads the gui)."""
 
-    def __init__(self, ps, rv: ResultView):
+    def __init__(self, ps, rv: ResultView, play=None):
         self.ps, self.rv = ps, rv
         self.structures, self.g_frame, self.shift = _register(ps, rv)
         self.step = len(rv.steps_V) - 1
         self.weights = np.zeros(len(rv.names))
         self.individual, self.generic = rv.target_V, rv.generic_V
         self.structures["fitted"].add_scalar_quantity("distance to target (w_eye)", _residual(rv, rv.deformed_V))
+        self.play, self.time, self.playing, self._clock = play, 0.0, False, None
+
+    def set_time(self, t: float) -> None:
+        """Show the capture's frame at ``t`` seconds: its weights on the sliders, the head turned."""
+        self.time = float(np.clip(t, 0.0, self.play.duration))
+        w, M = self.play.at(self.time)
+        self.set_weights(w)
+        self.individual = self.play.pose(self.individual, M)
+        self.structures["target"].update_vertex_positions(self.individual)
+
+    def toggle(self) -> None:
+        """Play or pause the capture (from the start again once it has ended)."""
+        import time
+
+        self.playing = not self.playing
+        self._clock = time.perf_counter() if self.playing else None
+        if self.playing and self.time >= self.play.duration:
+            self.set_time(0.0)
+
+    def tick(self) -> None:
+        """Move the capture on by the wall-clock time since the last frame drawn, while playing."""
+        import time
+
+        if not self.playing:
+            return
+        now = time.perf_counter()
+        t = self.time + now - self._clock
+        self._clock = now
+        self.set_time(t)
+        if t >= self.play.duration:
+            self.playing = False
 
     def set_step(self, k: int) -> None:
         """Show the fitted generic after annealing step ``k``, coloured by its distance to the target."""
@@ -182,6 +230,15 @@ class _Window:
             self.set_step(step)
         if gui.Button("reset expressions"):
             self.reset()
+        if self.play is not None:
+            if gui.Button("pause" if self.playing else "play"):
+                self.toggle()
+            gui.SameLine()
+            changed, t = gui.SliderFloat("time (s)", self.time, 0.0, self.play.duration)
+            if changed:
+                self.playing = False
+                self.set_time(t)
+            self.tick()
         weights, moved = self.weights.copy(), False
         for k, name in enumerate(self.rv.names):
             c, weights[k] = gui.SliderFloat(name, float(weights[k]), 0.0, 1.0)
@@ -190,13 +247,17 @@ class _Window:
             self.set_weights(weights)
 
 
-def show(result, backend: str | None = None):  # pragma: no cover - opens a window until closed
-    """Open the viewer on a :class:`TransferResult` or a saved result folder."""
+def show(result, backend: str | None = None, capture=None,
+         **prepare):  # pragma: no cover - opens a window until closed
+    """Open the viewer on a :class:`TransferResult` or a saved result folder; with ``capture`` (a
+    :class:`~facexfer.capture.Capture` or its file, ``prepare`` as :meth:`Capture.prepared`), play and pause
+    it and scrub a time slider."""
     import polyscope as ps
 
     from .render import no_layout_file
 
     rv = load(result) if not hasattr(result, "save") else _from_result(result)
+    play = playback(rv, capture, **prepare) if capture is not None else None
     ps.set_use_prefs_file(False)  # no .polyscope.ini (window position) in the working folder either
     if backend:
         ps.set_allow_headless_backends(True)
@@ -205,7 +266,7 @@ def show(result, backend: str | None = None):  # pragma: no cover - opens a wind
         ps.init()
     no_layout_file()
     ps.set_ground_plane_mode("none")
-    window = _Window(ps, rv)
+    window = _Window(ps, rv, play)
     ps.set_user_callback(window.callback)
     _look(ps, rv, rv.landmarks.mean(axis=0), 16.0)
     ps.show()
@@ -284,3 +345,72 @@ def _patch_field(rv: ResultView) -> np.ndarray:
     for k, idx in enumerate(rv.patches):
         patch[idx] = k + 1
     return patch
+
+
+def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backend: str = "openGL3_egl",
+                   head: bool = True, **prepare) -> Path:
+    """A capture played on a saved result, headless: a frame strip (``out`` ending in ``.png``: ``frames``
+    frames evenly spaced in time, each captioned with its time) or a video (``.mp4``: every frame at the
+    capture's rate, through imageio-ffmpeg). ``prepare`` as :meth:`Capture.prepared`; written atomically.
+
+    Raises
+    ------
+    FacexferError
+        ``out`` is neither .png nor .mp4, or what writes it (Pillow, imageio-ffmpeg) is not installed.
+    """
+    from ._files import as_path, atomic_path, check_not_inside, check_output_file
+    from .render import init_headless
+
+    out = check_output_file(as_path(out, "the picture or video"))
+    check_not_inside(out, folder)
+    kind = out.suffix.lower()
+    if kind not in (".png", ".mp4"):
+        raise FacexferError(f"{out}: expected a .png (a frame strip) or a .mp4 (a video)")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise FacexferError(f"frames must be a positive whole number; got {frames!r}")
+    try:
+        from PIL import Image, ImageDraw
+    except ImportError:
+        raise FacexferError("pictures of a capture are composed with Pillow: pip install pillow") from None
+    if kind == ".mp4":
+        try:
+            import imageio_ffmpeg
+        except ImportError:
+            raise FacexferError("an MP4 is written through imageio-ffmpeg: pip install 'facexfer[video]' "
+                                "(or write a .png frame strip)") from None
+    rv = load(folder)
+    play = playback(rv, capture, head=head, **prepare)
+    times = (np.linspace(0.0, play.duration, frames) if kind == ".png" else play.times)
+    ps = init_headless(backend)
+    ps.remove_all_structures()
+    mesh = ps.register_surface_mesh("individual", rv.target_V, rv.target_F, color=_SKIN, smooth_shade=True)
+    centre = rv.landmarks.mean(axis=0)
+
+    def picture(t):
+        w, M = play.at(t)
+        mesh.update_vertex_positions(play.pose(rv.mix(w)[0], M))
+        _look(ps, rv, centre)
+        rgb = np.asarray(ps.screenshot_to_buffer(False))[..., :3]
+        return Image.fromarray(np.ascontiguousarray(rgb)).resize((size, size), Image.LANCZOS)
+
+    try:
+        with atomic_path(out) as tmp:
+            if kind == ".png":
+                strip = Image.new("RGB", (size * frames, size + 22), "white")
+                draw = ImageDraw.Draw(strip)
+                for i, t in enumerate(times):
+                    strip.paste(picture(t), (i * size, 0))
+                    draw.text((i * size + 6, size + 5), f"{t:.2f} s", fill="black")
+                strip.save(tmp)
+            else:
+                side = size - size % 2  # H.264 wants even sides
+                fps = play.capture.fps if play.capture.fps > 0 else 30.0
+                writer = imageio_ffmpeg.write_frames(str(tmp), (side, side), fps=fps, macro_block_size=1,
+                                                     quality=7)
+                writer.send(None)
+                for t in times:
+                    writer.send(np.ascontiguousarray(np.asarray(picture(t).resize((side, side)))))
+                writer.close()
+    finally:
+        ps.remove_all_structures()
+    return out

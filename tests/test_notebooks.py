@@ -16,7 +16,7 @@ from nbclient import NotebookClient
 from conftest import REPO
 
 NOTEBOOKS = REPO / "notebooks"
-NAMES = ["01_quickstart.ipynb", "02_stages.ipynb", "03_paper.ipynb"]
+NAMES = ["01_quickstart.ipynb", "02_stages.ipynb", "03_paper.ipynb", "04_animate.ipynb"]
 CELL_TIMEOUT = 300  # seconds per cell; each notebook takes well under a minute
 
 
@@ -42,7 +42,7 @@ def test_committed_without_outputs(name):
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("facexfer-cache")  # shared by the three notebooks, like a user's cache
+    return tmp_path_factory.mktemp("facexfer-cache")  # shared by the notebooks, like a user's cache
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -12,7 +12,7 @@ import pytest
 import facexfer
 from facexfer.gltf import read_glb
 from facexfer.names import ARKIT
-from tools import assert_valid_glb, blender_import, blender_obj_to_glb, three_view
+from tools import assert_valid_glb, blender_import, blender_obj_to_glb, livelink_csv, three_view
 
 
 @pytest.fixture(scope="module")
@@ -106,6 +106,15 @@ def test_every_glb_passes_the_khronos_validator(saved, textured_result, tmp_path
                               expressions=["jawOpen"], landmarks=textured_result.landmarks.positions)
     untextured = plain.save(tmp_path / "plain", format="glb")
     assert_valid_glb(saved / "expressions.glb", sparse / "expressions.glb", untextured / "expressions.glb")
+
+
+def test_a_capture_played_on_the_textured_head_keeps_its_texture(saved, tmp_path):
+    W = np.random.default_rng(0).uniform(0, 1, (24, 52))
+    anim = facexfer.animate(saved, livelink_csv(tmp_path / "take.csv", W, rate=24), tmp_path / "take.glb")
+    before, after = read_glb(saved / "expressions.glb"), read_glb(tmp_path / "take.glb")
+    assert after["images"] == before["images"] and np.array_equal(after["texcoords"], before["texcoords"])
+    assert anim.frames == 24 and "browInnerUp" in anim.driven and anim.missing == ["tongueOut"]
+    assert_valid_glb(tmp_path / "take.glb")
 
 
 def test_sparse_targets_are_smaller_and_within_their_tolerance(saved, textured_result, tmp_path):
@@ -347,6 +356,18 @@ def test_a_rigged_glb_keeps_its_skin_and_morph_targets_and_gains_the_expressions
     got = blender_import(out / "expressions.glb", key="jawOpen")
     assert got["shape_keys"] == ["Basis", "puffy", "eyeBlinkLeft", "jawOpen"] and got["uv_layers"]
     assert np.allclose(np.linalg.norm(got["displacement"], axis=1), np.linalg.norm(D, axis=1), atol=1e-4)
+    # a capture played on it: the skin, its own target and its units as they were, the head turned above them
+    k = 30
+    rot = np.zeros((k, 9))
+    rot[:, 0] = np.linspace(0, 0.3, k)
+    W = np.zeros((k, 52))
+    W[:, ARKIT.index("jawOpen")] = np.linspace(0, 1, k)
+    anim = facexfer.animate(out, livelink_csv(tmp_path / "take.csv", W, rate=30, rotations=rot), tmp_path / "a.glb")
+    assert anim.driven == {"eyeBlinkLeft": "eyeBlinkLeft", "jawOpen": "jawOpen"} and anim.not_driven == ["puffy"]
+    played = read_glb(tmp_path / "a.glb")
+    assert played["json"]["skins"] == doc["skins"] and np.array_equal(played["positions"], after["positions"])
+    new, orig = validate_glb(tmp_path / "a.glb", glb)
+    assert new["numErrors"] == 0 and {m["code"] for m in new["messages"]} <= {m["code"] for m in orig["messages"]}
 
 
 @pytest.mark.heavy

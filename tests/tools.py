@@ -52,10 +52,13 @@ def chromium() -> str | None:
     return next((p for p in ("/usr/bin/chromium", shutil.which("chromium") or "") if p and Path(p).exists()), None)
 
 
-def three_view(glb: Path, target: str | None = None, view=(0.0, 0.0, 1.0), timeout: float = 120.0) -> dict:
+def three_view(glb: Path, target: str | None = None, view=(0.0, 0.0, 1.0), timeout: float = 120.0,
+               times=None) -> dict:
     """Load ``glb`` with three.js's GLTFLoader in headless Chromium, render it at rest and with morph target
     ``target`` at 1; returns the morph target names, whether a texture and uvs are used, and the pictures
-    (``rest``, ``target``) as (256, 256, 3) uint8 arrays."""
+    (``rest``, ``target``) as (256, 256, 3) uint8 arrays. ``times``: also play its first animation with an
+    AnimationMixer and picture it at each (``t=1.0`` ...); ``at`` holds the morph weights there,
+    ``animations`` each clip's name, duration and tracks."""
     from PIL import Image
 
     browser = chromium()
@@ -84,7 +87,8 @@ def three_view(glb: Path, target: str | None = None, view=(0.0, 0.0, 1.0), timeo
 
         server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         threading.Thread(target=server.serve_forever, daemon=True).start()
-        query = f"file=model.glb&view={','.join(map(str, view))}" + (f"&target={target}" if target else "")
+        query = f"file=model.glb&view={','.join(map(str, view))}" + (f"&target={target}" if target else "") \
+            + (f"&times={','.join(map(str, times))}" if times else "")
         url = f"http://127.0.0.1:{server.server_address[1]}/view.html?{query}"
         profile = root / "profile"
         proc = subprocess.Popen([browser, "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader",
@@ -142,6 +146,10 @@ out = {"meshes": len(objs), "vertices": n, "shape_keys": [k.name for k in keys],
 if wanted and wanted in keys:
     out["displacement"] = (co(keys[wanted]) - basis).tolist()
     out["basis"] = basis.tolist()
+def curves(action):  # Blender 4.2: an action's F-curves; each its keyframes (frame, value)
+    return {f"{c.data_path}[{c.array_index}]": [list(k.co) for k in c.keyframe_points] for c in action.fcurves}
+out["actions"] = {a.name: curves(a) for a in bpy.data.actions}
+out["fps"] = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
 print("FACEXFER-JSON " + json.dumps(out), flush=True)
 os._exit(0)  # bpy 4.2 can crash tearing itself down at exit
 """
@@ -149,8 +157,9 @@ os._exit(0)  # bpy 4.2 can crash tearing itself down at exit
 
 def blender_import(glb: Path, key: str | None = None) -> dict:
     """Import ``glb`` (or an ``.fbx``) with Blender's own importer (``bpy``, in a fresh process): its mesh
-    objects, shape keys, UV layers, materials and images, and the displacement of shape key ``key`` from the
-    basis (Blender's coordinates: Z up)."""
+    objects, shape keys, UV layers, materials and images, the displacement of shape key ``key`` from the
+    basis (Blender's coordinates: Z up), and every action's F-curves with their keyframes (``actions``) at the
+    scene's frame rate (``fps``)."""
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
     out = subprocess.run([sys.executable, "-c", _BLENDER_SCRIPT, str(glb), key or ""], capture_output=True,
                          text=True, timeout=600)
@@ -198,3 +207,25 @@ def blender_obj_to_glb(obj: Path, glb: Path, rigged: bool = False) -> Path:
                          capture_output=True, text=True, timeout=600)
     assert "FACEXFER-DONE" in out.stdout and glb.is_file(), out.stderr[-2000:]
     return glb
+
+
+def livelink_csv(path, weights, frames=None, rate=60, extra=None, rotations=None, start=(10, 20, 30)):
+    """A Live Link Face CSV: ``weights`` (k, 52) in ARKit's order, at timecode frames ``frames`` (default
+    0..k-1) counted at ``rate``; ``extra`` {column: values}; ``rotations`` (k, 9) for the rotation columns."""
+    k = len(weights)
+    frames = range(k) if frames is None else frames
+    from facexfer.capture import ROTATIONS
+    from facexfer.names import ARKIT
+
+    rot_names = [c for cols in ROTATIONS.values() for c in cols]
+    rotations = np.zeros((k, 9)) if rotations is None else rotations
+    extra = extra or {}
+    lines = [",".join(["Timecode", "BlendShapeCount", *(a[0].upper() + a[1:] for a in ARKIT), *rot_names, *extra])]
+    h, m, s = start
+    for i, f in enumerate(frames):
+        sec, ff = divmod(f, rate)
+        cells = [f"{h:02d}:{m:02d}:{s + sec:02d}:{ff:02d}.000", "61", *(f"{x:.6f}" for x in weights[i]),
+                 *(f"{x:.6f}" for x in rotations[i]), *(f"{v[i]:.6f}" for v in extra.values())]
+        lines.append(",".join(cells))
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,370 @@
+"""Recorded facial performances: a Live Link Face CSV or MediaPipe face blendshapes, read into one form.
+
+Two layouts are read, told apart by their header:
+
+**Live Link Face CSV** (what Epic's iPhone app writes per take): a header
+``Timecode,BlendShapeCount,EyeBlinkLeft,...`` with ARKit's 52 names in PascalCase in any order, then the
+rotation columns ``HeadYaw,HeadPitch,HeadRoll,LeftEyeYaw,...,RightEyeRoll``; a row per frame, its timecode
+``HH:MM:SS:FF`` or ``HH:MM:SS:FF.fff`` (frame ``FF`` of the second, and a fraction of a frame). The frame
+rate is not in the file: it is the smallest of the usual rates (24, 25, 30, 48, 50, 60, 120) above every
+``FF`` in it, or given. Rotations are taken as radians.
+
+**MediaPipe face blendshapes** (what ``FaceLandmarker`` gives per frame, ``_neutral`` first and no
+``tongueOut``), as a CSV whose header is ``timestamp_ms`` then the category names, or as JSON: a list of
+frames (or ``{"frames": [...]}``), each ``{"timestamp_ms": t, "blendshapes": ...}`` with the blendshapes as
+MediaPipe's list of categories (``category_name`` or ``categoryName``, and ``score``) or as a name -> score
+object. A frame with no face (no blendshapes) is a dropped frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FacexferError
+from .names import ARKIT
+
+__all__ = ["Capture", "CaptureError", "read_capture", "ROTATIONS", "LIVELINK_RATES"]
+
+#: Live Link Face's rotation columns: the head's, and each eye's (yaw, pitch, roll).
+ROTATIONS = {"head": ("HeadYaw", "HeadPitch", "HeadRoll"), "left_eye": ("LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll"),
+             "right_eye": ("RightEyeYaw", "RightEyePitch", "RightEyeRoll")}
+#: The frame rates a Live Link Face timecode may count in, smallest first.
+LIVELINK_RATES = (24, 25, 30, 48, 50, 60, 120)
+_TIMECODE = re.compile(r"^(\d+):(\d\d):(\d\d)[:;](\d+)(?:\.(\d+))?$")
+
+
+class CaptureError(FacexferError, ValueError):
+    """A capture file is missing, of neither known layout, or malformed (the row and column are named)."""
+
+
+@dataclass
+class Capture:
+    """A performance: blendshape weights and rotations per frame.
+
+    Attributes
+    ----------
+    source : str
+        Where it was read from.
+    kind : {"livelink", "mediapipe"}
+    times : (k,) ndarray of float
+        Seconds from the first frame, strictly increasing.
+    names : list of str
+        The capture's blendshapes, under ARKit's camelCase names (``eyeBlinkLeft``).
+    weights : (k, len(names)) ndarray of float
+        Each frame's weights, as recorded (not clamped).
+    rotations : dict of str -> (k, 3) ndarray
+        ``head``, ``left_eye``, ``right_eye`` where the capture has them: yaw, pitch, roll in radians.
+    fps : float
+        The frame rate of the recording.
+    dropped : int
+        Frames missing from the recording (gaps in its timecodes, or frames without a face).
+    unknown : list of str
+        Columns (or categories) that are neither ARKit blendshapes nor rotations; not used.
+    notes : list of str
+        What was done to read it (a frame rate inferred, repeated frames skipped).
+    """
+
+    source: str
+    kind: str
+    times: np.ndarray
+    names: list
+    weights: np.ndarray
+    rotations: dict = field(default_factory=dict)
+    fps: float = 0.0
+    dropped: int = 0
+    unknown: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1]) if len(self.times) else 0.0
+
+    def weight(self, name: str) -> np.ndarray:
+        """The weights of ARKit shape ``name`` (camelCase) per frame."""
+        return self.weights[:, self.names.index(name)]
+
+    def prepared(self, neutral_frame: int | None = None, smooth: int | None = None, fps: float | None = None,
+                 start: float | None = None, end: float | None = None) -> "Capture":
+        """The capture as an animation plays it: the rest frame's weights and rotations subtracted, smoothed,
+        cut to a time range and resampled, in that order (weights are clamped where they are used, not here).
+
+        Parameters
+        ----------
+        neutral_frame : int, optional
+            A frame (0-based) at rest: its weights and rotations are subtracted from every frame.
+        smooth : int, optional
+            A Savitzky-Golay filter (quadratic) over this many frames (odd, at least 3).
+        fps : float, optional
+            Resample at this rate (linear between frames); default: the frames as recorded.
+        start, end : float, optional
+            Seconds from the first frame; the result starts at 0 at ``start``.
+        """
+        times, W = self.times.copy(), self.weights.copy()
+        rot = {k: v.copy() for k, v in self.rotations.items()}
+        notes = list(self.notes)
+        if neutral_frame is not None:
+            k = _index(neutral_frame, len(times), "neutral frame")
+            W -= W[k]
+            for v in rot.values():
+                v -= v[k].copy()
+            notes.append(f"frame {k} (at {times[k]:.3f} s) taken as rest and subtracted")
+        if smooth is not None:
+            from scipy.signal import savgol_filter
+
+            if isinstance(smooth, bool) or not isinstance(smooth, (int, np.integer)) or smooth < 3 or smooth % 2 == 0:
+                raise CaptureError(f"smooth must be an odd number of frames, at least 3; got {smooth!r}")
+            if len(times) >= smooth:
+                W = savgol_filter(W, smooth, 2, axis=0, mode="interp")
+                rot = {k: savgol_filter(v, smooth, 2, axis=0, mode="interp") for k, v in rot.items()}
+                notes.append(f"smoothed over {smooth} frames (Savitzky-Golay, quadratic)")
+            else:
+                notes.append(f"not smoothed: {len(times)} frames, fewer than the filter's {smooth}")
+        t0 = 0.0 if start is None else float(start)
+        t1 = self.duration if end is None else float(end)
+        if not (np.isfinite(t0) and np.isfinite(t1)) or t0 < 0 or t1 <= t0 or t0 > self.duration:
+            raise CaptureError(f"{self.source}: time range {t0:g}-{t1:g} s is not within the capture's 0-"
+                               f"{self.duration:g} s (start before end, both at least 0)")
+        if fps is not None:
+            if not np.isfinite(fps) or fps <= 0:
+                raise CaptureError(f"fps must be a positive number; got {fps!r}")
+            grid = np.arange(t0, min(t1, self.duration) + 0.5 / fps, 1.0 / fps)
+            grid = grid[grid <= min(t1, self.duration) + 1e-9]
+            W = np.column_stack([np.interp(grid, times, W[:, j]) for j in range(W.shape[1])]) if W.shape[1] \
+                else np.zeros((len(grid), 0))
+            rot = {k: np.column_stack([np.interp(grid, times, v[:, j]) for j in range(3)]) for k, v in rot.items()}
+            times = grid
+            notes.append(f"resampled at {fps:g} fps")
+        keep = (times >= t0 - 1e-9) & (times <= t1 + 1e-9)
+        if not keep.any():
+            raise CaptureError(f"{self.source}: no frame between {t0:g} and {t1:g} s")
+        if start is not None or end is not None:
+            notes.append(f"cut to {t0:g}-{min(t1, self.duration):g} s")
+        return replace(self, times=times[keep] - t0, weights=W[keep], rotations={k: v[keep] for k, v in rot.items()},
+                       fps=float(fps) if fps is not None else self.fps, notes=notes)
+
+
+def _index(k, n: int, what: str) -> int:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not -n <= k < n:
+        raise CaptureError(f"{what} must be a frame number from 0 to {n - 1}; got {k!r}")
+    return int(k) % n
+
+
+def read_capture(path, fps: float | None = None) -> Capture:
+    """Read a Live Link Face CSV or a MediaPipe blendshape CSV or JSON (the layouts in this module's doc).
+
+    Parameters
+    ----------
+    path : str or path-like
+    fps : float, optional
+        The frame rate a Live Link Face timecode counts in (default: inferred from its frame numbers).
+
+    Raises
+    ------
+    CaptureError
+        The file cannot be read, is empty, is of neither layout (what its header was, and what was
+        expected), or has a ragged row, a cell that is not a number, or timecodes that go back in time
+        (each with its line and column).
+    """
+    from ._files import as_path
+
+    path = as_path(path, "the capture file")
+    try:
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark is not part of the header
+    except OSError as exc:
+        raise CaptureError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise CaptureError(f"{path}: not a text file; expected a Live Link Face CSV or MediaPipe blendshapes "
+                           f"(CSV or JSON)") from None
+    if not text.strip():
+        raise CaptureError(f"{path}: is empty; expected a Live Link Face CSV or MediaPipe blendshapes")
+    if text.lstrip()[:1] in "[{":
+        return _mediapipe_json(path, text)
+    rows = list(csv.reader(io.StringIO(text)))
+    while rows and not any(c.strip() for c in rows[-1]):  # trailing blank lines
+        rows.pop()
+    header = [c.strip() for c in rows[0]]
+    if header[:2] == ["Timecode", "BlendShapeCount"]:
+        return _livelink(path, header, rows[1:], fps)
+    if header[:1] == ["timestamp_ms"]:
+        return _mediapipe_csv(path, header, rows[1:])
+    raise CaptureError(f"{path}: header starts {','.join(header[:3])!r}; expected a Live Link Face CSV "
+                       f"('Timecode,BlendShapeCount,EyeBlinkLeft,...') or MediaPipe blendshapes ('timestamp_ms,"
+                       f"_neutral,browDownLeft,...', or JSON)")
+
+
+def _arkit(name: str) -> str | None:
+    """ARKit's camelCase for a PascalCase or camelCase name, or None."""
+    a = name[:1].lower() + name[1:]
+    return a if a in ARKIT else None
+
+
+def _table(path, header, rows, first: int) -> np.ndarray:
+    """The numeric cells of ``rows`` from column ``first`` on, or the line and column that are not numbers."""
+    if not rows:
+        raise CaptureError(f"{path}: has a header and no frames")
+    out = np.empty((len(rows), len(header) - first))
+    for r, row in enumerate(rows):
+        line = r + 2
+        if len(row) != len(header):
+            raise CaptureError(f"{path}: line {line} has {len(row)} cells, the header {len(header)}")
+        for c in range(first, len(header)):
+            try:
+                out[r, c - first] = float(row[c])
+            except ValueError:
+                out[r, c - first] = np.nan
+            if not np.isfinite(out[r, c - first]):
+                raise CaptureError(f"{path}: line {line}, column {header[c]!r}: {row[c]!r} is not a finite number")
+    return out
+
+
+def _columns(header, first: int):
+    """(ARKit names and their columns, rotations and their columns, unknown names) of a header."""
+    shapes, rot_cols, unknown = {}, {}, []
+    rotation_of = {n: (part, i) for part, cols in ROTATIONS.items() for i, n in enumerate(cols)}
+    for c, name in enumerate(header[first:], start=first):
+        a = _arkit(name)
+        if a is not None and a not in shapes:
+            shapes[a] = c
+        elif name in rotation_of:
+            rot_cols.setdefault(rotation_of[name][0], [None] * 3)[rotation_of[name][1]] = c
+        elif name != "_neutral":
+            unknown.append(name)
+    return shapes, rot_cols, unknown
+
+
+def _livelink(path, header, rows, fps) -> Capture:
+    shapes, rot_cols, unknown = _columns(header, 2)
+    table = _table(path, header, rows, 1)  # BlendShapeCount too: a number in every row
+    frames, notes = [], []
+    for r, row in enumerate(rows):
+        m = _TIMECODE.match(row[0].strip())
+        if m is None:
+            raise CaptureError(f"{path}: line {r + 2}, column 'Timecode': {row[0]!r} is not a timecode "
+                               f"HH:MM:SS:FF or HH:MM:SS:FF.fff")
+        h, mi, s, ff = (int(g) for g in m.groups()[:4])
+        frames.append((h * 3600 + mi * 60 + s, ff, float("0." + m.group(5)) if m.group(5) else 0.0))
+    biggest = max(f[1] for f in frames)
+    if fps is None:
+        rate = next((r for r in LIVELINK_RATES if r > biggest), None)
+        if rate is None:
+            raise CaptureError(f"{path}: timecode frame numbers reach {biggest}, above every usual rate; give the "
+                               f"capture's frame rate (fps)")
+        whole = max(f[0] for f in frames) > min(f[0] for f in frames)
+        notes.append(f"frame rate {rate} fps, the smallest usual rate above its largest frame number ({biggest})"
+                     + ("" if whole else "; the capture is shorter than a second, so this is a guess: give fps"))
+    else:
+        if not np.isfinite(fps) or fps <= biggest:
+            raise CaptureError(f"{path}: timecode frame numbers reach {biggest}, so its rate is above {biggest} fps;"
+                               f" got fps={fps!r}")
+        rate = float(fps)
+    t = np.array([(sec * rate + ff + frac) / rate for sec, ff, frac in frames])
+    keep = np.ones(len(t), dtype=bool)
+    step = np.diff(t)
+    if (step < -1e-9).any():
+        r = int(np.flatnonzero(step < -1e-9)[0]) + 1
+        raise CaptureError(f"{path}: line {r + 2}, column 'Timecode': {rows[r][0]!r} is before the line above's "
+                           f"{rows[r - 1][0]!r}; expected timecodes in order")
+    repeated = np.flatnonzero(np.abs(step) <= 1e-9) + 1
+    if len(repeated):
+        keep[repeated] = False
+        notes.append(f"{len(repeated)} frames repeat the timecode before them and were skipped (first at line "
+                     f"{repeated[0] + 2})")
+    t = t[keep]
+    dropped = int(np.sum(np.maximum(np.round(np.diff(t) * rate) - 1, 0)))
+    weights = table[keep][:, [c - 1 for c in shapes.values()]]
+    rotations = {part: table[keep][:, [c - 1 for c in cols]] for part, cols in rot_cols.items() if None not in cols}
+    return Capture(str(path), "livelink", t - t[0], list(shapes), weights, rotations, float(rate), dropped, unknown,
+                   notes)
+
+
+def _mediapipe_csv(path, header, rows) -> Capture:
+    shapes, rot_cols, unknown = _columns(header, 1)
+    unknown += [n for part, cols in rot_cols.items() for n in ROTATIONS[part]]  # MediaPipe has no such columns
+    table = _table(path, header, rows, 0)
+    return _mediapipe(path, table[:, 0], list(shapes), table[:, list(shapes.values())], unknown, [])
+
+
+def _mediapipe_json(path, text) -> Capture:
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CaptureError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
+    frames = data.get("frames") if isinstance(data, dict) else data
+    if not isinstance(frames, list) or not frames:
+        raise CaptureError(f"{path}: expected MediaPipe blendshapes: a list of frames (or {{\"frames\": [...]}}), "
+                           f"each {{\"timestamp_ms\": t, \"blendshapes\": [...]}}; got "
+                           f"{'an empty list' if isinstance(frames, list) else type(frames).__name__}")
+    names, times, values, empty = [], [], [], 0
+    for i, fr in enumerate(frames):
+        where = f"{path}: frame {i}"
+        if not isinstance(fr, dict) or "timestamp_ms" not in fr:
+            raise CaptureError(f"{where}: expected an object with timestamp_ms and blendshapes; got {str(fr)[:60]!r}")
+        t = fr["timestamp_ms"]
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
+            raise CaptureError(f"{where}, timestamp_ms: {t!r} is not a number")
+        scores = _scores(fr.get("blendshapes"), where)
+        if not scores:
+            empty += 1
+            continue
+        for n in scores:
+            if n not in names:
+                names.append(n)
+        times.append(float(t))
+        values.append(scores)
+    if not values:
+        raise CaptureError(f"{path}: no frame has blendshapes (no face found in any frame)")
+    for i, v in enumerate(values):
+        if set(v) != set(names):
+            raise CaptureError(f"{path}: a frame at {times[i]:g} ms has {len(v)} blendshapes where others have "
+                               f"{len(names)} (missing {sorted(set(names) - set(v))[:3]})")
+    shapes = [n for n in names if _arkit(n)]
+    unknown = [n for n in names if not _arkit(n) and n != "_neutral"]
+    W = np.array([[v[n] for n in shapes] for v in values])
+    notes = [f"{empty} frames without a face skipped"] if empty else []
+    return _mediapipe(path, np.array(times), [_arkit(n) for n in shapes], W, unknown, notes)
+
+
+def _scores(shapes, where) -> dict:
+    if isinstance(shapes, dict):
+        items = list(shapes.items())
+    elif isinstance(shapes, list):
+        items = []
+        for c in shapes:
+            name = c.get("category_name", c.get("categoryName")) if isinstance(c, dict) else None
+            if not isinstance(name, str):
+                raise CaptureError(f"{where}: a blendshape without category_name: {str(c)[:60]!r}")
+            items.append((name, c.get("score")))
+    elif shapes is None:
+        return {}
+    else:
+        raise CaptureError(f"{where}: blendshapes must be a list of categories or a name -> score object; got "
+                           f"{type(shapes).__name__}")
+    out = {}
+    for name, score in items:
+        if isinstance(score, bool) or not isinstance(score, (int, float)) or not np.isfinite(score):
+            raise CaptureError(f"{where}, {name}: score {score!r} is not a number")
+        out[name] = float(score)
+    return out
+
+
+def _mediapipe(path, t_ms, names, W, unknown, notes) -> Capture:
+    if (np.diff(t_ms) < 0).any():
+        r = int(np.flatnonzero(np.diff(t_ms) < 0)[0]) + 1
+        raise CaptureError(f"{path}: timestamp_ms {t_ms[r]:g} (frame {r}) is before the one above ({t_ms[r - 1]:g});"
+                           f" expected timestamps in order")
+    t = t_ms / 1000.0
+    keep = np.r_[True, np.diff(t) > 0]
+    if not keep.all():
+        notes = notes + [f"{int((~keep).sum())} frames repeat the timestamp before them and were skipped"]
+    t, W = t[keep], W[keep]
+    step = np.median(np.diff(t)) if len(t) > 1 else 0.0
+    fps = 1.0 / step if step > 0 else 0.0
+    dropped = int(np.sum(np.maximum(np.round(np.diff(t) / step) - 1, 0))) if step > 0 else 0  # gaps in time
+    return Capture(str(path), "mediapipe", t - t[0], names, W, {}, float(fps), dropped, unknown, notes)
