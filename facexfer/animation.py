@@ -27,7 +27,8 @@ from .capture import Capture, read_capture
 from .errors import FacexferError
 from .names import ARKIT, arkit_name
 
-__all__ = ["animate", "Animation", "read_animation", "drivers", "PIVOT", "head_rotations"]
+__all__ = ["animate", "Animation", "read_animation", "drivers", "PIVOT", "head_rotations", "Playback", "pivot_of",
+           "frame_weights"]
 
 #: The head turns about a point this far from the landmarks' centre, in w_eye: behind (along the view) and
 #: below (along up); on an adult (w_eye 29 mm) 87 mm behind and 58 mm below, near the top of the neck.
@@ -76,7 +77,8 @@ class Animation:
     missing : list of str
         The capture's shapes the result has no shape for (``tongueOut`` on an ICT result).
     not_driven : list of str
-        The result's shapes no capture shape drives (they stay at 0).
+        The result's shapes no capture shape drives (they keep the file's rest weight: 0, but for a target
+        glTF's own morph targets, which keep theirs).
     unknown : list of str
         The capture's columns that are neither ARKit shapes nor rotations.
     unused : list of str
@@ -84,7 +86,9 @@ class Animation:
     clamped : int
         Weights outside [0, 1] clamped (frames times shapes).
     dropped : int
-        Frames missing from the capture (bridged by the interpolation between their neighbours).
+        Frames missing from the recording (bridged by the interpolation between their neighbours).
+    head : bool
+        The head turns with the capture's head rotation.
     notes : list of str
         What was done to the capture (rest frame, smoothing, resampling, range).
     """
@@ -110,7 +114,7 @@ class Animation:
         if self.missing:
             parts.append(f"not in the result: {', '.join(self.missing)}")
         if self.not_driven:
-            parts.append(f"not driven (stay at 0): {', '.join(self.not_driven)}")
+            parts.append(f"not driven (kept at their rest weight): {', '.join(self.not_driven)}")
         if self.unknown:
             parts.append(f"unknown capture columns, not used: {', '.join(self.unknown)}")
         parts += self.unused
@@ -227,21 +231,30 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
     binary = binary or b""
     buf = _Buffer(doc.setdefault("bufferViews", []), doc.setdefault("accessors", []), len(binary) + (-len(binary) % 4))
     k = len(cap.times)
-    times = buf.accessor(cap.times.astype(np.float32)[:, None], "SCALAR", minmax=True)
-    samplers, channels, driven, clamped, shapes = [], [], {}, 0, []
+    stored = cap.times.astype(np.float32)
+    if (np.diff(stored) <= 0).any():  # glTF's keyframe times are float32 and must increase
+        i = int(np.flatnonzero(np.diff(stored) <= 0)[0])
+        raise FacexferError(f"{cap.source}: frames at {cap.times[i]:.9g} and {cap.times[i + 1]:.9g} s are too close to "
+                            f"be told apart as glTF keyframe times (float32); resample it (fps)")
+    times = buf.accessor(stored[:, None], "SCALAR", minmax=True)
+    samplers, channels, driven, clamped, shapes = [], [], {}, {}, []
     for node_index, node in enumerate(doc.get("nodes", [])):
         mesh = doc["meshes"][node["mesh"]] if "mesh" in node else None
         if mesh is None or not mesh["primitives"][0].get("targets"):
             continue
-        names = mesh.get("extras", {}).get("targetNames") or mesh["primitives"][0].get("extras", {}).get("targetNames")
+        names = _target_names(mesh)
         if not names:
             continue
-        default = np.asarray(mesh.get("weights", [0.0] * len(names)), dtype=np.float64)
-        W = np.tile(default, (k, 1))
-        for j, (n, a) in enumerate(drivers(names).items()):
+        count = len(mesh["primitives"][0]["targets"])  # the weights a keyframe holds: one per target
+        default = np.zeros(count)
+        default[:len(mesh.get("weights", []))] = mesh.get("weights", [])[:count]
+        W = np.tile(default, (k, 1))  # a target nothing drives keeps the mesh's own weight (0 in facexfer's)
+        by = drivers(names)
+        for j, n in enumerate(names[:count]):  # by position: a file may name two targets alike
+            a = by[n]
             if a is not None and a in cap.names:
                 w = cap.weight(a)
-                clamped += int(np.count_nonzero((w < 0) | (w > 1)))
+                clamped[a] = int(np.count_nonzero((w < 0) | (w > 1)))
                 W[:, j] = np.clip(w, 0.0, 1.0)
                 driven[n] = a
         shapes += names
@@ -253,6 +266,12 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
     used = set(driven.values())
     unused = []
     turned = head and "head" in cap.rotations
+    scenes = doc.get("scenes") or []
+    scene = scenes[doc.get("scene", 0)] if scenes else None
+    if turned and (scene is None or any(set(scene["nodes"]) & set(other.get("nodes", []))
+                                        for other in scenes if other is not scene)):
+        turned = False  # the turn is a parent of the scene's roots; roots another scene shares cannot have one
+        unused.append("head rotation not used: the glTF's scene is missing, or shares its nodes with another scene")
     if not driven and not turned:  # an animation that moves nothing is not what was asked for
         raise FacexferError(f"{cap.source}: none of the capture's shapes ({', '.join(cap.names + cap.unknown) or 'none'})"
                             f" is one of the result's ({', '.join(dict.fromkeys(shapes))}); expected ARKit names "
@@ -262,7 +281,6 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
         scale = float(doc.get("asset", {}).get("extras", {}).get("facexfer", {}).get("metres_per_unit", 1.0))
         pivot = pivot_of(centre, R, w_eye) * scale
         q = _quaternions(head_rotations(cap.rotations["head"], R))
-        scene = doc["scenes"][doc.get("scene", 0)]
         nodes = doc["nodes"]
         nodes.append({"name": "facexfer_head", "translation": pivot.tolist(), "children": [len(nodes) + 1]})
         nodes.append({"name": "facexfer_head_pivot", "translation": (-pivot).tolist(), "children": scene["nodes"]})
@@ -270,33 +288,61 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
         samplers.append({"input": times, "output": buf.accessor(q.astype(np.float32), "VEC4"),
                          "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": len(nodes) - 2, "path": "rotation"}})
-    elif "head" in cap.rotations:
+    elif "head" in cap.rotations and not head:
         unused.append("head rotation not used (head=False)")
     for eye in ("left_eye", "right_eye"):
         if eye in cap.rotations:
             unused.append(f"{eye.replace('_', ' ')} rotation not used: the result has no eyeballs")
     anim_name = name or Path(cap.source).stem
     doc.setdefault("animations", []).append({"name": anim_name, "samplers": samplers, "channels": channels})
-    doc["buffers"] = [{"byteLength": buf.offset}]
+    if doc.get("buffers"):
+        doc["buffers"][0]["byteLength"] = buf.offset  # the BIN chunk's buffer; its other keys kept
+    else:
+        doc["buffers"] = [{"byteLength": buf.offset}]
     blob = binary + b"\x00" * (-len(binary) % 4) + b"".join(buf.blobs)
     with prog.stage(f"writing {path.name} ({k} frames)"), atomic_path(path) as tmp:
         tmp.write_bytes(_pack_glb(doc, blob))
     missing = [a for a in cap.names if a not in used]
     report = Animation(path, k, cap.duration, cap.fps if fps is None else float(fps), driven, missing,
-                       [n for n in dict.fromkeys(shapes) if n not in driven], list(cap.unknown), unused, clamped,
-                       cap.dropped, bool(turned), list(cap.notes))
+                       [n for n in dict.fromkeys(shapes) if n not in driven], list(cap.unknown), unused,
+                       sum(clamped.values()), cap.dropped, bool(turned), list(cap.notes))
     return report
+
+
+def _target_names(mesh: dict) -> list | None:
+    """A glTF mesh's morph target names, where the file gives them (the mesh's extras, else its first
+    primitive's: where Blender, three.js and others look)."""
+    return mesh.get("extras", {}).get("targetNames") or mesh["primitives"][0].get("extras", {}).get("targetNames")
 
 
 def read_animation(path, index: int = 0) -> dict:
     """An animation of a ``.glb``: ``times`` (k,), ``weights`` {node name: {shape: (k,)}} and ``rotation``
-    {node name: (k, 4) quaternions x, y, z, w}, as the file stores them (for checking what plays)."""
-    from .gltf import _parse_glb, _unpack_glb
+    {node name: (k, 4) quaternions x, y, z, w}, as the file stores them (for checking what plays).
+
+    Raises
+    ------
+    FacexferError
+        The file cannot be read, is not a glTF binary, has no animation ``index``, or its animation is not
+        one of morph-target weights and rotations with named targets.
+    """
+    import struct
 
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
         raise FacexferError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        return _read_animation(data, path, index)
+    except FacexferError:
+        raise
+    except (struct.error, ValueError, KeyError, IndexError, TypeError) as exc:
+        raise FacexferError(f"{path}: not a glTF binary with a readable animation {index} ({type(exc).__name__}: "
+                            f"{exc})") from None
+
+
+def _read_animation(data: bytes, path, index: int) -> dict:
+    from .gltf import _parse_glb, _unpack_glb
+
     parsed = _parse_glb(data, path)
     doc = parsed["json"]
     anims = doc.get("animations", [])
@@ -324,8 +370,8 @@ def read_animation(path, index: int = 0) -> dict:
         label = node.get("name", str(ch["target"]["node"]))
         if ch["target"]["path"] == "weights":
             mesh = doc["meshes"][node["mesh"]]
-            names = mesh.get("extras", {}).get("targetNames")
-            W = scalars(s["output"]).reshape(len(t), len(names)).astype(np.float64)
+            names = _target_names(mesh)
+            W = scalars(s["output"]).reshape(len(t), len(mesh["primitives"][0]["targets"])).astype(np.float64)
             out["weights"][label] = {n: W[:, j] for j, n in enumerate(names)}
         elif ch["target"]["path"] == "rotation":
             out["rotation"][label] = scalars(s["output"]).astype(np.float64)
@@ -336,8 +382,9 @@ def frame_weights(capture: Capture, names) -> tuple[np.ndarray, dict]:
     """(k, len(names)) clamped weights of a result's shapes ``names`` per frame of ``capture``, and which
     capture shape drives each (for the viewer and renders, which mix the expressions themselves)."""
     W = np.zeros((len(capture.times), len(names)))
-    driven = {}
-    for j, (n, a) in enumerate(drivers(names).items()):
+    driven, by = {}, drivers(names)
+    for j, n in enumerate(names):
+        a = by[n]
         if a is not None and a in capture.names:
             W[:, j] = np.clip(capture.weight(a), 0.0, 1.0)
             driven[n] = a

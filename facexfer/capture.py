@@ -92,17 +92,20 @@ class Capture:
 
     def prepared(self, neutral_frame: int | None = None, smooth: int | None = None, fps: float | None = None,
                  start: float | None = None, end: float | None = None) -> "Capture":
-        """The capture as an animation plays it: the rest frame's weights and rotations subtracted, smoothed,
-        cut to a time range and resampled, in that order (weights are clamped where they are used, not here).
+        """The capture as an animation plays it: the rest frame subtracted, smoothed, cut to a time range and
+        resampled, in that order (weights are clamped where they are used, not here).
 
         Parameters
         ----------
         neutral_frame : int, optional
-            A frame (0-based) at rest: its weights and rotations are subtracted from every frame.
+            A frame at rest, counted from 0 in the frames as read (after repeated timecodes are skipped,
+            before the time range): its weights are subtracted from every frame's, and every rotation is
+            taken relative to its rotation.
         smooth : int, optional
             A Savitzky-Golay filter (quadratic) over this many frames (odd, at least 3).
         fps : float, optional
-            Resample at this rate (linear between frames); default: the frames as recorded.
+            Resample at this rate (linear between frames, the last frame kept); default: the frames as
+            recorded.
         start, end : float, optional
             Seconds from the first frame; the result starts at 0 at ``start``.
         """
@@ -110,10 +113,13 @@ class Capture:
         rot = {k: v.copy() for k, v in self.rotations.items()}
         notes = list(self.notes)
         if neutral_frame is not None:
-            k = _index(neutral_frame, len(times), "neutral frame")
+            if isinstance(neutral_frame, bool) or not isinstance(neutral_frame, (int, np.integer)) \
+                    or not 0 <= neutral_frame < len(times):
+                raise CaptureError(f"{self.source}: neutral frame must be a frame number from 0 to {len(times) - 1};"
+                                   f" got {neutral_frame!r}")
+            k = int(neutral_frame)
             W -= W[k]
-            for v in rot.values():
-                v -= v[k].copy()
+            rot = {part: _relative(v, v[k]) for part, v in rot.items()}
             notes.append(f"frame {k} (at {times[k]:.3f} s) taken as rest and subtracted")
         if smooth is not None:
             from scipy.signal import savgol_filter
@@ -126,16 +132,23 @@ class Capture:
                 notes.append(f"smoothed over {smooth} frames (Savitzky-Golay, quadratic)")
             else:
                 notes.append(f"not smoothed: {len(times)} frames, fewer than the filter's {smooth}")
+        for what, value in (("start", start), ("end", end), ("fps", fps)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float, np.number))
+                                      or not np.isfinite(value)):
+                raise CaptureError(f"{what} must be a number; got {value!r}")
         t0 = 0.0 if start is None else float(start)
-        t1 = self.duration if end is None else float(end)
-        if not (np.isfinite(t0) and np.isfinite(t1)) or t0 < 0 or t1 <= t0 or t0 > self.duration:
-            raise CaptureError(f"{self.source}: time range {t0:g}-{t1:g} s is not within the capture's 0-"
-                               f"{self.duration:g} s (start before end, both at least 0)")
+        t1 = self.duration if end is None else min(float(end), self.duration)
+        if t0 < 0 or t0 > self.duration or t1 < t0 or (t1 == t0 and (start is not None or end is not None)):
+            raise CaptureError(f"{self.source}: time range {t0:g}-{'' if end is None else end:g} s is not within the "
+                               f"capture's 0-{self.duration:g} s (start before end, both at least 0)"
+                               if end is not None else f"{self.source}: start {t0:g} s is not within the capture's "
+                               f"0-{self.duration:g} s")
         if fps is not None:
-            if not np.isfinite(fps) or fps <= 0:
+            if fps <= 0:
                 raise CaptureError(f"fps must be a positive number; got {fps!r}")
-            grid = np.arange(t0, min(t1, self.duration) + 0.5 / fps, 1.0 / fps)
-            grid = grid[grid <= min(t1, self.duration) + 1e-9]
+            grid = np.arange(t0, t1 + 0.5 / fps, 1.0 / fps)
+            grid = grid[grid < t1 - 1e-9]
+            grid = np.append(grid, t1)  # the last frame kept, not lost to the grid
             W = np.column_stack([np.interp(grid, times, W[:, j]) for j in range(W.shape[1])]) if W.shape[1] \
                 else np.zeros((len(grid), 0))
             rot = {k: np.column_stack([np.interp(grid, times, v[:, j]) for j in range(3)]) for k, v in rot.items()}
@@ -145,15 +158,18 @@ class Capture:
         if not keep.any():
             raise CaptureError(f"{self.source}: no frame between {t0:g} and {t1:g} s")
         if start is not None or end is not None:
-            notes.append(f"cut to {t0:g}-{min(t1, self.duration):g} s")
+            notes.append(f"cut to {t0:g}-{t1:g} s")
         return replace(self, times=times[keep] - t0, weights=W[keep], rotations={k: v[keep] for k, v in rot.items()},
                        fps=float(fps) if fps is not None else self.fps, notes=notes)
 
 
-def _index(k, n: int, what: str) -> int:
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not -n <= k < n:
-        raise CaptureError(f"{what} must be a frame number from 0 to {n - 1}; got {k!r}")
-    return int(k) % n
+def _relative(angles: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """Yaw, pitch, roll (k, 3) of each rotation relative to the rest one (R_rest^-1 R), in the same
+    convention: yaw about up, then pitch about left, then roll about forward (intrinsic)."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("YXZ", angles)
+    return (Rotation.from_euler("YXZ", rest).inv() * R).as_euler("YXZ")
 
 
 def read_capture(path, fps: float | None = None) -> Capture:
@@ -186,14 +202,17 @@ def read_capture(path, fps: float | None = None) -> Capture:
         raise CaptureError(f"{path}: is empty; expected a Live Link Face CSV or MediaPipe blendshapes")
     if text.lstrip()[:1] in "[{":
         return _mediapipe_json(path, text)
-    rows = list(csv.reader(io.StringIO(text)))
-    while rows and not any(c.strip() for c in rows[-1]):  # trailing blank lines
-        rows.pop()
-    header = [c.strip() for c in rows[0]]
+    # blank lines are skipped; every row keeps its line number for the messages (the header's is 1 or more)
+    numbered = [(i + 1, row) for i, row in enumerate(csv.reader(io.StringIO(text))) if any(c.strip() for c in row)]
+    if not numbered:
+        raise CaptureError(f"{path}: has no header (only empty cells); expected a Live Link Face CSV or MediaPipe "
+                           f"blendshapes")
+    header = [c.strip() for c in numbered[0][1]]
+    rows = _Rows([row for _, row in numbered[1:]], [line for line, _ in numbered[1:]])
     if header[:2] == ["Timecode", "BlendShapeCount"]:
-        return _livelink(path, header, rows[1:], fps)
+        return _livelink(path, header, rows, fps)
     if header[:1] == ["timestamp_ms"]:
-        return _mediapipe_csv(path, header, rows[1:])
+        return _mediapipe_csv(path, header, rows)
     raise CaptureError(f"{path}: header starts {','.join(header[:3])!r}; expected a Live Link Face CSV "
                        f"('Timecode,BlendShapeCount,EyeBlinkLeft,...') or MediaPipe blendshapes ('timestamp_ms,"
                        f"_neutral,browDownLeft,...', or JSON)")
@@ -205,13 +224,21 @@ def _arkit(name: str) -> str | None:
     return a if a in ARKIT else None
 
 
+class _Rows(list):
+    """A CSV's rows after its header, with the file's line number of each (``line[r]``)."""
+
+    def __init__(self, rows, lines):
+        super().__init__(rows)
+        self.line = lines
+
+
 def _table(path, header, rows, first: int) -> np.ndarray:
     """The numeric cells of ``rows`` from column ``first`` on, or the line and column that are not numbers."""
     if not rows:
         raise CaptureError(f"{path}: has a header and no frames")
     out = np.empty((len(rows), len(header) - first))
     for r, row in enumerate(rows):
-        line = r + 2
+        line = rows.line[r]
         if len(row) != len(header):
             raise CaptureError(f"{path}: line {line} has {len(row)} cells, the header {len(header)}")
         for c in range(first, len(header)):
@@ -224,32 +251,43 @@ def _table(path, header, rows, first: int) -> np.ndarray:
     return out
 
 
-def _columns(header, first: int):
-    """(ARKit names and their columns, rotations and their columns, unknown names) of a header."""
-    shapes, rot_cols, unknown = {}, {}, []
+def _columns(path, header, first: int):
+    """(ARKit names and their columns, complete rotations and their columns, unknown names) of a header; a
+    column named twice (under any spelling) is refused, since either could be the one meant."""
+    shapes, rot_cols, unknown, seen = {}, {}, [], {}
     rotation_of = {n: (part, i) for part, cols in ROTATIONS.items() for i, n in enumerate(cols)}
     for c, name in enumerate(header[first:], start=first):
+        key = _arkit(name) or name
+        if key in seen:
+            raise CaptureError(f"{path}: columns {seen[key] + 1} and {c + 1} are both {key!r} "
+                               f"({header[seen[key]]!r}, {name!r}); expected each shape once")
+        seen[key] = c
         a = _arkit(name)
-        if a is not None and a not in shapes:
+        if a is not None:
             shapes[a] = c
         elif name in rotation_of:
             rot_cols.setdefault(rotation_of[name][0], [None] * 3)[rotation_of[name][1]] = c
         elif name != "_neutral":
             unknown.append(name)
+    for part, cols in list(rot_cols.items()):
+        if None in cols:  # a rotation without all three angles cannot be made: named, not used
+            unknown += [header[c] for c in cols if c is not None]
+            del rot_cols[part]
     return shapes, rot_cols, unknown
 
 
 def _livelink(path, header, rows, fps) -> Capture:
-    shapes, rot_cols, unknown = _columns(header, 2)
+    shapes, rot_cols, unknown = _columns(path, header, 2)
     table = _table(path, header, rows, 1)  # BlendShapeCount too: a number in every row
     frames, notes = [], []
     for r, row in enumerate(rows):
         m = _TIMECODE.match(row[0].strip())
         if m is None:
-            raise CaptureError(f"{path}: line {r + 2}, column 'Timecode': {row[0]!r} is not a timecode "
+            raise CaptureError(f"{path}: line {rows.line[r]}, column 'Timecode': {row[0]!r} is not a timecode "
                                f"HH:MM:SS:FF or HH:MM:SS:FF.fff")
         h, mi, s, ff = (int(g) for g in m.groups()[:4])
         frames.append((h * 3600 + mi * 60 + s, ff, float("0." + m.group(5)) if m.group(5) else 0.0))
+    drop = any(";" in row[0] for row in rows)
     biggest = max(f[1] for f in frames)
     if fps is None:
         rate = next((r for r in LIVELINK_RATES if r > biggest), None)
@@ -264,31 +302,45 @@ def _livelink(path, header, rows, fps) -> Capture:
             raise CaptureError(f"{path}: timecode frame numbers reach {biggest}, so its rate is above {biggest} fps;"
                                f" got fps={fps!r}")
         rate = float(fps)
-    t = np.array([(sec * rate + ff + frac) / rate for sec, ff, frac in frames])
+    if drop and rate in (30, 60):
+        # SMPTE drop-frame: the count skips 2 (4 at 60) frame numbers each minute but every tenth; the real rate
+        # is 30000/1001 (60000/1001)
+        skip = 2 * rate // 30
+        minutes = np.array([sec // 60 for sec, _, _ in frames])
+        count = np.array([sec * rate + ff + frac for sec, ff, frac in frames]) - skip * (minutes - minutes // 10)
+        rate = rate * 1000 / 1001
+        t = count / rate
+        notes.append(f"drop-frame timecode (';'): {rate:.3f} fps")
+    else:
+        if drop:
+            notes.append(f"';' in its timecodes (drop-frame) at {rate:g} fps, which has no drop-frame count: read as "
+                         f"ordinary timecodes")
+        t = np.array([(sec * rate + ff + frac) / rate for sec, ff, frac in frames])
     keep = np.ones(len(t), dtype=bool)
     step = np.diff(t)
     if (step < -1e-9).any():
         r = int(np.flatnonzero(step < -1e-9)[0]) + 1
-        raise CaptureError(f"{path}: line {r + 2}, column 'Timecode': {rows[r][0]!r} is before the line above's "
-                           f"{rows[r - 1][0]!r}; expected timecodes in order")
+        raise CaptureError(f"{path}: line {rows.line[r]}, column 'Timecode': {rows[r][0]!r} is before the frame "
+                           f"before it ({rows[r - 1][0]!r}); expected timecodes in order")
     repeated = np.flatnonzero(np.abs(step) <= 1e-9) + 1
     if len(repeated):
         keep[repeated] = False
         notes.append(f"{len(repeated)} frames repeat the timecode before them and were skipped (first at line "
-                     f"{repeated[0] + 2})")
+                     f"{rows.line[repeated[0]]})")
     t = t[keep]
     dropped = int(np.sum(np.maximum(np.round(np.diff(t) * rate) - 1, 0)))
     weights = table[keep][:, [c - 1 for c in shapes.values()]]
-    rotations = {part: table[keep][:, [c - 1 for c in cols]] for part, cols in rot_cols.items() if None not in cols}
+    rotations = {part: table[keep][:, [c - 1 for c in cols]] for part, cols in rot_cols.items()}
     return Capture(str(path), "livelink", t - t[0], list(shapes), weights, rotations, float(rate), dropped, unknown,
                    notes)
 
 
 def _mediapipe_csv(path, header, rows) -> Capture:
-    shapes, rot_cols, unknown = _columns(header, 1)
+    shapes, rot_cols, unknown = _columns(path, header, 1)
     unknown += [n for part, cols in rot_cols.items() for n in ROTATIONS[part]]  # MediaPipe has no such columns
     table = _table(path, header, rows, 0)
-    return _mediapipe(path, table[:, 0], list(shapes), table[:, list(shapes.values())], unknown, [])
+    return _mediapipe(path, table[:, 0], list(shapes), table[:, list(shapes.values())], unknown, [],
+                      where=lambda r: f"line {rows.line[r]}, column 'timestamp_ms'")
 
 
 def _mediapipe_json(path, text) -> Capture:
@@ -301,7 +353,7 @@ def _mediapipe_json(path, text) -> Capture:
         raise CaptureError(f"{path}: expected MediaPipe blendshapes: a list of frames (or {{\"frames\": [...]}}), "
                            f"each {{\"timestamp_ms\": t, \"blendshapes\": [...]}}; got "
                            f"{'an empty list' if isinstance(frames, list) else type(frames).__name__}")
-    names, times, values, empty = [], [], [], 0
+    names, times, values, empty, frame_of = [], [], [], 0, []
     for i, fr in enumerate(frames):
         where = f"{path}: frame {i}"
         if not isinstance(fr, dict) or "timestamp_ms" not in fr:
@@ -316,6 +368,7 @@ def _mediapipe_json(path, text) -> Capture:
         for n in scores:
             if n not in names:
                 names.append(n)
+        frame_of.append(i)
         times.append(float(t))
         values.append(scores)
     if not values:
@@ -324,11 +377,17 @@ def _mediapipe_json(path, text) -> Capture:
         if set(v) != set(names):
             raise CaptureError(f"{path}: a frame at {times[i]:g} ms has {len(v)} blendshapes where others have "
                                f"{len(names)} (missing {sorted(set(names) - set(v))[:3]})")
+    spelled = {}
+    for n in names:
+        if _arkit(n) and spelled.setdefault(_arkit(n), n) != n:
+            raise CaptureError(f"{path}: blendshapes {spelled[_arkit(n)]!r} and {n!r} are both {_arkit(n)!r}; "
+                               f"expected each shape once")
     shapes = [n for n in names if _arkit(n)]
     unknown = [n for n in names if not _arkit(n) and n != "_neutral"]
     W = np.array([[v[n] for n in shapes] for v in values])
     notes = [f"{empty} frames without a face skipped"] if empty else []
-    return _mediapipe(path, np.array(times), [_arkit(n) for n in shapes], W, unknown, notes)
+    return _mediapipe(path, np.array(times), [_arkit(n) for n in shapes], W, unknown, notes,
+                      where=lambda r: f"frame {frame_of[r]}, timestamp_ms")
 
 
 def _scores(shapes, where) -> dict:
@@ -354,11 +413,11 @@ def _scores(shapes, where) -> dict:
     return out
 
 
-def _mediapipe(path, t_ms, names, W, unknown, notes) -> Capture:
+def _mediapipe(path, t_ms, names, W, unknown, notes, where) -> Capture:
     if (np.diff(t_ms) < 0).any():
         r = int(np.flatnonzero(np.diff(t_ms) < 0)[0]) + 1
-        raise CaptureError(f"{path}: timestamp_ms {t_ms[r]:g} (frame {r}) is before the one above ({t_ms[r - 1]:g});"
-                           f" expected timestamps in order")
+        raise CaptureError(f"{path}: {where(r)}: {t_ms[r]:g} is before the one before it ({t_ms[r - 1]:g}); "
+                           f"expected timestamps in order")
     t = t_ms / 1000.0
     keep = np.r_[True, np.diff(t) > 0]
     if not keep.all():
@@ -366,5 +425,7 @@ def _mediapipe(path, t_ms, names, W, unknown, notes) -> Capture:
     t, W = t[keep], W[keep]
     step = np.median(np.diff(t)) if len(t) > 1 else 0.0
     fps = 1.0 / step if step > 0 else 0.0
+    if len(t) == 1:
+        notes = notes + ["one frame: no frame rate"]
     dropped = int(np.sum(np.maximum(np.round(np.diff(t) / step) - 1, 0))) if step > 0 else 0  # gaps in time
     return Capture(str(path), "mediapipe", t - t[0], names, W, {}, float(fps), dropped, unknown, notes)

@@ -129,10 +129,22 @@ def _export(args) -> int:
     return 0
 
 
+_CAPTURE_OPTIONS = ("neutral_frame", "smooth", "fps", "start", "end", "capture_fps", "no_head")
+
+
 def _prepare(args) -> dict:
     """The capture options shared by animate, view and render, as :meth:`Capture.prepared` takes them."""
-    return {"neutral_frame": args.neutral_frame, "smooth": args.smooth, "fps": args.fps, "start": args.start,
-            "end": args.end}
+    return {"neutral_frame": args.neutral_frame, "smooth": args.smooth_window if args.smooth else None,
+            "fps": args.fps, "start": args.start, "end": args.end}
+
+
+def _no_capture_options(args) -> None:
+    """Capture options given without --capture would be ignored: refused instead."""
+    given = [o for o in _CAPTURE_OPTIONS if getattr(args, o) not in (None, False)]
+    if args.smooth_window != 5:
+        given.append("smooth_window")
+    if given:
+        raise FacexferError(f"--{given[0].replace('_', '-')} is an option of a capture; give --capture CAPTURE")
 
 
 def _capture(args):
@@ -153,6 +165,7 @@ def _view(args) -> int:  # pragma: no cover - opens a window
     from .viewer import show
 
     if args.capture is None:
+        _no_capture_options(args)
         show(args.result)
     else:
         show(args.result, capture=_capture(args), head=not args.no_head, **_prepare(args))
@@ -163,6 +176,9 @@ def _render(args) -> int:
     from .viewer import render, render_capture
 
     if args.capture is None:
+        _no_capture_options(args)
+        if args.frames != 8:
+            raise FacexferError("--frames is the frame strip's, of a capture; give --capture CAPTURE")
         paths = render(args.result, args.output)
         print(f"wrote {len(paths)} pictures to {args.output}")
         return 0
@@ -181,8 +197,9 @@ def _capture_options(p, required: bool) -> None:
                        help="play a Live Link Face CSV or MediaPipe blendshapes (CSV or JSON)")
     p.add_argument("--neutral-frame", type=int, default=None, metavar="K",
                    help="subtract frame K's weights and rotations (a capture that does not start at rest)")
-    p.add_argument("--smooth", type=int, nargs="?", const=5, default=None, metavar="N",
-                   help="Savitzky-Golay filter over N frames (odd; 5 if no N)")
+    p.add_argument("--smooth", action="store_true", help="smooth the weights and rotations (Savitzky-Golay)")
+    p.add_argument("--smooth-window", type=int, default=5, metavar="N",
+                   help="frames the smoothing filter spans (odd, at least 3; default 5)")
     p.add_argument("--fps", type=float, default=None, help="resample at this rate (default: the capture's frames)")
     p.add_argument("--start", type=float, default=None, help="seconds from the capture's first frame")
     p.add_argument("--end", type=float, default=None, help="seconds from the capture's first frame")

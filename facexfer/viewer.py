@@ -152,13 +152,13 @@ def _frame(rv: ResultView) -> np.ndarray:
                             rv.view / np.linalg.norm(rv.view)])
 
 
-def playback(rv: ResultView, capture, head: bool = True, **prepare):
-    """A :class:`facexfer.animation.Playback` of ``capture`` (a Capture or its file; ``prepare`` as
-    :meth:`Capture.prepared`) on the result's expressions."""
+def playback(rv: ResultView, capture, head: bool = True, capture_fps: float | None = None, **prepare):
+    """A :class:`facexfer.animation.Playback` of ``capture`` (a Capture or its file, read with
+    ``capture_fps``; ``prepare`` as :meth:`Capture.prepared`) on the result's expressions."""
     from .animation import Playback
     from .capture import Capture, read_capture
 
-    cap = capture if isinstance(capture, Capture) else read_capture(capture)
+    cap = capture if isinstance(capture, Capture) else read_capture(capture, fps=capture_fps)
     return Playback(cap.prepared(**prepare), rv.names, _frame(rv), rv.landmarks.mean(axis=0), rv.w_eye, head=head)
 
 
@@ -244,6 +244,7 @@ class _Window:
             c, weights[k] = gui.SliderFloat(name, float(weights[k]), 0.0, 1.0)
             moved |= c
         if moved:
+            self.playing = False  # a slider moved by hand: the capture pauses, the head as it was
             self.set_weights(weights)
 
 
@@ -350,8 +351,8 @@ def _patch_field(rv: ResultView) -> np.ndarray:
 def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backend: str = "openGL3_egl",
                    head: bool = True, **prepare) -> Path:
     """A capture played on a saved result, headless: a frame strip (``out`` ending in ``.png``: ``frames``
-    frames evenly spaced in time, each captioned with its time) or a video (``.mp4``: every frame at the
-    capture's rate, through imageio-ffmpeg). ``prepare`` as :meth:`Capture.prepared`; written atomically.
+    frames evenly spaced in time, each captioned with its time) or a video (``.mp4``: a frame every 1/fps s
+    at the capture's rate, through imageio-ffmpeg). ``prepare`` as :func:`playback`; written atomically.
 
     Raises
     ------
@@ -380,7 +381,11 @@ def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backe
                                 "(or write a .png frame strip)") from None
     rv = load(folder)
     play = playback(rv, capture, head=head, **prepare)
-    times = (np.linspace(0.0, play.duration, frames) if kind == ".png" else play.times)
+    rate = play.capture.fps if play.capture.fps > 0 else 30.0
+    # a strip: evenly spaced in time; a video: every 1/rate s, so it plays at the capture's speed across
+    # dropped frames and uneven timestamps
+    times = (np.linspace(0.0, play.duration, frames) if kind == ".png" else
+             np.arange(0.0, play.duration + 0.5 / rate, 1.0 / rate))
     ps = init_headless(backend)
     ps.remove_all_structures()
     mesh = ps.register_surface_mesh("individual", rv.target_V, rv.target_F, color=_SKIN, smooth_shade=True)
@@ -404,8 +409,7 @@ def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backe
                 strip.save(tmp)
             else:
                 side = size - size % 2  # H.264 wants even sides
-                fps = play.capture.fps if play.capture.fps > 0 else 30.0
-                writer = imageio_ffmpeg.write_frames(str(tmp), (side, side), fps=fps, macro_block_size=1,
+                writer = imageio_ffmpeg.write_frames(str(tmp), (side, side), fps=rate, macro_block_size=1,
                                                      quality=7)
                 writer.send(None)
                 for t in times:

@@ -89,6 +89,88 @@ def test_a_rate_guessed_from_less_than_a_second_says_so(tmp_path):
         read_capture(tmp_path / "take.csv", fps=25)
 
 
+def test_timecodes_cross_minutes_and_drop_frame_counts(tmp_path):
+    # a take from 10:20:59 on, at 30 fps: the seconds carry into the minute
+    cap = read_capture(livelink_csv(tmp_path / "take.csv", _weights(90), rate=30, start=(10, 20, 59)))
+    assert np.allclose(cap.times, np.arange(90) / 30, atol=1e-9) and cap.dropped == 0
+    # drop-frame (';'): frame numbers 00 and 01 of each minute but every tenth are skipped at 29.97 fps
+    rows = ["Timecode,BlendShapeCount,JawOpen", "00:00:59;28,61,0.1", "00:00:59;29,61,0.2", "00:01:00;02,61,0.3",
+            "00:01:00;03,61,0.4"]
+    (tmp_path / "df.csv").write_text("\n".join(rows) + "\n")
+    cap = read_capture(tmp_path / "df.csv", fps=30)
+    assert np.allclose(np.diff(cap.times), 1001 / 30000) and cap.dropped == 0  # no frame is missing
+    assert cap.fps == pytest.approx(30000 / 1001) and "drop-frame" in cap.notes[-1]
+
+
+def test_a_spreadsheets_byte_order_mark_blank_lines_and_one_frame(saved, tmp_path):
+    text = "\ufeffTimecode,BlendShapeCount,JawOpen\n\n00:00:00:00.000,61,0.25\n\n00:00:00:01.000,61,0.5\n\n"
+    (tmp_path / "take.csv").write_text(text, encoding="utf-8")
+    cap = read_capture(tmp_path / "take.csv")
+    assert np.allclose(cap.weight("jawOpen"), [0.25, 0.5])
+    (tmp_path / "bad.csv").write_text(text.replace(",0.5", ",x"), encoding="utf-8")
+    with pytest.raises(CaptureError, match="line 5, column 'JawOpen'"):  # the file's own line number
+        read_capture(tmp_path / "bad.csv")
+    (tmp_path / "one.csv").write_text("Timecode,BlendShapeCount,JawOpen\n00:00:00:00.000,61,0.25\n")
+    got = animate(saved["ict"], tmp_path / "one.csv", tmp_path / "one.glb", capture_fps=30)
+    assert got.frames == 1 and read_animation(tmp_path / "one.glb")["weights"]["facexfer"]["jawOpen"][0] == 0.25
+    assert_valid_glb(tmp_path / "one.glb")
+
+
+def test_columns_named_twice_and_incomplete_rotations(tmp_path):
+    (tmp_path / "twice.csv").write_text("Timecode,BlendShapeCount,JawOpen,jawOpen\n00:00:00:00.000,61,0.1,0.2\n")
+    with pytest.raises(CaptureError, match="columns 3 and 4 are both 'jawOpen'"):
+        read_capture(tmp_path / "twice.csv")
+    frames = [{"timestamp_ms": 0, "blendshapes": {"jawOpen": 0.1, "JawOpen": 0.2}}]
+    (tmp_path / "twice.json").write_text(json.dumps(frames))
+    with pytest.raises(CaptureError, match="'jawOpen' and 'JawOpen' are both 'jawOpen'"):
+        read_capture(tmp_path / "twice.json")
+    (tmp_path / "yaw.csv").write_text("Timecode,BlendShapeCount,JawOpen,HeadYaw\n00:00:00:00.000,61,0.1,0.3\n")
+    cap = read_capture(tmp_path / "yaw.csv", fps=30)
+    assert cap.rotations == {} and cap.unknown == ["HeadYaw"]  # a yaw without pitch and roll: named, not used
+
+
+def test_rest_frame_rotations_are_relative_rotations(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    rot = np.zeros((3, 9))
+    rot[:, :3] = [[0.5, 0.2, -0.1], [0.9, -0.3, 0.4], [0.1, 0.1, 0.1]]
+    cap = read_capture(livelink_csv(tmp_path / "take.csv", _weights(3), rate=30, rotations=rot))
+    rel = cap.prepared(neutral_frame=0).rotations["head"]
+    R = Rotation.from_euler("YXZ", rot[:, :3])
+    assert np.allclose(rel[0], 0, atol=1e-12)
+    assert np.allclose(Rotation.from_euler("YXZ", rel).as_matrix(), (R[0].inv() * R).as_matrix(), atol=1e-12)
+    for bad in (-1, 3, 1.5, True):
+        with pytest.raises(CaptureError, match="neutral frame must be a frame number from 0 to 2"):
+            cap.prepared(neutral_frame=bad)
+
+
+def test_time_range_past_the_end_and_the_last_frame_kept_when_resampling(tmp_path):
+    W = np.zeros((23, 52))
+    W[:, 0] = np.linspace(0, 1, 23)
+    cap = read_capture(livelink_csv(tmp_path / "take.csv", W, rate=60, start=(0, 0, 0)), fps=60)
+    assert cap.prepared(end=10.0).duration == cap.duration  # an end past the last frame: to the last frame
+    r = cap.prepared(fps=7)
+    assert r.times[-1] == pytest.approx(cap.duration) and r.weight("eyeBlinkLeft")[-1] == pytest.approx(1.0)
+    assert np.all(np.diff(r.times) > 0)
+    for bad in ({"fps": "x"}, {"start": float("nan")}, {"start": -1.0}, {"start": 0.2, "end": 0.1}):
+        with pytest.raises(CaptureError):
+            cap.prepared(**bad)
+
+
+def test_a_file_of_empty_cells_is_refused(tmp_path):
+    (tmp_path / "commas.csv").write_text(",,,\n,,\n")
+    with pytest.raises(CaptureError, match="has no header"):
+        read_capture(tmp_path / "commas.csv")
+
+
+def test_read_animation_of_a_file_without_one(saved, tmp_path):
+    with pytest.raises(facexfer.FacexferError, match="has 0 animations"):
+        read_animation(saved["ict"] / "expressions.glb")
+    (tmp_path / "cut.glb").write_bytes((saved["ict"] / "expressions.glb").read_bytes()[:100])
+    with pytest.raises(facexfer.FacexferError, match="cut.glb"):
+        read_animation(tmp_path / "cut.glb")
+
+
 def test_dropped_frames_are_bridged_not_invented(saved, tmp_path):
     frames = [0, 1, 2, 3, 7, 8, 9]  # 4, 5, 6 dropped
     W = _weights(len(frames), seed=2)
@@ -97,7 +179,8 @@ def test_dropped_frames_are_bridged_not_invented(saved, tmp_path):
     back = read_animation(tmp_path / "anim.glb")
     assert np.allclose(back["times"], np.array(frames) / 30, atol=1e-6)
     assert got.dropped == 3 and "3 dropped frames" in got.summary()
-    # between the keyframes, glTF's linear interpolation: the viewer's playback samples it the same way
+    # between the keyframes the viewer and renders interpolate linearly, as glTF's LINEAR sampler does (three.js
+    # plays the file itself in test_animation_plays_in_three_js)
     play = Playback(read_capture(tmp_path / "take.csv", fps=30), SHAPES, np.eye(3), np.zeros(3), 1.0)
     w, _ = play.at(5 / 30)
     j = ARKIT.index("jawOpen")
@@ -111,7 +194,7 @@ def test_weights_clamped_and_rest_frame_subtracted(saved, tmp_path):
     path = livelink_csv(tmp_path / "take.csv", W)
     got = animate(saved["ict"], path, tmp_path / "a.glb")
     w = read_animation(tmp_path / "a.glb")["weights"]["facexfer"]["jawOpen"]
-    assert w[2] == 0 and w[3] == 1 and got.clamped >= 2
+    assert w[2] == 0 and w[3] == 1 and got.clamped == 2 + int(np.sum(W[:, ARKIT.index("browInnerUp")] > 1))
     animate(saved["ict"], path, tmp_path / "b.glb", neutral_frame=5)
     w = read_animation(tmp_path / "b.glb")["weights"]["facexfer"]["jawOpen"]
     assert w[5] == 0 and np.allclose(w, np.clip(W[:, j] - W[5, j], 0, 1), atol=1e-6)
@@ -137,8 +220,10 @@ def test_resampling_and_time_range(tmp_path):
     half = cap.prepared(fps=24, start=0.25, end=0.75)
     assert half.times[0] == 0 and half.duration == pytest.approx(0.5, abs=1e-9) and half.fps == 24
     assert np.allclose(half.weight("eyeBlinkLeft"), half.times + 0.25, atol=1e-6)  # the ramp, shifted to start at 0
-    with pytest.raises(CaptureError, match="time range"):
+    with pytest.raises(CaptureError, match="start 2 s is not within the capture's 0-1 s"):
         cap.prepared(start=2.0)
+    with pytest.raises(CaptureError, match="time range 0.5-0.25 s"):
+        cap.prepared(start=0.5, end=0.25)
 
 
 def test_head_rotation_hand_cases():
@@ -179,8 +264,10 @@ def test_head_rotation_in_the_file_is_the_playback_pose(saved, tmp_path):
         in_file = (doc["positions"].astype(np.float64) - p) @ M.T + p  # the node chain T(p) R T(-p)
         w, M_play = play.at(back["times"][i])
         assert np.abs(in_file - play.pose(rv.target_V, M_play) * scale).max() < 1e-5 * np.abs(in_file).max()
-    animate(saved["ict"], tmp_path / "take.csv", tmp_path / "still.glb", head=False)
-    assert read_animation(tmp_path / "still.glb")["rotation"] == {}
+    assert_valid_glb(tmp_path / "anim.glb")
+    still = animate(saved["ict"], tmp_path / "take.csv", tmp_path / "still.glb", head=False)
+    assert read_animation(tmp_path / "still.glb")["rotation"] == {} and not still.head
+    assert "head rotation not used (head=False)" in still.unused
 
 
 def test_mediapipe_json_and_csv(saved, tmp_path):
@@ -203,7 +290,8 @@ def test_mediapipe_json_and_csv(saved, tmp_path):
         got = animate(saved["arkit"], path, tmp_path / f"{path.suffix[1:]}.glb")
         w = read_animation(tmp_path / f"{path.suffix[1:]}.glb")["weights"]["facexfer"]
         assert np.abs(w["jawOpen"] - S[:, names.index("jawOpen")]).max() <= 1e-6
-        assert "tongueOut" not in got.missing and got.unused == []  # MediaPipe has neither
+        assert set(got.driven) == {"jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "browInnerUp", "mouthSmileLeft"}
+        assert len(got.missing) == 51 - 5 and "_neutral" not in got.missing + got.unknown
     assert any("without a face" in n for n in read_capture(tmp_path / "mp.json").notes)
 
 
@@ -256,6 +344,8 @@ def test_cli_animate_and_its_errors(saved, tmp_path, capsys):
     assert main(["animate", str(tmp_path), str(path), "-o", str(tmp_path / "x.glb")]) == 1
     assert "not a facexfer result" in capsys.readouterr().err
     assert main(["animate", str(saved["ict"]), str(path), "-o", str(tmp_path / "x.gltf")]) == 1
+    assert main(["render", str(saved["ict"]), "-o", str(tmp_path / "views"), "--smooth"]) == 1
+    assert "--smooth is an option of a capture" in capsys.readouterr().err and not (tmp_path / "views").exists()
 
 
 def test_animate_a_result_in_memory_leaves_it_unchanged(result, tmp_path):
@@ -309,7 +399,11 @@ def test_render_a_frame_strip_and_a_video(saved, tmp_path):
     with pytest.raises(facexfer.FacexferError, match=r"\.png \(a frame strip\) or a \.mp4"):
         viewer.render_capture(saved["ict"], path, tmp_path / "x.gif")
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
-    video = viewer.render_capture(saved["ict"], path, tmp_path / "take.mp4", size=128)
+    # frames 10 to 14 dropped: the video still lasts the take's second, a frame every 1/30 s
+    kept = [i for i in range(31) if not 10 <= i < 15]
+    livelink_csv(tmp_path / "gaps.csv", W[kept], frames=kept, rate=30)
+    video = viewer.render_capture(saved["ict"], tmp_path / "gaps.csv", tmp_path / "take.mp4", size=128,
+                                  capture_fps=30)
     reader = imageio_ffmpeg.read_frames(str(video))
     meta = next(reader)
     frames = [np.frombuffer(f, np.uint8) for f in reader]

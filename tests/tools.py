@@ -221,10 +221,10 @@ def livelink_csv(path, weights, frames=None, rate=60, extra=None, rotations=None
     rotations = np.zeros((k, 9)) if rotations is None else rotations
     extra = extra or {}
     lines = [",".join(["Timecode", "BlendShapeCount", *(a[0].upper() + a[1:] for a in ARKIT), *rot_names, *extra])]
-    h, m, s = start
     for i, f in enumerate(frames):
         sec, ff = divmod(f, rate)
-        cells = [f"{h:02d}:{m:02d}:{s + sec:02d}:{ff:02d}.000", "61", *(f"{x:.6f}" for x in weights[i]),
+        h, rest = divmod(start[0] * 3600 + start[1] * 60 + start[2] + sec, 3600)
+        cells = [f"{h:02d}:{rest // 60:02d}:{rest % 60:02d}:{ff:02d}.000", "61", *(f"{x:.6f}" for x in weights[i]),
                  *(f"{x:.6f}" for x in rotations[i]), *(f"{v[i]:.6f}" for v in extra.values())]
         lines.append(",".join(cells))
     path.write_text("\n".join(lines) + "\n")
