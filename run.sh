@@ -4,7 +4,7 @@
 #   ./run.sh demo [ARGS]   the main job (see README)
 #   ./run.sh test [ARGS]   the test suite (what CI runs), with the tools it checks the outputs in: Chromium
 #                          (apt), the Khronos glTF validator and three.js (npm, tests/js), Blender (bpy wheel),
-#                          ffmpeg (imageio-ffmpeg wheel, for the MP4 of a capture)
+#                          ffmpeg (imageio-ffmpeg wheel, for the MP4 of a capture), Dask distributed (batches)
 #   ./run.sh bench [ARGS]  the full benchmark with its peers (installs the [bench] extras), writes
 #                          docs/benchmarks.md
 #   ./run.sh setup         set-up only
@@ -75,7 +75,7 @@ task=${1:-}
 shift || true
 case "$task" in
   setup) system_packages; python_env ;;
-  test) system_packages; test_tools; python_env test,gltf,blender,video; exec "$VENV/bin/python" -m pytest "$@" ;;
+  test) system_packages; test_tools; python_env test,gltf,blender,video,dask; exec "$VENV/bin/python" -m pytest "$@" ;;
   demo) system_packages; python_env; exec "$VENV/bin/facexfer" demo "$@" ;;
   bench)
     system_packages; python_env

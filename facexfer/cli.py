@@ -120,6 +120,33 @@ def _transfer(args) -> int:
     return 0
 
 
+def _batch(args) -> int:
+    from .batch import run_batch
+
+    if args.generic == "ict":
+        from . import ict
+
+        generic = ict.generic_file(args.ict_dir, progress=True)
+    else:
+        generic = Path(args.generic)
+    report = run_batch(generic, args.inputs, args.output, workers=args.workers, scheduler=args.scheduler,
+                       force=args.force, min_quality=args.min_quality, format=args.format, names=args.names,
+                       unit=args.unit, sparse=args.sparse, expressions=_expression_list(args.expressions),
+                       progress=True)
+    print(f"{args.output}: {report.summary()}; report.json, report.csv (`facexfer report {args.output}`)")
+    return 0 if not (report.count("failed") or report.count("refused")) else 3
+
+
+def _report(args) -> int:
+    from .batch import contact_sheet, read_report, summary_table
+
+    print(summary_table(read_report(args.batch)))
+    if not args.no_sheet:
+        sheet = contact_sheet(args.batch, args.sheet)
+        print(f"wrote {sheet}")
+    return 0
+
+
 def _export(args) -> int:
     from .export import export_fbx
 
@@ -329,6 +356,34 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--contacts", action="store_true",
                     help="close lids and lips to the generic's fraction (off: needs very accurate lid landmarks)")
     tr.set_defaults(func=_transfer)
+
+    bt = sub.add_parser("batch", help="many heads: each written as `transfer` writes it, on a local pool or a Dask "
+                        "cluster, with a report")
+    bt.add_argument("generic", help="a generic-model .npz, or 'ict' for the ICT Face Model")
+    bt.add_argument("inputs", type=Path, nargs="+",
+                    help="mesh files, folders of them (recursively) or manifests (.csv/.json with a path column)")
+    bt.add_argument("-o", "--output", type=Path, required=True,
+                    help="the batch folder: new, empty or an earlier batch's (a folder per head, report.json/.csv)")
+    bt.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core); 0: here")
+    bt.add_argument("--scheduler", default=None,
+                    help="run on Dask distributed: a scheduler's address (tcp://host:8786) or 'local' for a "
+                         "LocalCluster (pip install 'facexfer[dask]')")
+    bt.add_argument("--force", action="store_true", help="redo heads already done")
+    bt.add_argument("--min-quality", type=float, default=None,
+                    help="reject heads whose share of checks passed is below this (0-1): written to OUT/rejected/")
+    bt.add_argument("--expressions", default=None, help="comma-separated names (default: all)")
+    bt.add_argument("--format", default="glb", choices=["obj", "ply", "stl", "off", "glb"],
+                    help="per-expression files (default glb: the glTF alone)")
+    bt.add_argument("--names", default="ict", choices=["ict", "arkit", "livelink"], help="expression names")
+    bt.add_argument("--unit", default="auto", choices=["auto", "m", "cm", "mm", "in"], help="the heads' unit")
+    bt.add_argument("--sparse", action="store_true", help="the glTF's morph targets as sparse accessors")
+    bt.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
+    bt.set_defaults(func=_batch)
+    rp = sub.add_parser("report", help="a batch's report as a table, and a contact sheet of its heads")
+    rp.add_argument("batch", type=Path, help="a folder written by `facexfer batch`")
+    rp.add_argument("--sheet", type=Path, default=None, help="the contact sheet PNG (default BATCH/contact_sheet.png)")
+    rp.add_argument("--no-sheet", action="store_true", help="the table only")
+    rp.set_defaults(func=_report)
 
     demo = sub.add_parser("demo", help="the main job on the ICT model (local copy, else downloaded)")
     demo.add_argument("-o", "--output", type=Path, default=Path("out/demo"), help="output folder (out/demo)")

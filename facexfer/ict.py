@@ -30,7 +30,7 @@ from .io import read_mesh
 from .mesh import Mesh
 from .progress import as_progress
 
-__all__ = ["generic", "generic_cache_path", "load_generic", "load_identity_modes", "fetch", "locate",
+__all__ = ["generic", "generic_file", "generic_cache_path", "load_generic", "load_identity_modes", "fetch", "locate",
            "default_cache_dir", "REGIONS", "LANDMARKS", "EXPRESSIONS", "COMMIT", "BASE_URL"]
 
 COMMIT = _ict_manifest.COMMIT
@@ -412,6 +412,13 @@ def _save_cache(model: GenericModel, cached: Path, prog, replace_others: bool) -
     for old in cached.parent.glob("generic-skin-*.npz") if replace_others else ():
         if old != cached:
             old.unlink(missing_ok=True)
+
+
+def generic_file(ict_dir: str | os.PathLike | None = None, *, progress=False) -> Path:
+    """The file :func:`generic` caches the ICT generic in (built first if it is not there): what a batch's
+    workers load."""
+    generic(ict_dir, progress=progress)
+    return generic_cache_path() if ict_dir is None else _folder_cache_path(locate(ict_dir))
 
 
 def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = False, progress=False) -> GenericModel:

@@ -1,0 +1,797 @@
+"""Many heads at once: ``facexfer batch``, on a local pool of worker processes or a Dask cluster.
+
+Each head is one task: read the head, run the pipeline, check the result (:func:`facexfer.quality.assess`),
+write it to ``OUT/<name>/`` as ``facexfer transfer`` does (atomically), and return a record of it. A
+worker loads the generic once, from a path it can read, and keeps it for every head it is given. The
+records become ``OUT/report.json`` and ``OUT/report.csv``.
+
+Nothing is lost and nothing is redone: a head that is refused or raises is recorded with its message
+and the others go on; a worker that dies (killed, out of memory) has its head tried once more on
+another; a head whose record says it was done with the same input bytes, options, generic and facexfer
+version is skipped (``force`` redoes it); an interrupted batch keeps the heads it finished and leaves no
+partial folder. The workers must see the inputs, the generic and ``OUT`` at the same paths (one machine,
+or a shared file system).
+
+Where it runs: ``workers`` processes here (default one per core), or a Dask distributed cluster
+(``scheduler``: an address, or ``"local"`` for a :class:`dask.distributed.LocalCluster` started here),
+the ``dask`` extra. Each worker runs one head at a time with one BLAS thread, so the heads in flight use
+the cores between them.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import FacexferError
+
+__all__ = ["Head", "BatchReport", "collect", "run_batch", "REPORT_FIELDS", "STATE"]
+
+#: The batch's own records, inside OUT: one JSON per head, and the folders in flight.
+STATE = ".facexfer-batch"
+#: Columns of report.csv, in order (report.json has the same and the checks' values in full).
+REPORT_FIELDS = ("name", "input", "status", "skipped", "message", "quality", "failed_checks", "attempts", "seconds",
+                 "landmarks_low_confidence", "landmarks_reason", "fit_residual", "covered", "eyes_close_L",
+                 "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output", "worker",
+                 "peak_memory_mb")
+_ENV_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@dataclass
+class Head:
+    """One head of a batch: where it is, what it is called in ``OUT``, and its own options.
+
+    Attributes
+    ----------
+    name : str
+        Its folder in ``OUT`` (unique in the batch).
+    path : Path
+    expressions : list of str, optional
+        Its expressions (default: the batch's).
+    landmarks : list, optional
+        Known landmarks (k, 3) in the generic's order: detection is skipped.
+    """
+
+    name: str
+    path: Path
+    expressions: list | None = None
+    landmarks: list | None = None
+
+
+@dataclass
+class BatchReport:
+    """What a batch did: a record per head (the rows of report.json) and the folder it wrote."""
+
+    out: Path
+    records: list = field(default_factory=list)
+    interrupted: bool = False
+
+    def count(self, status: str) -> int:
+        return sum(r["status"] == status for r in self.records)
+
+    def summary(self) -> str:
+        parts = [f"{self.count(s)} {s}" for s in ("done", "rejected", "refused", "failed") if self.count(s)]
+        skipped = sum(bool(r.get("skipped")) for r in self.records)
+        return (f"{len(self.records)} heads: {', '.join(parts)}"
+                + (f"; {skipped} skipped (done before, with the same input, options and generic)" if skipped else "")
+                + (" (interrupted)" if self.interrupted else ""))
+
+
+def _mesh_suffix(path: Path) -> bool:
+    from .io import GLTF_SUFFIXES, MESH_FORMATS
+
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    return bool(suffixes) and (suffixes[-1] in MESH_FORMATS or suffixes[-1] in GLTF_SUFFIXES)
+
+
+def _stem(path: Path) -> str:
+    """The name without its mesh suffix (and ``.gz``): head.obj.gz -> head, mr.smith.ply -> mr.smith."""
+    name = path.name[:-3] if path.name.lower().endswith(".gz") else path.name
+    return Path(name).stem
+
+
+def collect(inputs) -> list[Head]:
+    """The heads of ``inputs``: mesh files, folders (every mesh file in them, recursively, by extension),
+    and manifests (``.csv`` with a ``path`` column, or ``.json``: a list of objects with ``path``; each
+    optionally with ``name``, ``expressions`` (comma-separated in a CSV) and ``landmarks`` (a JSON file of
+    landmark name -> [x, y, z], or the list itself in JSON); relative paths are from the manifest's folder).
+
+    Names are the files' stems; heads of one stem are told apart by the folders they are in.
+
+    Raises
+    ------
+    FacexferError
+        An input that does not exist or is of no known kind, a manifest without paths, two heads given
+        one name in a manifest, or no heads at all.
+    """
+    from ._files import as_path
+
+    heads = []
+    for item in inputs:
+        p = as_path(item, "a batch input")
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.is_file() and _mesh_suffix(q)
+                           and not any(part.startswith(".") for part in q.relative_to(p).parts))
+            heads += [Head(_stem(q), q) for q in found]
+        elif p.is_file() and p.suffix.lower() in (".csv", ".json") and not _mesh_suffix(p):
+            heads += _manifest(p)
+        elif p.is_file() and _mesh_suffix(p):
+            heads.append(Head(_stem(p), p))
+        elif not p.exists():
+            raise FacexferError(f"{p}: no such file or folder (a batch input is a mesh file, a folder of them, or "
+                                f"a manifest .csv/.json)")
+        else:
+            raise FacexferError(f"{p}: not a mesh file, a folder or a manifest (.csv or .json)")
+    if not heads:
+        raise FacexferError(f"no heads found in {', '.join(map(str, inputs))} (mesh files: OBJ, PLY, STL, OFF, glTF, "
+                            f"optionally .gz)")
+    return _unique(heads)
+
+
+#: Names in OUT that are the batch's own, not a head's.
+RESERVED = ("rejected", "report.json", "report.csv", "contact_sheet.png", STATE)
+
+
+def _unique(heads: list) -> list:
+    """Names made unique: a stem shared by several files gets its folders' names before it; a name that is
+    one of the batch's own files gets ``_head`` after it."""
+    for h in heads:
+        if h.name in RESERVED or h.name.startswith("."):
+            h.name = h.name.lstrip(".") + "_head"
+    seen = {}
+    for h in heads:
+        seen.setdefault(h.name, []).append(h)
+    for name, group in seen.items():
+        if len(group) < 2:
+            continue
+        paths = {h.path.resolve() for h in group}
+        if len(paths) < len(group) and any(h.name != _stem(h.path) for h in group):
+            raise FacexferError(f"two heads are named {name!r}; give each its own name")
+        depth = 1
+        while depth < 20:
+            names = ["__".join(h.path.resolve().parts[-1 - depth:-1] + (name,)) for h in group]
+            if len(set(names)) == len(names):
+                break
+            depth += 1
+        for h, n in zip(group, names):
+            h.name = n
+    return heads
+
+
+def _manifest(path: Path) -> list[Head]:
+    base = path.parent
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+        if path.suffix.lower() == ".json":
+            entries = json.loads(text)
+            if isinstance(entries, dict):
+                entries = entries.get("heads")
+        else:
+            entries = list(csv.DictReader(io.StringIO(text)))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FacexferError(f"{path}: cannot be read as a manifest ({exc})") from None
+    if not isinstance(entries, list) or not entries:
+        raise FacexferError(f"{path}: a manifest lists heads: a CSV with a 'path' column, or JSON: a list of "
+                            f"{{\"path\": ...}} (or {{\"heads\": [...]}}); found none")
+    heads, names = [], {}
+    for i, e in enumerate(entries):
+        where = f"{path}: {'row' if path.suffix.lower() == '.csv' else 'entry'} {i + 1}"
+        if not isinstance(e, dict) or not e.get("path"):
+            raise FacexferError(f"{where}: has no path")
+        p = Path(e["path"]) if Path(e["path"]).is_absolute() else base / e["path"]
+        if not p.is_file():
+            raise FacexferError(f"{where}: {p} is not a file")
+        expressions = e.get("expressions") or None
+        if isinstance(expressions, str):
+            expressions = [n.strip() for n in expressions.split(",") if n.strip()]
+        landmarks = e.get("landmarks") or None
+        if isinstance(landmarks, str):
+            lp = Path(landmarks) if Path(landmarks).is_absolute() else base / landmarks
+            try:
+                landmarks = json.loads(lp.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise FacexferError(f"{where}: landmarks {lp} cannot be read ({exc})") from None
+        if isinstance(landmarks, dict):
+            landmarks = {"names": list(landmarks), "positions": list(landmarks.values())}
+        name = e.get("name") or _stem(p)
+        if name in names and e.get("name"):
+            raise FacexferError(f"{where}: name {name!r} is also row {names[name] + 1}'s; give each head its own name")
+        names[name] = i
+        heads.append(Head(name, p, expressions, landmarks))
+    return heads
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _key(head: Head, settings: dict, generic_sha: str) -> str:
+    """What decides a head's result: its bytes, its options, the batch's, the generic, facexfer's version."""
+    from . import __version__
+
+    facts = {"input": _sha256(head.path), "expressions": head.expressions, "landmarks": head.landmarks,
+             "settings": settings, "generic": generic_sha, "facexfer": __version__}
+    return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+# ---- in the worker ----------------------------------------------------------------------------------------
+
+_GENERICS: dict = {}
+
+
+def _generic(path: str):
+    """The generic at ``path``, loaded once per worker process (again if the file changes)."""
+    from .generic import GenericModel
+
+    st = os.stat(path)
+    key = (path, st.st_size, st.st_mtime_ns)
+    if key not in _GENERICS:
+        _GENERICS.clear()
+        _GENERICS[key] = GenericModel.load(path)
+    return _GENERICS[key]
+
+
+def _landmark_positions(generic, landmarks):
+    import numpy as np
+
+    if landmarks is None:
+        return None
+    if isinstance(landmarks, dict):  # name -> point, in any order: the generic's order
+        by = dict(zip(landmarks["names"], landmarks["positions"]))
+        missing = [n for n in generic.landmark_names if n not in by]
+        if missing:
+            raise FacexferError(f"known landmarks lack {', '.join(missing)}; the generic has "
+                                f"{', '.join(generic.landmark_names)}")
+        return np.array([by[n] for n in generic.landmark_names], dtype=float)
+    return np.asarray(landmarks, dtype=float)
+
+
+def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) -> dict:
+    """One head, start to finish, in whichever process runs it; returns its record (never raises for a bad
+    head: a refusal or an error is the record's status and message)."""
+    import resource
+
+    import numpy as np
+
+    from .mesh import MeshError
+    from .pipeline import transfer
+    from .quality import assess
+
+    out = Path(out)
+    state = out / STATE
+    claim = state / "running" / f"{head.name}.json"
+    claim.parent.mkdir(parents=True, exist_ok=True)
+    claim.write_text(json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "started": time.time()}))
+    rec = {"name": head.name, "input": str(head.path), "key": key, "worker": f"{os.uname().nodename}:{os.getpid()}"}
+    start = time.perf_counter()
+    try:
+        generic = _generic(generic_path)
+        result = transfer(generic, head.path, expressions=head.expressions or settings.get("expressions"),
+                          landmarks=_landmark_positions(generic, head.landmarks))
+        q = assess(result)
+        rejected = settings.get("min_quality") is not None and q["score"] < settings["min_quality"]
+        folder = out / "rejected" / head.name if rejected else out / head.name
+        t0 = time.perf_counter()
+        result.save(folder, format=settings.get("format", "glb"), names=settings.get("names", "ict"),
+                    unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False))
+        timings = {**result.timings, "writing": time.perf_counter() - t0}
+        lm = result.landmarks
+        tolerated = []
+        welded = result.target.n_vertices - len(np.unique(result.target.V, axis=0))
+        if welded:
+            tolerated.append(f"{welded} vertices repeat another's position (fitted as one)")
+        if result.missing_openings:
+            tolerated.append(f"closed near {', '.join(result.missing_openings)}")
+        rec.update(status="rejected" if rejected else "done",
+                   message=(f"quality {q['score']:.2f} below {settings['min_quality']:g}: failed "
+                            f"{', '.join(q['failed'])}") if rejected else "",
+                   quality=q["score"], failed_checks=q["failed"], checks=q["checks"], values=q["values"],
+                   timings=timings, landmarks_low_confidence=bool(lm.low_confidence), landmarks_reason=lm.reason or "",
+                   tolerated=tolerated, output=str(folder.relative_to(out)))
+    except (FacexferError, MeshError) as exc:
+        rec.update(status="refused", message=str(exc))
+    except MemoryError:
+        rec.update(status="failed", message="out of memory")
+    except Exception as exc:  # a bug or an unforeseen input: recorded, the batch goes on
+        frame = traceback.extract_tb(exc.__traceback__)[-1]
+        rec.update(status="failed", message=f"{type(exc).__name__}: {exc} (at {Path(frame.filename).name}:"
+                                              f"{frame.lineno})")
+    rec["seconds"] = time.perf_counter() - start
+    rec["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    _write_record(state, rec)
+    claim.unlink(missing_ok=True)
+    return rec
+
+
+def _write_record(state: Path, rec: dict) -> None:
+    from ._files import atomic_path
+
+    with atomic_path(state / "heads" / f"{rec['name']}.json") as tmp:
+        tmp.write_text(json.dumps(rec, indent=1, default=_plain))
+
+
+def _plain(x):
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
+
+
+def _worker_main(conn, generic_path):  # pragma: no cover - runs in the worker processes
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the workers
+    _generic(generic_path)
+    conn.send(("ready", None))
+    while True:
+        task = conn.recv()
+        if task is None:
+            return
+        conn.send(("done", run_head(*task)))
+
+
+# ---- in the parent ----------------------------------------------------------------------------------------
+
+def _one_thread():
+    """Environment for worker processes: one BLAS thread each (the heads in flight share the cores)."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def env():
+        old = {k: os.environ.get(k) for k in _ENV_THREADS}
+        os.environ.update({k: "1" for k in _ENV_THREADS})
+        try:
+            yield
+        finally:
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return env()
+
+
+class _Progress:
+    """A bar on a terminal (done / failed / left, rate, time left), plain lines otherwise."""
+
+    def __init__(self, total: int, stream=None, enabled: bool = True):
+        self.total, self.stream, self.enabled = total, stream or sys.stderr, enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.done = self.failed = 0
+        self.start = time.perf_counter()
+
+    def head(self, rec: dict) -> None:
+        bad = rec["status"] in ("refused", "failed")
+        self.failed += bad
+        self.done += not bad
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.start
+        finished = self.done + self.failed
+        rate = finished / elapsed * 60 if elapsed > 0 else 0.0
+        left = self.total - finished
+        eta = left / (rate / 60) if rate > 0 else float("nan")
+        if self.tty:
+            bar = "#" * int(30 * finished / max(self.total, 1))
+            self.stream.write(f"\r[{bar:<30}] {self.done} done, {self.failed} failed, {left} left, {rate:.1f}/min, "
+                              f"{eta:.0f} s left ")
+            if not left:
+                self.stream.write("\n")
+        else:
+            self.stream.write(f"[facexfer] {rec['status']} {rec['name']} ({rec.get('seconds', 0):.1f} s"
+                              + (f": {rec['message']}" if rec.get("message") else "") + f"); {finished}/{self.total}, "
+                              f"{rate:.1f} heads/min\n")
+        self.stream.flush()
+
+
+def _local(tasks, workers: int, generic_path: str, on_record) -> None:
+    """Run ``tasks`` on ``workers`` processes of our own; a task whose worker dies is tried once more on a
+    new worker, then recorded as failed."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")  # no fork of a parent holding threads and CHOLMOD state
+    queue = list(tasks)
+    attempts = {t[0].name: 0 for t in queue}
+    slots = {}  # conn -> [process, task or None]
+
+    def start():
+        parent, child = ctx.Pipe()
+        with _one_thread():
+            p = ctx.Process(target=_worker_main, args=(child, generic_path), daemon=True)
+            p.start()
+        child.close()
+        slots[parent] = [p, None, False]
+
+    for _ in range(min(workers, len(queue))):
+        start()
+    unborn = 0  # workers that died before they were ready: the generic or facexfer cannot load there
+    try:
+        while queue or any(s[1] is not None for s in slots.values()):
+            for conn, slot in list(slots.items()):  # hand idle, ready workers a head
+                if slot[2] and slot[1] is None and queue:
+                    slot[1] = queue.pop(0)
+                    attempts[slot[1][0].name] += 1
+                    conn.send(slot[1])
+            ready = wait(list(slots) + [s[0].sentinel for s in slots.values()])
+            for conn, slot in list(slots.items()):
+                p, task, _ = slot
+                if conn in ready:
+                    try:
+                        kind, rec = conn.recv()
+                    except (EOFError, OSError):
+                        kind, rec = "died", None
+                    if kind == "ready":
+                        slot[2] = True
+                        continue
+                    if kind == "done":
+                        rec["attempts"] = attempts[task[0].name]
+                        on_record(rec)
+                        slot[1] = None
+                        continue
+                if p.sentinel in ready or not p.is_alive():
+                    p.join(timeout=1)
+                    del slots[conn]
+                    conn.close()
+                    if not slot[2]:
+                        unborn += 1
+                        if unborn >= 3:
+                            raise FacexferError(f"the batch's worker processes exit as they start (exit code "
+                                                f"{p.exitcode}): {generic_path} or facexfer cannot be loaded there")
+                    if task is not None:
+                        head = task[0]
+                        if attempts[head.name] < 2:
+                            queue.insert(0, task)  # once more, on another worker
+                        else:
+                            on_record(_died(head, task, attempts[head.name], p.exitcode))
+                    if queue or any(s[1] is not None for s in slots.values()) or task is not None:
+                        start()
+    except BaseException:  # Ctrl-C, SIGTERM, or our own error: the heads in flight are stopped, not finished
+        for p, _, _ in slots.values():
+            p.terminate()
+        for p, _, _ in slots.values():
+            p.join()
+        raise
+    for conn, (p, _, _) in slots.items():  # all done: the idle workers are told to end
+        try:
+            conn.send(None)
+        except OSError:
+            pass
+    for p, _, _ in slots.values():
+        p.join(timeout=10)
+        if p.is_alive():
+            p.terminate()
+            p.join()
+
+
+def _died(head: Head, task, attempts: int, exitcode) -> dict:
+    how = f"signal {-exitcode}" if exitcode is not None and exitcode < 0 else f"exit code {exitcode}"
+    return {"name": head.name, "input": str(head.path), "key": task[4], "status": "failed", "attempts": attempts,
+            "message": f"its worker died twice ({how}): killed, or out of memory"}
+
+
+def _dask(tasks, scheduler: str, workers: int, on_record) -> None:
+    """Run ``tasks`` on a Dask distributed cluster (an address, or "local" for a LocalCluster here)."""
+    try:
+        import dask
+        from dask.distributed import Client, LocalCluster, as_completed
+        from distributed.scheduler import KilledWorker
+    except ImportError:
+        raise FacexferError("--scheduler runs the batch on Dask distributed, which is not installed: "
+                            "pip install 'facexfer[dask]'") from None
+    cluster = None
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):  # a head whose worker dies: once more
+        if scheduler == "local":
+            with _one_thread():
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                       dashboard_address=None)
+            client = Client(cluster)
+        else:
+            try:
+                client = Client(scheduler, timeout=10)
+            except (OSError, TimeoutError) as exc:
+                raise FacexferError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({exc})") from None
+    try:
+        futures = {client.submit(run_head, *t, key=f"facexfer-{t[0].name}-{t[4][:12]}", pure=False): t for t in tasks}
+        for fut in as_completed(futures):
+            task = futures[fut]
+            try:
+                rec = fut.result()
+                rec.setdefault("attempts", 1)
+            except KilledWorker:
+                rec = _died(task[0], task, 2, None)
+                rec["message"] = "its worker died twice: killed, or out of memory"
+            except Exception as exc:  # the task could not run there (a worker without facexfer, say)
+                rec = {"name": task[0].name, "input": str(task[0].path), "key": task[4], "status": "failed",
+                       "attempts": 1, "message": f"the cluster could not run it: {type(exc).__name__}: {exc}"}
+            on_record(rec)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _check_out(out: Path) -> None:
+    """``OUT`` is new, empty, or a batch's own (it holds :data:`STATE`)."""
+    if out.exists() and not out.is_dir():
+        raise FacexferError(f"-o {out}: is a file; give a folder for the batch")
+    if out.is_dir() and any(out.iterdir()) and not (out / STATE).is_dir():
+        raise FacexferError(f"-o {out}: holds files a facexfer batch did not write; give a new or empty folder, or "
+                            f"an earlier batch's")
+
+
+def _clean_in_flight(out: Path, names) -> None:
+    """Remove what a head in flight left when its worker was stopped: its temporary folders and claim."""
+    import shutil
+
+    for name in names:
+        for parent in (out, out / "rejected"):
+            for tmp in parent.glob(f".{name}.*.tmp"):
+                shutil.rmtree(tmp, ignore_errors=True)
+        (out / STATE / "running" / f"{name}.json").unlink(missing_ok=True)
+
+
+def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str | None = None, force: bool = False,
+              min_quality: float | None = None, format: str = "glb", names: str = "ict", unit: str = "auto",
+              sparse: bool = False, expressions=None, progress=False) -> BatchReport:
+    """Run the pipeline on every head of ``inputs``; see this module's doc.
+
+    Parameters
+    ----------
+    generic : str or path-like
+        A generic-model ``.npz`` the workers can read (``facexfer batch ict`` builds the ICT one and passes
+        its cache's path).
+    inputs : list
+        Files, folders and manifests (:func:`collect`).
+    out : str or path-like
+        ``OUT``: new, empty, or an earlier batch's.
+    workers : int, optional
+        Processes here, or a LocalCluster's workers (default: one per core); 0 runs each head in this
+        process, one after another.
+    scheduler : str, optional
+        A Dask scheduler's address (``tcp://host:8786``) or ``"local"``.
+    force : bool
+        Redo heads already done.
+    min_quality : float, optional
+        Heads whose :func:`facexfer.quality.assess` score is below it are ``rejected``: written to
+        ``OUT/rejected/<name>/``, apart from the accepted.
+    format, names, unit, sparse
+        As :meth:`facexfer.TransferResult.save`.
+    expressions : list of str, optional
+        Every head's expressions (a manifest's own override them); default all.
+    progress : bool
+        A bar on a terminal, a line per head otherwise.
+
+    Returns
+    -------
+    BatchReport
+    """
+    from ._files import as_path
+
+    out = as_path(out, "the batch output folder").absolute()
+    generic_path = str(as_path(generic, "the generic model").resolve())
+    if not Path(generic_path).is_file():
+        raise FacexferError(f"{generic}: no such generic model file (.npz)")
+    if min_quality is not None and not 0 <= min_quality <= 1:
+        raise FacexferError(f"min_quality is a share of checks passed, from 0 to 1; got {min_quality!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise FacexferError(f"workers must be a whole number, 0 or more; got {workers!r}")
+    _check_out(out)
+    from .generic import GenericModel
+
+    GenericModel.load(generic_path)  # refused here, by name, rather than by every worker
+    heads = collect(inputs)
+    for h in heads:
+        if out == h.path.resolve() or out in h.path.resolve().parents:
+            raise FacexferError(f"-o {out}: holds the input {h.path}; give a folder apart from the inputs")
+    settings = {"format": format, "names": names, "unit": unit, "sparse": bool(sparse), "expressions": expressions,
+                "min_quality": min_quality}
+    generic_sha = _sha256(Path(generic_path))
+    (out / STATE / "heads").mkdir(parents=True, exist_ok=True)
+    _clean_in_flight(out, [h.name for h in heads])  # what an earlier, stopped run left
+    records, tasks = {}, []
+    for h in heads:
+        key = _key(h, settings, generic_sha)
+        old = _read_record(out, h.name)
+        if not force and old and old.get("key") == key and old.get("status") in ("done", "rejected", "refused") \
+                and (old["status"] == "refused" or (out / old.get("output", h.name)).is_dir()):
+            records[h.name] = {**old, "skipped": True}
+            continue
+        tasks.append((h, generic_path, str(out), settings, key))
+    bar = _Progress(len(tasks), enabled=bool(progress))
+    report = BatchReport(out)
+
+    def on_record(rec):
+        rec["skipped"] = False
+        records[rec["name"]] = rec
+        _one_place(out, rec)
+        _write_record(out / STATE, rec)
+        bar.head(rec)
+
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    try:
+        if not tasks:
+            pass
+        elif scheduler is not None:
+            _dask(tasks, scheduler, max(workers, 1), on_record)
+        elif workers == 0:
+            for t in tasks:
+                rec = run_head(*t)
+                rec["attempts"] = 1
+                on_record(rec)
+        else:
+            _local(tasks, workers, generic_path, on_record)
+    except KeyboardInterrupt:
+        report.interrupted = True
+    finally:
+        # a head stopped, or whose worker died, leaves nothing (a done head's own worker cleared its claim)
+        _clean_in_flight(out, [t[0].name for t in tasks if records.get(t[0].name, {}).get("status")
+                               not in ("done", "rejected")])
+        report.records = [records[h.name] for h in heads if h.name in records]
+        _write_reports(out, report.records)
+    if report.interrupted:
+        raise KeyboardInterrupt
+    return report
+
+
+def _one_place(out: Path, rec: dict) -> None:
+    """A head redone as rejected (or accepted) leaves no earlier output in the other place, nor one of a
+    head now refused or failed (only folders facexfer wrote are removed)."""
+    import shutil
+
+    from ._files import check_output_folder
+    from .errors import OutputError
+
+    for folder in (out / rec["name"], out / "rejected" / rec["name"]):
+        if folder.is_dir() and str(folder.relative_to(out)) != rec.get("output"):
+            try:
+                check_output_folder(folder, probe=False)
+            except OutputError:
+                continue  # not facexfer's alone: left as it is
+            shutil.rmtree(folder)
+
+
+def _read_record(out: Path, name: str) -> dict | None:
+    try:
+        return json.loads((out / STATE / "heads" / f"{name}.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _row(rec: dict) -> dict:
+    checks, values = rec.get("checks") or {}, rec.get("values") or {}
+    row = {k: rec.get(k, "") for k in REPORT_FIELDS}
+    row.update({"skipped": bool(rec.get("skipped")),
+                "failed_checks": " ".join(rec.get("failed_checks") or []),
+                "tolerated": "; ".join(rec.get("tolerated") or []),
+                "fit_residual": values.get("fit_residual", ""), "covered": values.get("covered", ""),
+                "flipped": values.get("flipped", ""),
+                **{k: ("" if checks.get(k) is None else checks[k]) for k in ("eyes_close_L", "eyes_close_R",
+                                                                             "jaw_opens", "lips_meet")}})
+    return row
+
+
+def _write_reports(out: Path, records: list) -> None:
+    from ._files import atomic_path
+
+    with atomic_path(out / "report.json") as tmp:
+        tmp.write_text(json.dumps(records, indent=1, default=_plain))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(REPORT_FIELDS), lineterminator="\n")
+    w.writeheader()
+    for rec in records:
+        w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in _row(rec).items()})
+    with atomic_path(out / "report.csv") as tmp:
+        tmp.write_text(buf.getvalue())
+
+
+def read_report(out) -> list:
+    """The records of a batch's ``OUT/report.json``."""
+    from ._files import as_path
+
+    out = as_path(out, "the batch folder")
+    try:
+        records = json.loads((out / "report.json").read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise FacexferError(f"{out}: not a facexfer batch folder with a readable report.json ({exc}); run "
+                            f"`facexfer batch` into it") from None
+    if not isinstance(records, list):
+        raise FacexferError(f"{out}/report.json: not a batch report (expected a list of heads)")
+    return records
+
+
+def summary_table(records: list) -> str:
+    """The batch at a glance: a line per head (status, quality, seconds, what failed), then the counts."""
+    rows = [("head", "status", "quality", "seconds", "notes")]
+    for r in records:
+        row = _row(r)
+        q = r.get("quality")
+        notes = row["message"] or row["failed_checks"] and f"failed: {row['failed_checks']}" or ""
+        rows.append((r["name"], row["status"] + (" (before)" if row["skipped"] else ""), "" if q is None else
+                     f"{q:.2f}", f"{r.get('seconds', 0):.1f}", notes[:90]))
+    widths = [max(len(str(row[i])) for row in rows) for i in range(4)]
+    lines = ["  ".join(str(c).ljust(widths[i]) if i < 4 else str(c) for i, c in enumerate(row)).rstrip()
+             for row in rows]
+    counts = {}
+    for r in records:
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    return "\n".join(lines + ["", ", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {len(records)} heads"])
+
+
+SHEET_EXPRESSIONS = ("neutral", "jawOpen", "eyeBlink_L")
+
+
+def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl") -> Path:
+    """One PNG for looking over a batch: a row per head, its neutral, ``jawOpen`` and ``eyeBlink_L`` from
+    the front, captioned with its name and status (a head without a result: its cells grey, its message).
+
+    Written atomically to ``path`` (default ``OUT/contact_sheet.png``); needs Pillow and polyscope.
+    """
+    import numpy as np
+
+    from ._files import as_path, atomic_path
+    from .render import init_headless
+    from .viewer import _SKIN, _look, load
+
+    try:
+        from PIL import Image, ImageDraw
+    except ImportError:
+        raise FacexferError("the contact sheet is composed with Pillow: pip install pillow") from None
+    out = as_path(out, "the batch folder")
+    records = read_report(out)
+    if not records:
+        raise FacexferError(f"{out}: the batch has no heads")
+    path = out / "contact_sheet.png" if path is None else as_path(path, "the contact sheet")
+    caption = 34
+    sheet = Image.new("RGB", (size * len(SHEET_EXPRESSIONS), (size + caption) * len(records)), "white")
+    draw = ImageDraw.Draw(sheet)
+    ps = init_headless(backend)
+    try:
+        for row, rec in enumerate(records):
+            y = row * (size + caption)
+            folder = out / rec["output"] if rec.get("output") else None
+            status = _row(rec)["status"]
+            if folder is not None and (folder / "result.npz").is_file():
+                rv = load(folder)
+                ps.remove_all_structures()
+                mesh = ps.register_surface_mesh("head", rv.target_V, rv.target_F, color=_SKIN, smooth_shade=True)
+                for col, name in enumerate(SHEET_EXPRESSIONS):
+                    w = np.array([1.0 if n == name else 0.0 for n in rv.names])
+                    mesh.update_vertex_positions(rv.mix(w)[0])
+                    _look(ps, rv, rv.landmarks.mean(axis=0))
+                    rgb = np.asarray(ps.screenshot_to_buffer(False))[..., :3]
+                    cell = Image.fromarray(np.ascontiguousarray(rgb)).resize((size, size), Image.LANCZOS)
+                    sheet.paste(cell, (col * size, y))
+                    draw.text((col * size + 4, y + 4), name if name in rv.names or name == "neutral" else
+                              f"{name}: none", fill="black")
+                text = f"{rec['name']}: {status}" + (f", quality {rec['quality']:.2f}" if rec.get("quality") is not None
+                                                       else "")
+            else:
+                draw.rectangle([0, y, size * len(SHEET_EXPRESSIONS) - 1, y + size - 1], fill=(200, 200, 200))
+                text = f"{rec['name']}: {status}"
+                draw.text((6, y + size // 2), (rec.get("message") or "")[:70], fill="black")
+            draw.text((6, y + size + 4), text[:80], fill="black")
+            if rec.get("failed_checks"):
+                draw.text((6, y + size + 18), ("failed: " + ", ".join(rec["failed_checks"]))[:80], fill=(160, 0, 0))
+    finally:
+        ps.remove_all_structures()
+    with atomic_path(path) as tmp:
+        sheet.save(tmp, format="PNG")
+    return path

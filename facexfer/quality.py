@@ -1,0 +1,134 @@
+"""What a result looks like to an animator, measured on the head's own result: a report and a score.
+
+No ground truth is needed. Each check is a yes or no (or not measurable, None), and the score is the share
+of the measurable checks that pass:
+
+- ``landmarks``: the landmark stage did not flag the head (``Landmarks.low_confidence``);
+- ``fit``: the fitted generic lies on the head: its mean distance to the head's surface at most
+  :data:`FIT_RESIDUAL` w_eye (over the ICT narrow face where the generic is the ICT model);
+- ``covered``: at least :data:`COVERED` of the head's vertices lie on the fitted generic;
+- ``unfolded``: no triangle of the fit is folded over (against the generic in the fit's pose);
+- ``eyes_close_L``, ``eyes_close_R``: in ``eyeBlink_L``/``eyeBlink_R`` the lids meet: the gap between the
+  lid-centre points (ICT vertices 4161/3768 left, 1961/1554 right) at most the generic's own closed gap
+  + :data:`LID_SLACK` w_eye, and the upper lid not through the lower (the signed gap along the neutral's
+  lid-to-lid direction at least -:data:`LID_THROUGH` w_eye);
+- ``jaw_opens``: in ``jawOpen`` the lips part by the generic's opening to within :data:`JAW_TOLERANCE`;
+- ``lips_meet``: in ``mouthClose`` with ``jawOpen`` the lips are as close as the generic's + LID_SLACK.
+
+The lid and lip checks need the ICT model's vertices (a generic cut from it, ``metadata["source"]``), the
+expressions named, and the head to have skin there (a point of the fitted generic within
+:data:`ON_SURFACE` w_eye of the head): otherwise they are not measured. A head closed where the generic
+opens (``missing_openings``, a scan's closed lids) is measured as it is: its lids meet in the neutral.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["assess", "FIT_RESIDUAL", "COVERED", "LID_SLACK", "LID_THROUGH", "JAW_TOLERANCE", "ON_SURFACE"]
+
+FIT_RESIDUAL = 0.05
+COVERED = 0.5
+LID_SLACK = 0.02
+LID_THROUGH = 0.01
+JAW_TOLERANCE = 0.15
+ON_SURFACE = 0.05
+_LIDS = {"L": (4161, 3768), "R": (1961, 1554)}
+_LIPS = (0, 5518)
+_NARROW_FACE = 6706  # ICT vertices below this index: the narrow face area
+
+
+def _ict_index(generic) -> dict | None:
+    """ICT vertex -> this generic's vertex, for a generic cut from the ICT model; else None."""
+    if "ICT" not in str(generic.metadata.get("source", "")):
+        return None
+    src = generic.source_index if generic.source_index is not None else np.arange(generic.neutral.n_vertices)
+    return {int(v): i for i, v in enumerate(src)}
+
+
+def assess(result) -> dict:
+    """The checks of this module's doc on a :class:`~facexfer.TransferResult`.
+
+    Returns
+    -------
+    dict
+        ``checks`` {name: True, False or None}, ``values`` {name: the measured number, in w_eye or a
+        share}, ``score`` (passed over measured, 0-1), ``failed`` (the names of the checks that failed).
+    """
+    from . import metrics
+    from .geometry import closest_points, interpolate
+
+    g, fit, target = result.generic, result.fit, result.target
+    w = fit.w_eye
+    index = _ict_index(g) if g is not None else None
+    checks, values = {}, {}
+    checks["landmarks"] = not result.landmarks.low_confidence
+    narrow = None if index is None else np.array([i for v, i in index.items() if v < _NARROW_FACE])
+    values["fit_residual"] = metrics.fit_residual(fit.mesh, target, w, narrow)
+    checks["fit"] = values["fit_residual"] <= FIT_RESIDUAL
+    values["covered"] = float(np.mean(result.correspondence.covered))
+    checks["covered"] = values["covered"] >= COVERED
+    if g is not None:
+        posed = g.neutral.with_vertices(fit.alignment.apply(g.neutral.V))
+        values["flipped"] = metrics.flipped_triangles(fit.mesh, posed)
+        checks["unfolded"] = values["flipped"] == 0
+    if index is not None:
+        _functional(result, index, checks, values, closest_points, interpolate)
+    measured = {k: v for k, v in checks.items() if v is not None}
+    failed = [k for k, v in measured.items() if not v]
+    return {"checks": checks, "values": values, "failed": failed,
+            "score": (len(measured) - len(failed)) / len(measured) if measured else 0.0}
+
+
+def _functional(result, index, checks, values, closest_points, interpolate) -> None:
+    g, target, w = result.generic, result.target, result.fit.w_eye
+    wg = g.w_eye
+
+    def on_head(*ict):
+        """(faces, bary) on the head of the fitted generic's points at these ICT vertices, or None."""
+        if any(v not in index for v in ict):
+            return None
+        hit = closest_points(result.deformed.V[[index[v] for v in ict]], target)
+        return None if (hit.distance > ON_SURFACE * w).any() else (hit.faces, hit.bary)
+
+    def at(X, where):
+        return interpolate(X, target.F, *where)
+
+    def generic_gap(name, a, b):
+        X = g.expressions[name]
+        return float(np.linalg.norm(X[index[a]] - X[index[b]])) / wg
+
+    exprs = result.expressions
+    for side, (up, low) in _LIDS.items():
+        name = f"eyeBlink_{side}"
+        where = on_head(up, low)
+        if where is None or name not in exprs or name not in g.expressions:
+            checks[f"eyes_close_{side}"] = None
+            continue
+        rest = at(target.V, where)
+        closed = at(exprs[name], where)
+        direction = (rest[0] - rest[1]) / max(np.linalg.norm(rest[0] - rest[1]), 1e-300)
+        gap = float(np.linalg.norm(closed[0] - closed[1])) / w
+        signed = float(np.dot(closed[0] - closed[1], direction)) / w
+        values[f"lid_gap_{side}"], values[f"lid_signed_gap_{side}"] = gap, signed
+        checks[f"eyes_close_{side}"] = bool(gap <= generic_gap(name, up, low) + LID_SLACK and signed >= -LID_THROUGH)
+    where = on_head(*_LIPS)
+    if where is None or "jawOpen" not in exprs or "jawOpen" not in g.expressions:
+        checks["jaw_opens"] = checks["lips_meet"] = None
+        return
+    rest = at(target.V, where)
+    opened = at(exprs["jawOpen"], where)
+    opening = (np.linalg.norm(opened[0] - opened[1]) - np.linalg.norm(rest[0] - rest[1])) / w
+    a, b = index[_LIPS[0]], index[_LIPS[1]]
+    g_open = (np.linalg.norm(g.expressions["jawOpen"][a] - g.expressions["jawOpen"][b])
+              - np.linalg.norm(g.neutral.V[a] - g.neutral.V[b])) / wg
+    values["jaw_opening"] = float(opening)
+    checks["jaw_opens"] = bool(abs(opening - g_open) <= JAW_TOLERANCE * abs(g_open))
+    if "mouthClose" in exprs and "mouthClose" in g.expressions:
+        both = exprs["jawOpen"] + exprs["mouthClose"] - target.V
+        closed = at(both, where)
+        gb = g.expressions["jawOpen"] + g.expressions["mouthClose"] - g.neutral.V
+        values["lip_gap_mouthClose"] = float(np.linalg.norm(closed[0] - closed[1])) / w
+        checks["lips_meet"] = bool(values["lip_gap_mouthClose"] <= np.linalg.norm(gb[a] - gb[b]) / wg + LID_SLACK)
+    else:
+        checks["lips_meet"] = None

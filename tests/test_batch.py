@@ -1,0 +1,331 @@
+"""Many heads: every good head written, every bad one reported with its reason, nothing half written, on the
+local pool, in this process, on a Dask LocalCluster and through a scheduler the test starts; a second run
+skips, --force redoes; a worker killed mid-head is retried once, then reported; Ctrl-C keeps what finished."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import facexfer
+from facexfer import batch
+from facexfer.batch import collect, contact_sheet, read_report, run_batch, summary_table
+from facexfer.cli import main
+
+EXPRESSIONS = ["jawOpen", "eyeBlink_L", "mouthClose"]
+
+
+@pytest.fixture(scope="module")
+def generic_file(ict_generic, tmp_path_factory):
+    path = tmp_path_factory.mktemp("generic") / "generic.npz"
+    ict_generic.save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def heads(ict_generic, tmp_path_factory):
+    """Three heads (the generic's mesh, reshaped: the same tessellation, so they run fast), one in a
+    subfolder, and a file no mesh reader takes."""
+    root = tmp_path_factory.mktemp("heads")
+    (root / "more").mkdir()
+    V = ict_generic.neutral.V
+    for i, (scale, where) in enumerate([((1.03, 0.98, 1.0), "a.ply"), ((0.97, 1.02, 1.01), "more/b.ply"),
+                                        ((1.0, 1.04, 0.97), "c.ply")]):
+        facexfer.write_mesh(facexfer.Mesh(V * scale * 10.0, ict_generic.neutral.F), root / where)
+    (root / "broken.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 3\n")
+    return root
+
+
+def _names(report, status):
+    return sorted(r["name"] for r in report.records if r["status"] == status)
+
+
+def _no_half_files(out: Path):
+    leftovers = [p for p in out.rglob(".*.tmp")] + list((out / batch.STATE / "running").glob("*.json"))
+    assert leftovers == [], leftovers
+
+
+def test_collect_folders_files_and_manifests(heads, tmp_path):
+    got = collect([heads])
+    assert sorted(h.name for h in got) == ["a", "b", "broken", "c"]
+    assert {h.name: h.path for h in got}["b"] == heads / "more" / "b.ply"
+    (tmp_path / "x").mkdir()
+    (tmp_path / "y").mkdir()
+    for d in ("x", "y"):
+        (tmp_path / d / "head.ply").write_bytes((heads / "a.ply").read_bytes())
+    (tmp_path / "x" / "rejected.ply").write_bytes(b"")  # a stem that is one of the batch's own folders
+    (tmp_path / "x" / "mr.smith.obj.gz").write_bytes(b"")
+    same = collect([tmp_path / "x", tmp_path / "y"])
+    assert sorted(h.name for h in same) == ["mr.smith", "rejected_head", "x__head", "y__head"]
+    lm = {"eye_outer_r": [0, 0, 0]}
+    (tmp_path / "lm.json").write_text(json.dumps(lm))
+    (tmp_path / "m.csv").write_text(f"path,name,expressions,landmarks\n{heads / 'a.ply'},first,\"jawOpen, eyeBlink_L\","
+                                    f"lm.json\nx/head.ply,,,\n")
+    got = collect([tmp_path / "m.csv"])
+    assert [h.name for h in got] == ["first", "head"] and got[0].expressions == ["jawOpen", "eyeBlink_L"]
+    assert got[0].landmarks == {"names": ["eye_outer_r"], "positions": [[0, 0, 0]]} and got[1].path == tmp_path / "x" / "head.ply"
+    (tmp_path / "m.json").write_text(json.dumps([{"path": "x/head.ply", "expressions": ["jawOpen"]}]))
+    assert collect([tmp_path / "m.json"])[0].expressions == ["jawOpen"]
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "no such file or folder"), ("empty_folder", "no heads found"), ("no_path", "row 1: has no path"),
+    ("not_a_file", "is not a file"), ("twice", "name 'h' is also row 1's"), ("text", "not a mesh file"),
+])
+def test_collect_errors(tmp_path, heads, case, message):
+    (tmp_path / "empty").mkdir()
+    make = {"missing": lambda: tmp_path / "nope.ply", "empty_folder": lambda: tmp_path / "empty",
+            "no_path": lambda: _write(tmp_path / "m.csv", "path,name\n,h\n"),
+            "not_a_file": lambda: _write(tmp_path / "m.csv", "path\nnope.ply\n"),
+            "twice": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},h\n{heads / 'c.ply'},h\n"),
+            "text": lambda: _write(tmp_path / "notes.txt", "hello")}
+    with pytest.raises(facexfer.FacexferError, match=message):
+        collect([make[case]()])
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_local_pool_a_refusal_a_worker_killed_twice_a_second_run_and_force(generic_file, heads, tmp_path):
+    out = tmp_path / "out"
+    kills = []
+
+    def killer():  # kill the worker that runs head "c", each time it starts it (twice)
+        claim = out / batch.STATE / "running" / "c.json"
+        seen = set()
+        deadline = time.time() + 240
+        while len(kills) < 2 and time.time() < deadline:
+            try:
+                pid = json.loads(claim.read_text())["pid"]
+            except (OSError, ValueError, KeyError):
+                time.sleep(0.005)
+                continue
+            if pid not in seen:
+                seen.add(pid)
+                os.kill(pid, signal.SIGKILL)
+                kills.append(pid)
+
+    t = threading.Thread(target=killer, daemon=True)
+    t.start()
+    report = run_batch(generic_file, [heads], out, workers=2, expressions=EXPRESSIONS)
+    t.join(timeout=5)
+    assert len(kills) == 2
+    assert _names(report, "done") == ["a", "b"] and _names(report, "refused") == ["broken"]
+    assert _names(report, "failed") == ["c"]
+    rec = {r["name"]: r for r in report.records}
+    assert "died twice" in rec["c"]["message"] and rec["c"]["attempts"] == 2
+    assert "refers to vertex 2" in rec["broken"]["message"]
+    assert not (out / "c").exists() and not (out / "broken").exists()
+    _no_half_files(out)
+    for name in ("a", "b"):  # each as `facexfer transfer` writes it
+        back = facexfer.gltf.read_glb(out / name / "expressions.glb")
+        assert sorted(back["targets"]) == sorted(EXPRESSIONS) and (out / name / "result.npz").is_file()
+    assert [r["name"] for r in read_report(out)] == [r["name"] for r in report.records]
+    csv_lines = (out / "report.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("name,input,status,skipped") and len(csv_lines) == 5
+    # again: the done and refused heads are skipped, the failed one is run (and now finishes)
+    mtime = (out / "a" / "expressions.glb").stat().st_mtime_ns
+    again = run_batch(generic_file, [heads], out, workers=2, expressions=EXPRESSIONS)
+    skipped = sorted(r["name"] for r in again.records if r["skipped"])
+    assert skipped == ["a", "b", "broken"] and _names(again, "done") == ["a", "b", "c"]
+    assert (out / "a" / "expressions.glb").stat().st_mtime_ns == mtime
+    third = run_batch(generic_file, [heads], out, workers=2, expressions=EXPRESSIONS)
+    assert all(r["skipped"] for r in third.records)
+    # another option is another result: redone; --force redoes all
+    other = run_batch(generic_file, [heads], out, workers=2, expressions=["jawOpen"])
+    assert not any(r["skipped"] for r in other.records if r["status"] == "done")
+    forced = run_batch(generic_file, [heads], out, workers=2, expressions=["jawOpen"], force=True)
+    assert not any(r["skipped"] for r in forced.records)
+    _no_half_files(out)
+
+
+def test_in_process_a_head_that_raises_inside_the_fit(generic_file, heads, tmp_path, monkeypatch):
+    import facexfer.pipeline as pipeline
+
+    real = pipeline.fit
+
+    def fit(generic, target, landmarks, **kw):
+        if target.n_vertices and abs(target.V[:, 1].max() - target.V[:, 1].min()) > 1.035 * _height(generic) * 10:
+            raise RuntimeError("a bug in the fit")  # head c only: the tallest
+        return real(generic, target, landmarks, **kw)
+
+    monkeypatch.setattr(pipeline, "fit", fit)
+    out = tmp_path / "out"
+    report = run_batch(generic_file, [heads], out, workers=0, expressions=EXPRESSIONS)
+    rec = {r["name"]: r for r in report.records}
+    assert rec["c"]["status"] == "failed" and "RuntimeError: a bug in the fit (at test_batch.py:" in rec["c"]["message"]
+    assert _names(report, "done") == ["a", "b"] and not (out / "c").exists()
+    _no_half_files(out)
+
+
+def _height(generic):
+    return generic.neutral.V[:, 1].max() - generic.neutral.V[:, 1].min()
+
+
+@pytest.fixture(scope="module")
+def held_out(ict_dir, ict_generic, tmp_path_factory):
+    """An individual of the ICT identity modes, re-triangulated: one whose lids, by the report's rule, do not
+    close (the eyes issue)."""
+    from facexfer import ict, synth
+
+    source = synth.Source(ict_generic, ict.load_identity_modes(ict_dir))
+    ind = synth.make_individual(synth.Spec("h", seed=100, sigma=1.0, remesh="retriangulate", vertices=8000,
+                                           unit="mm"), source)
+    path = tmp_path_factory.mktemp("held_out") / "held.ply"
+    facexfer.write_mesh(ind.target, path)
+    return path
+
+
+def test_quality_gate_keeps_rejected_heads_apart(generic_file, held_out, tmp_path):
+    out = tmp_path / "out"
+    report = run_batch(generic_file, [held_out], out, workers=0, expressions=EXPRESSIONS + ["eyeBlink_R"],
+                       min_quality=1.0)
+    rec = report.records[0]
+    assert rec["failed_checks"], rec["checks"]  # the eyes, by the rule the issue sets
+    assert rec["status"] == "rejected" and "below 1" in rec["message"]
+    assert (out / "rejected" / "held" / "expressions.glb").is_file() and not (out / "held").exists()
+    accepted = run_batch(generic_file, [held_out], out, workers=0, expressions=EXPRESSIONS + ["eyeBlink_R"])
+    assert accepted.records[0]["status"] == "done" and (out / "held").is_dir()
+    assert not (out / "rejected" / "held").exists()  # one place for a head
+
+
+def test_report_table_and_contact_sheet(generic_file, heads, tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "out"
+    run_batch(generic_file, [heads], out, workers=0, expressions=EXPRESSIONS)
+    table = summary_table(read_report(out))
+    assert "broken" in table and "refused" in table and "3 done" in table
+    sheet = contact_sheet(out, size=96)
+    img = np.asarray(Image.open(sheet).convert("L"), dtype=float)
+    rows = len(read_report(out))
+    assert img.shape == ((96 + 34) * rows, 96 * 3)
+    for r in range(rows):  # each cell differs from a blank one: a face, or the grey of a head without one
+        for c in range(3):
+            cell = img[r * 130:r * 130 + 96, c * 96:(c + 1) * 96]
+            assert np.abs(cell - 255).mean() > 5, (r, c)
+    assert main(["report", str(out), "--sheet", str(tmp_path / "sheet.png")]) == 0
+    assert (tmp_path / "sheet.png").is_file()
+
+
+def test_batch_refuses_what_it_cannot_do(generic_file, heads, tmp_path, monkeypatch):
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "mine.txt").write_text("keep me")
+    with pytest.raises(facexfer.FacexferError, match="holds files a facexfer batch did not write"):
+        run_batch(generic_file, [heads], tmp_path / "busy")
+    with pytest.raises(facexfer.FacexferError, match="no such generic model file"):
+        run_batch(tmp_path / "nope.npz", [heads], tmp_path / "out")
+    (tmp_path / "earlier" / batch.STATE).mkdir(parents=True)  # an earlier batch's folder, a head put inside it
+    (tmp_path / "earlier" / "x.ply").write_bytes((heads / "a.ply").read_bytes())
+    with pytest.raises(facexfer.FacexferError, match="holds the input"):
+        run_batch(generic_file, [tmp_path / "earlier" / "x.ply"], tmp_path / "earlier")
+    with pytest.raises(facexfer.FacexferError, match="from 0 to 1"):
+        run_batch(generic_file, [heads], tmp_path / "out", min_quality=2)
+    with pytest.raises(facexfer.FacexferError, match="not a facexfer batch folder"):
+        read_report(tmp_path / "busy")
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_dask(name, *args, **kwargs):
+        if name == "dask" or name.startswith(("dask.", "distributed")):
+            raise ImportError(name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    with pytest.raises(facexfer.FacexferError, match=r"pip install 'facexfer\[dask\]'"):
+        run_batch(generic_file, [heads / "a.ply"], tmp_path / "out2", scheduler="local")
+
+
+def test_on_a_dask_local_cluster(generic_file, heads, tmp_path):
+    pytest.importorskip("distributed")
+    out = tmp_path / "out"
+    report = run_batch(generic_file, [heads], out, workers=2, scheduler="local", expressions=EXPRESSIONS)
+    assert _names(report, "done") == ["a", "b", "c"] and _names(report, "refused") == ["broken"]
+    assert len({r["worker"] for r in report.records}) >= 1
+    _no_half_files(out)
+    again = run_batch(generic_file, [heads], out, workers=2, scheduler="local", expressions=EXPRESSIONS)
+    assert all(r["skipped"] for r in again.records)
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_through_a_scheduler_the_test_starts_with_a_worker_killed(generic_file, heads, tmp_path):
+    pytest.importorskip("distributed")
+    port = _free_port()
+    env = {**os.environ, "DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "1", "OMP_NUM_THREADS": "1"}
+    bindir = Path(sys.executable).parent
+    scheduler = subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                  "--no-dashboard"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([str(bindir / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nworkers", "2",
+                               "--nthreads", "1", "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    out = tmp_path / "out"
+    killed = []
+
+    def killer():  # once: the scheduler gives the head to another worker
+        claim = out / batch.STATE / "running" / "b.json"
+        deadline = time.time() + 240
+        while not killed and time.time() < deadline:
+            try:
+                pid = json.loads(claim.read_text())["pid"]
+            except (OSError, ValueError, KeyError):
+                time.sleep(0.005)
+                continue
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    try:
+        t = threading.Thread(target=killer, daemon=True)
+        t.start()
+        code = main(["batch", str(generic_file), str(heads), "-o", str(out), "--scheduler", f"tcp://127.0.0.1:{port}",
+                     "--expressions", ",".join(EXPRESSIONS)])
+        t.join(timeout=5)
+    finally:
+        worker.terminate()
+        scheduler.terminate()
+        worker.wait(timeout=30)
+        scheduler.wait(timeout=30)
+    assert code == 3  # a refused head in the batch
+    recs = {r["name"]: r for r in read_report(out)}
+    assert killed and recs["b"]["status"] == "done"  # killed once, done on the second try
+    assert sorted(n for n, r in recs.items() if r["status"] == "done") == ["a", "b", "c"]
+    _no_half_files(out)
+
+
+def test_ctrl_c_keeps_finished_heads_and_leaves_no_partial_folder(generic_file, heads, tmp_path):
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "facexfer", "batch", str(generic_file), str(heads), "-o", str(out),
+                             "--workers", "1", "--expressions", ",".join(EXPRESSIONS)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    heads_dir = out / batch.STATE / "heads"
+    while time.time() < deadline and proc.poll() is None:  # once one head is done and another is running
+        done = [p for p in heads_dir.glob("*.json")] if heads_dir.is_dir() else []
+        running = list((out / batch.STATE / "running").glob("*.json")) if (out / batch.STATE).is_dir() else []
+        if any(json.loads(p.read_text()).get("status") == "done" for p in done) and running:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    finished = [r for r in read_report(out) if r["status"] == "done"]
+    assert finished and all((out / r["name"] / "expressions.glb").is_file() for r in finished)
+    names = {r["name"] for r in read_report(out)}
+    assert all(not (out / n).exists() for n in ("a", "b", "c") if n not in names)
+    _no_half_files(out)
