@@ -738,11 +738,12 @@ def summary_table(records: list) -> str:
 SHEET_EXPRESSIONS = ("neutral", "jawOpen", "eyeBlink_L")
 
 
-def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl") -> Path:
+def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl", limit: int | None = None) -> Path:
     """One PNG for looking over a batch: a row per head, its neutral, ``jawOpen`` and ``eyeBlink_L`` from
     the front, captioned with its name and status (a head without a result: its cells grey, its message).
 
-    Written atomically to ``path`` (default ``OUT/contact_sheet.png``); needs Pillow and polyscope.
+    Written atomically to ``path`` (default ``OUT/contact_sheet.png``); ``limit``: the first heads only.
+    Needs Pillow and polyscope.
     """
     import numpy as np
 
@@ -755,7 +756,7 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl")
     except ImportError:
         raise FacexferError("the contact sheet is composed with Pillow: pip install pillow") from None
     out = as_path(out, "the batch folder")
-    records = read_report(out)
+    records = read_report(out)[:limit]
     if not records:
         raise FacexferError(f"{out}: the batch has no heads")
     path = out / "contact_sheet.png" if path is None else as_path(path, "the contact sheet")

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from . import baselines, metrics, synth
+from .errors import FacexferError
 from .geometry import fit_similarity
 from .deform import Schedule, fit
 from .pipeline import precompute, transfer
@@ -747,7 +748,78 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         written = [s for s in results["scaling"] if "writing" in s]
         if written:
             out.append(writing_table(written))
+    if results.get("batch"):
+        out.append(batch_table(results["batch"]))
     return out
+
+
+#: The batch benchmark: this many heads of about this many vertices, all expressions, .glb output.
+BATCH_HEADS, BATCH_VERTICES = 20, 20000
+#: Its runs: a label, and run_batch's options.
+BATCH_RUNS = (("local pool, 1 worker", {"workers": 1}), ("local pool, 2 workers", {"workers": 2}),
+              ("Dask LocalCluster, 2 workers", {"workers": 2, "scheduler": "local"}))
+
+
+def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int = BATCH_VERTICES,
+                    sheet: Path | None = None) -> dict:
+    """Heads per minute of ``facexfer batch`` over ``heads`` individuals (ICT identity modes, re-triangulated
+    to ``vertices``, in mm) with each of :data:`BATCH_RUNS`: wall time from the call to the report (worker
+    start-up and the generic's loading included), seconds per head inside a worker, peak memory per
+    worker. ``sheet``: the contact sheet of the first four heads of the 2-worker run is written there."""
+    import statistics
+    import tempfile
+
+    from .batch import contact_sheet, run_batch
+    from .io import write_mesh
+
+    with tempfile.TemporaryDirectory(prefix="facexfer-bench-batch-") as tmp:
+        tmp = Path(tmp)
+        (tmp / "heads").mkdir()
+        for i in range(heads):
+            ind = synth.make_individual(synth.Spec(f"head{i:02d}", seed=300 + i, sigma=1.0, remesh="retriangulate",
+                                                   vertices=vertices, unit="mm"), source)
+            write_mesh(ind.target, tmp / "heads" / f"head{i:02d}.ply")
+        log(f"  batch: {heads} heads of {ind.target.n_vertices} vertices written")
+        generic = tmp / "generic.npz"
+        precompute(source.generic)
+        source.generic.save(generic)
+        runs = []
+        for label, options in BATCH_RUNS:
+            start = time.perf_counter()
+            try:
+                report = run_batch(generic, [tmp / "heads"], tmp / label.replace(" ", "_").replace(",", ""), **options)
+            except FacexferError as exc:  # Dask not installed: said in the table
+                runs.append({"label": label, "absent": str(exc)})
+                continue
+            wall = time.perf_counter() - start
+            recs = report.records
+            ok = [r for r in recs if r["status"] in ("done", "rejected")]
+            runs.append({"label": label, "heads": len(recs), "done": len(ok), "wall_seconds": wall,
+                         "heads_per_minute": len(recs) / wall * 60, "seconds_per_head": wall / len(recs),
+                         "in_worker_seconds_median": statistics.median(r["seconds"] for r in ok) if ok else None,
+                         "peak_memory_mb": max(r.get("peak_memory_mb", 0) for r in recs),
+                         "workers": len({r.get("worker") for r in recs})})
+            log(f"  batch, {label}: {len(ok)}/{len(recs)} heads in {wall:.1f} s")
+            if sheet is not None and options == {"workers": 2}:
+                contact_sheet(tmp / label.replace(" ", "_").replace(",", ""), sheet, size=180, limit=4)
+    one = next((r for r in runs if r["label"] == BATCH_RUNS[0][0] and "absent" not in r), None)
+    for r in runs:
+        if one and "absent" not in r:
+            r["rate_vs_1_worker"] = r["heads_per_minute"] / one["heads_per_minute"]
+    return {"heads": heads, "vertices": int(ind.target.n_vertices), "expressions": len(source.generic.expression_names),
+            "format": "glb", "runs": runs}
+
+
+def batch_table(b: dict) -> tuple:
+    return (f"Many heads (facexfer batch: {b['heads']} heads of {b['vertices']} vertices, all {b['expressions']} "
+            f"expressions, .glb output; wall time from the call to the report, worker start-up and the generic's "
+            f"loading included)",
+            ["run", "heads done", "wall seconds", "heads per minute", "seconds per head", "rate against 1 worker",
+             "seconds per head in a worker (median)", "peak memory per worker (MB)"],
+            [[r["label"], *([ABSENT] * 7)] if "absent" in r else
+             [r["label"], f"{r['done']}/{r['heads']}", f"{r['wall_seconds']:.1f}", f"{r['heads_per_minute']:.1f}",
+              f"{r['seconds_per_head']:.2f}", _num(r.get("rate_vs_1_worker"), "{:.2f}"),
+              _num(r["in_worker_seconds_median"], "{:.2f}"), f"{r['peak_memory_mb']:.0f}"] for r in b["runs"]])
 
 
 def writing_table(entries) -> tuple:
@@ -791,7 +863,8 @@ def format_text(results) -> str:
     return "\n".join(lines)
 
 
-def format_markdown(results, plot_name: str | None = None, landmark_chart: str | None = None) -> str:
+def format_markdown(results, plot_name: str | None = None, landmark_chart: str | None = None,
+                    contact_sheet: str | None = None) -> str:
     out = ["# Benchmarks", "",
            "Generated by `facexfer bench --json docs/benchmarks.json --doc docs/benchmarks.md` (`./run.sh bench`) "
            "from the figures of one run, kept in `docs/benchmarks.json`; `python -m facexfer.bench report "
@@ -812,6 +885,11 @@ def format_markdown(results, plot_name: str | None = None, landmark_chart: str |
         out.append("")
         if landmark_chart and title.startswith("Landmarks"):
             out += [f"![median error per landmark, both passes, like the paper's Fig. 5]({landmark_chart})", ""]
+        if contact_sheet and title.startswith("Many heads"):
+            out += ["`facexfer report` of the 2-worker run, its first four heads: each head's neutral, jawOpen and "
+                    "eyeBlink_L, its status and the checks it failed (pictures rendered by facexfer; expressions "
+                    "from the ICT Face Model, MIT License, Copyright (c) 2020 USC Institute for Creative "
+                    "Technologies).", "", f"![contact sheet of a batch]({contact_sheet})", ""]
     if plot_name:
         out += [f"![seconds per stage against target size]({plot_name})", ""]
     out.append(f"Peak process memory (RSS) over the whole run: {results['peak_rss_mb']:.0f} MB.")
@@ -892,8 +970,10 @@ def write_doc(results, doc: Path) -> None:
     has_plot = write_plot(results, plot)
     chart = doc.with_name(doc.stem + "_landmarks.png")
     has_chart = write_landmark_chart(results, chart)
+    sheet = doc.with_name(doc.stem + "_contact_sheet.png")  # bench --batch writes it
     with atomic_path(doc) as tmp:
-        tmp.write_text(format_markdown(results, plot.name if has_plot else None, chart.name if has_chart else None))
+        tmp.write_text(format_markdown(results, plot.name if has_plot else None, chart.name if has_chart else None,
+                                       sheet.name if sheet.is_file() and results.get("batch") else None))
 
 
 # -- command line --------------------------------------------------------------
@@ -910,6 +990,9 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder with identities")
     parser.add_argument("--writing", action="store_true",
                         help="only the writing table (the scaling sizes), merged into an existing --json's figures")
+    parser.add_argument("--batch", action="store_true",
+                        help="only the batch table (heads per minute, 1 and 2 workers and a Dask LocalCluster), "
+                             "merged into an existing --json's figures; with --doc, the contact sheet beside it")
     parser.add_argument("--scans", type=Path, default=None,
                         help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
     return parser
@@ -948,6 +1031,8 @@ def run_cli(args) -> int:
     source = synth.Source.from_ict(args.ict_dir)
     if args.writing:
         return _writing_only(args, source)
+    if args.batch:
+        return _batch_only(args, source)
     loading = measure_loading(args.ict_dir, repeats=1 if args.quick else 3)
     # what `facexfer ict build` and ict.generic() store with the model: no individual pays for it
     _, loading["precompute_seconds"], _ = measure(lambda: precompute(source.generic), memory=False)
@@ -974,6 +1059,23 @@ def run_cli(args) -> int:
             tmp.write_text(json.dumps(results, indent=1, default=float))
     if args.doc:
         write_doc(results, args.doc)
+    return 0
+
+
+def _batch_only(args, source) -> int:
+    """``bench --batch``: the batch table alone; merged into an existing ``--json``'s figures."""
+    from ._files import atomic_path
+
+    sheet = args.doc.with_name(args.doc.stem + "_contact_sheet.png") if args.doc else None
+    b = run_batch_bench(source, log=lambda m: print(m, file=sys.stderr), sheet=sheet)
+    print(format_table(*batch_table(b)))
+    if args.json:
+        results = json.loads(args.json.read_text()) if args.json.is_file() else {}
+        results["batch"] = b
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps(results, indent=1, default=float))
+        if args.doc:
+            write_doc(results, args.doc)
     return 0
 
 

@@ -63,9 +63,15 @@ def assess(result) -> dict:
     index = _ict_index(g) if g is not None else None
     checks, values = {}, {}
     checks["landmarks"] = not result.landmarks.low_confidence
-    narrow = None if index is None else np.array([i for v, i in index.items() if v < _NARROW_FACE])
-    values["fit_residual"] = metrics.fit_residual(fit.mesh, target, w, narrow)
+    narrow = np.arange(fit.mesh.n_vertices) if index is None else \
+        np.array([i for v, i in index.items() if v < _NARROW_FACE])
+    points = [v for pair in (*_LIDS.values(), _LIPS) for v in pair]
+    probes = [index[v] for v in points if index is not None and v in index]
+    # one closest-point query (one AABB tree of the head) for the fit's residual and the lid and lip points
+    hit = closest_points(fit.mesh.V[np.r_[narrow, probes].astype(np.int64)], target)
+    values["fit_residual"] = float(hit.distance[:len(narrow)].mean() / w)
     checks["fit"] = values["fit_residual"] <= FIT_RESIDUAL
+    found = {v: k for k, v in enumerate(p for p in points if index is not None and p in index)}
     values["covered"] = float(np.mean(result.correspondence.covered))
     checks["covered"] = values["covered"] >= COVERED
     if g is not None:
@@ -73,23 +79,27 @@ def assess(result) -> dict:
         values["flipped"] = metrics.flipped_triangles(fit.mesh, posed)
         checks["unfolded"] = values["flipped"] == 0
     if index is not None:
-        _functional(result, index, checks, values, closest_points, interpolate)
+        tail = len(narrow)
+        on = {v: (hit.faces[tail + k], hit.bary[tail + k], hit.distance[tail + k]) for v, k in found.items()}
+        _functional(result, index, on, checks, values, interpolate)
+    else:  # no ICT vertices to find the lids and lips by: not measured (None), but in every report
+        checks.update({k: None for k in ("eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet")})
     measured = {k: v for k, v in checks.items() if v is not None}
     failed = [k for k, v in measured.items() if not v]
     return {"checks": checks, "values": values, "failed": failed,
             "score": (len(measured) - len(failed)) / len(measured) if measured else 0.0}
 
 
-def _functional(result, index, checks, values, closest_points, interpolate) -> None:
+def _functional(result, index, on, checks, values, interpolate) -> None:
     g, target, w = result.generic, result.target, result.fit.w_eye
     wg = g.w_eye
 
     def on_head(*ict):
-        """(faces, bary) on the head of the fitted generic's points at these ICT vertices, or None."""
-        if any(v not in index for v in ict):
+        """(faces, bary) on the head of the fitted generic's points at these ICT vertices (``on``: the
+        closest points to them), or None where one is missing or off the head."""
+        if any(v not in on or on[v][2] > ON_SURFACE * w for v in ict):
             return None
-        hit = closest_points(result.deformed.V[[index[v] for v in ict]], target)
-        return None if (hit.distance > ON_SURFACE * w).any() else (hit.faces, hit.bary)
+        return np.array([on[v][0] for v in ict]), np.array([on[v][1] for v in ict])
 
     def at(X, where):
         return interpolate(X, target.F, *where)

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from facexfer import bench, metrics
 from facexfer.cli import main
@@ -199,3 +200,18 @@ def test_a_face_mask_keeps_the_triangles_near_the_landmarks():
     assert mask.n_faces == len(kept) > 0
     assert np.allclose(np.sort(mask.V[mask.F].reshape(-1, 3), axis=0), np.sort(V[kept].reshape(-1, 3), axis=0))
     assert mask.n_vertices == len(np.unique(kept))
+
+
+def test_the_batch_benchmark_runs_every_engine_and_says_the_rates(ict_dir, tmp_path):
+    from facexfer import synth
+
+    pytest.importorskip("distributed")
+    source = synth.Source.from_ict(ict_dir)
+    b = bench.run_batch_bench(source, log=lambda m: None, heads=2, vertices=3000, sheet=tmp_path / "sheet.png")
+    assert [r["label"] for r in b["runs"]] == [label for label, _ in bench.BATCH_RUNS]
+    for r in b["runs"]:
+        assert r["done"] == 2 and r["heads_per_minute"] == pytest.approx(2 / r["wall_seconds"] * 60)
+        assert r["peak_memory_mb"] > 50
+    assert b["runs"][0]["rate_vs_1_worker"] == 1.0 and (tmp_path / "sheet.png").is_file()
+    title, header, body = bench.batch_table(b)
+    assert len(body) == 3 and body[1][5] == f"{b['runs'][1]['rate_vs_1_worker']:.2f}"

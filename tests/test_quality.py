@@ -1,0 +1,64 @@
+"""The animator's checks on a head's own result: the generic transferred onto itself passes them all (its lids
+meet, its jaw opens, its lips meet, as the generic's do); the same result with its expressions halved fails
+exactly the lid and jaw checks, a half mouthClose the lips; a generic not cut from the ICT model is not measured there."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import facexfer
+from facexfer.quality import assess
+
+NAMES = ["eyeBlink_L", "eyeBlink_R", "jawOpen", "mouthClose"]
+
+
+@pytest.fixture(scope="module")
+def onto_itself(ict_generic):
+    g = ict_generic
+    return facexfer.transfer(g, g.neutral, expressions=NAMES, landmarks=g.landmark_positions())
+
+
+def test_the_generic_onto_itself_passes_every_check(onto_itself):
+    q = assess(onto_itself)
+    assert q["checks"] == {"landmarks": True, "fit": True, "covered": True, "unfolded": True, "eyes_close_L": True,
+                           "eyes_close_R": True, "jaw_opens": True, "lips_meet": True}
+    assert q["score"] == 1.0 and q["failed"] == []
+    assert q["values"]["fit_residual"] < 1e-3 and q["values"]["covered"] > 0.99
+    assert abs(q["values"]["jaw_opening"] - 1.41) < 0.15 * 1.41  # the generic's own opening, in w_eye
+
+
+def test_half_strength_expressions_fail_the_lid_jaw_and_lip_checks(onto_itself):
+    r = onto_itself
+    V = r.target.V
+    half = replace(r, expressions={n: V + 0.5 * (X - V) for n, X in r.expressions.items()})
+    q = assess(half)
+    # jawOpen + mouthClose at half strength still meet: half of a sum that closes (the checks are linear)
+    assert sorted(q["failed"]) == ["eyes_close_L", "eyes_close_R", "jaw_opens"]
+    assert q["score"] == pytest.approx(5 / 8)
+    # the lids stop halfway: the gap is about half the neutral opening, well above the generic's closed gap
+    assert q["values"]["lid_gap_L"] > assess(r)["values"]["lid_gap_L"] + 0.05
+
+
+def test_a_mouth_close_that_stops_short_fails_the_lips(onto_itself):
+    r = onto_itself
+    V = r.target.V
+    short = replace(r, expressions={n: V + 0.5 * (X - V) if n == "mouthClose" else X for n, X in r.expressions.items()})
+    assert assess(short)["failed"] == ["lips_meet"]
+
+
+def test_lids_through_each_other_fail(onto_itself):
+    r = onto_itself
+    V = r.target.V
+    over = replace(r, expressions={n: V + 1.6 * (X - V) if n.startswith("eyeBlink") else X
+                                   for n, X in r.expressions.items()})
+    q = assess(over)
+    assert q["checks"]["eyes_close_L"] is False and q["values"]["lid_signed_gap_L"] < -0.01
+
+
+def test_a_generic_not_cut_from_the_ict_model_is_not_measured_there(onto_itself):
+    r = onto_itself
+    g = replace(r.generic, metadata={"source": "my own"})
+    q = assess(replace(r, generic=g))
+    assert all(q["checks"][k] is None for k in ("eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet"))
+    assert q["score"] == 1.0  # over the four checks that need no ICT vertices
