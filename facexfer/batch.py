@@ -265,8 +265,6 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
     head: a refusal or an error is the record's status and message)."""
     import resource
 
-    import numpy as np
-
     from .mesh import MeshError
     from .pipeline import transfer
     from .quality import assess
@@ -290,10 +288,7 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
                     unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False))
         timings = {**result.timings, "writing": time.perf_counter() - t0}
         lm = result.landmarks
-        tolerated = []
-        welded = result.target.n_vertices - len(np.unique(result.target.V, axis=0))
-        if welded:
-            tolerated.append(f"{welded} vertices repeat another's position (fitted as one)")
+        tolerated = list(result.tolerated)
         if result.missing_openings:
             tolerated.append(f"closed near {', '.join(result.missing_openings)}")
         rec.update(status="rejected" if rejected else "done",

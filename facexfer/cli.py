@@ -114,6 +114,7 @@ def _transfer(args) -> int:
                                             + (f" (none for {', '.join(manifest['missing'])})" if manifest["missing"] else ""))
     print(f"wrote {len(result.expressions)} expressions{named} for {args.target} "
           f"({result.target.n_vertices} vertices) to {out} in {time.perf_counter() - start:.1f} s"
+          + (f"; tolerated: {'; '.join(result.tolerated)}" if result.tolerated else "")
           + (f"; warning: {lm.reason}" if lm.low_confidence else "")
           + (f"; the target is closed near {', '.join(result.missing_openings)}, where the generic has openings"
              if result.missing_openings else ""))

@@ -13,7 +13,7 @@ import numpy as np
 from ._files import as_path, atomic_path
 from .errors import FacexferError, ModelDataError, ModelFileError
 from .io import MESH_FORMATS, read_mesh
-from .mesh import Mesh
+from .mesh import Mesh, validate_mesh
 
 __all__ = ["GenericModel", "build_generic", "FORMAT_VERSION", "EYE_CORNERS", "landmark_at_vertex",
            "LANDMARK_SNAP", "MIN_LANDMARK_SPREAD"]
@@ -136,6 +136,8 @@ class GenericModel:
     def __post_init__(self):
         if not isinstance(self.neutral, Mesh):
             raise ModelDataError(f"neutral must be a facexfer.Mesh; got {type(self.neutral).__name__}")
+        if self.neutral.tolerant:  # a target may carry degenerate faces; the generic's Laplacian cannot
+            validate_mesh(self.neutral.V, self.neutral.F, source="the generic's neutral")
         n = self.neutral.n_vertices
         self.expressions = _as_expressions(self.expressions, n)
         self.landmark_names = [str(s) for s in self.landmark_names]
@@ -358,6 +360,7 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     neutral_source = str(neutral_path) if neutral_path else "the neutral mesh"
     if neutral_path:
         neutral = read_mesh(neutral_path)
+        validate_mesh(neutral.V, neutral.F, source=neutral_source)  # a generic is clean: no degenerate faces
     elif not isinstance(neutral, Mesh):
         raise ModelDataError(f"neutral must be a facexfer.Mesh or the path of a mesh file; got "
                              f"{type(neutral).__name__}")

@@ -141,7 +141,7 @@ def _bounds(arr: np.ndarray):
 def _check(V, F, targets):
     from .mesh import validate_mesh
 
-    V, F = validate_mesh(V, F, source="glTF mesh")  # uint32 would wrap a negative index into a valid-looking one
+    V, F = validate_mesh(V, F, source="glTF mesh", defects="allow")  # uint32 would wrap a negative index into a valid-looking one
     if not isinstance(targets, dict):
         raise MeshError(f"glTF morph targets must be a dict of name -> (n, 3) displacement; got {type(targets).__name__}")
     for k, D in targets.items():
@@ -466,7 +466,7 @@ def read_gltf_mesh(path):
         offset += n
     if not Vs:
         raise MeshFileError(f"{path}: holds no triangle meshes")
-    V, F = validate_mesh(np.vstack(Vs), np.vstack(Fs), source=str(path))
+    V, F = validate_mesh(np.vstack(Vs), np.vstack(Fs), source=str(path), defects="allow")
     uv, nor, col = np.vstack(uvs), np.vstack(normals), np.vstack(colours)
     known_uv, known_n = ~np.isnan(uv).any(axis=1), ~np.isnan(nor).any(axis=1)
     appearance = Appearance(
@@ -480,7 +480,7 @@ def read_gltf_mesh(path):
     template = GltfTemplate.of(doc, binary, pieces, len(V))
     if template is None:
         appearance = replace(appearance, notes=tuple(_not_carried(doc, path)))
-    return Mesh(V, F, appearance=appearance, template=template)
+    return Mesh(V, F, appearance=appearance, template=template, tolerant=True)
 
 
 def _material(material, name, Material):

@@ -17,6 +17,7 @@ import io
 import os
 import re
 import tempfile
+import warnings
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -209,22 +210,32 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     raw = _read_raw(path)
     data = _decompress(raw, path) if compressed else raw
     said = io.StringIO()
+    other = {}
     try:
         # meshio prints its complaints, and for some malformed PLY and OFF files calls sys.exit
-        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
+        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said), warnings.catch_warnings():
+            # meshio's STL reader guesses binary from a size it computes in 32 bits: an overflow warning on a
+            # large ASCII file, which it then reads (or cannot), and the user needs neither
+            warnings.simplefilter("ignore", RuntimeWarning)
             m = _meshio_read(data, fmt, path, compressed)
     except MeshFileError:
         raise
     except (Exception, SystemExit) as exc:  # meshio's parsers raise many types; all mean "malformed"
         detail = said.getvalue().split("\n")[0].strip() if isinstance(exc, SystemExit) else exc
-        raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
+        # files common exporters write that meshio does not read: a maintained reader of the format reads them
+        m, other = _other_reader(data, fmt) if fmt in ("stl", "ply") else (None, None)
+        if m is None:
+            raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
     blocks = _surface_blocks(m.cells, str(path))
-    V, F = validate_mesh(m.points, fan_triangles(blocks), source=str(path))  # a quad (0,1,2,3): (0,1,2), (0,2,3)
+    # a quad (0,1,2,3): (0,1,2), (0,2,3). Degenerate faces and non-manifold edges are read (scans carry them;
+    # the pipeline fits around them), and refused where a mesh must be clean (a generic's)
+    V, F = validate_mesh(m.points, fan_triangles(blocks), source=str(path), defects="allow")
     # the file's own polygons are kept for writing the results back in them, and an OBJ's text and appearance
     template, appearance = (_obj_extras(data, V, F, path) if fmt == "obj" else
-                            _ply_extras(m, data, V, F, path) if fmt == "ply" else (None, None))
+                            _ply_extras(m, data, V, F, path, other.get("face_uv"), blocks, other.get("notes", []))
+                            if fmt == "ply" else (None, None))
     return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None,
-                appearance=appearance, template=template)
+                appearance=appearance, template=template, tolerant=True)
 
 
 #: An OBJ's lines that say it has more than positions and faces.
@@ -245,15 +256,75 @@ _PLY_UV = (("s", "t"), ("u", "v"), ("texture_u", "texture_v"), ("texture_s", "te
 _PLY_TEXTURE = re.compile(rb"^comment\s+TextureFile\s+(\S.*?)\s*$", re.MULTILINE)
 
 
-def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
+def _other_reader(data: bytes, fmt: str):
+    """(a meshio.Mesh, per-face texture coordinates or None) read by the format's maintained reader where
+    meshio's cannot: numpy-stl for STL (an ASCII STL as trimesh and others write it), plyfile for PLY (faces
+    with more properties than their corners: colours, MeshLab's texture coordinates, a list named
+    ``vertex_index``); (None, None) where that reader cannot either."""
+    import meshio
+
+    try:
+        if fmt == "stl":
+            from stl import mesh as stl_mesh
+
+            body = data[3:] if data.startswith(b"\xef\xbb\xbf") else data
+            facets = stl_mesh.Mesh.from_file("mesh.stl", fh=io.BytesIO(body)).vectors.astype(np.float64)
+            if not len(facets):  # it passes over what it cannot parse: nothing read is not a reading
+                return None, None
+            # the facets' corners merged where they coincide, in the order they first appear: as meshio reads a
+            # binary STL, so an ASCII and a binary STL of the same triangles give one vertex order
+            corners = facets.reshape(-1, 3)
+            _, first, inverse = np.unique(corners, axis=0, return_index=True, return_inverse=True)
+            order = np.argsort(first)
+            rank = np.empty_like(order)
+            rank[order] = np.arange(len(order))
+            return meshio.Mesh(corners[first[order]], [("triangle", rank[inverse.ravel()].reshape(-1, 3))]), {}
+        from plyfile import PlyData
+
+        ply = PlyData.read(io.BytesIO(data))
+        vertex, face = ply["vertex"], ply["face"]
+        points = np.column_stack([vertex[k] for k in ("x", "y", "z")]).astype(np.float64)
+        lists = [p.name for p in face.properties if hasattr(p, "len_dtype")]
+        corners = next((n for n in ("vertex_indices", "vertex_index") if n in lists), lists[0] if lists else None)
+        if corners is None:
+            return None, None
+        polygons = [np.asarray(f, dtype=np.int64) for f in face[corners]]
+        blocks, start = [], 0
+        for i in range(1, len(polygons) + 1):  # runs of faces of one size, in file order
+            if i == len(polygons) or len(polygons[i]) != len(polygons[start]):
+                blocks.append(("triangle" if len(polygons[start]) == 3 else "polygon", np.stack(polygons[start:i])))
+                start = i
+        point_data = {p.name: np.asarray(vertex[p.name]) for p in vertex.properties if p.name not in ("x", "y", "z")}
+        uv = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in face["texcoord"]] \
+            if "texcoord" in lists else None
+        per_face = [p.name for p in face.properties if p.name not in (corners, "texcoord")]
+        notes = [f"its per-face properties ({', '.join(per_face)}) are not carried into the outputs"] if per_face else []
+        return meshio.Mesh(points, blocks, point_data=point_data), {"face_uv": uv, "notes": notes}
+    except ImportError:
+        return None, None
+    except Exception:  # that reader's many kinds of "malformed": the caller says meshio's words
+        return None, None
+
+
+def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_uv=None, blocks=None, notes=()):
     """A PLY's :class:`PlyTemplate` and :class:`~facexfer.appearance.Appearance` (texture coordinates,
-    normals and colours per vertex, a MeshLab ``TextureFile`` comment's image); None where it has none."""
+    normals and colours per vertex, or MeshLab's texture coordinates per face corner ``face_uv``, a
+    ``TextureFile`` comment's image); None where it has none."""
     from .appearance import Appearance, Material
 
     pd = {k: np.asarray(v) for k, v in m.point_data.items() if np.asarray(v).shape[:1] == (len(V),)}
-    if not pd:
+    if not pd and face_uv is None and not notes:
         return None, None
     uv = next((np.column_stack([pd[a], pd[b]]).astype(np.float64) for a, b in _PLY_UV if a in pd and b in pd), None)
+    corner_uv = F.copy() if uv is not None else None
+    if uv is None and face_uv is not None and all(len(t) == len(P) for t, P in
+                                                  zip(face_uv, (p for b in blocks for p in b))):
+        # a texture coordinate per face corner (MeshLab): the corners of each face's fan triangles
+        uv = np.concatenate(face_uv)
+        offsets = np.cumsum([0] + [len(t) for t in face_uv])[:-1]
+        sizes = np.array([len(t) for t in face_uv])
+        fan = [(o, o + i, o + i + 1) for o, k in zip(offsets, sizes) for i in range(1, k - 1)]
+        corner_uv = np.array(fan, dtype=np.int64)
     normals = np.column_stack([pd[k] for k in ("nx", "ny", "nz")]).astype(np.float64) \
         if all(k in pd for k in ("nx", "ny", "nz")) else None
     colors = None
@@ -270,12 +341,12 @@ def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
         materials = (Material(Path(name).stem, (1.0, 1.0, 1.0), image),)
         files = ((image, Path(name)),) if image.is_file() else ()
     appearance = None
-    if uv is not None or normals is not None or colors is not None:
-        appearance = Appearance(uv=uv, corner_uv=F.copy() if uv is not None else None, normals=normals,
+    if uv is not None or normals is not None or colors is not None or notes:
+        appearance = Appearance(uv=uv, corner_uv=corner_uv, normals=normals, notes=tuple(notes),
                                 corner_normal=F.copy() if normals is not None else None, colors=colors,
                                 materials=materials, face_material=np.zeros(len(F), np.int64) if materials else None,
                                 files=files)
-    return PlyTemplate(len(V), pd), appearance
+    return (PlyTemplate(len(V), pd) if pd else None), appearance
 
 
 def _obj_extras(data: bytes, V: np.ndarray, F: np.ndarray, path: Path):

@@ -11,7 +11,7 @@ import numpy as np
 from ._checks import is_count
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh", "weld", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
+__all__ = ["Mesh", "validate_mesh", "weld", "fitting_surface", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
            "surface_noise", "smoothed_vertex_normals", "surface_problem", "main_part", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
@@ -336,7 +336,7 @@ def _check_polygons(polygons, F: np.ndarray, n: int) -> tuple:
     return tuple(blocks)
 
 
-def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def validate_mesh(V, F, source: str | None = None, defects: str = "refuse") -> tuple[np.ndarray, np.ndarray]:
     """Check a triangle mesh and convert it to facexfer's dtypes.
 
     Parameters
@@ -347,6 +347,9 @@ def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarr
         Triangles as vertex indices into ``V``. Converted to int64.
     source : str, optional
         Name of the input (a file path or argument name), prefixed to messages.
+    defects : {"refuse", "allow"}
+        ``allow``: degenerate faces and non-manifold edges pass (what real scans carry: a target read from a
+        file is fitted without them, :func:`fitting_surface`); ``refuse`` (default): they are errors.
 
     Returns
     -------
@@ -373,8 +376,11 @@ def validate_mesh(V, F, source: str | None = None) -> tuple[np.ndarray, np.ndarr
         raise _fail(source, f"V has {int((~finite).sum())} vertices with NaN or inf coordinates; "
                             f"first at vertex {v}: {V[v].tolist()}")
     _check_indices(V, F, source)
-    _check_degenerate(V, F, source)
-    _check_manifold_edges(F, source)
+    if defects == "refuse":
+        _check_degenerate(V, F, source)
+        _check_manifold_edges(F, source)
+    elif defects != "allow":
+        raise ValueError(f"defects must be 'refuse' or 'allow'; got {defects!r}")
     return V, F
 
 
@@ -396,6 +402,9 @@ class Mesh:
     appearance : facexfer.appearance.Appearance, optional
         Texture coordinates, normals, colours and materials (read from the file), written with every
         expression (OBJ, glTF).
+    tolerant : bool
+        Let degenerate faces and non-manifold edges be (a scan as it was read, whose results keep every face
+        of the file); the stages fit its :func:`fitting_surface`. Default False: they are refused.
     template : optional
         The file the mesh was read from, for writing the results back in it: an OBJ's
         (:class:`facexfer.obj.ObjTemplate`: each OBJ output is that file with new ``v`` lines), a PLY's
@@ -414,10 +423,11 @@ class Mesh:
     polygons: tuple | None = field(default=None, repr=False, compare=False)
     appearance: object = field(default=None, repr=False, compare=False)
     template: object = field(default=None, repr=False, compare=False)
+    tolerant: bool = field(default=False, repr=False, compare=False)
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        V, F = validate_mesh(self.V, self.F)
+        V, F = validate_mesh(self.V, self.F, defects="allow" if self.tolerant else "refuse")
         V = V.copy() if V is self.V else V
         F = F.copy() if F is self.F else F
         V.flags.writeable = False
@@ -455,7 +465,7 @@ class Mesh:
         V.flags.writeable = False
         out = object.__new__(Mesh)
         for name, value in (("V", V), ("F", self.F), ("polygons", self.polygons), ("appearance", self.appearance),
-                            ("template", self.template), ("_cache", {})):
+                            ("template", self.template), ("tolerant", self.tolerant), ("_cache", {})):
             object.__setattr__(out, name, value)
         return out
 
@@ -556,10 +566,83 @@ def weld(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None]:
     rank[order] = np.arange(len(order))
     index = rank[inverse.ravel()]
     try:
-        welded = Mesh(V[first[order]], index[mesh.F])
+        welded = Mesh(V[first[order]], index[mesh.F], tolerant=mesh.tolerant)
     except MeshError:  # a face between copies of one vertex, or an edge that would join more than two faces
         return mesh, None
     return welded, index
+
+
+def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
+    """The surface the stages fit for a mesh as a user gave it, and what was tolerated to make it.
+
+    Vertices at one position are merged (:func:`weld`); faces that repeat a vertex or have no area, and
+    faces that repeat an earlier face's corners, are left out; each connected patch is wound one way, the
+    way most of its area is (a few faces wound the other way, as exports and scan repairs leave them);
+    non-manifold edges stay. The mesh itself is not changed: its results are carried back to every vertex
+    it has (``index``), in its order, with all its faces.
+
+    Returns
+    -------
+    surface : Mesh
+        The vertices of the welded mesh with the faces kept (tolerant of non-manifold edges).
+    index : (n,) ndarray of int64 or None
+        Each vertex's vertex in ``surface`` (:func:`weld`); None where nothing was merged.
+    tolerated : list of str
+        Each thing done, said for a user; empty for a clean mesh.
+    """
+    import igl
+
+    welded, index = weld(mesh)
+    tolerated = []
+    if index is not None:
+        tolerated.append(f"{mesh.n_vertices - welded.n_vertices} vertices repeat another's position (split at UV "
+                         f"seams, or an unwelded export): fitted as one, each copy moves with it")
+    V, F = welded.V, welded.F
+    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
+    area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1)
+    zero = ~repeated & (area <= _ZERO_AREA_RTOL * float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2)))
+    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    twice = np.ones(len(F), dtype=bool)
+    twice[first] = False
+    twice &= ~(repeated | zero)
+    keep = ~(repeated | zero | twice)
+    for count, what in ((repeated.sum(), "repeat a vertex"), (zero.sum(), "have no area (collinear corners)"),
+                        (twice.sum(), "repeat another face's corners (a duplicated face)")):
+        if count:
+            tolerated.append(f"{int(count)} faces {what}: left out of the fit, kept in the outputs")
+    if not keep.any():
+        return welded, index, tolerated  # nothing to fit: the stages refuse it with their reason
+    F = np.ascontiguousarray(F[keep])
+    oriented, patch = igl.bfs_orient(F)
+    against = ~_same_winding(oriented, F)
+    if against.any():
+        # bfs_orient winds each patch as its first face is: keep the winding most of each patch's area has
+        a = area[keep]
+        share = np.bincount(patch, weights=a * against, minlength=patch.max() + 1)
+        total = np.bincount(patch, weights=a, minlength=patch.max() + 1)
+        turn = (share > 0.5 * total)[patch]
+        oriented = np.where(turn[:, None], oriented[:, ::-1], oriented)
+        against = ~_same_winding(oriented, F)
+    if against.any():
+        tolerated.append(f"{int(against.sum())} faces are wound against their neighbours: fitted turned, kept "
+                         f"as they are in the outputs")
+        F = np.ascontiguousarray(oriented)
+    counts = edge_counts(F)[1]
+    if (counts > 2).any():
+        tolerated.append(f"{int((counts > 2).sum())} non-manifold edges (shared by more than two faces): fitted "
+                         f"as they are")
+    unused = len(V) - len(np.unique(F))
+    if unused and not keep.all():
+        tolerated.append(f"{unused} vertices are in no face that is fitted: they move with the surface nearest them")
+    if keep.all() and not against.any():
+        return welded, index, tolerated
+    return Mesh(V, F, tolerant=True), index, tolerated
+
+
+def _same_winding(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Per face: triangles A and B (same corners) go round the same way."""
+    return np.all(np.roll(A, 1, axis=1) == B, axis=1) | np.all(np.roll(A, 2, axis=1) == B, axis=1) | \
+        np.all(A == B, axis=1)
 
 
 class _LastMeshMemo:

@@ -21,7 +21,7 @@ from .generic import GenericModel, check_expression_name
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_meshes
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
-from .mesh import NOISY, NOISY_RINGS, Mesh, weld
+from .mesh import NOISY, NOISY_RINGS, Mesh, fitting_surface
 from .progress import as_progress
 from .transfer import DeformationTransfer, generic_anchors, transfer_generic_expressions
 
@@ -60,6 +60,10 @@ class TransferResult:
         unit), as stage 3 gave it and before stage 4 carried it to the target.
     generic : GenericModel
         The generic the result came from.
+    tolerated : list of str
+        What the target carried that the stages fitted around (:func:`facexfer.mesh.fitting_surface`):
+        vertices repeated at seams, faces without area or repeated, faces wound against their neighbours,
+        non-manifold edges; each said for a user. The outputs keep every vertex and face as given.
     """
 
     target: Mesh
@@ -73,6 +77,7 @@ class TransferResult:
     generic_expressions: dict = field(default_factory=dict, repr=False)
     generic: GenericModel | None = field(default=None, repr=False)
     missing_openings: list = field(default_factory=list)
+    tolerated: list = field(default_factory=list)
 
     def save(self, folder: str | os.PathLike, format: str = "obj", progress=False, names: str = "ict",
              unit: str = "auto", sparse: bool = False) -> Path:
@@ -298,16 +303,18 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     prog = as_progress(progress)
     generic = _as_generic(generic)
     source, given = target, _as_mesh(target)
-    target, copies = weld(given)  # the stages fit the surface: a vertex split at a seam is one vertex there
+    # the stages fit the surface the mesh describes: a vertex split at a seam is one vertex there, a face
+    # without area or repeated is left out, a face wound against its neighbours turned (the mesh as given
+    # gets the results, every vertex in its order)
+    target, copies, tolerated = fitting_surface(given)
     problem = target.surface_problem()
     if problem:  # before the stages meet it (their message could not say which file)
         raise MeshError(f"{'target' if isinstance(source, Mesh) else source}: {problem}")
     names = (generic.expression_names if expressions is None else
              [expressions] if isinstance(expressions, str) else _name_list(expressions))
     _check_expression_names(names, generic.expression_names)
-    if copies is not None:  # said, since the fit sees fewer vertices than the file has
-        prog.say(f"{given.n_vertices - target.n_vertices} vertices repeat another's position (split at UV seams, "
-                 f"or an unwelded export): fitted as one, each copy moves with it")
+    for note in tolerated:  # said once each: the fit sees a surface other than the file's faces
+        prog.say(note)
     if target.is_noisy():  # said, since it changes the normals every stage compares with
         prog.say(f"the target is noisy ({target.surface_noise():.3f} of an edge length, above {NOISY}): its "
                  f"normals are averaged over {NOISY_RINGS} rings")
@@ -362,7 +369,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         exprs = {n: given.V + D for n, D in moved_t.items()}
     return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
-                          generic_expressions=displacements, generic=generic, missing_openings=missing)
+                          generic_expressions=displacements, generic=generic, missing_openings=missing,
+                          tolerated=tolerated)
 
 
 def _name_list(expressions) -> list:

@@ -333,3 +333,79 @@ def test_a_ply_scans_colours_and_texture_coordinates_are_kept(tmp_path):
     write_glb(tmp_path / "scan.glb", m.V, m.F, {}, appearance=m.appearance)
     doc = read_glb(tmp_path / "scan.glb")["json"]
     assert "COLOR_0" in doc["meshes"][0]["primitives"][0]["attributes"]
+
+
+# ---- files meshio does not read, read by the format's maintained reader (numpy-stl, plyfile) ----------------
+
+def _ascii_stl(V, F, blank_before_end=True):
+    """An ASCII STL as trimesh writes one: full-precision numbers, a blank line before endsolid."""
+    lines = ["solid mesh"]
+    for a, b, c in F:
+        n = np.cross(V[b] - V[a], V[c] - V[a])
+        n = n / max(np.linalg.norm(n), 1e-300)
+        lines += [f"facet normal {n[0]:.17e} {n[1]:.17e} {n[2]:.17e}", "outer loop",
+                  *(f"vertex {V[i][0]:.17e} {V[i][1]:.17e} {V[i][2]:.17e}" for i in (a, b, c)), "endloop", "endfacet"]
+    return "\n".join(lines) + ("\n\n" if blank_before_end else "\n") + "endsolid mesh\n"
+
+
+@pytest.mark.parametrize("blank", [True, False])
+def test_an_ascii_stl_as_trimesh_writes_it(grid, tmp_path, blank):
+    path = tmp_path / "head.stl"
+    path.write_text(_ascii_stl(grid.V, grid.F, blank))
+    back = read_mesh(path)
+    # every triangle, in the file's order, with its corners where the file puts them (merged where they meet)
+    assert np.allclose(back.V[back.F], grid.V[grid.F], atol=1e-12) and back.n_vertices == grid.n_vertices
+    binary = read_mesh(write_mesh(Mesh(back.V, back.F), tmp_path / "b.stl"))
+    assert np.array_equal(binary.F, back.F)  # as a binary STL of the same triangles reads: one vertex order
+
+
+def _ply(path, V, F, face_fields=(), face_values=None, list_name="vertex_indices", comments=()):
+    from plyfile import PlyData, PlyElement
+
+    vert = np.empty(len(V), dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    vert["x"], vert["y"], vert["z"] = V.T
+    faces = np.empty(len(F), dtype=[(list_name, "i4", (F.shape[1],)), *face_fields])
+    faces[list_name] = F
+    for k, v in (face_values or {}).items():
+        faces[k] = v
+    PlyData([PlyElement.describe(vert, "vertex"), PlyElement.describe(faces, "face")], text=False,
+            comments=list(comments)).write(str(path))
+    return path
+
+
+def test_a_ply_with_face_colours_keeps_its_vertex_order_and_says_what_is_not_carried(grid, tmp_path):
+    path = _ply(tmp_path / "scan.ply", grid.V, grid.F, [("red", "u1"), ("green", "u1"), ("blue", "u1")],
+                {"red": 200, "green": 120, "blue": 90})
+    back = read_mesh(path)
+    assert np.array_equal(back.V, grid.V) and np.array_equal(back.F, grid.F)
+    assert "per-face properties (red, green, blue) are not carried" in back.appearance.notes[0]
+
+
+def test_a_ply_naming_its_face_list_vertex_index_with_quads(tmp_path):
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0.5]], dtype=float)
+    quads = np.array([[0, 1, 2, 3], [1, 4, 5, 2]])
+    back = read_mesh(_ply(tmp_path / "q.ply", V, quads, list_name="vertex_index"))
+    assert np.array_equal(back.V, V) and np.array_equal(back.F, [[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
+    assert back.polygons is not None and np.array_equal(back.polygons[0], quads)  # quads stay quads
+
+
+def test_a_meshlab_textured_ply_keeps_a_texture_coordinate_per_face_corner(grid, tmp_path):
+    from PIL import Image
+
+    Image.new("RGB", (8, 8), (200, 100, 50)).save(tmp_path / "skin.png")
+    tex = np.random.default_rng(0).uniform(0, 1, (grid.n_faces, 6))
+    path = _ply(tmp_path / "textured.ply", grid.V, grid.F, [("texcoord", "f4", (6,))], {"texcoord": tex},
+                comments=["TextureFile skin.png"])
+    back = read_mesh(path)
+    look = back.appearance
+    assert np.array_equal(back.V, grid.V) and np.array_equal(back.F, grid.F)
+    for j in range(3):
+        assert np.allclose(look.uv[look.corner_uv[:, j]], tex[:, 2 * j:2 * j + 2].astype(np.float32))
+    assert look.texture is not None and look.texture.name == "skin.png"
+
+
+def test_an_stl_neither_reader_takes_is_refused_with_meshios_words(tmp_path):
+    path = tmp_path / "bad.stl"
+    path.write_text("solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0\nendloop\nendfacet\nendsolid x\n")
+    with pytest.raises(MeshFileError, match=r"bad\.stl: could not be read as STL"):
+        read_mesh(path)
