@@ -761,11 +761,12 @@ BATCH_RUNS = (("local pool, 1 worker", {"workers": 1}), ("local pool, 2 workers"
 
 
 def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int = BATCH_VERTICES,
-                    sheet: Path | None = None) -> dict:
+                    sheet: Path | None = None, repeats: int = 3) -> dict:
     """Heads per minute of ``facexfer batch`` over ``heads`` individuals (ICT identity modes, re-triangulated
     to ``vertices``, in mm) with each of :data:`BATCH_RUNS`: wall time from the call to the report (worker
-    start-up and the generic's loading included), seconds per head inside a worker, peak memory per
-    worker. ``sheet``: the contact sheet of the first four heads of the 2-worker run is written there."""
+    start-up and the generic's loading included; the median of ``repeats`` runs, the runs taking turns,
+    with the slowest and fastest), seconds per head inside a worker, peak memory per worker. ``sheet``: the
+    contact sheet of the first four heads of the 2-worker run is written there."""
     import statistics
     import tempfile
 
@@ -783,25 +784,35 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
         generic = tmp / "generic.npz"
         precompute(source.generic)
         source.generic.save(generic)
+        walls, last = {label: [] for label, _ in BATCH_RUNS}, {}
+        for k in range(max(1, repeats)):  # the runs take turns, so a slow spell of the machine is shared
+            for label, options in BATCH_RUNS:
+                out = tmp / f"{label.replace(' ', '_').replace(',', '')}_{k}"
+                start = time.perf_counter()
+                try:
+                    report = run_batch(generic, [tmp / "heads"], out, **options)
+                except FacexferError as exc:  # Dask not installed: said in the table
+                    last[label] = {"absent": str(exc)}
+                    continue
+                walls[label].append(time.perf_counter() - start)
+                last[label] = {"report": report, "out": out}
+                log(f"  batch, {label}, run {k + 1}: {report.summary()} in {walls[label][-1]:.1f} s")
         runs = []
         for label, options in BATCH_RUNS:
-            start = time.perf_counter()
-            try:
-                report = run_batch(generic, [tmp / "heads"], tmp / label.replace(" ", "_").replace(",", ""), **options)
-            except FacexferError as exc:  # Dask not installed: said in the table
-                runs.append({"label": label, "absent": str(exc)})
+            if "absent" in last[label]:
+                runs.append({"label": label, "absent": last[label]["absent"]})
                 continue
-            wall = time.perf_counter() - start
-            recs = report.records
+            recs = last[label]["report"].records
             ok = [r for r in recs if r["status"] in ("done", "rejected")]
+            wall = statistics.median(walls[label])
             runs.append({"label": label, "heads": len(recs), "done": len(ok), "wall_seconds": wall,
-                         "heads_per_minute": len(recs) / wall * 60, "seconds_per_head": wall / len(recs),
+                         "wall_seconds_runs": walls[label], "heads_per_minute": len(recs) / wall * 60,
+                         "seconds_per_head": wall / len(recs),
                          "in_worker_seconds_median": statistics.median(r["seconds"] for r in ok) if ok else None,
                          "peak_memory_mb": max(r.get("peak_memory_mb", 0) for r in recs),
                          "workers": len({r.get("worker") for r in recs})})
-            log(f"  batch, {label}: {len(ok)}/{len(recs)} heads in {wall:.1f} s")
             if sheet is not None and options == {"workers": 2}:
-                contact_sheet(tmp / label.replace(" ", "_").replace(",", ""), sheet, size=180, limit=4)
+                contact_sheet(last[label]["out"], sheet, size=180, limit=4)
     one = next((r for r in runs if r["label"] == BATCH_RUNS[0][0] and "absent" not in r), None)
     for r in runs:
         if one and "absent" not in r:
@@ -811,13 +822,16 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
 
 
 def batch_table(b: dict) -> tuple:
+    runs = max((len(r.get("wall_seconds_runs", [])) for r in b["runs"]), default=1)
     return (f"Many heads (facexfer batch: {b['heads']} heads of {b['vertices']} vertices, all {b['expressions']} "
             f"expressions, .glb output; wall time from the call to the report, worker start-up and the generic's "
-            f"loading included)",
-            ["run", "heads done", "wall seconds", "heads per minute", "seconds per head", "rate against 1 worker",
-             "seconds per head in a worker (median)", "peak memory per worker (MB)"],
-            [[r["label"], *([ABSENT] * 7)] if "absent" in r else
-             [r["label"], f"{r['done']}/{r['heads']}", f"{r['wall_seconds']:.1f}", f"{r['heads_per_minute']:.1f}",
+            f"loading included: the median of {runs} runs taking turns, with the fastest and slowest)",
+            ["run", "heads done", "wall seconds", "fastest-slowest", "heads per minute", "seconds per head",
+             "rate against 1 worker", "seconds per head in a worker (median)", "peak memory per worker (MB)"],
+            [[r["label"], *([ABSENT] * 8)] if "absent" in r else
+             [r["label"], f"{r['done']}/{r['heads']}", f"{r['wall_seconds']:.1f}",
+              f"{min(r.get('wall_seconds_runs', [r['wall_seconds']])):.1f}-"
+              f"{max(r.get('wall_seconds_runs', [r['wall_seconds']])):.1f}", f"{r['heads_per_minute']:.1f}",
               f"{r['seconds_per_head']:.2f}", _num(r.get("rate_vs_1_worker"), "{:.2f}"),
               _num(r["in_worker_seconds_median"], "{:.2f}"), f"{r['peak_memory_mb']:.0f}"] for r in b["runs"]])
 

@@ -601,7 +601,10 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
     area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1)
     zero = ~repeated & (area <= _ZERO_AREA_RTOL * float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2)))
-    _, first = np.unique(np.sort(F, axis=1), axis=0, return_index=True)
+    S, n = np.sort(F, axis=1), len(V)
+    # one integer per corner set where it fits in 64 bits (much faster than unique rows)
+    _, first = (np.unique((S[:, 0] * n + S[:, 1]) * n + S[:, 2], return_index=True) if n < 2_000_000 else
+                np.unique(S, axis=0, return_index=True))
     twice = np.ones(len(F), dtype=bool)
     twice[first] = False
     twice &= ~(repeated | zero)
@@ -613,7 +616,11 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     if not keep.any():
         return welded, index, tolerated  # nothing to fit: the stages refuse it with their reason
     F = np.ascontiguousarray(F[keep])
-    oriented, patch = igl.bfs_orient(F)
+    directed = np.concatenate([F[:, 0] * n + F[:, 1], F[:, 1] * n + F[:, 2], F[:, 2] * n + F[:, 0]])
+    if len(np.unique(directed)) == len(directed):  # no edge run twice the same way: wound one way throughout
+        oriented, patch = F, None
+    else:
+        oriented, patch = igl.bfs_orient(F)
     against = ~_same_winding(oriented, F)
     if against.any():
         # bfs_orient winds each patch as its first face is: keep the winding most of each patch's area has
@@ -631,8 +638,8 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     if (counts > 2).any():
         tolerated.append(f"{int((counts > 2).sum())} non-manifold edges (shared by more than two faces): fitted "
                          f"as they are")
-    unused = len(V) - len(np.unique(F))
-    if unused and not keep.all():
+    unused = len(V) - len(np.unique(F)) if not keep.all() else 0
+    if unused:
         tolerated.append(f"{unused} vertices are in no face that is fitted: they move with the surface nearest them")
     if keep.all() and not against.any():
         return welded, index, tolerated

@@ -207,11 +207,12 @@ def test_the_batch_benchmark_runs_every_engine_and_says_the_rates(ict_dir, tmp_p
 
     pytest.importorskip("distributed")
     source = synth.Source.from_ict(ict_dir)
-    b = bench.run_batch_bench(source, log=lambda m: None, heads=2, vertices=3000, sheet=tmp_path / "sheet.png")
+    b = bench.run_batch_bench(source, log=lambda m: None, heads=2, vertices=3000, sheet=tmp_path / "sheet.png",
+                              repeats=1)
     assert [r["label"] for r in b["runs"]] == [label for label, _ in bench.BATCH_RUNS]
     for r in b["runs"]:
         assert r["done"] == 2 and r["heads_per_minute"] == pytest.approx(2 / r["wall_seconds"] * 60)
         assert r["peak_memory_mb"] > 50
     assert b["runs"][0]["rate_vs_1_worker"] == 1.0 and (tmp_path / "sheet.png").is_file()
     title, header, body = bench.batch_table(b)
-    assert len(body) == 3 and body[1][5] == f"{b['runs'][1]['rate_vs_1_worker']:.2f}"
+    assert len(body) == 3 and body[1][6] == f"{b['runs'][1]['rate_vs_1_worker']:.2f}"
