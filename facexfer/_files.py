@@ -220,3 +220,14 @@ def copy_beside(files, folder: Path) -> list[str]:
         except OSError as exc:
             notes.append(f"{rel}: could not be copied beside the outputs ({exc.strerror or exc})")
     return notes
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (hex), read a megabyte at a time."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

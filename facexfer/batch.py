@@ -212,11 +212,9 @@ def _manifest(path: Path) -> list[Head]:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    from ._files import file_sha256
+
+    return file_sha256(path)
 
 
 def _key(head: Head, settings: dict, generic_sha: str) -> str:

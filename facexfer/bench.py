@@ -750,6 +750,8 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
             out.append(writing_table(written))
     if results.get("batch"):
         out.append(batch_table(results["batch"]))
+    if results.get("big_scan"):
+        out.append(big_table(results["big_scan"]))
     return out
 
 
@@ -819,6 +821,35 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
             r["rate_vs_1_worker"] = r["heads_per_minute"] / one["heads_per_minute"]
     return {"heads": heads, "vertices": int(ind.target.n_vertices), "expressions": len(source.generic.expression_names),
             "format": "glb", "runs": runs}
+
+
+def run_big_scan(source, scan: Path, log=print, levels: int = 3) -> dict:
+    """The whole job on a scan of a million faces or more, written as .glb, in a process of its own
+    (:func:`measure_process`): a real head (``scan``) subdivided ``levels`` times (each face into four)."""
+    import igl
+
+    from .io import read_mesh
+    from .mesh import Mesh
+
+    head = read_mesh(scan)
+    V, F = igl.upsample(head.V, head.F, levels)
+    with tempfile.TemporaryDirectory(prefix="facexfer-bench-big-") as tmp:
+        generic = Path(tmp) / "generic.npz"
+        precompute(source.generic)
+        source.generic.save(generic)
+        got = measure_process(generic, Mesh(V, F), Path(tmp))
+    log(f"  big scan: {len(F)} faces in {got['wall_seconds']:.1f} s, {got['peak_rss_mb']:.0f} MB")
+    return {"scan": f"{scan.parent.name}/{scan.name}", "subdivided": levels, "n_vertices": int(len(V)),
+            "n_faces": int(len(F)), **got}
+
+
+def big_table(b: dict) -> tuple:
+    return ("A scan of a million faces (a real head subdivided; facexfer transfer GENERIC.npz SCAN.ply -o OUT "
+            "--format glb, all expressions, in a process of its own)",
+            ["scan", "vertices", "faces", "wall seconds (process start to exit)", "pipeline seconds",
+             "peak memory (RSS, MB)"],
+            [[f"{b['scan']}, subdivided {b['subdivided']} times", str(b["n_vertices"]), str(b["n_faces"]),
+              f"{b['wall_seconds']:.1f}", f"{b['pipeline_seconds']:.1f}", f"{b['peak_rss_mb']:.0f}"]])
 
 
 def batch_table(b: dict) -> tuple:
@@ -1007,6 +1038,9 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--batch", action="store_true",
                         help="only the batch table (heads per minute, 1 and 2 workers and a Dask LocalCluster), "
                              "merged into an existing --json's figures; with --doc, the contact sheet beside it")
+    parser.add_argument("--big", action="store_true",
+                        help="only the million-face scan row (the first real head, subdivided), merged into an "
+                             "existing --json's figures")
     parser.add_argument("--scans", type=Path, default=None,
                         help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
     return parser
@@ -1047,6 +1081,8 @@ def run_cli(args) -> int:
         return _writing_only(args, source)
     if args.batch:
         return _batch_only(args, source)
+    if args.big:
+        return _big_only(args, source)
     loading = measure_loading(args.ict_dir, repeats=1 if args.quick else 3)
     # what `facexfer ict build` and ict.generic() store with the model: no individual pays for it
     _, loading["precompute_seconds"], _ = measure(lambda: precompute(source.generic), memory=False)
@@ -1073,6 +1109,26 @@ def run_cli(args) -> int:
             tmp.write_text(json.dumps(results, indent=1, default=float))
     if args.doc:
         write_doc(results, args.doc)
+    return 0
+
+
+def _big_only(args, source) -> int:
+    """``bench --big``: the million-face row alone; merged into an existing ``--json``'s figures."""
+    from ._files import atomic_path
+
+    scans = find_scans(args.scans)
+    if not scans:
+        raise FacexferError("bench --big needs a real head to subdivide: --scans, or shared/data/scans beside the "
+                            "checkout")
+    b = run_big_scan(source, scans[0], log=lambda m: print(m, file=sys.stderr))
+    print(format_table(*big_table(b)))
+    if args.json:
+        results = json.loads(args.json.read_text()) if args.json.is_file() else {}
+        results["big_scan"] = b
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps(results, indent=1, default=float))
+        if args.doc:
+            write_doc(results, args.doc)
     return 0
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import json
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -45,10 +46,15 @@ def _pad(b: bytes, fill: bytes = b"\x00") -> bytes:
 
 def _pack_glb(doc: dict, binary: bytes) -> bytes:
     """A glTF binary container: the 12-byte header, the JSON chunk, the BIN chunk."""
+    return _container_head(doc, len(binary)) + binary
+
+
+def _container_head(doc: dict, length: int) -> bytes:
+    """A glTF binary container up to its BIN chunk's bytes (of ``length``): the header, the JSON chunk, the
+    BIN chunk's own header."""
     js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
-    total = 12 + 8 + len(js) + 8 + len(binary)
-    return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
-            + struct.pack("<II", len(binary), 0x004E4942) + binary)
+    return (struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + length) + struct.pack("<II", len(js), 0x4E4F534A)
+            + js + struct.pack("<II", length, 0x004E4942))
 
 
 def _unpack_glb(data: bytes) -> tuple[dict, bytes | None, int]:
@@ -95,18 +101,23 @@ def _unit(X: np.ndarray) -> np.ndarray:
 class _Buffer:
     """The binary chunk and the bufferViews and accessors that point into it."""
 
-    def __init__(self, views=None, accessors=None, offset: int = 0):
+    def __init__(self, views=None, accessors=None, offset: int = 0, sink=None):
         """A new buffer, or one that goes on after ``offset`` bytes of a document's own (its ``views`` and
-        ``accessors`` lists are appended to)."""
-        self.blobs, self.offset = [], offset
+        ``accessors`` lists are appended to); ``sink``: a binary file the bytes are written to as they come
+        (``blobs`` then stays empty), for files larger than memory should hold twice."""
+        self.blobs, self.offset, self.sink = [], offset, sink
         self.views = [] if views is None else views
         self.accessors = [] if accessors is None else accessors
 
     def view(self, raw: bytes, target=None) -> int:
         self.views.append({"buffer": 0, "byteOffset": self.offset, "byteLength": len(raw),
                            **({"target": target} if target else {})})
-        self.blobs.append(_pad(raw))
-        self.offset += len(self.blobs[-1])
+        padded = _pad(raw)
+        if self.sink is None:
+            self.blobs.append(padded)
+        else:
+            self.sink.write(padded)
+        self.offset += len(padded)
         return len(self.views) - 1
 
     def accessor(self, arr: np.ndarray, type_: str, target=None, minmax=False) -> int:
@@ -142,7 +153,7 @@ def _check(V, F, targets):
     from .mesh import validate_mesh
 
     V, F = validate_mesh(V, F, source="glTF mesh", defects="allow")  # uint32 would wrap a negative index into a valid-looking one
-    if not isinstance(targets, dict):
+    if not isinstance(targets, Mapping):
         raise MeshError(f"glTF morph targets must be a dict of name -> (n, 3) displacement; got {type(targets).__name__}")
     for k, D in targets.items():
         D = np.asarray(D)
@@ -221,7 +232,7 @@ def _image(material):
 
 def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scale: float = 1.0,
               sparse: float | None = None, extras: dict | None = None, notes: list | None = None) -> bytes:
-    """The .glb file contents.
+    """The .glb file contents (:func:`write_glb` writes them without holding them in memory).
 
     Parameters
     ----------
@@ -245,6 +256,13 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
     notes : list, optional
         Appended with what could not be carried (a texture that cannot be embedded).
     """
+    doc, buf = _glb_document(V, F, targets, name, appearance, scale, sparse, extras, notes)
+    return _pack_glb(doc, b"".join(buf.blobs))
+
+
+def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sparse=None, extras=None, notes=None,
+                  sink=None):
+    """The glTF document of :func:`glb_bytes` and its buffer (its bytes in ``blobs``, or written to ``sink``)."""
     V, F = _check(V, F, targets)
     notes = [] if notes is None else notes
     corners = _corners(F, appearance)
@@ -259,7 +277,7 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
         own = n_rows >= 0
         normals[own] = appearance.normals[n_rows[own]]
     normals = _unit(normals)
-    buf = _Buffer()
+    buf = _Buffer(sink=sink)
     attributes = {"POSITION": buf.accessor((V[src] * scale).astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
                   "NORMAL": buf.accessor(normals.astype(np.float32), "VEC3", _ARRAY_BUFFER)}
     if uv_rows is not None and (uv_rows >= 0).any():
@@ -321,15 +339,24 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
     if images:
         doc.update(images=images, textures=textures, samplers=[{"magFilter": 9729, "minFilter": 9987,
                                                                    "wrapS": 10497, "wrapT": 10497}])
-    return _pack_glb(doc, b"".join(buf.blobs))
+    return doc, buf
 
 
 def write_glb(path, V, F, targets: dict, name: str = "facexfer", **options):
-    """Write :func:`glb_bytes` (``options`` as there) to ``path`` atomically."""
+    """Write :func:`glb_bytes` (``options`` as there) to ``path`` atomically. The binary chunk goes to a
+    temporary file beside it as it is made, then after the JSON it describes: a large mesh's targets are
+    not held in memory (nor copied into one bytes object)."""
+    import shutil
+    import tempfile
+
     from ._files import atomic_path
 
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(glb_bytes(V, F, targets, name, **options))
+    with atomic_path(path) as tmp, tempfile.TemporaryFile(dir=tmp.parent) as sink:
+        doc, _ = _glb_document(V, F, targets, name, sink=sink, **options)
+        with open(tmp, "wb") as f:
+            f.write(_container_head(doc, sink.tell()))
+            sink.seek(0)
+            shutil.copyfileobj(sink, f, 1 << 24)
     return path
 
 

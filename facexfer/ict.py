@@ -229,11 +229,9 @@ def _manifest(identities: bool) -> dict[str, tuple[int, str]]:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    from ._files import file_sha256
+
+    return file_sha256(path)
 
 
 def _download(url: str, part: Path, size: int, timeout: float) -> None:

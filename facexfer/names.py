@@ -10,7 +10,9 @@ displacements, and the halves are kept under the generic's names (they are not A
 
 from __future__ import annotations
 
-__all__ = ["ARKIT", "SCHEMES", "rename", "arkit_name"]
+from collections.abc import Mapping
+
+__all__ = ["ARKIT", "SCHEMES", "rename", "arkit_name", "Shapes"]
 
 #: Apple's 52 ARKit blend shape locations, in the order Apple lists them.
 ARKIT = (
@@ -42,7 +44,25 @@ def _spelled(arkit: str, scheme: str) -> str:
     return arkit[0].upper() + arkit[1:] if scheme == "livelink" else arkit
 
 
-def rename(displacements: dict, scheme: str = "ict", generic_names=None) -> tuple[dict, dict]:
+class Shapes(Mapping):
+    """Written name -> displacement, each made when it is asked for from the generic's shapes it is made of
+    (one, or the halves summed): a result of many expressions on a large mesh is not held twice."""
+
+    def __init__(self, source, names: dict):
+        self.source, self.names = source, names
+
+    def __getitem__(self, key):
+        parts = self.names[key]
+        return self.source[parts[0]] if len(parts) == 1 else sum(self.source[p] for p in parts)
+
+    def __iter__(self):
+        return iter(self.names)
+
+    def __len__(self):
+        return len(self.names)
+
+
+def rename(displacements, scheme: str = "ict", generic_names=None, lazy: bool = False) -> tuple[dict, dict]:
     """The shapes under ``scheme``'s names, and a manifest of what was done.
 
     Parameters
@@ -55,6 +75,8 @@ def rename(displacements: dict, scheme: str = "ict", generic_names=None) -> tupl
     generic_names : list of str, optional
         All the generic's shapes, when ``displacements`` holds some of them: ``missing`` then names what the
         generic cannot make, not what was not asked for (default: the keys of ``displacements``).
+    lazy : bool
+        Return the shapes as :class:`Shapes`, each made from ``displacements`` (any mapping) when asked for.
 
     Returns
     -------
@@ -70,8 +92,9 @@ def rename(displacements: dict, scheme: str = "ict", generic_names=None) -> tupl
     if scheme not in SCHEMES:
         raise FacexferError(f"unknown expression naming {scheme!r}; expected one of {', '.join(SCHEMES)}")
     if scheme == "ict":
-        return dict(displacements), {"scheme": "ict", "names": {k: [k] for k in displacements}, "not_arkit": [],
-                                     "missing": []}
+        plan = {k: [k] for k in displacements}
+        shapes = Shapes(displacements, plan) if lazy else dict(displacements)
+        return shapes, {"scheme": "ict", "names": plan, "not_arkit": [], "missing": []}
     import numpy as np
 
     sources = _sources(list(displacements))  # a second shape of one ARKit name is not used for it
@@ -81,16 +104,18 @@ def rename(displacements: dict, scheme: str = "ict", generic_names=None) -> tupl
         if a in sources:
             written = _spelled(a, scheme)
             parts = sources[a]
-            shapes[written] = displacements[parts[0]] if len(parts) == 1 else np.sum([displacements[p] for p in parts],
-                                                                                     axis=0)
+            if not lazy:
+                shapes[written] = (displacements[parts[0]] if len(parts) == 1 else
+                                   np.sum([displacements[p] for p in parts], axis=0))
             names[written] = list(parts)
     not_arkit = [n for n in displacements if n not in used]
     for n in not_arkit:
-        written = n if n not in shapes else f"{n}_generic"  # a second shape of an ARKit name: not hidden by it
-        shapes[written] = displacements[n]
+        written = n if n not in names else f"{n}_generic"  # a second shape of an ARKit name: not hidden by it
+        if not lazy:
+            shapes[written] = displacements[n]
         names[written] = [n]
     makeable = set(sources) if generic_names is None else set(_sources(list(generic_names)))
-    return shapes, {"scheme": scheme, "names": names, "not_arkit": not_arkit,
+    return (Shapes(displacements, names) if lazy else shapes), {"scheme": scheme, "names": names, "not_arkit": not_arkit,
                     "missing": [_spelled(a, scheme) for a in ARKIT if a not in makeable]}
 
 

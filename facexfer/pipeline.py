@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import json
 import os
 from dataclasses import dataclass, field, replace
@@ -29,6 +31,9 @@ __all__ = ["transfer", "TransferResult", "precompute"]
 
 #: Displacements are kept in full within FALLOFF[0] w_eye of the fitted generic and fade out by FALLOFF[1].
 FALLOFF = (0.1, 0.5)
+#: Expressions carried to the target this many at a time (one sparse product each): the target's displacements
+#: of all 53 are not held beside its expressions (820 MB each on a 1M-face scan).
+INTERPOLATE_AT_ONCE = 8
 
 
 @dataclass
@@ -124,8 +129,9 @@ class TransferResult:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                                 f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
         V = self.target.V
-        shapes, manifest = rename({n: X - V for n, X in self.expressions.items()}, names,
-                                  self.generic.expression_names if self.generic is not None else None)
+        # each displacement made when it is written, not all at once: a large scan's 53 are gigabytes
+        shapes, manifest = rename(_Differences(self.expressions, V), names,
+                                  self.generic.expression_names if self.generic is not None else None, lazy=True)
         for name in shapes:  # each becomes a file name in the folder
             check_expression_name(name)
         unit_name, scale, unit_said = resolve_unit(unit, self.fit.w_eye)
@@ -192,6 +198,8 @@ class TransferResult:
         return copy_beside(look.files, folder) if look.files and fmt in ("obj", "ply") else []
 
     def _save_arrays(self, path: Path) -> None:
+        import zipfile
+
         g = self.generic
         flat = patches(g)
         np.savez(path, target_V=self.target.V, target_F=self.target.F,
@@ -205,7 +213,30 @@ class TransferResult:
                  corr_covered=self.correspondence.covered,
                  landmarks=self.landmarks.positions, landmarks_first_pass=self.landmarks_first_pass.positions,
                  expression_names=np.array(list(self.expressions), dtype=np.str_),
-                 expressions=np.stack(list(self.expressions.values())) if self.expressions else np.zeros((0, 0, 3)))
+                 **({} if self.expressions else {"expressions": np.zeros((0, 0, 3))}))
+        if self.expressions:  # (E, n, 3) written an expression at a time, not stacked in memory first
+            shape = (len(self.expressions), *self.target.V.shape)
+            with zipfile.ZipFile(path, "a") as zf, zf.open("expressions.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype("<f8").str, "fortran_order": False,
+                                                          "shape": shape})
+                for X in self.expressions.values():
+                    fh.write(np.ascontiguousarray(X, dtype="<f8").tobytes())
+
+
+class _Differences(Mapping):
+    """Expression name -> its displacement from ``V``, made when asked for."""
+
+    def __init__(self, expressions: dict, V: np.ndarray):
+        self.expressions, self.V = expressions, V
+
+    def __getitem__(self, name):
+        return self.expressions[name] - self.V
+
+    def __iter__(self):
+        return iter(self.expressions)
+
+    def __len__(self):
+        return len(self.expressions)
 
 
 #: ``save(sparse=True)``: displacements below this (in w_eye: 0.03 mm on an adult's head, finer than scanners
@@ -362,11 +393,13 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     with prog.stage("interpolation"):
         corr = correspond(fitted.mesh, target, fitted.w_eye)
         weights = coverage_weights(corr.distance, FALLOFF[0] * fitted.w_eye, FALLOFF[1] * fitted.w_eye)
-        moved_t = interpolate_displacements(displacements, generic.neutral.F, corr, weights)
-        if copies is not None:  # back to every vertex of the mesh as given
-            moved_t = {n: D[copies] for n, D in moved_t.items()}
+        exprs = {}
+        for i in range(0, len(names), INTERPOLATE_AT_ONCE):  # a large scan's displacements not held twice
+            part = {n: displacements[n] for n in names[i:i + INTERPOLATE_AT_ONCE]}
+            for n, D in interpolate_displacements(part, generic.neutral.F, corr, weights).items():
+                exprs[n] = given.V + (D[copies] if copies is not None else D)  # to every vertex as given
+        if copies is not None:
             corr = Correspondence(corr.faces[copies], corr.bary[copies], corr.covered[copies], corr.distance[copies])
-        exprs = {n: given.V + D for n, D in moved_t.items()}
     return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing,

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+import facexfer
 from facexfer import bench, metrics
 from facexfer.cli import main
 
@@ -216,3 +217,14 @@ def test_the_batch_benchmark_runs_every_engine_and_says_the_rates(ict_dir, tmp_p
     assert b["runs"][0]["rate_vs_1_worker"] == 1.0 and (tmp_path / "sheet.png").is_file()
     title, header, body = bench.batch_table(b)
     assert len(body) == 3 and body[1][6] == f"{b['runs'][1]['rate_vs_1_worker']:.2f}"
+
+
+def test_the_big_scan_row_runs_the_job_in_a_process_of_its_own(ict_dir, scans_dir):
+    from facexfer import synth
+
+    scan = sorted((scans_dir / "niosh").glob("*.stl"))[0]
+    b = bench.run_big_scan(synth.Source.from_ict(ict_dir), scan, log=lambda m: None, levels=1)
+    faces = facexfer.read_mesh(scan).n_faces
+    assert b["n_faces"] == 4 * faces and b["wall_seconds"] > b["pipeline_seconds"] > 0 and b["peak_rss_mb"] > 100
+    title, header, body = bench.big_table(b)
+    assert body[0][2] == str(4 * faces) and title.startswith("A scan of a million faces")
