@@ -27,8 +27,8 @@ from .capture import Capture, read_capture
 from .errors import FacexferError
 from .names import ARKIT, arkit_name
 
-__all__ = ["animate", "Animation", "read_animation", "drivers", "PIVOT", "head_rotations", "Playback", "pivot_of",
-           "frame_weights"]
+__all__ = ["animate", "Animation", "read_animation", "drivers", "PIVOT", "head_rotations", "head_axes", "Playback",
+           "pivot_of", "frame_weights"]
 
 #: The head turns about a point this far from the landmarks' centre, in w_eye: behind (along the view) and
 #: below (along up); on an adult (w_eye 29 mm) 87 mm behind and 58 mm below, near the top of the neck.
@@ -177,12 +177,18 @@ def _source(result):
                             f"with `facexfer transfer`") from None
 
 
+def head_axes(view, up) -> np.ndarray:
+    """The generic's axes (x the face's left, y up, z forward) in a result's frame, (3, 3) by column, from
+    its view and up directions (as ``landmarks.json`` holds them)."""
+    view, up = np.asarray(view, dtype=float), np.asarray(up, dtype=float)
+    left = np.cross(up, view)
+    return np.column_stack([left / np.linalg.norm(left), up / np.linalg.norm(up), view / np.linalg.norm(view)])
+
+
 def _frame_of(info: dict) -> tuple[np.ndarray, np.ndarray, float]:
     """The result's head frame: R (generic axes into the result's), the landmarks' centre, w_eye."""
-    view, up = np.asarray(info["view"], dtype=float), np.asarray(info["up"], dtype=float)
-    left = np.cross(up, view)
-    R = np.column_stack([left / np.linalg.norm(left), up / np.linalg.norm(up), view / np.linalg.norm(view)])
-    return R, np.asarray(info["landmarks"]["positions"], dtype=float).mean(axis=0), float(info["w_eye"])
+    return (head_axes(info["view"], info["up"]), np.asarray(info["landmarks"]["positions"], dtype=float).mean(axis=0),
+            float(info["w_eye"]))
 
 
 def animate(result, capture, path, neutral_frame: int | None = None, smooth: int | None = None,
@@ -249,14 +255,12 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
         default = np.zeros(count)
         default[:len(mesh.get("weights", []))] = mesh.get("weights", [])[:count]
         W = np.tile(default, (k, 1))  # a target nothing drives keeps the mesh's own weight (0 in facexfer's)
-        by = drivers(names)
-        for j, n in enumerate(names[:count]):  # by position: a file may name two targets alike
-            a = by[n]
-            if a is not None and a in cap.names:
-                w = cap.weight(a)
-                clamped[a] = int(np.count_nonzero((w < 0) | (w > 1)))
-                W[:, j] = np.clip(w, 0.0, 1.0)
-                driven[n] = a
+        named = names[:count]
+        W[:, :len(named)], got = frame_weights(cap, named, rest=default[:len(named)])
+        driven.update(got)
+        for a in set(got.values()):
+            w = cap.weight(a)
+            clamped[a] = int(np.count_nonzero((w < 0) | (w > 1)))
         shapes += names
         samplers.append({"input": times, "output": buf.accessor(W.astype(np.float32).reshape(-1, 1), "SCALAR"),
                          "interpolation": "LINEAR"})
@@ -378,10 +382,11 @@ def _read_animation(data: bytes, path, index: int) -> dict:
     return out
 
 
-def frame_weights(capture: Capture, names) -> tuple[np.ndarray, dict]:
-    """(k, len(names)) clamped weights of a result's shapes ``names`` per frame of ``capture``, and which
-    capture shape drives each (for the viewer and renders, which mix the expressions themselves)."""
-    W = np.zeros((len(capture.times), len(names)))
+def frame_weights(capture: Capture, names, rest=None) -> tuple[np.ndarray, dict]:
+    """(k, len(names)) clamped weights of a result's shapes ``names`` per frame of ``capture`` (by position: a
+    file may name two targets alike), ``rest`` (default 0) where nothing drives one, and which capture shape
+    drives each."""
+    W = np.tile(np.zeros(len(names)) if rest is None else np.asarray(rest, dtype=float), (len(capture.times), 1))
     driven, by = {}, drivers(names)
     for j, n in enumerate(names):
         a = by[n]

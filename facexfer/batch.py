@@ -211,17 +211,13 @@ def _manifest(path: Path) -> list[Head]:
     return heads
 
 
-def _sha256(path: Path) -> str:
-    from ._files import file_sha256
-
-    return file_sha256(path)
-
-
 def _key(head: Head, settings: dict, generic_sha: str) -> str:
     """What decides a head's result: its bytes, its options, the batch's, the generic, facexfer's version."""
     from . import __version__
 
-    facts = {"input": _sha256(head.path), "expressions": head.expressions, "landmarks": head.landmarks,
+    from ._files import file_sha256
+
+    facts = {"input": file_sha256(head.path), "expressions": head.expressions, "landmarks": head.landmarks,
              "settings": settings, "generic": generic_sha, "facexfer": __version__}
     return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -596,7 +592,9 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
             raise FacexferError(f"-o {out}: holds the input {h.path}; give a folder apart from the inputs")
     settings = {"format": format, "names": names, "unit": unit, "sparse": bool(sparse), "expressions": expressions,
                 "min_quality": min_quality}
-    generic_sha = _sha256(Path(generic_path))
+    from ._files import file_sha256
+
+    generic_sha = file_sha256(generic_path)
     (out / STATE / "heads").mkdir(parents=True, exist_ok=True)
     _clean_in_flight(out, [h.name for h in heads])  # what an earlier, stopped run left
     records, tasks = {}, []
@@ -742,7 +740,7 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
 
     from ._files import as_path, atomic_path
     from .render import init_headless
-    from .viewer import _SKIN, _look, load
+    from .viewer import _SKIN, _front_picture, load
 
     try:
         from PIL import Image, ImageDraw
@@ -769,10 +767,7 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
                 for col, name in enumerate(SHEET_EXPRESSIONS):
                     w = np.array([1.0 if n == name else 0.0 for n in rv.names])
                     mesh.update_vertex_positions(rv.mix(w)[0])
-                    _look(ps, rv, rv.landmarks.mean(axis=0))
-                    rgb = np.asarray(ps.screenshot_to_buffer(False))[..., :3]
-                    cell = Image.fromarray(np.ascontiguousarray(rgb)).resize((size, size), Image.LANCZOS)
-                    sheet.paste(cell, (col * size, y))
+                    sheet.paste(_front_picture(ps, rv, size), (col * size, y))
                     draw.text((col * size + 4, y + 4), name if name in rv.names or name == "neutral" else
                               f"{name}: none", fill="black")
                 text = f"{rec['name']}: {status}" + (f", quality {rec['quality']:.2f}" if rec.get("quality") is not None

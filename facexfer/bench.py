@@ -36,7 +36,7 @@ from .pipeline import precompute, transfer
 from .transfer import DeformationTransfer, generic_anchors, generic_contacts
 
 ABSENT = "absent"
-NARROW_FACE = np.arange(6706)  # ICT narrow face area: the part that carries the expressions
+NARROW_FACE = np.arange(metrics.NARROW_FACE_VERTICES)  # ICT narrow face area: the part that carries the expressions
 WITHIN = 0.08                  # the paper's landmark bar: 8% of w_eye
 PAPER = {"seconds": "120-180 s per individual (2.2 GHz Core 2 Duo, ~3.8k vertices)",
          "landmarks": "most landmark errors below 8% of w_eye"}
@@ -1114,58 +1114,53 @@ def run_cli(args) -> int:
 
 def _big_only(args, source) -> int:
     """``bench --big``: the million-face row alone; merged into an existing ``--json``'s figures."""
-    from ._files import atomic_path
-
     scans = find_scans(args.scans)
     if not scans:
         raise FacexferError("bench --big needs a real head to subdivide: --scans, or shared/data/scans beside the "
                             "checkout")
     b = run_big_scan(source, scans[0], log=lambda m: print(m, file=sys.stderr))
     print(format_table(*big_table(b)))
-    if args.json:
-        results = json.loads(args.json.read_text()) if args.json.is_file() else {}
-        results["big_scan"] = b
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(results, indent=1, default=float))
-        if args.doc:
-            write_doc(results, args.doc)
+    _merge_figures(args, lambda results: results.update(big_scan=b))
     return 0
+
+
+def _merge_figures(args, update) -> None:
+    """A partial run's figures merged into an existing ``--json`` (``update(results)`` puts them in) and its
+    page rewritten with ``--doc``; nothing without ``--json``."""
+    from ._files import atomic_path
+
+    if not args.json:
+        return
+    results = json.loads(args.json.read_text()) if args.json.is_file() else {}
+    update(results)
+    with atomic_path(args.json) as tmp:
+        tmp.write_text(json.dumps(results, indent=1, default=float))
+    if args.doc:
+        write_doc(results, args.doc)
 
 
 def _batch_only(args, source) -> int:
     """``bench --batch``: the batch table alone; merged into an existing ``--json``'s figures."""
-    from ._files import atomic_path
-
     sheet = args.doc.with_name(args.doc.stem + "_contact_sheet.png") if args.doc else None
     b = run_batch_bench(source, log=lambda m: print(m, file=sys.stderr), sheet=sheet)
     print(format_table(*batch_table(b)))
-    if args.json:
-        results = json.loads(args.json.read_text()) if args.json.is_file() else {}
-        results["batch"] = b
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(results, indent=1, default=float))
-        if args.doc:
-            write_doc(results, args.doc)
+    _merge_figures(args, lambda results: results.update(batch=b))
     return 0
 
 
 def _writing_only(args, source) -> int:
     """``bench --writing``: the writing table alone; merged into the scaling entries of an existing ``--json``."""
-    from ._files import atomic_path
-
     entries = run_writing(source, log=lambda m: print(m, file=sys.stderr))
     print(format_table(*writing_table(entries)))
-    if args.json:
-        results = json.loads(args.json.read_text()) if args.json.is_file() else {"scaling": []}
+
+    def update(results):
         by_name = {s["name"]: s for s in results.get("scaling", [])}
         for e in entries:
             by_name.setdefault(e["name"], {"name": e["name"], "n_vertices": e["n_vertices"], "seconds": {},
                                            "memory_mb": {}})["writing"] = e["writing"]
         results["scaling"] = list(by_name.values())
-        with atomic_path(args.json) as tmp:
-            tmp.write_text(json.dumps(results, indent=1, default=float))
-        if args.doc:
-            write_doc(results, args.doc)
+
+    _merge_figures(args, update)
     return 0
 
 

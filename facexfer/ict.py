@@ -24,6 +24,7 @@ import numpy as np
 
 from . import _ict_manifest
 from ._files import beside_checkout
+from ._files import file_sha256 as _sha256
 from .errors import DownloadError, MeshFileError, ModelDataError
 from .generic import GenericModel, landmark_at_vertex
 from .io import read_mesh
@@ -226,12 +227,6 @@ def default_cache_dir() -> Path:
 def _manifest(identities: bool) -> dict[str, tuple[int, str]]:
     return {path: entry for path, entry in _ict_manifest.FILES.items()
             if identities or not Path(path).name.startswith("identity")}
-
-
-def _sha256(path: Path) -> str:
-    from ._files import file_sha256
-
-    return file_sha256(path)
 
 
 def _download(url: str, part: Path, size: int, timeout: float) -> None:

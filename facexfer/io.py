@@ -273,12 +273,10 @@ def _other_reader(data: bytes, fmt: str):
                 return None, None
             # the facets' corners merged where they coincide, in the order they first appear: as meshio reads a
             # binary STL, so an ASCII and a binary STL of the same triangles give one vertex order
-            corners = facets.reshape(-1, 3)
-            _, first, inverse = np.unique(corners, axis=0, return_index=True, return_inverse=True)
-            order = np.argsort(first)
-            rank = np.empty_like(order)
-            rank[order] = np.arange(len(order))
-            return meshio.Mesh(corners[first[order]], [("triangle", rank[inverse.ravel()].reshape(-1, 3))]), {}
+            from .mesh import merge_identical
+
+            points, index = merge_identical(facets.reshape(-1, 3))
+            return meshio.Mesh(points, [("triangle", index.reshape(-1, 3))]), {}
         from plyfile import PlyData
 
         ply = PlyData.read(io.BytesIO(data))

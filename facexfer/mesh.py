@@ -11,7 +11,7 @@ import numpy as np
 from ._checks import is_count
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh", "weld", "fitting_surface", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
+__all__ = ["Mesh", "validate_mesh", "weld", "merge_identical", "fitting_surface", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
            "surface_noise", "smoothed_vertex_normals", "surface_problem", "main_part", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
@@ -78,17 +78,20 @@ def _check_indices(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
                             f"(indices must be in 0..{len(V) - 1}); first at face {f}: {F[f].tolist()}")
 
 
-def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
+def _degenerate(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (m,) of the faces that repeat a vertex, and of those with zero area (to :data:`_ZERO_AREA_RTOL`
+    of the bounding box's squared diagonal)."""
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
+    double_area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    return repeated, double_area <= _ZERO_AREA_RTOL * float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
+
+
+def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
+    repeated, zero = _degenerate(V, F)
     if repeated.any():
         f = int(np.argmax(repeated))
         raise _fail(source, f"{int(repeated.sum())} degenerate faces repeat a vertex; "
                             f"first at face {f}: {F[f].tolist()}")
-    e1 = V[F[:, 1]] - V[F[:, 0]]
-    e2 = V[F[:, 2]] - V[F[:, 0]]
-    double_area = np.linalg.norm(np.cross(e1, e2), axis=1)
-    diag2 = float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
-    zero = double_area <= _ZERO_AREA_RTOL * diag2
     if zero.any():
         f = int(np.argmax(zero))
         raise _fail(source, f"{int(zero.sum())} degenerate faces have zero area (collinear or coincident "
@@ -540,6 +543,16 @@ class Mesh:
         return float(np.linalg.norm(self.V.max(axis=0) - self.V.min(axis=0)))
 
 
+def merge_identical(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) at bit-identical positions merged: (the distinct points, in the order of their first
+    copy; each point's row in them)."""
+    _, first, inverse = np.unique(P, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return P[first[order]], rank[inverse.ravel()]
+
+
 def weld(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None]:
     """The surface a mesh describes, its vertices at one position merged, for the stages to fit.
 
@@ -557,16 +570,11 @@ def weld(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None]:
     index : (n,) ndarray of int64 or None
         Each vertex's vertex in ``welded``; None where nothing was merged.
     """
-    V = mesh.V
-    _, first, inverse = np.unique(V, axis=0, return_index=True, return_inverse=True)
-    if len(first) == len(V):
+    points, index = merge_identical(mesh.V)
+    if len(points) == mesh.n_vertices:
         return mesh, None
-    order = np.argsort(first)  # the merged vertices in the order of their first copy
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    index = rank[inverse.ravel()]
     try:
-        welded = Mesh(V[first[order]], index[mesh.F], tolerant=mesh.tolerant)
+        welded = Mesh(points, index[mesh.F], tolerant=mesh.tolerant)
     except MeshError:  # a face between copies of one vertex, or an edge that would join more than two faces
         return mesh, None
     return welded, index
@@ -598,9 +606,8 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
         tolerated.append(f"{mesh.n_vertices - welded.n_vertices} vertices repeat another's position (split at UV "
                          f"seams, or an unwelded export): fitted as one, each copy moves with it")
     V, F = welded.V, welded.F
-    repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1)
-    zero = ~repeated & (area <= _ZERO_AREA_RTOL * float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2)))
+    repeated, zero = _degenerate(V, F)
+    zero &= ~repeated
     S, n = np.sort(F, axis=1), len(V)
     # one integer per corner set where it fits in 64 bits (much faster than unique rows)
     _, first = (np.unique((S[:, 0] * n + S[:, 1]) * n + S[:, 2], return_index=True) if n < 2_000_000 else
@@ -624,7 +631,7 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     against = ~_same_winding(oriented, F)
     if against.any():
         # bfs_orient winds each patch as its first face is: keep the winding most of each patch's area has
-        a = area[keep]
+        a = np.linalg.norm(face_normals(V, F, normalize=False), axis=1)
         share = np.bincount(patch, weights=a * against, minlength=patch.max() + 1)
         total = np.bincount(patch, weights=a, minlength=patch.max() + 1)
         turn = (share > 0.5 * total)[patch]

@@ -11,6 +11,9 @@ __all__ = ["landmark_errors", "correspondence_errors", "summary", "fit_residual"
            "flipped_triangles", "degenerate_triangles", "gap", "functional_checks", "FUNCTIONAL_CHECKS",
            "smoothness_energies"]
 
+#: The ICT model's vertices below this index make its narrow face area, the part that carries the expressions.
+NARROW_FACE_VERTICES = 6706
+
 #: Functional checks on ICT expressions: name -> (expression, ICT vertex a, ICT vertex b, kind).
 #: "ratio": gap in the expression over gap in the neutral; "opening": change of the distance, in w_eye;
 #: "distance": the distance in the expression, in w_eye.

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES
+
 __all__ = ["assess", "FIT_RESIDUAL", "COVERED", "LID_SLACK", "LID_THROUGH", "JAW_TOLERANCE", "ON_SURFACE"]
 
 FIT_RESIDUAL = 0.05
@@ -33,9 +35,9 @@ LID_SLACK = 0.02
 LID_THROUGH = 0.01
 JAW_TOLERANCE = 0.15
 ON_SURFACE = 0.05
-_LIDS = {"L": (4161, 3768), "R": (1961, 1554)}
-_LIPS = (0, 5518)
-_NARROW_FACE = 6706  # ICT vertices below this index: the narrow face area
+# the ICT vertices the benchmark's functional checks measure at: each eye's lid centres, the lips
+_LIDS = {side: FUNCTIONAL_CHECKS[f"eyelid_ratio_{side}"][1:3] for side in ("L", "R")}
+_LIPS = FUNCTIONAL_CHECKS["jaw_opening"][1:3]
 
 
 def _ict_index(generic) -> dict | None:
@@ -64,7 +66,7 @@ def assess(result) -> dict:
     checks, values = {}, {}
     checks["landmarks"] = not result.landmarks.low_confidence
     narrow = np.arange(fit.mesh.n_vertices) if index is None else \
-        np.array([i for v, i in index.items() if v < _NARROW_FACE])
+        np.array([i for v, i in index.items() if v < NARROW_FACE_VERTICES])
     points = [v for pair in (*_LIDS.values(), _LIPS) for v in pair]
     probes = [index[v] for v in points if index is not None and v in index]
     # one closest-point query (one AABB tree of the head) for the fit's residual and the lid and lip points

@@ -145,21 +145,24 @@ def _look(ps, rv: ResultView, centre, distance=11.0):
     ps.look_at_dir(tuple(centre + rv.view * distance * rv.w_eye), tuple(centre), tuple(rv.up))
 
 
-def _frame(rv: ResultView) -> np.ndarray:
-    """The generic's axes (x the face's left, y up, z forward) in the result's frame."""
-    left = np.cross(rv.up, rv.view)
-    return np.column_stack([left / np.linalg.norm(left), rv.up / np.linalg.norm(rv.up),
-                            rv.view / np.linalg.norm(rv.view)])
+def _front_picture(ps, rv: ResultView, size: int):
+    """The head as it is now, from the front at the renders' distance, as a (size, size) Pillow image."""
+    from PIL import Image
+
+    _look(ps, rv, rv.landmarks.mean(axis=0))
+    rgb = np.asarray(ps.screenshot_to_buffer(False))[..., :3]
+    return Image.fromarray(np.ascontiguousarray(rgb)).resize((size, size), Image.LANCZOS)
 
 
 def playback(rv: ResultView, capture, head: bool = True, capture_fps: float | None = None, **prepare):
     """A :class:`facexfer.animation.Playback` of ``capture`` (a Capture or its file, read with
     ``capture_fps``; ``prepare`` as :meth:`Capture.prepared`) on the result's expressions."""
-    from .animation import Playback
+    from .animation import Playback, head_axes
     from .capture import Capture, read_capture
 
     cap = capture if isinstance(capture, Capture) else read_capture(capture, fps=capture_fps)
-    return Playback(cap.prepared(**prepare), rv.names, _frame(rv), rv.landmarks.mean(axis=0), rv.w_eye, head=head)
+    return Playback(cap.prepared(**prepare), rv.names, head_axes(rv.view, rv.up), rv.landmarks.mean(axis=0), rv.w_eye,
+                    head=head)
 
 
 class _Window:
@@ -389,14 +392,11 @@ def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backe
     ps = init_headless(backend)
     ps.remove_all_structures()
     mesh = ps.register_surface_mesh("individual", rv.target_V, rv.target_F, color=_SKIN, smooth_shade=True)
-    centre = rv.landmarks.mean(axis=0)
 
     def picture(t):
         w, M = play.at(t)
         mesh.update_vertex_positions(play.pose(rv.mix(w)[0], M))
-        _look(ps, rv, centre)
-        rgb = np.asarray(ps.screenshot_to_buffer(False))[..., :3]
-        return Image.fromarray(np.ascontiguousarray(rgb)).resize((size, size), Image.LANCZOS)
+        return _front_picture(ps, rv, size)
 
     try:
         with atomic_path(out) as tmp:
