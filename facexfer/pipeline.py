@@ -24,6 +24,7 @@ from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_meshes
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
 from .mesh import NOISY, NOISY_RINGS, Mesh, fitting_surface
+from .parts import jaw_motion, jaw_region, moves_jaw, separate_parts
 from .progress import as_progress
 from .transfer import DeformationTransfer, generic_anchors, transfer_generic_expressions
 
@@ -68,7 +69,11 @@ class TransferResult:
     tolerated : list of str
         What the target carried that the stages fitted around (:func:`facexfer.mesh.fitting_surface`):
         vertices repeated at seams, faces without area or repeated, faces wound against their neighbours,
-        non-manifold edges; each said for a user. The outputs keep every vertex and face as given.
+        non-manifold edges, separate parts beside the skin; each said for a user. The outputs keep every
+        vertex and face as given.
+    parts : list of facexfer.parts.Part
+        The target's separate parts that are not skin (eyeballs, teeth, debris: :mod:`facexfer.parts`), left
+        out of the fit, their vertices in the target's order, and how each moves.
     """
 
     target: Mesh
@@ -83,6 +88,7 @@ class TransferResult:
     generic: GenericModel | None = field(default=None, repr=False)
     missing_openings: list = field(default_factory=list)
     tolerated: list = field(default_factory=list)
+    parts: list = field(default_factory=list)
 
     def save(self, folder: str | os.PathLike, format: str = "obj", progress=False, names: str = "ict",
              unit: str = "auto", sparse: bool = False) -> Path:
@@ -351,22 +357,26 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                  f"normals are averaged over {NOISY_RINGS} rings")
     # 1. landmarks
     with prog.stage("landmarks (first pass)"):
-        if landmarks is None:
-            try:
-                first = detect_landmarks(generic, target)
-            except LandmarkError as exc:  # say which file, when it came from one
-                if isinstance(source, Mesh):
-                    raise
-                raise LandmarkError(f"{source}: {exc}") from None
-        else:
-            first = _given_landmarks(generic, target, landmarks)
+        first = _first_landmarks(generic, target, landmarks, source)
+        # parts that are not skin (eyeballs, teeth, debris) are left out of the fit; the landmarks found again
+        # on the skin alone, from the same alignment
+        parts = separate_parts(target, first.faces, first.positions, first.alignment.R @ [0.0, 1.0, 0.0],
+                               generic.eye_width(first.positions), generic.landmark_names)
+        skin = target if parts is None else parts.skin
+        if parts is not None:
+            again = (_given_landmarks(generic, skin, landmarks) if landmarks is not None else
+                     detect_landmarks(generic, skin, alignment=first.alignment))
+            first = replace(again, residual=first.residual, low_confidence=first.low_confidence, reason=first.reason)
+    if parts is not None:
+        tolerated = tolerated + [parts.said()]
+        prog.say(parts.said())
     # 2. elastic deformable model
     with prog.stage("fit"):
-        fitted = fit(generic, target, first.positions)
+        fitted = fit(generic, skin, first.positions)
     final = first
     if refine_landmarks and landmarks is None:
         with prog.stage("landmarks (refinement pass)"):
-            final = detect_landmarks(generic, target, fitted.mesh, alignment=first.alignment)
+            final = detect_landmarks(generic, skin, fitted.mesh, alignment=first.alignment)
             # the refinement pass does not align again: the first pass's verdict on the target stands
             final = replace(final, residual=first.residual, low_confidence=first.low_confidence,
                             reason=first.reason)
@@ -375,9 +385,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     else:
         # no refinement pass to release the fit from its landmarks: release it here (docs/method.md)
         with prog.stage("fit (released from the landmarks)"):
-            released = release_landmarks(generic, target, fitted.mesh)
+            released = release_landmarks(generic, skin, fitted.mesh)
             fitted = replace(released, steps=fitted.steps + released.steps)
-    missing = missing_openings(generic, fitted.mesh, target, fitted.w_eye)
+    missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
     if missing:  # said, since what the user will see in the opening expressions comes from it
         one = len(missing) == 1
         prog.say(f"the target is closed where the generic has {'an opening' if one else 'openings'} (near "
@@ -389,21 +399,41 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                                  w_eye=generic.w_eye)
         moved = transfer_generic_expressions(dt, generic, names, contacts=contacts)
         displacements = {n: X - fitted.mesh.V for n, X in zip(names, moved)}
-    # 4. interpolation onto the individual
+    # 4. interpolation onto the individual (every vertex, parts too)
     with prog.stage("interpolation"):
         corr = correspond(fitted.mesh, target, fitted.w_eye)
         weights = coverage_weights(corr.distance, FALLOFF[0] * fitted.w_eye, FALLOFF[1] * fitted.w_eye)
+        still, jaw = (parts.vertices("still"), parts.vertices("jaw")) if parts is not None else ((), ())
+        weights[np.concatenate([still, jaw]).astype(np.int64)] = 0.0  # the closed parts move as themselves
+        region = jaw_region(generic) if len(jaw) else None
         exprs = {}
         for i in range(0, len(names), INTERPOLATE_AT_ONCE):  # a large scan's displacements not held twice
             part = {n: displacements[n] for n in names[i:i + INTERPOLATE_AT_ONCE]}
             for n, D in interpolate_displacements(part, generic.neutral.F, corr, weights).items():
+                if len(jaw) and len(region) and moves_jaw(n):  # the lower teeth as the jaw turns
+                    R, t = jaw_motion(fitted.mesh.V, displacements[n], region)
+                    D[jaw] = target.V[jaw] @ R.T + t - target.V[jaw]
                 exprs[n] = given.V + (D[copies] if copies is not None else D)  # to every vertex as given
         if copies is not None:
             corr = Correspondence(corr.faces[copies], corr.bary[copies], corr.covered[copies], corr.distance[copies])
+    if parts is not None:  # the landmarks' faces in the fitting surface's numbering, as without parts
+        first, final = (replace(lm, faces=parts.skin_faces[lm.faces]) for lm in (first, final))
     return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing,
-                          tolerated=tolerated)
+                          tolerated=tolerated, parts=[] if parts is None else parts.as_given(copies).parts)
+
+
+def _first_landmarks(generic, target, landmarks, source) -> Landmarks:
+    """The first pass's landmarks: detected (a refusal names the file the target came from) or given."""
+    if landmarks is not None:
+        return _given_landmarks(generic, target, landmarks)
+    try:
+        return detect_landmarks(generic, target)
+    except LandmarkError as exc:
+        if isinstance(source, Mesh):
+            raise
+        raise LandmarkError(f"{source}: {exc}") from None
 
 
 def _name_list(expressions) -> list:
