@@ -30,7 +30,7 @@ __all__ = [
 #: Modules loaded on first use (``facexfer.synth.make_individual`` after ``import facexfer``), so that the
 #: package itself imports only what the pipeline needs. ``facexfer.transfer`` is the pipeline function; its
 #: stage-3 module is ``from facexfer.transfer import DeformationTransfer``.
-_LAZY = ("baselines", "bench", "gltf", "ict", "metrics", "render", "synth", "viewer", "interpolate", "geometry", "parts")
+_LAZY = ("baselines", "bench", "gltf", "ict", "metrics", "render", "synth", "viewer", "interpolate", "geometry", "parts", "bake", "interior")
 
 
 def __getattr__(name):

@@ -279,7 +279,8 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
         folder = out / "rejected" / head.name if rejected else out / head.name
         t0 = time.perf_counter()
         result.save(folder, format=settings.get("format", "glb"), names=settings.get("names", "ict"),
-                    unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False))
+                    unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False),
+                    topology=settings.get("topology", "target"))
         timings = {**result.timings, "writing": time.perf_counter() - t0}
         lm = result.landmarks
         tolerated = list(result.tolerated)
@@ -539,7 +540,7 @@ def _clean_in_flight(out: Path, names) -> None:
 
 def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str | None = None, force: bool = False,
               min_quality: float | None = None, format: str = "glb", names: str = "ict", unit: str = "auto",
-              sparse: bool = False, expressions=None, progress=False) -> BatchReport:
+              sparse: bool = False, expressions=None, progress=False, topology: str = "target") -> BatchReport:
     """Run the pipeline on every head of ``inputs``; see this module's doc.
 
     Parameters
@@ -561,7 +562,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     min_quality : float, optional
         Heads whose :func:`facexfer.quality.assess` score is below it are ``rejected``: written to
         ``OUT/rejected/<name>/``, apart from the accepted.
-    format, names, unit, sparse
+    format, names, unit, sparse, topology
         As :meth:`facexfer.TransferResult.save`.
     expressions : list of str, optional
         Every head's expressions (a manifest's own override them); default all.
@@ -578,6 +579,10 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     generic_path = str(as_path(generic, "the generic model").resolve())
     if not Path(generic_path).is_file():
         raise FacexferError(f"{generic}: no such generic model file (.npz)")
+    from .pipeline import TOPOLOGIES
+
+    if topology not in TOPOLOGIES:
+        raise FacexferError(f"unknown topology {topology!r}; expected one of {', '.join(TOPOLOGIES)}")
     if min_quality is not None and not 0 <= min_quality <= 1:
         raise FacexferError(f"min_quality is a share of checks passed, from 0 to 1; got {min_quality!r}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
@@ -591,7 +596,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         if out == h.path.resolve() or out in h.path.resolve().parents:
             raise FacexferError(f"-o {out}: holds the input {h.path}; give a folder apart from the inputs")
     settings = {"format": format, "names": names, "unit": unit, "sparse": bool(sparse), "expressions": expressions,
-                "min_quality": min_quality}
+                "min_quality": min_quality, "topology": topology}
     from ._files import file_sha256
 
     generic_sha = file_sha256(generic_path)

@@ -752,6 +752,8 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         out.append(batch_table(results["batch"]))
     if results.get("big_scan"):
         out.append(big_table(results["big_scan"]))
+    if results.get("complete"):
+        out.append(complete_table(results["complete"]))
     return out
 
 
@@ -821,6 +823,61 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
             r["rate_vs_1_worker"] = r["heads_per_minute"] / one["heads_per_minute"]
     return {"heads": heads, "vertices": int(ind.target.n_vertices), "expressions": len(source.generic.expression_names),
             "format": "glb", "runs": runs}
+
+
+#: The complete-head table's expressions: the jaw, the lips closed, a blink and the eyes' looks.
+COMPLETE_EXPRESSIONS = ("jawOpen", "mouthClose", "eyeBlink_L", "eyeBlink_R", "eyeLookUp_L", "eyeLookDown_R",
+                        "eyeLookIn_L", "eyeLookOut_R")
+
+
+def run_complete(source, specs, scans, log=print) -> list:
+    """Issue #24's figures on every individual of ``specs`` and every real head of ``scans``: the complete head
+    in the generic's topology (:func:`facexfer.interior.complete_head_checks`), and whether its vertices,
+    faces and texture coordinates are the generic's exactly (written and read back as OBJ)."""
+    import tempfile
+
+    from .interior import complete_head_checks
+    from .io import read_mesh
+    from .pipeline import transfer
+
+    g = source.generic
+    F = np.vstack([g.neutral.F, g.interior.F])
+    uv = np.vstack([g.uv[0], g.interior.uv])[np.vstack([g.uv[1], g.interior.corner_uv + len(g.uv[0])])]
+    heads = [(s.name, lambda s=s: synth.make_individual(s, source).target) for s in specs]
+    heads += [(f"{p.parent.name}/{p.name}", lambda p=p: read_mesh(p)) for p in scans]
+    rows = []
+    for name, make in heads:
+        r = transfer(g, make(), expressions=list(COMPLETE_EXPRESSIONS))
+        with tempfile.TemporaryDirectory() as tmp:
+            r.save(Path(tmp) / "out", topology="generic", format="obj")
+            back = read_mesh(Path(tmp) / "out" / "neutral.obj")
+        exact = bool(back.n_vertices == len(F) and np.array_equal(back.F, F) and
+                     np.abs(back.appearance.uv[back.appearance.corner_uv] - uv).max() < 1e-6)
+        rows.append({"name": name, "exact_topology": exact, **complete_head_checks(g, r)})
+        log(f"  complete head: {name}: {rows[-1]['lid_excess']:.4f} lid excess, "
+            f"{rows[-1]['teeth_behind_lips']:.3f} teeth behind lips")
+    return rows
+
+
+def complete_table(rows: list) -> tuple:
+    def worst(key, f=max):
+        return f(r[key] for r in rows)
+
+    return ("The complete head (facexfer transfer ... --topology generic: the fitted skin with the generic's interior "
+            f"placed; {len(COMPLETE_EXPRESSIONS)} expressions: {', '.join(COMPLETE_EXPRESSIONS)}; lengths in w_eye; "
+            "the issue's bounds: rigid residual 0.001, lid excess 0.01, jawOpen stretch 3, teeth behind the lips)",
+            ["head", "vertices, faces, UVs the generic's", "jawOpen stretch (max edge over the generic's)",
+             "rigid parts' residual", "lids into an eyeball beyond the generic's (worst)",
+             "teeth behind the lips (nearest; the generic's)", "moved back: eyeballs; teeth"],
+            [[r["name"], "yes" if r["exact_topology"] else "NO", f"{r.get('jaw_stretch', float('nan')):.2f}",
+              f"{r['rigid_residual']:.1e}", f"{r['lid_excess']:+.4f}",
+              f"{r['teeth_behind_lips']:.3f} ({r['teeth_behind_lips_generic']:.3f})",
+              f"{max(r['moved_back'].get('eyeball_l', 0), r['moved_back'].get('eyeball_r', 0)):.3f}; "
+              f"{max(r['moved_back'].get('upper_teeth', 0), r['moved_back'].get('lower_teeth', 0)):.3f}"]
+             for r in rows] +
+            [["worst of all", "yes" if all(r["exact_topology"] for r in rows) else "NO",
+              f"{worst('jaw_stretch'):.2f}", f"{worst('rigid_residual'):.1e}", f"{worst('lid_excess'):+.4f}",
+              f"{worst('teeth_behind_lips', min):.3f}", ""]])
 
 
 def run_big_scan(source, scan: Path, log=print, levels: int = 3) -> dict:
@@ -1041,6 +1098,9 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--big", action="store_true",
                         help="only the million-face scan row (the first real head, subdivided), merged into an "
                              "existing --json's figures")
+    parser.add_argument("--complete", action="store_true",
+                        help="only the complete-head table (--topology generic with the interior placed) over the suite "
+                             "and the real heads, merged into an existing --json's figures")
     parser.add_argument("--scans", type=Path, default=None,
                         help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
     return parser
@@ -1083,6 +1143,8 @@ def run_cli(args) -> int:
         return _batch_only(args, source)
     if args.big:
         return _big_only(args, source)
+    if args.complete:
+        return _complete_only(args, source)
     loading = measure_loading(args.ict_dir, repeats=1 if args.quick else 3)
     # what `facexfer ict build` and ict.generic() store with the model: no individual pays for it
     _, loading["precompute_seconds"], _ = measure(lambda: precompute(source.generic), memory=False)
@@ -1121,6 +1183,17 @@ def _big_only(args, source) -> int:
     b = run_big_scan(source, scans[0], log=lambda m: print(m, file=sys.stderr))
     print(format_table(*big_table(b)))
     _merge_figures(args, lambda results: results.update(big_scan=b))
+    return 0
+
+
+def _complete_only(args, source) -> int:
+    """``bench --complete``: the complete-head table alone; merged into an existing ``--json``'s figures."""
+    specs = quick_suite() if args.quick else suite()
+    if args.only:
+        specs = [s for s in suite() + quick_suite() if s.name in set(args.only.split(","))]
+    rows = run_complete(source, specs, find_scans(args.scans), log=lambda m: print(m, file=sys.stderr))
+    print(format_table(*complete_table(rows)))
+    _merge_figures(args, lambda results: results.update(complete=rows))
     return 0
 
 

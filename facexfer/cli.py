@@ -107,7 +107,7 @@ def _transfer(args) -> int:
     result = transfer(generic, args.target, expressions=names, refine_landmarks=not args.no_refine, progress=True,
                       contacts=args.contacts)
     out = result.save(args.output, format=args.format, progress=True, names=args.names, unit=args.unit,
-                      sparse=args.sparse)
+                      sparse=args.sparse, topology=args.topology)
     lm = result.landmarks
     manifest = json.loads((out / "names.json").read_text())
     named = "" if args.names == "ict" else (f" as {len(manifest['names'])} {args.names} shapes"
@@ -133,7 +133,7 @@ def _batch(args) -> int:
     report = run_batch(generic, args.inputs, args.output, workers=args.workers, scheduler=args.scheduler,
                        force=args.force, min_quality=args.min_quality, format=args.format, names=args.names,
                        unit=args.unit, sparse=args.sparse, expressions=_expression_list(args.expressions),
-                       progress=True)
+                       topology=args.topology, progress=True)
     print(f"{args.output}: {report.summary()}; report.json, report.csv (`facexfer report {args.output}`)")
     return 0 if not (report.count("failed") or report.count("refused")) else 3
 
@@ -352,6 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the target's unit, for the glTF, which is in metres (auto: from the eye width)")
     tr.add_argument("--sparse", action="store_true",
                     help="the glTF's morph targets as sparse accessors (about half the size)")
+    tr.add_argument("--topology", default="target", choices=["target", "generic", "both"],
+                    help="whose vertices and faces the meshes have: the target's (its own UVs and vertex order), the "
+                         "generic's (the fitted generic, its UVs and openings: one vertex order for every head), or "
+                         "both (the generic's in OUT/generic)")
     tr.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
     tr.add_argument("--no-refine", action="store_true", help="skip the second landmark pass")
     tr.add_argument("--contacts", action="store_true",
@@ -378,6 +382,10 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--names", default="ict", choices=["ict", "arkit", "livelink"], help="expression names")
     bt.add_argument("--unit", default="auto", choices=["auto", "m", "cm", "mm", "in"], help="the heads' unit")
     bt.add_argument("--sparse", action="store_true", help="the glTF's morph targets as sparse accessors")
+    bt.add_argument("--topology", default="target", choices=["target", "generic", "both"],
+                    help="whose vertices and faces the meshes have: the target's (its own UVs and vertex order), the "
+                         "generic's (the fitted generic, its UVs and openings: one vertex order for every head), or "
+                         "both (the generic's in OUT/generic)")
     bt.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
     bt.set_defaults(func=_batch)
     rp = sub.add_parser("report", help="a batch's report as a table, and a contact sheet of its heads")

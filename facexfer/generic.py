@@ -122,6 +122,13 @@ class GenericModel:
     cache : dict of str -> ndarray, optional
         Precomputed per-landmark data that later stages store with the model
         (for example geodesic neighbourhoods); saved and loaded with it.
+    uv : (uv (t, 2), corner_uv (m, 3)), optional
+        The neutral's texture coordinates, and each triangle corner's row of them (-1: none). Saved with the
+        model; a generic-topology result carries them (:meth:`facexfer.TransferResult.save`).
+    interior : facexfer.interior.Interior, optional
+        Parts beyond the skin (eyeballs, teeth, mouth), with their own vertices numbered after the skin's;
+        the stages fit the skin alone, and a generic-topology result places these for the individual
+        (:func:`facexfer.interior.place_interior`). The ICT generic has its own.
     """
 
     neutral: Mesh
@@ -132,6 +139,8 @@ class GenericModel:
     source_index: np.ndarray | None = None
     metadata: dict = field(default_factory=dict)
     cache: dict = field(default_factory=dict)
+    uv: tuple | None = field(default=None, repr=False)
+    interior: object = field(default=None, repr=False)
 
     def __post_init__(self):
         if not isinstance(self.neutral, Mesh):
@@ -178,6 +187,15 @@ class GenericModel:
             raise ModelDataError(f"metadata must be JSON-serialisable (it is saved with the model): {exc}") from None
         self.metadata = dict(self.metadata)
         self.cache = {str(key): np.asarray(val) for key, val in dict(self.cache).items()}
+        if self.uv is not None:
+            uv, corner_uv = (np.asarray(a) for a in self.uv)
+            if uv.ndim != 2 or uv.shape[1] != 2 or corner_uv.shape != self.neutral.F.shape or \
+                    corner_uv.min(initial=0) < -1 or corner_uv.max(initial=-1) >= len(uv):
+                raise ModelDataError(f"uv must be (t, 2) texture coordinates and (m, 3) corner indices into them for "
+                                     f"the neutral's {self.neutral.n_faces} triangles")
+            self.uv = (uv.astype(np.float64), corner_uv.astype(np.int64))
+        if self.interior is not None:
+            self.interior.check(n, self.expression_names)
 
     def __repr__(self) -> str:
         return (f"GenericModel(n_vertices={self.neutral.n_vertices}, n_faces={self.neutral.n_faces}, "
@@ -252,6 +270,17 @@ class GenericModel:
             "source_index": self.source_index,
             "metadata": np.array(json.dumps(self.metadata, sort_keys=True)),
         }
+        if self.uv is not None:
+            arrays["uv"], arrays["corner_uv"] = self.uv
+        inner = self.interior
+        if inner is not None:
+            arrays.update({"interior/V": inner.V, "interior/F": inner.F, "interior/part": inner.part,
+                           "interior/names": np.array(inner.names, dtype=np.str_),
+                           "interior/rigid": np.array(inner.rigid, dtype=bool),
+                           "interior/expressions": np.stack([inner.expressions[k] for k in names])
+                           if names else np.zeros((0, len(inner.V), 3))})
+            if inner.uv is not None:
+                arrays["interior/uv"], arrays["interior/corner_uv"] = inner.uv, inner.corner_uv
         for key, val in self.cache.items():
             arrays["cache/" + key] = val
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
@@ -307,6 +336,7 @@ class GenericModel:
         try:
             return cls(
                 neutral=Mesh(arrays["V"], arrays["F"]),
+                uv=(arrays["uv"], arrays["corner_uv"]) if "uv" in arrays and "corner_uv" in arrays else None,
                 expressions=dict(zip(names, stack)),
                 landmark_names=[str(s) for s in arrays["landmark_names"]],
                 landmark_faces=arrays["landmark_faces"],
@@ -314,9 +344,25 @@ class GenericModel:
                 source_index=arrays["source_index"],
                 metadata=json.loads(str(arrays["metadata"])),
                 cache={key[len("cache/"):]: val for key, val in arrays.items() if key.startswith("cache/")},
+                interior=_interior_of(arrays, names),
             )
         except (ModelDataError, ValueError) as exc:
             raise ModelFileError(f"{path}: inconsistent contents: {exc}") from None
+
+
+def _interior_of(arrays: dict, names: list):
+    """The :class:`facexfer.interior.Interior` a saved model holds, or None."""
+    from .interior import Interior
+
+    if "interior/V" not in arrays:
+        return None
+    stack = arrays["interior/expressions"]
+    if stack.shape[0] != len(names):
+        raise ModelDataError(f"{len(names)} expressions but {stack.shape[0]} interior expression arrays")
+    return Interior(V=arrays["interior/V"], F=arrays["interior/F"], part=arrays["interior/part"],
+                    names=[str(x) for x in arrays["interior/names"]], rigid=[bool(x) for x in arrays["interior/rigid"]],
+                    expressions=dict(zip(names, stack)), uv=arrays.get("interior/uv"),
+                    corner_uv=arrays.get("interior/corner_uv"))
 
 
 # -- a generic model from the user's own meshes ------------------------------------------------------------

@@ -149,6 +149,17 @@ def _cut(mesh: Mesh, region: str) -> tuple[Mesh, np.ndarray]:
     return Mesh(mesh.V[: last + 1], mesh.F[keep]), np.arange(last + 1, dtype=np.int64)
 
 
+def _texcoords(mesh: Mesh, faces):
+    """The texture coordinates of ``mesh``'s triangles ``faces`` (bool mask), as (uv, corner_uv) with only the
+    rows they use, or None where a corner has none."""
+    look = mesh.appearance
+    if look is None or look.uv is None:
+        return None
+    corners = look.corner_uv[faces]
+    used, rows = np.unique(corners, return_inverse=True)
+    return (look.uv[used], rows.reshape(corners.shape)) if used.min() >= 0 else None
+
+
 def _expression_names(folder: Path) -> list[str]:
     meta = folder / "vertex_indices.json"
     if meta.is_file():
@@ -161,7 +172,7 @@ def _expression_names(folder: Path) -> list[str]:
 
 
 def load_generic(folder: str | os.PathLike, region: str = "skin", expressions=None,
-                 progress=False) -> GenericModel:
+                 progress=False, interior: bool = True) -> GenericModel:
     """Build the facexfer generic model from an ICT-FaceKit ``FaceXModel`` folder.
 
     Parameters
@@ -177,6 +188,9 @@ def load_generic(folder: str | os.PathLike, region: str = "skin", expressions=No
         Expression names to attach (default: all 53, in upstream order).
     progress : bool or Progress
         Print a line per stage.
+    interior : bool
+        With the skin region, the model's parts beyond it (:data:`INTERIOR_PARTS`: eyeballs, teeth, gums
+        and tongue, mouth and eye sockets, the eyes' wet surfaces and lashes) as ``GenericModel.interior``.
 
     Returns
     -------
@@ -191,8 +205,11 @@ def load_generic(folder: str | os.PathLike, region: str = "skin", expressions=No
         neutral, source_index = _cut(reader.neutral, region)
     names = _expression_names(folder) if expressions is None else list(expressions)
     with prog.stage(f"read {len(names)} ICT expressions"):
-        exprs = {name: reader.positions(name)[source_index] for name in names}
+        full = {name: reader.positions(name) for name in names}
+        exprs = {name: X[source_index] for name, X in full.items()}
     placed = [landmark_at_vertex(neutral, v) for _, v in LANDMARKS]
+    inner = _interior(reader.neutral, full, len(source_index)) if region == "skin" and interior else None
+    uv = _texcoords(reader.neutral, (reader.neutral.F <= REGIONS[region]).all(axis=1))  # its own texture layout
     return GenericModel(
         neutral=neutral,
         expressions=exprs,
@@ -202,7 +219,36 @@ def load_generic(folder: str | os.PathLike, region: str = "skin", expressions=No
         source_index=source_index,
         metadata={"source": "ICT-FaceKit FaceXModel", "commit": COMMIT, "region": region, "units": "cm",
                   "license": LICENSE_NOTE, "landmark_source_vertices": [v for _, v in LANDMARKS]},
+        uv=uv,
+        interior=inner,
     )
+
+
+#: The ICT model's parts beyond the skin (PROVENANCE.md's vertex ranges, inclusive), and which move rigidly. The
+#: teeth are split into the upper and the lower row (the lower from vertex 19247), the eyeballs by side (+x is
+#: the face's left: its eye_outer_l landmark), each eyeball its two shells.
+INTERIOR_PARTS = (("mouth_socket", 11248, 13293, False), ("eye_sockets", 13294, 14061, False),
+                  ("gums_and_tongue", 14062, 17038, False), ("upper_teeth", 17039, 19246, True),
+                  ("lower_teeth", 19247, 21450, True), ("eyeball_l", 21451, 23020, True),
+                  ("eyeball_r", 23021, 24590, True), ("eye_surfaces_and_lashes", 24591, 26718, False))
+
+
+def _interior(full: Mesh, expressions: dict, n_skin: int):
+    """The :class:`facexfer.interior.Interior` of the ICT neutral ``full`` beyond its first ``n_skin``
+    vertices: every face not of the skin alone, each part's vertices, its texture coordinates."""
+    from .interior import Interior
+
+    part = np.full(full.n_vertices - n_skin, -1)
+    for k, (_, first, last, _) in enumerate(INTERIOR_PARTS):
+        part[first - n_skin:last + 1 - n_skin] = k
+    if (part < 0).any():
+        raise ModelDataError(f"the ICT neutral has {full.n_vertices} vertices; its parts (PROVENANCE.md) end at "
+                             f"{INTERIOR_PARTS[-1][2]}")
+    keep = ~(full.F < n_skin).all(axis=1)
+    uv, corner_uv = _texcoords(full, keep) or (None, None)
+    return Interior(V=full.V[n_skin:], F=full.F[keep], part=part, names=[p[0] for p in INTERIOR_PARTS],
+                    rigid=[p[3] for p in INTERIOR_PARTS],
+                    expressions={n: X[n_skin:] for n, X in expressions.items()}, uv=uv, corner_uv=corner_uv)
 
 
 def load_identity_modes(folder: str | os.PathLike, region: str = "skin", count: int = N_IDENTITIES) -> np.ndarray:
@@ -448,9 +494,10 @@ def generic(ict_dir: str | os.PathLike | None = None, *, identities: bool = Fals
         except FacexferError:
             pass  # unreadable or of another format: rebuild it below
         else:
-            if precompute(model):  # cached by an older facexfer: add what this one precomputes
-                _save_cache(model, cached, prog, replace_others=folder is not None)
-            return model
+            if model.uv is not None and model.interior is not None:  # (an older cache lacks them: built again)
+                if precompute(model):  # cached by an older facexfer: add what this one precomputes
+                    _save_cache(model, cached, prog, replace_others=folder is not None)
+                return model
     folder = folder or locate(ict_dir, identities=identities, progress=prog)
     model = load_generic(folder, progress=prog)
     with prog.stage("precomputing (landmark patches, coarse generic)"):

@@ -246,9 +246,10 @@ def _material_names(appearance) -> list:
     return names
 
 
-def material_files(appearance) -> dict:
+def material_files(appearance, images: dict | None = None) -> dict:
     """The files OBJ outputs of this appearance refer to (:func:`faces_text_of`): :data:`MTL_NAME` and each
-    material's texture image, as {relative path: bytes}; empty where it has no materials."""
+    material's texture image, as {relative path: bytes}; empty where it has no materials. ``images``: a
+    material's image at a path of its own (material name -> relative path; by default ``textures/NAME``)."""
     if appearance is None or not appearance.materials or appearance.face_material is None:
         return {}
     files, lines = {}, []
@@ -259,7 +260,7 @@ def material_files(appearance) -> dict:
             image = m.texture.read_bytes()
         if image is not None:
             suffix = ".jpg" if image.startswith(b"\xff\xd8\xff") else Path(m.texture).suffix if m.texture else ".png"
-            rel = f"textures/{name}{suffix or '.png'}"
+            rel = (images or {}).get(m.name) or f"textures/{name}{suffix or '.png'}"
             files[rel] = image
             lines.append(f"map_Kd {rel}")
         lines.append("")

@@ -91,20 +91,26 @@ class TransferResult:
     parts: list = field(default_factory=list)
 
     def save(self, folder: str | os.PathLike, format: str = "obj", progress=False, names: str = "ict",
-             unit: str = "auto", sparse: bool = False) -> Path:
+             unit: str = "auto", sparse: bool = False, topology: str = "target") -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,
         empty, or hold only what facexfer wrote there, else :class:`facexfer.OutputError` and nothing is
         touched).
 
-        Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression in the target's topology and
-        vertex order (``format``: obj, ply, stl, off, or glb for the glTF alone), ``expressions.glb`` (the
-        neutral with one morph target per expression), ``names.json`` (each written name and the generic's
-        shapes it is made of), ``landmarks.json``, and ``result.npz`` (fit steps, correspondence, fitted
-        generic, and the generic's neutral, landmarks, patches and expression displacements: what
-        ``facexfer view`` and ``facexfer render`` show). A target read from a file keeps what the file
-        carried: an OBJ output is the target's file with new ``v`` lines (its texture coordinates,
-        normals, materials, every other line as they were), and the materials and textures it names are
-        copied beside it; the glTF carries its texture coordinates, normals, colours and textures.
+        Writes ``neutral.FMT`` and ``EXPRESSION.FMT`` for each expression (``format``: obj, ply, stl, off, or
+        glb for the glTF alone), ``expressions.glb`` (the neutral with one morph target per expression),
+        ``names.json`` (each written name and the generic's shapes it is made of), ``landmarks.json``, and
+        ``result.npz`` (fit steps, correspondence, fitted generic, and the generic's neutral, landmarks,
+        patches and expression displacements: what ``facexfer view`` and ``facexfer render`` show).
+
+        In the target's topology (``topology="target"``), the meshes have the target's vertices in its
+        order. A target read from a file keeps what the file carried: an OBJ output is the target's file
+        with new ``v`` lines (its texture coordinates, normals, materials, every other line as they were),
+        and the materials and textures it names are copied beside it; the glTF carries its texture
+        coordinates, normals, colours and textures. In the generic's topology (``"generic"``), they are the
+        fitted generic and its expressions: the generic's vertices, faces and texture coordinates
+        (:attr:`GenericModel.uv`) exactly, so every individual fitted with one generic shares one vertex
+        order (a registered mesh), with the generic's openings (an open mouth where a scan is closed).
+        ``"both"``: the target's in ``folder``, the generic's in ``folder/generic``.
 
         Parameters
         ----------
@@ -121,10 +127,11 @@ class TransferResult:
         sparse : bool
             The glTF's morph targets as sparse accessors: only the vertices that move by more than
             :data:`SPARSE_TOLERANCE` w_eye (or whose normal turns).
+        topology : {"target", "generic", "both"}
+            Whose vertices and faces the meshes have (above).
         """
         import warnings
 
-        from .gltf import GltfTemplate, write_glb
         from .names import rename
         from .units import resolve_unit
 
@@ -134,50 +141,55 @@ class TransferResult:
         if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
             raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                                 f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
-        V = self.target.V
+        if topology not in TOPOLOGIES:
+            raise FacexferError(f"unknown topology {topology!r}; expected one of {', '.join(TOPOLOGIES)} (whose "
+                                f"vertices and faces the outputs have)")
+        generic_names = self.generic.expression_names if self.generic is not None else None
+        if topology != "target" and (self.generic is None or any(n not in self.generic_expressions
+                                                                 for n in self.expressions)):
+            raise FacexferError(f"topology {topology!r} needs the fitted generic's expressions and the generic, which "
+                                f"this result does not hold (a result read back from a folder); run the transfer "
+                                f"again to write them")
         # each displacement made when it is written, not all at once: a large scan's 53 are gigabytes
-        shapes, manifest = rename(_Differences(self.expressions, V), names,
-                                  self.generic.expression_names if self.generic is not None else None, lazy=True)
+        shapes, manifest = rename(_Differences(self.expressions, self.target.V), names, generic_names, lazy=True)
         for name in shapes:  # each becomes a file name in the folder
             check_expression_name(name)
         unit_name, scale, unit_said = resolve_unit(unit, self.fit.w_eye)
+        extras = {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said, "names": manifest["scheme"]}
         folder = as_path(folder, "the output folder")
         prog = as_progress(progress)
+        where = {"target": [("target", "")], "generic": [("generic", "")],
+                 "both": [("target", ""), ("generic", "generic/")]}[topology]
         files = ("" if fmt == "glb" else f"{len(shapes) + 1} {fmt.upper()} files, ") + "expressions.glb"
+        said = " and ".join(f"{prefix or 'the folder'} ({kind}'s topology)" for kind, prefix in where)
         notes = []
-        with prog.stage(f"writing {files}"), atomic_folder(folder) as tmp:
-            if fmt != "glb":
-                write_meshes([(self.target, tmp / f"neutral.{fmt}")] +
-                             [(self.target.with_vertices(V + D), tmp / f"{name}.{fmt}") for name, D in shapes.items()])
-                notes += self._write_materials(tmp, fmt)
-            tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
-            own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
-            if own is not None:  # the target's own glTF, its skin and morph targets kept, gains the expressions
-                data = own.glb(V, self.target.F, shapes, sparse=tolerance)
-                for name in ("expressions.glb",) + (("expressions.vrm",) if own.is_vrm else ()):
-                    (tmp / name).write_bytes(data)
-                if unit_name not in (None, "m"):  # glTF is in metres; this file is not, by its eye width
-                    notes.append(f"its coordinates look like {unit_name} (its eye width is {self.fit.w_eye:.3g} "
-                                 f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
-                                 f"large; its own units are kept, since its nodes and skin are in them")
-            else:
-                extras = {"facexfer": {"unit": unit_name, "metres_per_unit": scale, "unit_chosen": unit_said,
-                                       "names": manifest["scheme"]}}
-                write_glb(tmp / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
-                          scale=scale, sparse=tolerance, extras=extras, notes=notes)
+        with prog.stage(f"writing {files}" + (f" to {said}" if topology != "target" else "")), \
+                atomic_folder(folder) as tmp:
+            own, baked, complete = None, {}, None
+            for kind, prefix in where:
+                out = tmp / prefix
+                out.mkdir(exist_ok=True)
+                if kind == "target":
+                    own = self._write_target(out, fmt, shapes, {**extras, "topology": kind}, unit_name, scale, sparse,
+                                             notes)
+                else:
+                    baked, complete = self._write_generic(out, fmt, lambda D: rename(D, names, generic_names,
+                                                                             lazy=True)[0],
+                                                          {**extras, "topology": kind}, scale, sparse, notes, prog)
             (tmp / "names.json").write_text(json.dumps(manifest, indent=1))
             R = self.landmarks.alignment.R
             info = {"landmarks": self.landmarks.as_dict(), "landmarks_first_pass": self.landmarks_first_pass.as_dict(),
                     "timings": self.timings, "expressions": list(self.expressions), "w_eye": self.fit.w_eye,
                     "w_eye_generic": self.generic.w_eye, "view": (R @ [0.0, 0.0, 1.0]).tolist(),
-                    "up": (R @ [0.0, 1.0, 0.0]).tolist(), "unit": unit_name}
+                    "up": (R @ [0.0, 1.0, 0.0]).tolist(), "unit": unit_name, "topology": topology,
+                    **({"texture": baked} if baked else {})}
             (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
-            self._save_arrays(tmp / "result.npz")
+            self._save_arrays(tmp / "result.npz", complete)
         prog.say(f"glTF in metres; the target's unit: {unit_said}" if own is None else
                  f"glTF: the target's own, with {len(shapes)} morph targets more, in its own units")
         if manifest["scheme"] != "ict":
             prog.say(naming_summary(manifest))
-        if self.target.appearance is not None:
+        if self.target.appearance is not None and topology != "generic":
             notes += list(self.target.appearance.notes)  # what the target's file had that is not kept
         for note in notes:  # said where the user looks: the progress lines, else a warning
             if progress:
@@ -185,6 +197,121 @@ class TransferResult:
             else:
                 warnings.warn(f"{folder}: {note}", stacklevel=2)
         return folder
+
+    def _write_target(self, out: Path, fmt: str, shapes, extras: dict, unit_name, scale, sparse, notes):
+        """The target-topology files in ``out``; returns the target's own glTF template, if it has one."""
+        from .gltf import GltfTemplate, write_glb
+
+        V = self.target.V
+        if fmt != "glb":
+            write_meshes([(self.target, out / f"neutral.{fmt}")] +
+                         [(self.target.with_vertices(V + D), out / f"{name}.{fmt}") for name, D in shapes.items()])
+            notes += self._write_materials(out, fmt)
+        tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
+        own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
+        if own is not None:  # the target's own glTF, its skin and morph targets kept, gains the expressions
+            data = own.glb(V, self.target.F, shapes, sparse=tolerance)
+            for name in ("expressions.glb",) + (("expressions.vrm",) if own.is_vrm else ()):
+                (out / name).write_bytes(data)
+            if unit_name not in (None, "m"):  # glTF is in metres; this file is not, by its eye width
+                notes.append(f"its coordinates look like {unit_name} (its eye width is {self.fit.w_eye:.3g} "
+                             f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
+                             f"large; its own units are kept, since its nodes and skin are in them")
+        else:
+            write_glb(out / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
+                      scale=scale, sparse=tolerance, extras={"facexfer": extras}, notes=notes)
+        return own
+
+    def _write_generic(self, out: Path, fmt: str, renamed, extras: dict, scale, sparse, notes, prog):
+        """The generic-topology files in ``out``: the fitted generic with its interior placed for the individual
+        (:mod:`facexfer.interior`, where the generic has one), its expressions, the generic's texture
+        coordinates, and the target's colour baked onto them (:meth:`_bake`) when the target has one. Returns
+        what the bake found, for ``landmarks.json``, and the complete head (V, F, displacements (E, N, 3) in
+        the result's expression order) for ``result.npz`` where the generic has an interior (else None)."""
+        from .appearance import Appearance
+        from .bake import has_colour
+        from .gltf import write_glb
+        from .interior import place_interior, still_parts
+        from .obj import material_files
+
+        V, F, uv = self.deformed.V, self.deformed.F, self.generic.uv
+        shapes = {n: self.generic_expressions[n] for n in self.expressions}
+        inner = self.generic.interior
+        if inner is not None:  # the complete head: the interior placed for the individual, its faces after the skin's
+            placed = place_interior(self.generic, V, self.fit.alignment,
+                                    {n: self.generic_expressions[n] for n in self.expressions}, self.fit.w_eye)
+            V, F = np.vstack([V, placed.V]), np.vstack([F, inner.F])
+            shapes = _Joined(shapes, placed.expressions)
+            parts = ", ".join(f"{n} ({'rigid' if r else 'soft'})" for n, r in zip(inner.names, inner.rigid))
+            prog.say(f"the generic's interior placed for the individual: {parts}")
+            if uv is not None and inner.uv is not None:
+                uv = (np.vstack([uv[0], inner.uv]), np.vstack([uv[1], np.where(inner.corner_uv >= 0, inner.corner_uv
+                                                                                   + len(uv[0]), -1)]))
+            else:
+                uv = None
+            moved = {k: v for k, v in placed.moved_back.items() if v > 0}
+            if moved:
+                prog.say("moved back to clear the fitted lids: " + ", ".join(f"{k} {v:.3f} w_eye"
+                                                                           for k, v in moved.items()))
+            looks = [n for n in self.expressions if n.startswith("eyeLook")]
+            unturned = {k: v for k, v in still_parts(self.generic, looks).items() if k.startswith("eye") and v}
+            if unturned:  # a user expects the eyes to turn there
+                prog.say(f"the generic's own {', '.join(sorted(set(sum(unturned.values(), []))))} do not turn its "
+                         f"{' and '.join(unturned)}: neither do the individual's")
+        complete = None if inner is None else (V, F, np.stack([shapes[n] for n in self.expressions]).astype(np.float32)
+                                               if self.expressions else np.zeros((0,) + V.shape, dtype=np.float32))
+        shapes = renamed(shapes)
+        look, baked, images = None, {}, {}
+        if uv is not None:
+            look = Appearance(uv=uv[0], corner_uv=uv[1])
+            if has_colour(self.target):
+                look, baked, images = self._bake(out, Mesh(V, F, tolerant=True), uv, notes, prog)
+        mesh = Mesh(V, F, appearance=look, tolerant=True)
+        if fmt != "glb":
+            write_meshes([(mesh, out / f"neutral.{fmt}")] +
+                         [(mesh.with_vertices(mesh.V + D), out / f"{name}.{fmt}") for name, D in shapes.items()])
+            if fmt == "obj":
+                for rel, data in material_files(look, images=images).items():
+                    (out / rel).write_bytes(data)
+        write_glb(out / "expressions.glb", mesh.V, mesh.F, shapes, appearance=mesh.appearance, scale=scale,
+                  sparse=SPARSE_TOLERANCE * self.fit.w_eye if sparse else None,
+                  extras={"facexfer": extras}, notes=notes)
+        return baked, complete
+
+    def _bake(self, out: Path, head: Mesh, uv, notes, prog):
+        """The target's colour baked onto the skin's UV tiles (``texture.png`` for a layout of one tile, else
+        ``texture_<UDIM>.png`` each, and ``texture_covered*.png``); returns the appearance with a material per
+        tile (the interior's faces one of their own, untextured), what was found, and each material's image
+        file."""
+        from .appearance import Appearance, Material
+        from .bake import bake_texture, udim, uv_tiles
+
+        n_skin = self.deformed.n_faces
+        tiles = uv_tiles(*uv)
+        skin_tiles = sorted({tuple(t) for t in tiles[:n_skin]})
+        materials, images, covered, texels = [], {}, 0, 0
+        face_material = np.full(len(head.F), len(skin_tiles), dtype=np.int64)  # the interior's
+        for k, tile in enumerate(skin_tiles):
+            faces = np.flatnonzero((tiles[:n_skin] == tile).all(axis=1))
+            bake = bake_texture(head, uv[0], uv[1], self.target, self.fit.w_eye, notes=notes, faces=faces,
+                                tile=tile)
+            stem = "texture" if len(skin_tiles) == 1 else f"texture_{udim(tile)}"
+            png = bake.png()
+            (out / f"{stem}.png").write_bytes(png)
+            (out / f"{stem.replace('texture', 'texture_covered')}.png").write_bytes(bake.covered_png())
+            name = "skin" if len(skin_tiles) == 1 else f"skin_{udim(tile)}"
+            materials.append(Material(name, image=png))
+            images[name] = f"{stem}.png"
+            face_material[faces] = k
+            covered, texels = covered + int(bake.covered.sum()), texels + int(bake.inside.sum())
+        if len(head.F) > n_skin:
+            materials.append(Material("interior", color=(0.8, 0.75, 0.7)))
+        share = covered / max(texels, 1)
+        prog.say(f"texture baked onto the generic's UVs ({', '.join(images.values())}): {share:.0%} of the skin's "
+                 f"texels from the target, the rest filled from their neighbours (texture_covered*.png)")
+        look = Appearance(uv=uv[0], corner_uv=uv[1], materials=tuple(materials), face_material=face_material)
+        return look, {"size": int(bake.image.shape[0]), "covered_share": share, "images": list(images.values())}, \
+            images
 
     def _write_materials(self, folder: Path, fmt: str) -> list:
         """The files the mesh outputs in ``folder`` refer to: an OBJ's own MTL and images, a PLY's texture
@@ -203,7 +330,7 @@ class TransferResult:
             return []
         return copy_beside(look.files, folder) if look.files and fmt in ("obj", "ply") else []
 
-    def _save_arrays(self, path: Path) -> None:
+    def _save_arrays(self, path: Path, complete=None) -> None:
         import zipfile
 
         g = self.generic
@@ -219,7 +346,13 @@ class TransferResult:
                  corr_covered=self.correspondence.covered,
                  landmarks=self.landmarks.positions, landmarks_first_pass=self.landmarks_first_pass.positions,
                  expression_names=np.array(list(self.expressions), dtype=np.str_),
-                 **({} if self.expressions else {"expressions": np.zeros((0, 0, 3))}))
+                 **({} if self.expressions else {"expressions": np.zeros((0, 0, 3))}),
+                 # the complete head of a generic-topology result, for the viewer and the renders
+                 **({} if complete is None else {"complete_V": complete[0], "complete_F": complete[1],
+                                                 "complete_n_skin": np.array(self.deformed.n_faces),
+                                                 "complete_part": g.interior.part,
+                                                 "complete_part_names": np.array(g.interior.names, dtype=np.str_),
+                                                 "complete_displacements": complete[2]}))
         if self.expressions:  # (E, n, 3) written an expression at a time, not stacked in memory first
             shape = (len(self.expressions), *self.target.V.shape)
             with zipfile.ZipFile(path, "a") as zf, zf.open("expressions.npy", "w", force_zip64=True) as fh:
@@ -227,6 +360,22 @@ class TransferResult:
                                                           "shape": shape})
                 for X in self.expressions.values():
                     fh.write(np.ascontiguousarray(X, dtype="<f8").tobytes())
+
+
+class _Joined(Mapping):
+    """Name -> the skin's displacement (a mapping of them) with the interior's stacked after it."""
+
+    def __init__(self, skin, interior: dict):
+        self.skin, self.interior = skin, interior
+
+    def __getitem__(self, name):
+        return np.vstack([self.skin[name], self.interior[name]])
+
+    def __iter__(self):
+        return iter(self.skin)
+
+    def __len__(self):
+        return len(self.skin)
 
 
 class _Differences(Mapping):
@@ -245,6 +394,8 @@ class _Differences(Mapping):
         return len(self.expressions)
 
 
+#: ``save(topology=...)``: whose vertices and faces the meshes have.
+TOPOLOGIES = ("target", "generic", "both")
 #: ``save(sparse=True)``: displacements below this (in w_eye: 0.03 mm on an adult's head, finer than scanners
 #: resolve) are left out.
 SPARSE_TOLERANCE = 1e-3

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from .errors import FacexferError
 __all__ = ["ResultView", "load", "show", "render", "render_capture", "playback", "chessboard"]
 
 _SKIN = (0.86, 0.72, 0.64)
+_INTERIOR = (0.95, 0.93, 0.85)
 
 
 @dataclass
@@ -49,12 +50,22 @@ class ResultView:
     w_eye_generic: float
     view: np.ndarray                    # (3,) towards the viewer, in the target frame
     up: np.ndarray
+    complete_V: np.ndarray | None = None  # a generic-topology result's complete head: skin then interior
+    complete_F: np.ndarray | None = None
+    complete_skin_faces: int = 0        # its first faces are the skin's
+    complete_displacements: np.ndarray | None = None  # (E, N, 3)
+    complete_part: np.ndarray | None = None  # each interior vertex's part, by name in complete_part_names
+    complete_part_names: list = field(default_factory=list)
 
     def mix(self, weights) -> tuple[np.ndarray, np.ndarray]:
         """(individual, generic) vertex positions for expression weights (E,)."""
         w = np.asarray(weights, dtype=np.float64)
         return (self.target_V + np.tensordot(w, self.displacements, axes=1),
                 self.generic_V + np.tensordot(w, self.generic_displacements, axes=1))
+
+    def mix_complete(self, weights) -> np.ndarray:
+        """The complete head's vertex positions for expression weights (E,)."""
+        return self.complete_V + np.tensordot(np.asarray(weights, dtype=np.float64), self.complete_displacements, axes=1)
 
 
 def load(folder) -> ResultView:
@@ -87,7 +98,10 @@ def _view(a: dict, info: dict) -> ResultView:
         names=[str(s) for s in a["expression_names"]],
         displacements=a["expressions"] - a["target_V"][None] if len(a["expressions"]) else np.zeros((0,) + a["target_V"].shape),
         w_eye=float(info["w_eye"]), w_eye_generic=float(info["w_eye_generic"]), view=np.asarray(info["view"]),
-        up=np.asarray(info["up"]))
+        up=np.asarray(info["up"]), complete_V=a.get("complete_V"), complete_F=a.get("complete_F"),
+        complete_skin_faces=int(a.get("complete_n_skin", 0)), complete_part=a.get("complete_part"),
+        complete_part_names=[str(x) for x in a.get("complete_part_names", [])],
+        complete_displacements=a["complete_displacements"].astype(np.float64) if "complete_displacements" in a else None)
 
 
 def chessboard(V, origin, axes, square: float) -> np.ndarray:
@@ -123,7 +137,39 @@ def _register(ps, rv: ResultView):
     s["generic"].add_scalar_quantity("chessboard", on_g, cmap="blues", enabled=False)
     s["fitted"].add_scalar_quantity("chessboard", on_f, cmap="blues", enabled=False)
     s["target"].add_scalar_quantity("chessboard", on_t, cmap="blues", enabled=False)
+    if rv.complete_V is not None:  # beside the target on the other side: the skin, and the parts inside it
+        k = rv.complete_skin_faces
+        s["complete"] = ps.register_surface_mesh("complete head", rv.complete_V + shift, rv.complete_F[:k],
+                                                 color=_SKIN, smooth_shade=True)
+        inner, film = rv.complete_F[k:], np.zeros(len(rv.complete_F) - k, dtype=bool)
+        if rv.complete_part is not None:  # the eyes' wet films and shadow meshes drawn apart (opaque, they hide the eyes)
+            films = [i for i, name in enumerate(rv.complete_part_names) if "surfaces" in name]
+            n = len(rv.complete_V) - len(rv.complete_part)
+            part = np.concatenate([np.full(n, -1), rv.complete_part])
+            film = np.isin(part[inner], films).all(axis=1)
+        s["complete_interior"] = ps.register_surface_mesh("complete head: interior", rv.complete_V + shift,
+                                                          inner[~film], color=_INTERIOR, smooth_shade=True)
+        if rv.complete_part is not None:
+            s["complete_interior"].add_color_quantity("part", _part_colours(rv), enabled=True)
+        if film.any():
+            s["complete_films"] = ps.register_surface_mesh("complete head: eye films and lashes", rv.complete_V + shift,
+                                                           inner[film], color=(0.3, 0.3, 0.3), enabled=False)
     return s, g_frame, shift
+
+
+#: The complete head's parts, coloured by what their name says they are (the rest grey).
+_PART_COLOURS = (("teeth", (0.96, 0.94, 0.86)), ("eyeball", (0.97, 0.97, 0.97)), ("gums", (0.78, 0.38, 0.40)),
+                 ("tongue", (0.78, 0.38, 0.40)), ("socket", (0.45, 0.16, 0.18)))
+
+
+def _part_colours(rv: ResultView) -> np.ndarray:
+    """A colour per vertex of the complete head: the skin's, then each interior part's (:data:`_PART_COLOURS`)."""
+    colours = np.tile(_SKIN, (len(rv.complete_V), 1))
+    n = len(rv.complete_V) - len(rv.complete_part)
+    for k, name in enumerate(rv.complete_part_names):
+        colour = next((c for key, c in _PART_COLOURS if key in name), (0.35, 0.35, 0.35))
+        colours[n + np.flatnonzero(rv.complete_part == k)] = colour
+    return colours
 
 
 def _generic_in_target_frame(rv: ResultView):
@@ -221,6 +267,11 @@ class _Window:
         self.individual, self.generic = self.rv.mix(self.weights)
         self.structures["target"].update_vertex_positions(self.individual)
         self.structures["generic"].update_vertex_positions(self.g_frame(self.generic) - self.shift)
+        if self.rv.complete_V is not None:
+            X = self.rv.mix_complete(self.weights) + self.shift
+            for name in ("complete", "complete_interior", "complete_films"):
+                if name in self.structures:
+                    self.structures[name].update_vertex_positions(X)
 
     def reset(self) -> None:
         self.set_weights(np.zeros(len(self.rv.names)))
@@ -279,8 +330,9 @@ def show(result, backend: str | None = None, capture=None,
 def _from_result(result) -> ResultView:
     import tempfile
 
-    with tempfile.TemporaryDirectory() as tmp:
-        result.save(Path(tmp) / "r", format="glb")
+    with tempfile.TemporaryDirectory() as tmp:  # with the complete head, where the generic has an interior
+        result.save(Path(tmp) / "r", format="glb",
+                    topology="both" if getattr(result.generic, "interior", None) is not None else "target")
         return load(Path(tmp) / "r")
 
 
@@ -340,6 +392,20 @@ def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "e
             s["target"].update_vertex_positions(ind)
             s["generic"].update_vertex_positions(g_frame(gen) - shift)
             shot(f"expression_{name}", centre - 0.5 * shift, distance=18.0)
+        if rv.complete_V is not None:  # the complete head of a generic-topology result, in every expression
+            only("complete", "complete_interior")
+            for name in ["neutral"] + [n for n in expressions if n in rv.names]:
+                X = rv.mix_complete(np.array([1.0 if n == name else 0.0 for n in rv.names])) + shift
+                s["complete"].update_vertex_positions(X)
+                s["complete_interior"].update_vertex_positions(X)
+                shot(f"complete_head_{name}", centre + shift)
+            s["complete"].set_transparency(0.35)  # the parts inside, seen through the skin
+            X = rv.complete_V + shift
+            s["complete"].update_vertex_positions(X)
+            s["complete_interior"].update_vertex_positions(X)
+            ps.set_transparency_mode("simple")
+            shot("complete_head_parts", centre + shift)
+            ps.set_transparency_mode("none")
         ps.remove_all_structures()
     return written
 

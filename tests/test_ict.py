@@ -199,11 +199,26 @@ def test_generic_upgrades_a_cache_from_an_older_facexfer(ict_generic, tmp_path, 
     monkeypatch.setenv("FACEXFER_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(ict, "load_generic", lambda *a, **k: pytest.fail("rebuilt instead of reading the cache"))
     old = GenericModel(ict_generic.neutral, ict_generic.expressions, ict_generic.landmark_names,
-                       ict_generic.landmark_faces, ict_generic.landmark_bary)  # nothing precomputed
+                       ict_generic.landmark_faces, ict_generic.landmark_bary, uv=ict_generic.uv,
+                       interior=ict_generic.interior)  # nothing precomputed
     old.save(ict.generic_cache_path())
     g = ict.generic()
     assert any(key.startswith("deform/coarse") for key in g.cache)
     assert set(GenericModel.load(ict.generic_cache_path()).cache) == set(g.cache)  # and saved
+
+
+def test_generic_rebuilds_a_cache_without_texture_coordinates_or_interior(ict_dir, ict_generic, tmp_path,
+                                                                          monkeypatch):
+    from facexfer import GenericModel
+
+    monkeypatch.setenv("FACEXFER_ICT_DIR", str(ict_dir))
+    monkeypatch.setenv("FACEXFER_CACHE", str(tmp_path / "cache"))
+    GenericModel(ict_generic.neutral, ict_generic.expressions, ict_generic.landmark_names, ict_generic.landmark_faces,
+                 ict_generic.landmark_bary).save(ict.generic_cache_path())  # as facexfer wrote it before both
+    g = ict.generic()
+    assert g.uv is not None and g.interior is not None
+    back = GenericModel.load(ict.generic_cache_path())
+    assert back.uv is not None and back.interior is not None  # and saved
 
 
 def test_a_folder_given_by_name_is_built_once_and_cached(ict_dir, tmp_path, monkeypatch):
