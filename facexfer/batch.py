@@ -268,7 +268,8 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
     claim = state / "running" / f"{head.name}.json"
     claim.parent.mkdir(parents=True, exist_ok=True)
     claim.write_text(json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "started": time.time()}))
-    rec = {"name": head.name, "input": str(head.path), "key": key, "worker": f"{os.uname().nodename}:{os.getpid()}"}
+    rec = {"name": head.name, "input": str(head.path), "key": key, "worker": f"{os.uname().nodename}:{os.getpid()}",
+           "started": time.time()}
     start = time.perf_counter()
     try:
         generic = _generic(generic_path)
@@ -301,6 +302,7 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
         rec.update(status="failed", message=f"{type(exc).__name__}: {exc} (at {Path(frame.filename).name}:"
                                               f"{frame.lineno})")
     rec["seconds"] = time.perf_counter() - start
+    rec["finished"] = time.time()
     rec["peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     _write_record(state, rec)
     claim.unlink(missing_ok=True)

@@ -788,7 +788,7 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
         generic = tmp / "generic.npz"
         precompute(source.generic)
         source.generic.save(generic)
-        walls, last = {label: [] for label, _ in BATCH_RUNS}, {}
+        walls, last, spans = {label: [] for label, _ in BATCH_RUNS}, {}, {label: [] for label, _ in BATCH_RUNS}
         for k in range(max(1, repeats)):  # the runs take turns, so a slow spell of the machine is shared
             for label, options in BATCH_RUNS:
                 out = tmp / f"{label.replace(' ', '_').replace(',', '')}_{k}"
@@ -800,6 +800,11 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
                     continue
                 walls[label].append(time.perf_counter() - start)
                 last[label] = {"report": report, "out": out}
+                # the heads' own span, the workers started and the generic loaded: from the first head begun to the
+                # last ended
+                timed = [r for r in report.records if "started" in r and "finished" in r]
+                if timed:
+                    spans[label].append(max(r["finished"] for r in timed) - min(r["started"] for r in timed))
                 log(f"  batch, {label}, run {k + 1}: {report.summary()} in {walls[label][-1]:.1f} s")
         runs = []
         for label, options in BATCH_RUNS:
@@ -812,6 +817,8 @@ def run_batch_bench(source, log=print, heads: int = BATCH_HEADS, vertices: int =
             runs.append({"label": label, "heads": len(recs), "done": len(ok), "wall_seconds": wall,
                          "wall_seconds_runs": walls[label], "heads_per_minute": len(recs) / wall * 60,
                          "seconds_per_head": wall / len(recs),
+                         "seconds_per_head_started": statistics.median(spans[label]) / len(recs) if spans[label]
+                         else None,
                          "in_worker_seconds_median": statistics.median(r["seconds"] for r in ok) if ok else None,
                          "peak_memory_mb": max(r.get("peak_memory_mb", 0) for r in recs),
                          "workers": len({r.get("worker") for r in recs})})
@@ -841,7 +848,7 @@ def run_complete(source, specs, scans, log=print) -> list:
     from .pipeline import transfer
 
     g = source.generic
-    F = np.vstack([g.neutral.F, g.interior.F])
+    n, F = g.neutral.n_vertices + len(g.interior.V), np.vstack([g.neutral.F, g.interior.F])
     uv = np.vstack([g.uv[0], g.interior.uv])[np.vstack([g.uv[1], g.interior.corner_uv + len(g.uv[0])])]
     heads = [(s.name, lambda s=s: synth.make_individual(s, source).target) for s in specs]
     heads += [(f"{p.parent.name}/{p.name}", lambda p=p: read_mesh(p)) for p in scans]
@@ -851,8 +858,9 @@ def run_complete(source, specs, scans, log=print) -> list:
         with tempfile.TemporaryDirectory() as tmp:
             r.save(Path(tmp) / "out", topology="generic", format="obj")
             back = read_mesh(Path(tmp) / "out" / "neutral.obj")
-        exact = bool(back.n_vertices == len(F) and np.array_equal(back.F, F) and
-                     np.abs(back.appearance.uv[back.appearance.corner_uv] - uv).max() < 1e-6)
+        uv_error = np.abs(back.appearance.uv[back.appearance.corner_uv] - uv).max()
+        exact = bool(back.n_vertices == n and np.array_equal(back.F, F) and  # UVs: to the OBJ's 6 digits
+                     uv_error <= 1e-5 * max(1.0, np.abs(uv).max()))
         rows.append({"name": name, "exact_topology": exact, **complete_head_checks(g, r)})
         log(f"  complete head: {name}: {rows[-1]['lid_excess']:.4f} lid excess, "
             f"{rows[-1]['teeth_behind_lips']:.3f} teeth behind lips")
@@ -915,12 +923,14 @@ def batch_table(b: dict) -> tuple:
             f"expressions, .glb output; wall time from the call to the report, worker start-up and the generic's "
             f"loading included: the median of {runs} runs taking turns, with the fastest and slowest)",
             ["run", "heads done", "wall seconds", "fastest-slowest", "heads per minute", "seconds per head",
-             "rate against 1 worker", "seconds per head in a worker (median)", "peak memory per worker (MB)"],
-            [[r["label"], *([ABSENT] * 8)] if "absent" in r else
+             "seconds per head, workers started (first head begun to last ended)", "rate against 1 worker",
+             "seconds per head in a worker (median)", "peak memory per worker (MB)"],
+            [[r["label"], *([ABSENT] * 9)] if "absent" in r else
              [r["label"], f"{r['done']}/{r['heads']}", f"{r['wall_seconds']:.1f}",
               f"{min(r.get('wall_seconds_runs', [r['wall_seconds']])):.1f}-"
               f"{max(r.get('wall_seconds_runs', [r['wall_seconds']])):.1f}", f"{r['heads_per_minute']:.1f}",
-              f"{r['seconds_per_head']:.2f}", _num(r.get("rate_vs_1_worker"), "{:.2f}"),
+              f"{r['seconds_per_head']:.2f}", _num(r.get("seconds_per_head_started"), "{:.2f}"),
+              _num(r.get("rate_vs_1_worker"), "{:.2f}"),
               _num(r["in_worker_seconds_median"], "{:.2f}"), f"{r['peak_memory_mb']:.0f}"] for r in b["runs"]])
 
 

@@ -216,7 +216,9 @@ def test_the_batch_benchmark_runs_every_engine_and_says_the_rates(ict_dir, tmp_p
         assert r["peak_memory_mb"] > 50
     assert b["runs"][0]["rate_vs_1_worker"] == 1.0 and (tmp_path / "sheet.png").is_file()
     title, header, body = bench.batch_table(b)
-    assert len(body) == 3 and body[1][6] == f"{b['runs'][1]['rate_vs_1_worker']:.2f}"
+    assert len(body) == 3 and body[1][7] == f"{b['runs'][1]['rate_vs_1_worker']:.2f}"
+    for r in b["runs"]:  # the heads' own span is within the call's wall time
+        assert 0 < r["seconds_per_head_started"] <= r["seconds_per_head"]
 
 
 def test_the_big_scan_row_runs_the_job_in_a_process_of_its_own(ict_dir, scans_dir):
@@ -228,3 +230,19 @@ def test_the_big_scan_row_runs_the_job_in_a_process_of_its_own(ict_dir, scans_di
     assert b["n_faces"] == 4 * faces and b["wall_seconds"] > b["pipeline_seconds"] > 0 and b["peak_rss_mb"] > 100
     title, header, body = bench.big_table(b)
     assert body[0][2] == str(4 * faces) and title.startswith("A scan of a million faces")
+
+
+def test_the_complete_head_rows_hold_the_issues_bounds(ict_dir, scans_dir):
+    """bench --complete on a quick individual and a real head: the generic's topology exactly, rigid parts rigid,
+    lids clear of the eyeballs, teeth behind the lips, jawOpen unstretched."""
+    from facexfer import synth
+
+    source = synth.Source.from_ict(ict_dir)
+    scan = sorted((scans_dir / "niosh").glob("*.stl"))[:1]
+    rows = bench.run_complete(source, bench.quick_suite()[:1], scan, log=lambda m: None)
+    assert [r["name"] for r in rows] == [bench.quick_suite()[0].name, f"niosh/{scan[0].name}"]
+    for r in rows:
+        assert r["exact_topology"] and r["rigid_residual"] <= 1e-3 and r["lid_excess"] <= 0.01 + 1e-9
+        assert r["teeth_behind_lips"] > 0 and r["jaw_stretch"] <= 3.0
+    title, header, body = bench.complete_table(rows)
+    assert len(body) == 3 and body[-1][0] == "worst of all" and body[0][1] == "yes"
