@@ -208,9 +208,18 @@ def _inside_depth(points, V, F):
     """How deep (>= 0) each point lies inside the closed surface (V, F); 0 outside."""
     import igl
 
-    S = igl.signed_distance(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(V),
-                            np.ascontiguousarray(F, dtype=np.int64), igl.SIGNED_DISTANCE_TYPE_WINDING_NUMBER)[0]
-    return np.maximum(-np.asarray(S), 0.0)
+    points = np.asarray(points, dtype=np.float64)
+    depth = np.zeros(len(points))
+    centre = V.mean(axis=0)
+    # only points within the surface's bounding sphere can be inside it: the rest are not asked (the winding
+    # number, which takes an eyeball's nested shells, costs per point; its fast form is within 1e-4 w_eye here)
+    near = np.flatnonzero(np.linalg.norm(points - centre, axis=1) <= np.linalg.norm(V - centre, axis=1).max())
+    if len(near):
+        S = igl.signed_distance(np.ascontiguousarray(points[near]), np.ascontiguousarray(V, dtype=np.float64),
+                                np.ascontiguousarray(F, dtype=np.int64),
+                                igl.SIGNED_DISTANCE_TYPE_FAST_WINDING_NUMBER)[0]
+        depth[near] = np.maximum(-np.asarray(S), 0.0)
+    return depth
 
 
 def _part_surface(generic, rows):
@@ -220,6 +229,24 @@ def _part_surface(generic, rows):
     local[n + rows] = np.arange(len(rows))
     faces = local[inner.F]
     return faces[(faces >= 0).all(axis=1)]
+
+
+_OWN_DEPTHS: "weakref.WeakKeyDictionary" = None
+
+
+def _own_depth(generic, rows, around, F, k, g_skin, g_inner) -> float:
+    """How deep (w_eye) the generic's skin cuts into its own eyeball ``rows`` in case ``k`` (the neutral, then
+    each expression): a fact of the generic, kept for every individual fitted with it."""
+    import weakref
+
+    global _OWN_DEPTHS
+    if _OWN_DEPTHS is None:
+        _OWN_DEPTHS = weakref.WeakKeyDictionary()
+    memo = _OWN_DEPTHS.setdefault(generic, {})
+    key = (int(rows[0]), k, g_skin.ctypes.data, g_inner.ctypes.data)
+    if key not in memo:
+        memo[key] = _inside_depth(g_skin[around], g_inner[rows], F).max(initial=0.0) / generic.w_eye
+    return memo[key]
 
 
 def _clear_lids(generic, rows, S, skins, w_eye, view):
@@ -234,16 +261,21 @@ def _clear_lids(generic, rows, S, skins, w_eye, view):
     centre = P.mean(axis=0)
     radius = np.linalg.norm(P - centre, axis=1).max()
     around = np.flatnonzero(np.linalg.norm(generic.neutral.V - centre, axis=1) <= 2.0 * radius)
-    own = [_inside_depth(g_skin[around], g_inner[rows], F).max(initial=0.0) / generic.w_eye
-           for _, g_skin, g_inner in skins]
-    back = 0.0
-    for _ in range(8):
+    own = [_own_depth(generic, rows, around, F, k, g_skin, g_inner) for k, (_, g_skin, g_inner) in enumerate(skins)]
+
+    def excesses(cases):
         eye = S.apply(P)
-        excess = max(_inside_depth(skin[around], eye, F).max(initial=0.0) / w_eye - o
-                     for (skin, _, _), o in zip(skins, own)) - EYE_CLEARANCE
-        if excess <= 0:
+        return np.array([_inside_depth(skins[k][0][around], eye, F).max(initial=0.0) / w_eye - own[k]
+                         for k in cases]) - EYE_CLEARANCE
+
+    back, cases = 0.0, np.arange(len(skins))
+    for _ in range(8):
+        excess = excesses(cases)
+        if excess.max(initial=-np.inf) <= 0:
             break
-        step = excess + 0.25 * EYE_CLEARANCE
+        # moving back only lowers each case's excess: those far from binding need not be asked again
+        cases = cases[excess > -2.0 * EYE_CLEARANCE]
+        step = excess.max() + 0.25 * EYE_CLEARANCE
         S = Similarity(S.s, S.R, S.t - step * w_eye * view)
         back += step
     return S, back
