@@ -212,7 +212,7 @@ def _inside_depth(points, V, F):
     depth = np.zeros(len(points))
     centre = V.mean(axis=0)
     # only points within the surface's bounding sphere can be inside it: the rest are not asked (the winding
-    # number, which takes an eyeball's nested shells, costs per point; its fast form is within 1e-4 w_eye here)
+    # number, which takes an eyeball's nested shells, costs per point; its fast form agrees to 1e-4 w_eye here)
     near = np.flatnonzero(np.linalg.norm(points - centre, axis=1) <= np.linalg.norm(V - centre, axis=1).max())
     if len(near):
         S = igl.signed_distance(np.ascontiguousarray(points[near]), np.ascontiguousarray(V, dtype=np.float64),
@@ -273,8 +273,6 @@ def _clear_lids(generic, rows, S, skins, w_eye, view):
         excess = excesses(cases)
         if excess.max(initial=-np.inf) <= 0:
             break
-        # moving back only lowers each case's excess: those far from binding need not be asked again
-        cases = cases[excess > -2.0 * EYE_CLEARANCE]
         step = excess.max() + 0.25 * EYE_CLEARANCE
         S = Similarity(S.s, S.R, S.t - step * w_eye * view)
         back += step
