@@ -843,13 +843,13 @@ def run_complete(source, specs, scans, log=print) -> list:
     faces and texture coordinates are the generic's exactly (written and read back as OBJ)."""
     import tempfile
 
-    from .interior import complete_head_checks
+    from .interior import complete_head_checks, complete_layout
     from .io import read_mesh
     from .pipeline import transfer
 
     g = source.generic
-    n, F = g.neutral.n_vertices + len(g.interior.V), np.vstack([g.neutral.F, g.interior.F])
-    uv = np.vstack([g.uv[0], g.interior.uv])[np.vstack([g.uv[1], g.interior.corner_uv + len(g.uv[0])])]
+    n, (F, (uv, corner_uv)) = g.neutral.n_vertices + len(g.interior.V), complete_layout(g)
+    uv = uv[corner_uv]
     heads = [(s.name, lambda s=s: synth.make_individual(s, source).target) for s in specs]
     heads += [(f"{p.parent.name}/{p.name}", lambda p=p: read_mesh(p)) for p in scans]
     rows = []

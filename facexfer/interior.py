@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import ModelDataError
 
-__all__ = ["Interior", "PlacedInterior", "place_interior", "still_parts", "complete_head_checks", "RIGID_REACH",
+__all__ = ["Interior", "PlacedInterior", "complete_layout", "place_interior", "still_parts", "complete_head_checks", "RIGID_REACH",
            "SOFT_NEIGHBOURS", "EYE_CLEARANCE", "LIPS", "LIP_MARGIN"]
 
 #: A rigid part's similarity is fitted to the skin within this many times the part's radius of its centre.
@@ -131,10 +131,17 @@ def _shepard(query, points, k: int):
     return idx, w / w.sum(axis=1, keepdims=True)
 
 
-def _rigid_motion(A, B):
-    from .geometry import fit_similarity
-
-    return fit_similarity(A, B, scale=False)
+def complete_layout(generic):
+    """The complete head's faces, the skin's then the interior's (indices into the skin's vertices then the
+    interior's), and texture coordinates ``(uv, corner_uv)`` with the interior's rows after the skin's (None
+    where either has none)."""
+    inner = generic.interior
+    F = np.vstack([generic.neutral.F, inner.F])
+    if generic.uv is None or inner.uv is None:
+        return F, None
+    uv, corner_uv = generic.uv
+    return F, (np.vstack([uv, inner.uv]), np.vstack([corner_uv, np.where(inner.corner_uv >= 0,
+                                                                         inner.corner_uv + len(uv), -1)]))
 
 
 def place_interior(generic, fitted_V, alignment, skin_displacements: dict, w_eye: float,
@@ -160,7 +167,7 @@ def place_interior(generic, fitted_V, alignment, skin_displacements: dict, w_eye
     -------
     PlacedInterior
     """
-    from .geometry import Similarity, fit_similarity
+    from .geometry import fit_similarity
 
     inner = generic.interior
     gV = generic.neutral.V
@@ -187,8 +194,10 @@ def place_interior(generic, fitted_V, alignment, skin_displacements: dict, w_eye
         if len(near) < 3:
             near = np.argsort(np.linalg.norm(gV - centre, axis=1))[:50]
         S = fit_similarity(gV[near], fitted_V[near])
+        # the part in each of the generic's expressions as the best rigid motion of it moves it
+        moved = {n: fit_similarity(P, inner.expressions[n][rows], scale=False).apply(P) for n in names}
         if name.endswith("teeth") and all(n in generic.landmark_names for n in LIPS):
-            S, back = _behind_lips(generic, rows, S, fitted_V, skin_displacements, w_eye, view)
+            S, back = _behind_lips(generic, rows, S, fitted_V, skin_displacements, moved, w_eye, view)
             moved_back[name] = back
         if name.startswith("eyeball"):  # clear of the lids in the neutral and in every expression
             skins = [(fitted_V, gV, inner.V)] + [(fitted_V + skin_displacements[n], generic.expressions[n],
@@ -197,10 +206,8 @@ def place_interior(generic, fitted_V, alignment, skin_displacements: dict, w_eye
             moved_back[name] = back
         similarities[name] = S
         V[rows] = S.apply(P)
-        for n in names:  # S M S^-1: the generic's rigid motion of the part, in the individual's frame
-            M = _rigid_motion(P, inner.expressions[n][rows])
-            C = Similarity(1.0, S.R @ M.R @ S.R.T, S.s * (S.R @ M.t) + S.t - S.R @ M.R @ S.R.T @ S.t)
-            D[n][rows] = C.apply(V[rows]) - V[rows]
+        for n in names:  # S M S^-1 of the placed part: the generic's rigid motion, in the individual's frame
+            D[n][rows] = S.apply(moved[n]) - V[rows]
     return PlacedInterior(V=V, expressions=D, similarities=similarities, moved_back=moved_back)
 
 
@@ -285,10 +292,11 @@ def _lip_margin(generic, lips_V, teeth, view, w):
     return float((teeth @ view).max() - (generic.landmark_positions(lips_V)[at] @ view).min()) / w
 
 
-def _behind_lips(generic, rows, S, fitted_V, skin_displacements, w_eye, view):
+def _behind_lips(generic, rows, S, fitted_V, skin_displacements, moved, w_eye, view):
     """The teeth's similarity moved back along ``view`` until, in the neutral and every expression in which the
     generic's teeth are behind its lips, the individual's are behind the fitted lips by at least
-    :data:`LIP_MARGIN` of the generic's distance; returns it and how far it moved (w_eye)."""
+    :data:`LIP_MARGIN` of the generic's distance; returns it and how far it moved (w_eye). ``moved``: the
+    generic's part in each expression as its rigid motion moves it."""
     from .geometry import Similarity
 
     inner, back = generic.interior, 0.0
@@ -304,8 +312,7 @@ def _behind_lips(generic, rows, S, fitted_V, skin_displacements, w_eye, view):
     for _ in range(4):
         excess = -np.inf
         for skin, n, bound in need:
-            M = _rigid_motion(P, (inner.V if n is None else inner.expressions[n])[rows])
-            teeth = S.apply(M.apply(P))  # the part in this expression, as place_interior moves it
+            teeth = S.apply(P if n is None else moved[n])  # the part in this expression, as place_interior moves it
             excess = max(excess, _lip_margin(generic, skin, teeth, view, w_eye) - bound)
         if excess <= 0:
             break

@@ -231,24 +231,18 @@ class TransferResult:
         from .appearance import Appearance
         from .bake import has_colour
         from .gltf import write_glb
-        from .interior import place_interior, still_parts
+        from .interior import complete_layout, place_interior, still_parts
         from .obj import material_files
 
         V, F, uv = self.deformed.V, self.deformed.F, self.generic.uv
         shapes = {n: self.generic_expressions[n] for n in self.expressions}
         inner = self.generic.interior
         if inner is not None:  # the complete head: the interior placed for the individual, its faces after the skin's
-            placed = place_interior(self.generic, V, self.fit.alignment,
-                                    {n: self.generic_expressions[n] for n in self.expressions}, self.fit.w_eye)
-            V, F = np.vstack([V, placed.V]), np.vstack([F, inner.F])
+            placed = place_interior(self.generic, V, self.fit.alignment, shapes, self.fit.w_eye)
+            V, (F, uv) = np.vstack([V, placed.V]), complete_layout(self.generic)
             shapes = _Joined(shapes, placed.expressions)
             parts = ", ".join(f"{n} ({'rigid' if r else 'soft'})" for n, r in zip(inner.names, inner.rigid))
             prog.say(f"the generic's interior placed for the individual: {parts}")
-            if uv is not None and inner.uv is not None:
-                uv = (np.vstack([uv[0], inner.uv]), np.vstack([uv[1], np.where(inner.corner_uv >= 0, inner.corner_uv
-                                                                                   + len(uv[0]), -1)]))
-            else:
-                uv = None
             moved = {k: v for k, v in placed.moved_back.items() if v > 0}
             if moved:
                 prog.say("moved back to clear the fitted lids: " + ", ".join(f"{k} {v:.3f} w_eye"

@@ -144,9 +144,7 @@ def _register(ps, rv: ResultView):
         inner, film = rv.complete_F[k:], np.zeros(len(rv.complete_F) - k, dtype=bool)
         if rv.complete_part is not None:  # the eyes' wet films and shadow meshes drawn apart (opaque, they hide the eyes)
             films = [i for i, name in enumerate(rv.complete_part_names) if "surfaces" in name]
-            n = len(rv.complete_V) - len(rv.complete_part)
-            part = np.concatenate([np.full(n, -1), rv.complete_part])
-            film = np.isin(part[inner], films).all(axis=1)
+            film = np.isin(_complete_parts(rv)[inner], films).all(axis=1)
         s["complete_interior"] = ps.register_surface_mesh("complete head: interior", rv.complete_V + shift,
                                                           inner[~film], color=_INTERIOR, smooth_shade=True)
         if rv.complete_part is not None:
@@ -162,14 +160,26 @@ _PART_COLOURS = (("teeth", (0.96, 0.94, 0.86)), ("eyeball", (0.97, 0.97, 0.97)),
                  ("tongue", (0.78, 0.38, 0.40)), ("socket", (0.45, 0.16, 0.18)))
 
 
+def _complete_parts(rv: ResultView) -> np.ndarray:
+    """Each vertex of the complete head's part (index into ``complete_part_names``; -1: the skin)."""
+    n = len(rv.complete_V) - len(rv.complete_part)
+    return np.concatenate([np.full(n, -1), rv.complete_part])
+
+
 def _part_colours(rv: ResultView) -> np.ndarray:
     """A colour per vertex of the complete head: the skin's, then each interior part's (:data:`_PART_COLOURS`)."""
     colours = np.tile(_SKIN, (len(rv.complete_V), 1))
-    n = len(rv.complete_V) - len(rv.complete_part)
+    part = _complete_parts(rv)
     for k, name in enumerate(rv.complete_part_names):
-        colour = next((c for key, c in _PART_COLOURS if key in name), (0.35, 0.35, 0.35))
-        colours[n + np.flatnonzero(rv.complete_part == k)] = colour
+        colours[part == k] = next((c for key, c in _PART_COLOURS if key in name), (0.35, 0.35, 0.35))
     return colours
+
+
+def _move_complete(structures: dict, X) -> None:
+    """The complete head's structures (skin, interior, eye films) moved to positions ``X``."""
+    for name in ("complete", "complete_interior", "complete_films"):
+        if name in structures:
+            structures[name].update_vertex_positions(X)
 
 
 def _generic_in_target_frame(rv: ResultView):
@@ -268,10 +278,7 @@ class _Window:
         self.structures["target"].update_vertex_positions(self.individual)
         self.structures["generic"].update_vertex_positions(self.g_frame(self.generic) - self.shift)
         if self.rv.complete_V is not None:
-            X = self.rv.mix_complete(self.weights) + self.shift
-            for name in ("complete", "complete_interior", "complete_films"):
-                if name in self.structures:
-                    self.structures[name].update_vertex_positions(X)
+            _move_complete(self.structures, self.rv.mix_complete(self.weights) + self.shift)
 
     def reset(self) -> None:
         self.set_weights(np.zeros(len(self.rv.names)))
@@ -395,14 +402,10 @@ def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "e
         if rv.complete_V is not None:  # the complete head of a generic-topology result, in every expression
             only("complete", "complete_interior")
             for name in ["neutral"] + [n for n in expressions if n in rv.names]:
-                X = rv.mix_complete(np.array([1.0 if n == name else 0.0 for n in rv.names])) + shift
-                s["complete"].update_vertex_positions(X)
-                s["complete_interior"].update_vertex_positions(X)
+                _move_complete(s, rv.mix_complete(np.array([1.0 if n == name else 0.0 for n in rv.names])) + shift)
                 shot(f"complete_head_{name}", centre + shift)
             s["complete"].set_transparency(0.35)  # the parts inside, seen through the skin
-            X = rv.complete_V + shift
-            s["complete"].update_vertex_positions(X)
-            s["complete_interior"].update_vertex_positions(X)
+            _move_complete(s, rv.complete_V + shift)
             ps.set_transparency_mode("simple")
             shot("complete_head_parts", centre + shift)
             ps.set_transparency_mode("none")
