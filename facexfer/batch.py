@@ -624,6 +624,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         bar.head(rec)
 
     workers = (os.cpu_count() or 1) if workers is None else workers
+    started = time.time()
     try:
         if not tasks:
             pass
@@ -639,6 +640,11 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     except KeyboardInterrupt:
         report.interrupted = True
     finally:
+        for t in tasks:  # a head its worker finished as the run was stopped: its record and folder are written
+            rec = None if t[0].name in records else _read_record(out, t[0].name)
+            if rec is not None and rec.get("key") == t[4] and rec.get("status") in ("done", "rejected") and \
+                    rec.get("started", 0) >= started:
+                records[t[0].name] = {**rec, "skipped": False}
         # a head stopped, or whose worker died, leaves nothing (a done head's own worker cleared its claim)
         _clean_in_flight(out, [t[0].name for t in tasks if records.get(t[0].name, {}).get("status")
                                not in ("done", "rejected")])
