@@ -48,7 +48,7 @@ def _names(report, status):
 
 
 def _no_half_files(out: Path):
-    leftovers = [p for p in out.rglob(".*.tmp")] + list((out / batch.STATE / "running").glob("*.json"))
+    leftovers = [p for p in out.rglob(".*.tmp*")] + list((out / batch.STATE / "running").glob("*.json"))
     assert leftovers == [], leftovers
 
 
@@ -316,8 +316,9 @@ def test_ctrl_c_keeps_finished_heads_and_leaves_no_partial_folder(generic_file, 
     deadline = time.time() + 240
     heads_dir = out / batch.STATE / "heads"
     while time.time() < deadline and proc.poll() is None:  # once one head is done and another is running
-        done = [p for p in heads_dir.glob("*.json")] if heads_dir.is_dir() else []
-        running = list((out / batch.STATE / "running").glob("*.json")) if (out / batch.STATE).is_dir() else []
+        # the records are written atomically: a name starting with "." is one still being written
+        done = [p for p in heads_dir.glob("[!.]*.json")] if heads_dir.is_dir() else []
+        running = list((out / batch.STATE / "running").glob("[!.]*.json")) if (out / batch.STATE).is_dir() else []
         if any(json.loads(p.read_text()).get("status") == "done" for p in done) and running:
             break
         time.sleep(0.01)
