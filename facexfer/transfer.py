@@ -26,11 +26,11 @@ Two choices beyond the paper:
   keeps everything far from any expression in place. A generic with no such
   vertex gets its least-moving vertex held instead.
 
-Optionally (``contacts``), the gaps that an expression closes across an opening
-(the lids in a blink, the lips in mouthClose) close on the fitted model to the
-same fraction as on the generic (:func:`contact_pairs`). Off by default: with
-the true correspondence it closes the eyes as the generic does, but from
-detected landmarks the lids are not placed well enough for it (docs/method.md).
+With ``contacts`` (the pipeline's default), the gaps that an expression closes
+across an opening (the lids in a blink, the lips where they press) close on the
+fitted model to the same fraction as on the generic (:func:`contact_pairs`):
+measured as an animator sees it, the lid-centre points meeting in a blink, that
+closes most eyes that the plain transfer leaves half open (docs/method.md).
 """
 
 from __future__ import annotations
@@ -304,23 +304,21 @@ class DeformationTransfer:
         self._free = np.flatnonzero(free)
         self._A_free = A[:, self._free].tocsc()
         self._A_fixed = A[:, anchors].tocsc()
-        self._K = (self._A_free.T @ self._A_free).tocsc()  # all free unknowns (keep_contacts solves on it)
+        K = (self._A_free.T @ self._A_free).tocsc()  # all free unknowns
         # A fourth vertex belongs to one triangle, so its block of K is diagonal: the fourth vertices are
         # eliminated exactly (Schur complement) and only the free vertices, a third of the unknowns, are factored.
         nv = int(np.searchsorted(self._free, n))
         self._nv = nv
-        Kvf = self._K[:nv, nv:]
-        self._kff = self._K[nv:, nv:].diagonal()
-        self._Kfv = Kvf.T.tocsr()
+        Kvf = K[:nv, nv:]
+        kff = K[nv:, nv:].diagonal()
         # [I, -Kvf Kff^-1]: takes a right-hand side of all free unknowns to the reduced system's
-        self._reduce = sp.hstack([sp.identity(nv, format="csr"), -(Kvf @ sp.diags(1.0 / self._kff))]).tocsr()
-        reduced = self._K[:nv, :nv] + self._reduce[:, nv:] @ self._Kfv
-        self.solver = CholeskySolver(reduced.tocsc(), backend=backend)
+        self._reduce = sp.hstack([sp.identity(nv, format="csr"), -(Kvf @ sp.diags(1.0 / kff))]).tocsr()
+        # the reduced system (keep_contacts solves on its rows and columns near the contacts)
+        self._reduced = (K[:nv, :nv] + self._reduce[:, nv:] @ Kvf.T.tocsr()).tocsc()
+        self.solver = CholeskySolver(self._reduced, backend=backend)
         fixed = self.rest[anchors]  # anchors stay where the fitted neutral has them
-        self._b_fixed = self._A_free.T @ (self._A_fixed @ fixed)
-        self._b_reduced = self._reduce @ self._b_fixed
+        self._b_reduced = self._reduce @ (self._A_free.T @ (self._A_fixed @ fixed))
         self._G = None
-        self._position = self._tree = None
 
     def source_gradients(self, expression_V) -> np.ndarray:
         """S_j = V~_j V_j^-1 for every generic triangle: (m, 3, 3)."""
@@ -369,9 +367,8 @@ class DeformationTransfer:
         if self._H is None:
             A = source_operator if source_operator is not None else \
                 _gradient_operator(self.F, triangle_frames(self.generic_V, self.F), len(self.generic_V))
-            H = (self._gradient_rows() @ A).tocsr()
-            self._H = (self._reduce @ H).tocsr(), H[self._nv:]  # the reduced system's rows, the fourth vertices'
-        return self._finish(self._H[0] @ positions, lambda cols: self._H[1] @ positions[:, cols], contacts)
+            self._H = (self._reduce @ (self._gradient_rows() @ A)).tocsr()  # the reduced system's rows
+        return self._finish(self._H @ positions, contacts)
 
     def transfer_gradients(self, gradients, contacts=None) -> list[np.ndarray]:
         """Like :meth:`transfer`, from the source deformation gradients (list of (m, 3, 3), see
@@ -380,19 +377,22 @@ class DeformationTransfer:
         if not gradients:
             return []
         rhs = self._gradient_rows() @ np.concatenate([_columns(S) for S in gradients], axis=1)
-        return self._finish(self._reduce @ rhs, lambda cols: rhs[self._nv:, cols], contacts)
+        return self._finish(self._reduce @ rhs, contacts)
 
     def keep_contacts(self, x, pairs, ratios) -> np.ndarray:
-        """Correct one solution (all n + m unknowns, the generic's frame) so each pair's gap is ``ratios``
-        times its gap on the fitted neutral, keeping the plain solution's direction.
+        """Correct one solution (the generic's frame: (n, 3) vertices, or (n + m, 3) with the fourth
+        vertices, which are then left as they are) so each pair's gap is ``ratios`` times its gap on the
+        fitted neutral, keeping the plain solution's direction.
 
         The correction is the least change in the transfer's own energy that meets the pairs exactly,
         solved on the unknowns within 1 w_eye of them (held at zero beyond): the lids or lips around
-        a contact follow it, the rest of the face does not move.
+        a contact follow it, the rest of the face does not move. The fourth vertices there are eliminated
+        exactly, as in the main system: the local system is the factored one's rows and columns of the
+        free vertices within reach (every triangle a fourth vertex couples to them touches them).
         """
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         ratios = np.asarray(ratios, dtype=np.float64)
-        n, m = len(self.generic_V), len(self.F)
+        n = len(self.generic_V)
         if len(pairs) == 0:
             return x
         if pairs.min() < 0 or pairs.max() >= n or len(ratios) != len(pairs):
@@ -401,25 +401,21 @@ class DeformationTransfer:
         if self.w_eye is None:
             raise ValueError("keeping contacts needs the generic's eye width: DeformationTransfer(..., w_eye=...)")
         w_eye = self.w_eye
-        if self._position is None:
-            self._position = np.full(n + m, -1, dtype=np.int64)
-            self._position[self._free] = np.arange(len(self._free))
-            self._tree = cKDTree(self.generic_V)
-        region = np.zeros(n, dtype=bool)
-        region[np.concatenate(self._tree.query_ball_point(self.generic_V[np.unique(pairs)], w_eye))] = True
-        faces = np.flatnonzero(region[self.F].any(axis=1))
-        unknowns = np.r_[np.flatnonzero(region), n + faces]
-        unknowns = unknowns[self._position[unknowns] >= 0]
-        local = np.full(n + m, -1, dtype=np.int64)
-        local[unknowns] = np.arange(len(unknowns))
+        # the free vertices within w_eye of a pair's end (one query of the few ends' tree), as rows of the
+        # reduced system (the free vertices come first among the free unknowns)
+        near, _ = cKDTree(self.generic_V[np.unique(pairs)]).query(self.generic_V[self._free[:self._nv]],
+                                                                  distance_upper_bound=w_eye)
+        rows = np.flatnonzero(np.isfinite(near))
+        local = np.full(n, -1, dtype=np.int64)
+        local[self._free[rows]] = np.arange(len(rows))
         i, j = pairs[:, 0], pairs[:, 1]
         q = len(pairs)
-        rows, vals = np.r_[local[i], local[j]], np.r_[np.ones(q), -np.ones(q)]
-        inside = rows >= 0
-        C = sp.csc_matrix((vals[inside], (rows[inside], np.r_[np.arange(q), np.arange(q)][inside])),
-                          shape=(len(unknowns), q))
-        K = self._K[self._position[unknowns]][:, self._position[unknowns]]
-        Z = CholeskySolver(K.tocsc(), backend=self.solver.backend).solve(C.toarray())
+        at, vals = np.r_[local[i], local[j]], np.r_[np.ones(q), -np.ones(q)]
+        inside = at >= 0  # an anchored end does not move
+        C = np.zeros((len(rows), q))
+        np.add.at(C, (at[inside], np.r_[np.arange(q), np.arange(q)][inside]), vals[inside])
+        S = self._reduced[rows][:, rows]
+        Z = CholeskySolver(S.tocsc(), backend=self.solver.backend).solve(C)
         CZ = C.T @ Z
         CZ += 1e-9 * np.trace(CZ) / q * np.eye(q)  # pairs that share vertices in a cycle stay solvable
         gap = x[i] - x[j]
@@ -428,8 +424,8 @@ class DeformationTransfer:
         direction = np.where(length > 1e-12 * w_eye, gap / np.maximum(length, 1e-300),
                              rest / np.linalg.norm(rest, axis=1, keepdims=True))
         wanted = direction * (ratios * np.linalg.norm(rest, axis=1))[:, None]
-        out = x.copy()
-        out[unknowns] -= Z @ np.linalg.solve(CZ, gap - wanted)
+        out = np.array(x, dtype=np.float64, copy=True)
+        out[self._free[rows]] -= Z @ np.linalg.solve(CZ, gap - wanted)
         return out
 
     def _gradient_rows(self) -> sp.csr_matrix:
@@ -438,12 +434,11 @@ class DeformationTransfer:
             self._G = (self._A_free.T @ sp.diags(self._w)).tocsr()
         return self._G
 
-    def _finish(self, rhs, fourth, contacts=None) -> list[np.ndarray]:
+    def _finish(self, rhs, contacts=None) -> list[np.ndarray]:
         """Solve the reduced system for the free vertices of every expression and place them.
 
-        ``rhs``: the reduced right-hand side (free vertices, 3k), the anchors' part not yet taken.
-        ``fourth(cols)``: the full right-hand side's fourth-vertex rows of those columns; the fourth
-        vertices are only needed (back-substituted) for an expression whose contacts are kept.
+        ``rhs``: the reduced right-hand side (free vertices, 3k), the anchors' part not yet taken. The
+        fourth vertices are never needed: the contacts' correction eliminates them too.
         """
         n, nv = len(self.generic_V), self._nv
         k = rhs.shape[1] // 3
@@ -452,21 +447,15 @@ class DeformationTransfer:
             raise ValueError(f"contacts must have one entry per expression ({k}); got {len(contacts)}")
         rhs.reshape(nv, k, 3)[:] -= self._b_reduced[:, None, :]
         solution = self.solver.solve(rhs)
-        vertices, fourths = self._free[:nv], self._free[nv:]
+        vertices = self._free[:nv]
         out = []
         for j in range(k):
-            xv = solution[:, 3 * j:3 * j + 3]
-            if contacts[j] is None:
-                x = np.empty((n, 3))
-            else:
-                x = np.empty((n + len(self.F), 3))
-                bf = fourth(slice(3 * j, 3 * j + 3)) - self._b_fixed[nv:]
-                x[fourths] = (bf - self._Kfv @ xv) / self._kff[:, None]
-            x[vertices] = xv
+            x = np.empty((n, 3))
+            x[vertices] = solution[:, 3 * j:3 * j + 3]
             x[self.anchors] = self.rest[self.anchors]
             if contacts[j] is not None:
                 x = self.keep_contacts(x, *contacts[j])
-            out.append(self.frame.apply(x[:n]))
+            out.append(self.frame.apply(x))
         return out
 
 

@@ -153,6 +153,56 @@ def test_kept_contacts_close_as_the_generic_does_and_leave_the_rest(ict_generic)
     assert far.sum() > 5000 and np.abs(kept[far] - plain[far]).max() < 1e-9 * g.w_eye
 
 
+def test_kept_contacts_eliminate_the_fourth_vertices_exactly(ict_generic):
+    """The correction solved on the reduced system's vertices equals the one solved with every fourth
+    vertex near the contacts as an unknown (the constrained least change of the transfer's energy)."""
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+
+    from facexfer.transfer import generic_contacts
+
+    g = ict_generic
+    pairs, ratios = generic_contacts(g)["eyeBlink_L"]
+    V = g.neutral.V.copy()
+    centre = g.landmark_positions()[[g.landmark_index("eye_inner_l"), g.landmark_index("eye_outer_l")]].mean(axis=0)
+    near = np.linalg.norm(V - centre, axis=1) < 1.5 * g.w_eye
+    V[near, 1] = centre[1] + 1.3 * (V[near, 1] - centre[1])
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, V, anchors=generic_anchors(g), w_eye=g.w_eye)
+    x = dt.transfer([g.expressions["eyeBlink_L"]])[0]
+    x = dt.frame.inverse().apply(x)  # the solution in the generic's frame, as keep_contacts corrects it
+    got = dt.keep_contacts(x, pairs, ratios)
+    # the same correction with the fourth vertices as unknowns: all free unknowns within reach of the pairs
+    n, F = len(V), g.neutral.F
+    K = (dt._A_free.T @ dt._A_free).tocsc()
+    position = np.full(n + len(F), -1)
+    position[dt._free] = np.arange(len(dt._free))
+    region = np.isfinite(cKDTree(g.neutral.V[np.unique(pairs)]).query(g.neutral.V, distance_upper_bound=g.w_eye)[0])
+    unknowns = np.r_[np.flatnonzero(region), n + np.flatnonzero(region[F].any(axis=1))]
+    unknowns = unknowns[position[unknowns] >= 0]
+    local = np.full(n + len(F), -1)
+    local[unknowns] = np.arange(len(unknowns))
+    q = len(pairs)
+    C = np.zeros((len(unknowns), q))
+    for k, (a, b) in enumerate(pairs):
+        for v, sign in ((a, 1.0), (b, -1.0)):
+            if local[v] >= 0:
+                C[local[v], k] += sign
+    Z = np.linalg.solve(K[position[unknowns]][:, position[unknowns]].toarray(), C)
+    gap = x[pairs[:, 0]] - x[pairs[:, 1]]
+    rest = dt.rest[pairs[:, 0]] - dt.rest[pairs[:, 1]]
+    wanted = gap / np.linalg.norm(gap, axis=1, keepdims=True) * (ratios * np.linalg.norm(rest, axis=1))[:, None]
+    CZ = C.T @ Z
+    CZ += 1e-9 * np.trace(CZ) / q * np.eye(q)
+    full = np.r_[x, np.zeros((len(F), 3))]
+    full[unknowns] -= Z @ np.linalg.solve(CZ, gap - wanted)
+    assert np.abs(got - x).max() > 0.01 * g.w_eye  # the contacts do move the lids
+    np.testing.assert_allclose(got, full[:n], atol=1e-9 * g.w_eye)
+    # given the fourth vertices too, the vertices are corrected the same and the fourth vertices left as given
+    with_fourth = dt.keep_contacts(np.r_[x, np.ones((len(F), 3))], pairs, ratios)
+    np.testing.assert_allclose(with_fourth[:n], got, atol=1e-12 * g.w_eye)
+    assert (with_fourth[n:] == 1).all()
+
+
 @pytest.mark.parametrize("call, message", [
     (lambda dt, g: dt.transfer([g.expressions["eyeBlink_L"]], [None, None]),
      r"contacts must have one entry per expression \(1\); got 2"),
