@@ -254,16 +254,17 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
         "functional": metrics.functional_checks(ind.target.V, lambda n: ind.target.V + carried[n], F, locate,
                                                 ind.w_eye)}
 
-    # contacts kept (transfer(..., contacts=True), off by default): the oracle, the pipeline as users get it,
-    # and the pipeline given the true landmarks
+    # the contacts (transfer(..., contacts=True), the default): the oracle with them, the pipeline without them
+    # (the plain deformation transfer), and the pipeline with them given the true landmarks
     found = generic_contacts(generic)
 
-    def pipeline_contacts(landmarks):
-        r = transfer(generic, ind.target, landmarks=landmarks, contacts=True)
+    def pipeline_with(landmarks, contacts):
+        r = transfer(generic, ind.target, landmarks=landmarks, contacts=contacts)
         return {n: r.expressions[n] - ind.target.V for n in names}
     rec["transfer"]["contacts"] = {}
-    for key, run in (("oracle", lambda: oracle([found.get(n) for n in names])), ("pipeline", lambda: pipeline_contacts(None)),
-                     ("pipeline_true_landmarks", lambda: pipeline_contacts(ind.landmarks))):
+    for key, run in (("oracle", lambda: oracle([found.get(n) for n in names])),
+                     ("pipeline_plain", lambda: pipeline_with(None, False)),
+                     ("pipeline_true_landmarks", lambda: pipeline_with(ind.landmarks, True))):
         D = run()
         errors = [metrics.relative_l2(D[n], truth[n]) for n in names]
         rec["transfer"]["contacts"][key] = {
@@ -278,12 +279,39 @@ FUNCTIONAL_BAND = 0.15
 FUNCTIONAL_SOURCES = (("naive", ("naive",)), ("oracle", ("oracle",)), ("ICT composition", ("ict_composition",)),
                       ("pipeline", ("pipeline",)),
                       ("pipeline's transfer at the true correspondence", ("pipeline", "true_correspondence")),
-                      ("contacts: oracle", ("contacts", "oracle")), ("contacts: pipeline", ("contacts", "pipeline")),
+                      ("contacts: oracle", ("contacts", "oracle")),
+                      ("pipeline without contacts", ("contacts", "pipeline_plain")),
                       ("contacts: pipeline, true landmarks", ("contacts", "pipeline_true_landmarks")))
 
 
+def _functional_of(rec, path):
+    """A record's functional-check figures at ``path`` under "transfer", or None where it has none."""
+    node = rec.get("transfer")
+    for key in path:
+        node = node.get(key) if isinstance(node, dict) else None
+    found = node.get("functional") if isinstance(node, dict) else None
+    return found if isinstance(found, dict) else None
+
+
+def _meets_count(recs, path, reference, keys) -> tuple:
+    """(passed, measured) of issue #22's ``keys`` (metrics.meets) over these records' figures at ``path``."""
+    passed = total = 0
+    for rec in recs:
+        found = _functional_of(rec, path)
+        verdict = metrics.meets(found, reference) if found is not None and "lid_gap_L" in reference else {}
+        for k in keys:
+            if k in verdict:
+                total += 1
+                passed += verdict[k]
+    return passed, total
+
+
+EYES, LIPS = ("eyes_close_L", "eyes_close_R"), ("lips_meet",)
+
+
 def _functional_bar(results) -> list:
-    """Rows of the functional-bar table: how many eyes and jaws pass within FUNCTIONAL_BAND, per source."""
+    """Rows of the functional-bar table, per source: how many eyes and jaws pass within FUNCTIONAL_BAND, and
+    how many eyes close and lips meet by issue #22's rule (:func:`facexfer.metrics.meets`)."""
     ref = results["generic"]["functional"]
     checks = (("eyelid ratio: eyes", ("eyelid_ratio_L", "eyelid_ratio_R")), ("jaw opening: individuals", ("jaw_opening",)))
     rows = []
@@ -292,17 +320,38 @@ def _functional_bar(results) -> list:
         for _, path in FUNCTIONAL_SOURCES:
             passed = total = 0
             for rec in results["individuals"]:
-                node = rec.get("transfer")
-                for key in path:
-                    node = node.get(key) if isinstance(node, dict) else None
-                found = node.get("functional") if isinstance(node, dict) else None
+                found = _functional_of(rec, path)
                 for k in keys:
-                    if isinstance(found, dict) and k in found:
+                    if found is not None and k in found:
                         total += 1
                         passed += abs(found[k] / ref[k] - 1) <= FUNCTIONAL_BAND
             cells.append(f"{passed} of {total}" if total else ABSENT)
         rows.append(cells)
+    for label, keys in (("eyes close (the lids meet): eyes", EYES), ("lips meet (jawOpen + mouthClose): individuals", LIPS)):
+        counts = [_meets_count(results["individuals"], path, ref, keys) for _, path in FUNCTIONAL_SOURCES]
+        if any(total for _, total in counts):
+            rows.append([label] + [f"{p} of {t}" if t else ABSENT for p, t in counts])
     return rows if any(c != ABSENT for r in rows for c in r[1:]) else []
+
+
+def _meeting_rows(results, rows) -> list:
+    """Per row: eyes that close and lips that meet (issue #22's rule) for the ICT composition, the oracle,
+    the pipeline and the pipeline without contacts, and the pipeline's expression error over the oracle's."""
+    ref = results["generic"]["functional"]
+    if "lid_gap_L" not in ref:
+        return []
+    paths = (("ict_composition",), ("oracle",), ("pipeline",), ("contacts", "pipeline_plain"))
+    body = []
+    for row, recs in rows.items():
+        cells = [row]
+        for keys in (EYES, LIPS):
+            for path in paths:
+                p, t = _meets_count(recs, path, ref, keys)
+                cells.append(f"{p} of {t}" if t else ABSENT)
+        ratio = [r["transfer"]["pipeline"]["mean_rel_l2"] / r["transfer"]["oracle"]["mean_rel_l2"] for r in recs]
+        cells += [_num(_mean(ratio), "{:.2f}"), _num(max(ratio), "{:.2f}")]
+        body.append(cells)
+    return body
 
 
 def carried_at_truth(ind: synth.Individual, displacements: dict) -> dict:
@@ -685,14 +734,27 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
         kept = [r["transfer"].get("contacts") for r in recs]
         if any(k is None for k in kept):
             continue
+        if any("pipeline_plain" not in k for k in kept):
+            continue  # figures from before the contacts were the default
         cells = [row]
-        for key in ("oracle", "pipeline", "pipeline_true_landmarks"):
+        for key in ("oracle", "pipeline_plain", "pipeline_true_landmarks"):
             cells += [_pct(_mean([k[key]["mean_rel_l2"] for k in kept])), _eyelid([k[key]["functional"] for k in kept])]
         body.append(cells)
     if body:
-        out.append(("Transfer with the contacts kept (transfer(..., contacts=True), off by default): error and eyelid "
-                    "ratio", ["row", "oracle: error", "eyelid ratio", "pipeline: error", "eyelid ratio",
-                              "pipeline, true landmarks: error", "eyelid ratio"], body))
+        out.append(("Transfer with and without the contacts (transfer(..., contacts=True), the default; the pipeline "
+                    "rows above have them): error and eyelid ratio",
+                    ["row", "oracle with contacts: error", "eyelid ratio", "pipeline without contacts: error",
+                     "eyelid ratio", "pipeline with contacts, true landmarks: error", "eyelid ratio"], body))
+    meeting = _meeting_rows(results, rows)
+    if meeting:
+        out.append((f"Eyes close and lips meet (issue #22's rule: in eyeBlink the lid-centre gap at most the generic's "
+                    f"{ref['lid_gap_L']:.3f} + {metrics.MEET_SLACK} w_eye and the upper lid not through the lower by "
+                    f"more than {metrics.THROUGH}; in jawOpen + mouthClose the lips at most the generic's "
+                    f"{ref['lip_gap_jawOpen_mouthClose']:.3f} + {metrics.MEET_SLACK}), per row; the pipeline's "
+                    "expression error over the oracle's (mean, worst individual)",
+                    ["row", "eyes close: ICT composition", "oracle", "pipeline", "pipeline without contacts",
+                     "lips meet: ICT composition", "oracle", "pipeline", "pipeline without contacts",
+                     "error over the oracle's: mean", "worst"], meeting))
 
     bar = _functional_bar(results)
     if bar:
@@ -1173,6 +1235,8 @@ def run_cli(args) -> int:
                   scaling_repeats=args.scaling_repeats, log=lambda m: print(m, file=sys.stderr), scans=scans)
     results["loading"] = loading
     results["total_seconds"] = time.perf_counter() - start
+    if args.json and args.json.is_file():  # the partial runs' tables (--batch, --big, --complete, --writing) stay
+        results = carry_partial(json.loads(args.json.read_text()), results)
     print(format_text(results))
     print(f"total: {results['total_seconds']:.1f} s")
     if args.json:
@@ -1205,6 +1269,23 @@ def _complete_only(args, source) -> int:
     print(format_table(*complete_table(rows)))
     _merge_figures(args, lambda results: results.update(complete=rows))
     return 0
+
+
+#: What the partial runs (--batch, --big, --complete) write into the figures; a full run does not measure them.
+PARTIAL = ("batch", "big_scan", "complete")
+
+
+def carry_partial(previous: dict, results: dict) -> dict:
+    """``results`` of a full run with the partial runs' figures of ``previous`` kept: its :data:`PARTIAL`
+    sections, and the writing figures (``--writing``) of the scaling sizes it also has."""
+    out = dict(results)
+    for key in PARTIAL:
+        if key in previous and key not in out:
+            out[key] = previous[key]
+    writing = {s["name"]: s["writing"] for s in previous.get("scaling", []) if "writing" in s}
+    out["scaling"] = [({**s, "writing": writing[s["name"]]} if s["name"] in writing and "writing" not in s else s)
+                      for s in out.get("scaling", [])]
+    return out
 
 
 def _merge_figures(args, update) -> None:

@@ -358,8 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "both (the generic's in OUT/generic)")
     tr.add_argument("--ict-dir", type=Path, default=None, help="a local FaceXModel folder (with GENERIC=ict)")
     tr.add_argument("--no-refine", action="store_true", help="skip the second landmark pass")
-    tr.add_argument("--contacts", action="store_true",
-                    help="close lids and lips to the generic's fraction (off: needs very accurate lid landmarks)")
+    tr.add_argument("--contacts", action=argparse.BooleanOptionalAction, default=True,
+                    help="close lids and lips as far as the generic's expressions do (default; --no-contacts: the "
+                         "plain deformation transfer)")
     tr.set_defaults(func=_transfer)
 
     bt = sub.add_parser("batch", help="many heads: each written as `transfer` writes it, on a local pool or a Dask "

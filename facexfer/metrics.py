@@ -8,7 +8,8 @@ from .geometry import closest_points, interpolate
 from .mesh import Mesh, face_normals
 
 __all__ = ["landmark_errors", "correspondence_errors", "summary", "fit_residual", "relative_l2",
-           "flipped_triangles", "degenerate_triangles", "gap", "functional_checks", "FUNCTIONAL_CHECKS",
+           "flipped_triangles", "degenerate_triangles", "gap", "gap_vector", "functional_checks", "FUNCTIONAL_CHECKS",
+           "meets", "MEET_SLACK", "THROUGH",
            "smoothness_energies"]
 
 #: The ICT model's vertices below this index make its narrow face area, the part that carries the expressions.
@@ -22,6 +23,14 @@ FUNCTIONAL_CHECKS = {
     "eyelid_ratio_R": ("eyeBlink_R", 1961, 1554, "ratio"),
     "jaw_opening": ("jawOpen", 0, 5518, "opening"),             # upper lip to lower lip
     "lip_distance_mouthClose": ("mouthClose", 0, 5518, "distance"),
+    # issue #22's rule: the lid-centre points meet in a blink (the gap, and the gap along the neutral's
+    # upper-to-lower-lid direction, negative where the upper lid went through the lower) ...
+    "lid_gap_L": ("eyeBlink_L", 4161, 3768, "distance"),
+    "lid_gap_R": ("eyeBlink_R", 1961, 1554, "distance"),
+    "lid_signed_gap_L": ("eyeBlink_L", 4161, 3768, "signed"),
+    "lid_signed_gap_R": ("eyeBlink_R", 1961, 1554, "signed"),
+    # ... and the lips in mouthClose on top of jawOpen, as an animator combines them
+    "lip_gap_jawOpen_mouthClose": ("jawOpen+mouthClose", 0, 5518, "distance"),
 }
 
 
@@ -119,9 +128,14 @@ def _raw_normals(V, F):
 
 def gap(positions, F, a, b) -> float:
     """Distance between two surface points ``a`` and ``b``, each (face, barycentric) on (positions, F)."""
+    return float(np.linalg.norm(gap_vector(positions, F, a, b)))
+
+
+def gap_vector(positions, F, a, b) -> np.ndarray:
+    """``a - b`` (3,) for two surface points, each (face, barycentric) on (positions, F)."""
     pa = interpolate(positions, F, np.array([a[0]]), np.asarray([a[1]]))[0]
     pb = interpolate(positions, F, np.array([b[0]]), np.asarray([b[1]]))[0]
-    return float(np.linalg.norm(pa - pb))
+    return pa - pb
 
 
 def functional_checks(neutral, expression, F, locate, w_eye: float, checks=FUNCTIONAL_CHECKS) -> dict:
@@ -132,7 +146,8 @@ def functional_checks(neutral, expression, F, locate, w_eye: float, checks=FUNCT
     neutral : (n, 3) array
         Neutral vertex positions.
     expression : callable
-        ``expression(name) -> (n, 3)`` positions of that expression.
+        ``expression(name) -> (n, 3)`` positions of that expression. A check's expression "a+b" is the
+        two combined (their displacements added).
     F : (m, 3) array
         Triangles of the mesh.
     locate : callable
@@ -142,20 +157,46 @@ def functional_checks(neutral, expression, F, locate, w_eye: float, checks=FUNCT
         The individual's eye width.
     checks : dict
         name -> (expression, ICT vertex a, ICT vertex b, kind), the kinds as in :data:`FUNCTIONAL_CHECKS`
-        (its default).
+        (its default), and "signed": the expression's gap along the neutral's direction from b to a, in w_eye.
 
     Returns
     -------
     dict of str -> float
         For each check in ``checks`` that can be measured.
     """
+    neutral = np.asarray(neutral)
+
+    def positions(name):
+        parts = name.split("+")
+        return expression(parts[0]) + sum(expression(p) - neutral for p in parts[1:])
+
     out = {}
     for key, (name, va, vb, kind) in checks.items():
         a, b = locate(va), locate(vb)
         if a is None or b is None:
             continue
-        g_expr = gap(expression(name), F, a, b)
-        g_neutral = gap(neutral, F, a, b)
-        out[key] = (g_expr / g_neutral if kind == "ratio" else
-                    (g_expr - g_neutral) / w_eye if kind == "opening" else g_expr / w_eye)
+        v_expr, v_neutral = gap_vector(positions(name), F, a, b), gap_vector(neutral, F, a, b)
+        g_expr, g_neutral = np.linalg.norm(v_expr), np.linalg.norm(v_neutral)
+        out[key] = float(g_expr / g_neutral if kind == "ratio" else
+                         (g_expr - g_neutral) / w_eye if kind == "opening" else
+                         v_expr @ v_neutral / g_neutral / w_eye if kind == "signed" else g_expr / w_eye)
+    return out
+
+
+#: Issue #22's rule for "the lids meet" and "the lips meet", in w_eye: the gap at most the generic's own
+#: + MEET_SLACK, and the lids' signed gap at least -THROUGH (the upper lid not through the lower).
+MEET_SLACK, THROUGH = 0.02, 0.01
+
+
+def meets(found: dict, reference: dict) -> dict:
+    """Issue #22's yes/no checks from :func:`functional_checks` figures and the generic's own (``reference``):
+    ``eyes_close_L``, ``eyes_close_R`` and ``lips_meet``, each only where measured."""
+    out = {}
+    for side in ("L", "R"):
+        gap, signed = found.get(f"lid_gap_{side}"), found.get(f"lid_signed_gap_{side}")
+        if gap is not None and signed is not None:
+            out[f"eyes_close_{side}"] = bool(gap <= reference[f"lid_gap_{side}"] + MEET_SLACK and signed >= -THROUGH)
+    lips = found.get("lip_gap_jawOpen_mouthClose")
+    if lips is not None:
+        out["lips_meet"] = bool(lips <= reference["lip_gap_jawOpen_mouthClose"] + MEET_SLACK)
     return out

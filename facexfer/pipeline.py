@@ -451,7 +451,7 @@ def _as_mesh(target) -> Mesh:
 
 
 def transfer(generic, target, expressions=None, refine_landmarks: bool = True, progress=False,
-             landmarks=None, contacts: bool = False) -> TransferResult:
+             landmarks=None, contacts: bool = True) -> TransferResult:
     """Give ``target`` the expressions of ``generic``.
 
     Parameters
@@ -473,10 +473,11 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         over :data:`GIVEN_ARRANGEMENT` w_eye after the best similarity: a wrong order) or one lies farther
         than :data:`GIVEN_SNAP` w_eye from the target (another frame or unit).
     contacts : bool
-        Close the gaps that the generic's expressions close across its openings (lids, lips) to the
-        same fraction on the individual (:func:`facexfer.transfer.contact_pairs`). Off by default: it
-        needs the lids placed to about 1% of the eye width. Good given landmarks place them so;
-        detected ones do not yet (docs/method.md).
+        Close the gaps that the generic's expressions close across its openings (the lids in a blink, the
+        lips where they press) to the same fraction on the individual (:func:`facexfer.transfer.contact_pairs`).
+        On by default: measured by what an animator sees (the lid-centre points meet in ``eyeBlink``), it
+        closes 64 of the benchmark's 72 eyes from detected landmarks, against 45 without (docs/method.md).
+        ``False`` gives the plain deformation transfer.
 
     Returns
     -------

@@ -25,14 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES
+from .metrics import FUNCTIONAL_CHECKS, MEET_SLACK as LID_SLACK, NARROW_FACE_VERTICES, THROUGH as LID_THROUGH
 
 __all__ = ["assess", "FIT_RESIDUAL", "COVERED", "LID_SLACK", "LID_THROUGH", "JAW_TOLERANCE", "ON_SURFACE"]
 
 FIT_RESIDUAL = 0.05
 COVERED = 0.5
-LID_SLACK = 0.02
-LID_THROUGH = 0.01
 JAW_TOLERANCE = 0.15
 ON_SURFACE = 0.05
 # the ICT vertices the benchmark's functional checks measure at: each eye's lid centres, the lips

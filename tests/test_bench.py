@@ -29,7 +29,7 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
                  "--doc", str(tmp_path / "benchmarks.md")]) == 0
     text = capsys.readouterr().out
     for title in ("Targets", "Landmarks", "Fit", "Fit: what its energy prefers", "Transfer",
-                  "Transfer with the contacts kept", "Seconds per stage"):
+                  "Transfer with and without the contacts", "Eyes close and lips meet", "Seconds per stage"):
         assert title in text
     results = json.loads(out.read_text())
     recs = results["individuals"]
@@ -51,7 +51,7 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
         assert min(path["stretch_truth"], path["stretch_fit"], path["bend_truth"], path["bend_fit"]) > 0
         assert path["restarted_from_truth"]["mean"] < 0.25 * rec["fit"]["similarity_only"]["mean"]
         kept = rec["transfer"]["contacts"]
-        assert set(kept) == {"oracle", "pipeline", "pipeline_true_landmarks"}
+        assert set(kept) == {"oracle", "pipeline_plain", "pipeline_true_landmarks"}
         assert all(0 < k["mean_rel_l2"] < 1 and "eyelid_ratio_L" in k["functional"] for k in kept.values())
     ref = results["generic"]["functional"]
     assert np.isclose(ref["eyelid_ratio_L"], 0.228, atol=1e-3)
@@ -84,7 +84,7 @@ def test_the_transfer_at_the_true_correspondence_is_measured_against_the_truth(i
         return metrics.functional_checks(ind.target.V, lambda n: ind.target.V + D[n], ind.target.F, locate,
                                          ind.w_eye, checks)
     got, want = checked(carried), checked(truth)
-    assert set(got) == {"eyelid_ratio_L", "jaw_opening"} and all(np.isclose(got[k], want[k], rtol=1e-9) for k in want)
+    assert set(got) == {"eyelid_ratio_L", "lid_gap_L", "lid_signed_gap_L", "jaw_opening"} and all(np.isclose(got[k], want[k], rtol=1e-9) for k in want)
     assert not np.isclose(checked({n: 0.5 * D for n, D in carried.items()})["eyelid_ratio_L"], want["eyelid_ratio_L"])
     for scale in (0.0, 0.5, 2.0):  # carried linearly: a scaled truth is off by |1 - scale|
         errors = bench.sampled_at_truth(ind, {n: scale * D for n, D in exact.items()}, truth)
@@ -120,6 +120,30 @@ def test_the_functional_bar_counts_each_eye_and_jaw_within_the_band():
     # a source a record does not have (or has without checks) is absent, not counted as failing
     assert eyes["oracle"] == eyes["pipeline's transfer at the true correspondence"] == "absent"
     assert bench._functional_bar({"generic": {"functional": ref}, "individuals": []}) == []
+
+
+def test_eyes_close_and_lips_meet_are_counted_by_the_rule_per_row():
+    ref = {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2, "jaw_opening": 1.4, "lid_gap_L": 0.085,
+           "lid_gap_R": 0.085, "lip_gap_jawOpen_mouthClose": 0.8}
+
+    def rec(row, lids, lips, error):
+        (gl, sl), (gr, sr) = lids
+        f = {"lid_gap_L": gl, "lid_signed_gap_L": sl, "lid_gap_R": gr, "lid_signed_gap_R": sr,
+             "lip_gap_jawOpen_mouthClose": lips}
+        return {"row": row, "transfer": {"ict_composition": {"functional": f}, "oracle": {"functional": f, "mean_rel_l2": 0.1},
+                                         "pipeline": {"functional": f, "mean_rel_l2": error}}}
+    # 0.085 + 0.02: 0.104 closes, 0.106 does not; a signed gap of -0.011 is through the lower lid; lips 0.8 + 0.02
+    recs = [rec("a", ((0.104, 0.05), (0.106, 0.05)), 0.819, 0.12), rec("a", ((0.05, -0.011), (0.05, -0.009)), 0.821, 0.13),
+            rec("b", ((0.2, 0.1), (0.09, 0.0)), 0.5, 0.1)]
+    results = {"generic": {"functional": ref}, "individuals": recs}
+    rows = {"a": recs[:2], "b": recs[2:]}
+    body = bench._meeting_rows(results, rows)
+    assert body[0] == ["a", "2 of 4", "2 of 4", "2 of 4", "absent", "1 of 2", "1 of 2", "1 of 2", "absent", "1.25", "1.30"]
+    assert body[1][:4] == ["b", "1 of 2", "1 of 2", "1 of 2"] and body[1][5] == "1 of 1" and body[1][-2:] == ["1.00", "1.00"]
+    bar = {r[0]: r for r in bench._functional_bar(results)}
+    assert bar["eyes close (the lids meet): eyes"][1 + 3] == "3 of 6"  # the pipeline's column
+    # figures from before the rule (no lid gaps in the generic's reference): no table, not a failure
+    assert bench._meeting_rows({"generic": {"functional": {"eyelid_ratio_L": 0.2}}, "individuals": recs}, rows) == []
 
 
 def test_the_whole_job_is_measured_in_a_process_of_its_own(ict_generic, ict_dir, tmp_path):
@@ -246,3 +270,15 @@ def test_the_complete_head_rows_hold_the_issues_bounds(ict_dir, scans_dir):
         assert r["teeth_behind_lips"] > 0 and r["jaw_stretch"] <= 3.0
     title, header, body = bench.complete_table(rows)
     assert len(body) == 3 and body[-1][0] == "worst of all" and body[0][1] == "yes"
+
+
+def test_a_full_run_keeps_the_partial_runs_figures():
+    previous = {"batch": {"runs": [1]}, "complete": [{"name": "x"}], "individuals": [{"name": "old"}],
+                "scaling": [{"name": "scale-3k", "writing": {"glb": 1.0}}, {"name": "gone", "writing": {}}]}
+    new = {"individuals": [{"name": "new"}], "scaling": [{"name": "scale-3k", "seconds": {}}, {"name": "scale-11k"}],
+           "complete": [{"name": "measured again"}]}
+    got = bench.carry_partial(previous, new)
+    assert got["batch"] == {"runs": [1]} and got["complete"] == [{"name": "measured again"}] and "big_scan" not in got
+    assert got["individuals"] == [{"name": "new"}]
+    assert got["scaling"] == [{"name": "scale-3k", "seconds": {}, "writing": {"glb": 1.0}}, {"name": "scale-11k"}]
+    assert "writing" not in new["scaling"][0]  # the run's own figures are not changed in place

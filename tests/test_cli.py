@@ -205,3 +205,27 @@ def test_modules_load_on_first_use():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert result.stdout.splitlines() == ["True", "module 'facexfer' has no attribute 'no_such_thing'"]
+
+
+def test_transfer_closes_the_eyes_by_default_and_no_contacts_gives_the_plain_transfer(ict_generic, tmp_path):
+    from facexfer import Mesh, read_mesh, write_mesh
+    from facexfer.metrics import MEET_SLACK
+
+    g = ict_generic
+    V = g.neutral.V.copy()  # an individual whose left eye opens 30% taller than the generic's
+    corners = [g.landmark_index("eye_inner_l"), g.landmark_index("eye_outer_l")]
+    centre = g.landmark_positions()[corners].mean(axis=0)
+    near = np.linalg.norm(V - centre, axis=1) < 1.5 * g.w_eye
+    V[near, 1] = centre[1] + 1.3 * (V[near, 1] - centre[1])
+    model = g.save(tmp_path / "generic.npz")
+    target = write_mesh(Mesh(V, g.neutral.F), tmp_path / "tall.ply")
+    up, low = 4161, 3768  # the left lid centres (the ICT skin generic keeps the ICT vertex order)
+    closed = np.linalg.norm(g.expressions["eyeBlink_L"][up] - g.expressions["eyeBlink_L"][low]) / g.w_eye
+    gaps = {}
+    for flag in ([], ["--no-contacts"]):
+        out = tmp_path / ("plain" if flag else "default")
+        assert main(["transfer", str(model), str(target), "-o", str(out), "--expressions", "eyeBlink_L",
+                     "--format", "obj", *flag]) == 0
+        X = read_mesh(out / "eyeBlink_L.obj").V
+        gaps[bool(flag)] = np.linalg.norm(X[up] - X[low]) / g.w_eye
+    assert gaps[False] <= closed + MEET_SLACK < gaps[True]  # closed by default, left open without the contacts

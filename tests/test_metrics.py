@@ -66,6 +66,34 @@ def test_functional_checks_on_the_ict_generic(ict_generic):
     assert same["eyelid_ratio_L"] == pytest.approx(1.0) and same["jaw_opening"] == pytest.approx(0.0)
 
 
+def test_signed_gap_combined_expressions_and_the_meeting_rule_hand_computed():
+    # two triangles, one an upper lid point (vertex 0) and one a lower (vertex 3), 1 apart along y
+    V = np.array([[0.0, 1, 0], [1, 1, 0], [0, 1, 1], [0.0, 0, 0], [1, 0, 0], [0, 0, 1]])
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    at = {10: (0, np.array([1.0, 0, 0])), 20: (1, np.array([1.0, 0, 0]))}  # "ICT vertex" -> vertex 0 / vertex 3
+    down = V.copy()
+    down[:3] -= [0, 0.9, 0]                  # the upper lid 0.9 down: 0.1 above the lower lid
+    through = V.copy()
+    through[:3] += [0.3, -1.2, 0]            # 0.2 below it and 0.3 to the side
+    shift = V.copy()
+    shift[3:] += [0.0, 0, 0.5]               # a second shape that moves the lower point only, 0.5 along z
+    shapes = {"down": down, "through": through, "shift": shift}
+    checks = {"gap": ("down", 10, 20, "distance"), "signed": ("down", 10, 20, "signed"),
+              "gap_through": ("through", 10, 20, "distance"), "signed_through": ("through", 10, 20, "signed"),
+              "combined": ("down+shift", 10, 20, "distance")}
+    got = metrics.functional_checks(V, shapes.__getitem__, F, at.get, 2.0, checks)
+    assert got["gap"] == pytest.approx(0.05) and got["signed"] == pytest.approx(0.05)  # w_eye 2
+    assert got["gap_through"] == pytest.approx(np.hypot(0.3, 0.2) / 2) and got["signed_through"] == pytest.approx(-0.1)
+    assert got["combined"] == pytest.approx(np.hypot(0.1, 0.5) / 2)  # the two displacements added
+    reference = {"lid_gap_L": 0.04, "lid_gap_R": 0.04, "lip_gap_jawOpen_mouthClose": 0.3}
+    assert metrics.meets({"lid_gap_L": 0.05, "lid_signed_gap_L": 0.05}, reference) == {"eyes_close_L": True}
+    assert metrics.meets({"lid_gap_L": 0.07, "lid_signed_gap_L": 0.05}, reference) == {"eyes_close_L": False}
+    assert metrics.meets({"lid_gap_R": 0.05, "lid_signed_gap_R": -0.02}, reference) == {"eyes_close_R": False}
+    assert metrics.meets({"lip_gap_jawOpen_mouthClose": 0.31}, reference) == {"lips_meet": True}
+    assert metrics.meets({"lip_gap_jawOpen_mouthClose": 0.33}, reference) == {"lips_meet": False}
+    assert metrics.meets({}, reference) == {}
+
+
 def test_smoothness_energies_hand_computed():
     # a flat unit square in 8 x 8 cells: the cotangent stretch energy of d = (x, 0, 0) is the Dirichlet
     # energy, |grad x|^2 times the area = 1; a translation costs nothing, in either energy
