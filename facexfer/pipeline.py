@@ -26,7 +26,7 @@ from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
 from .mesh import NOISY, NOISY_RINGS, Mesh, fitting_surface
 from .parts import jaw_motion, jaw_region, moves_jaw, separate_parts
 from .progress import as_progress
-from .transfer import DeformationTransfer, generic_anchors, transfer_generic_expressions
+from .transfer import DeformationTransfer, generic_anchors, generic_contacts, transfer_generic_expressions
 
 __all__ = ["transfer", "TransferResult", "precompute"]
 
@@ -416,8 +416,8 @@ def precompute(generic: GenericModel) -> bool:
     """Store in ``generic.cache`` what every transfer with it needs and nothing about a target decides.
 
     The landmark patches (exact geodesics), the coarse generic of the fit's early steps and of the
-    landmark stage's template fit, and the transfer's static anchors. They are saved with the
-    model, so a loaded model does not compute them again. Returns True if anything was added.
+    landmark stage's template fit, the transfer's static anchors and its contact pairs. They are saved
+    with the model, so a loaded model does not compute them again. Returns True if anything was added.
     """
     from .deform import Schedule, coarse_generic
     from .landmarks import TEMPLATE_COARSE_FACES
@@ -427,6 +427,7 @@ def precompute(generic: GenericModel) -> bool:
     for faces in {Schedule.default().coarse_faces, TEMPLATE_COARSE_FACES}:
         coarse_generic(generic, faces)
     generic_anchors(generic)
+    generic_contacts(generic)  # the transfer keeps them by default: 2 s for the ICT model's 53 expressions
     return set(generic.cache) != before
 
 

@@ -170,6 +170,7 @@ def test_generic_is_built_once_and_cached(ict_dir, ict_generic, tmp_path, monkey
     # precomputed: no target pays for them
     assert any(key.startswith("landmarks/patches") for key in g.cache)
     assert any(key.startswith("deform/coarse") for key in g.cache) and "transfer/anchors" in g.cache
+    assert "transfer/contacts/pairs" in g.cache  # the contacts the transfer keeps by default
 
     # the second call reads the cache and never the FaceXModel folder
     monkeypatch.setattr(ict, "load_generic", lambda *a, **k: pytest.fail("rebuilt instead of reading the cache"))
