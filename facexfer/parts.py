@@ -19,6 +19,11 @@ of the fit and moves in the expressions as such a part moves:
 - an open part (brows, lashes, hair cards, debris) follows the skin nearest it (``"skin"``), as a vertex of
   the skin would.
 
+A larger part without a landmark is skin (the back of a head modelled apart) unless it lies mostly away from
+the generic where the first landmark pass placed it (:data:`AWAY`): a body, a pedestal or a stand beside the
+head. That is left out of the fit too and keeps its place (``"still"``): fitted to, the generic's neck and
+shoulders would be pulled onto it.
+
 The user's mesh is not changed: every vertex keeps its index, and the parts' results are in the outputs.
 """
 
@@ -34,8 +39,12 @@ __all__ = ["Part", "Parts", "separate_parts", "jaw_region", "jaw_motion", "moves
 
 #: A connected part with no landmark on it and less than this share of the skin's area is a part, not skin.
 #: An ICT eyeball shell is 1.7-2.6% of the ICT skin's area, a tooth 0.1-0.5%; a separately modelled body or the back of a
-#: head is larger than this, and is fitted as skin.
+#: head is larger than this.
 PART_SHARE = 0.1
+#: A larger part with no landmark is skin (the back of a head modelled apart) unless less than AWAY_SHARE of its area
+#: lies within AWAY w_eye of the generic where the first landmark pass put it: then it is the scene around the head
+#: (a body, a pedestal, a stand), left out of the fit and kept in its place.
+AWAY, AWAY_SHARE = 1.0, 0.5
 #: The generic's landmarks that place the jaw: a closed part whose centre lies between the heights of the mouth
 #: corners and the chin and within JAW_REACH w_eye of the chin follows the jaw (the ICT model's back molars are
 #: 2.4 w_eye from its chin). A generic without them has no jaw parts.
@@ -96,8 +105,11 @@ class Parts:
 
     def said(self) -> str:
         """What was found and what each kind does, for a user."""
-        count = {m: sum(p.motion == m for p in self.parts) for m in ("still", "jaw", "skin")}
+        scene = sum(p.area_share >= PART_SHARE for p in self.parts)
+        count = {m: sum(p.motion == m and p.area_share < PART_SHARE for p in self.parts) for m in ("still", "jaw", "skin")}
         parts = []
+        if scene:
+            parts.append(f"{scene} large, away from the face (a body, a pedestal, a stand), keep their place")
         if count["still"]:
             parts.append(f"{count['still']} closed (eyeballs, upper teeth) keep their place: eyeLook* do not turn "
                          f"an eyeball, since the generic's skin carries no eye rotation")
@@ -121,7 +133,8 @@ class Parts:
         return Parts(self.skin, self.skin_vertices, self.skin_faces, parts)
 
 
-def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, landmark_names) -> Parts | None:
+def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, landmark_names,
+                   generic_points=None) -> Parts | None:
     """The parts of ``surface`` that are not skin (module docstring), or None when there are none.
 
     Parameters
@@ -138,6 +151,10 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
         The eye width, in the target's unit.
     landmark_names : list of str
         The generic's landmark names.
+    generic_points : (p, 3) array_like, optional
+        The generic's vertices where the first landmark pass put it (target frame): a large part without a
+        landmark that lies mostly away from them is the scene (:data:`AWAY`); without them every large part
+        is skin.
     """
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
@@ -155,7 +172,10 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
     holds[face_label[np.asarray(landmark_faces)]] = True
     # a landmark that slipped onto an eyeball does not make it skin: skin parts are the large ones holding some
     skin = holds & (area >= PART_SHARE * area[holds].max())
-    skin |= area >= PART_SHARE * area[skin].sum()
+    large = ~skin & (area >= PART_SHARE * area[skin].sum())
+    scene = large & _away(V, F, face_label, n_parts, generic_points, w_eye) if generic_points is not None else \
+        np.zeros(n_parts, dtype=bool)
+    skin |= large & ~scene
     used = np.zeros(n_parts, dtype=bool)
     used[face_label] = True
     candidates = np.flatnonzero(used & ~skin)
@@ -168,13 +188,26 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
     for k in candidates:
         idx = np.flatnonzero(label == k)
         closed = not open_vertex[idx].any()
-        motion = ("jaw" if jaw is not None and jaw(V[idx].mean(axis=0)) else "still") if closed else "skin"
+        motion = "still" if scene[k] else \
+            ("jaw" if jaw is not None and jaw(V[idx].mean(axis=0)) else "still") if closed else "skin"
         parts.append(Part(idx.astype(np.int64), closed, motion, float(area[k] / area[skin].sum())))
     keep_faces = np.flatnonzero(skin[face_label])
     keep_vertices = np.unique(F[keep_faces])
     remap = np.full(len(V), -1, dtype=np.int64)
     remap[keep_vertices] = np.arange(len(keep_vertices))
     return Parts(Mesh(V[keep_vertices], remap[F[keep_faces]], tolerant=True), keep_vertices, keep_faces, parts)
+
+
+def _away(V, F, face_label, n_parts, generic_points, w_eye) -> np.ndarray:
+    """(n_parts,) bool: less than AWAY_SHARE of the part's area within AWAY w_eye of ``generic_points``."""
+    from scipy.spatial import cKDTree
+
+    centre = V[F].mean(axis=1)
+    area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1) / 2
+    near = cKDTree(np.asarray(generic_points, dtype=np.float64)).query(centre, distance_upper_bound=AWAY * w_eye)[0]
+    total = np.bincount(face_label, weights=area, minlength=n_parts)
+    close = np.bincount(face_label, weights=area * np.isfinite(near), minlength=n_parts)
+    return close < AWAY_SHARE * np.maximum(total, 1e-300)
 
 
 def _jaw_test(P, names, up, w_eye):

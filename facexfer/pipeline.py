@@ -20,6 +20,7 @@ from ._files import as_path, atomic_folder
 from .deform import Correspondence, FitResult, correspond, fit, missing_openings, release_landmarks
 from .errors import FacexferError, MeshError
 from .generic import GenericModel, check_expression_name
+from .geometry import fit_similarity
 from .interpolate import coverage_weights, interpolate_displacements
 from .io import MESH_FORMATS, read_mesh, write_meshes
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
@@ -505,10 +506,11 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     # 1. landmarks
     with prog.stage("landmarks (first pass)"):
         first = _first_landmarks(generic, target, landmarks, source)
-        # parts that are not skin (eyeballs, teeth, debris) are left out of the fit; the landmarks found again
-        # on the skin alone, from the same alignment
+        # parts that are not skin (eyeballs, teeth, debris, a body or a stand apart from the head) are left out of
+        # the fit; the landmarks found again on the skin alone, from the same alignment
+        placed = fit_similarity(generic.landmark_positions(), first.positions).apply(generic.neutral.V)
         parts = separate_parts(target, first.faces, first.positions, first.alignment.R @ [0.0, 1.0, 0.0],
-                               generic.eye_width(first.positions), generic.landmark_names)
+                               generic.eye_width(first.positions), generic.landmark_names, generic_points=placed)
         skin = target if parts is None else parts.skin
         if parts is not None:
             again = (_given_landmarks(generic, skin, landmarks) if landmarks is not None else

@@ -124,3 +124,77 @@ def test_a_small_part_holding_a_landmark_is_still_a_part():
     assert [(list(p.vertices), p.closed, p.motion) for p in parts.parts] == [([4, 5, 6], False, "skin")]
     assert parts.skin.n_vertices == 4 and np.array_equal(parts.skin_faces, [0, 1])
     assert parts.parts[0].area_share == pytest.approx(0.5 / 100.0)
+
+
+def _box(lo, hi, n=6):
+    """A closed box from ``lo`` to ``hi``, each side an n x n grid of squares (two triangles each) with its own
+    vertices: the sides meet at bit-identical positions, which the fitting surface welds."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    V, F = [], []
+    for axis in range(3):
+        for side in (0, 1):
+            u, v = [a for a in range(3) if a != axis]
+            s = np.linspace(0, 1, n + 1)
+            uu, vv = np.meshgrid(s, s, indexing="ij")
+            P = np.zeros(((n + 1) ** 2, 3))
+            P[:, axis] = side
+            P[:, u], P[:, v] = uu.ravel(), vv.ravel()
+            i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]
+            q = np.stack([i, i + n + 1, i + n + 2, i + 1], axis=-1).reshape(-1, 4) + sum(len(x) for x in V)
+            tri = np.r_[q[:, [0, 1, 2]], q[:, [0, 2, 3]]]
+            # outward: flip where the grid's normal (u x v) points inwards
+            flip = (np.cross(np.eye(3)[u], np.eye(3)[v])[axis] > 0) != (side == 1)
+            F.append(tri[:, ::-1] if flip else tri)
+            V.append(lo + P * (hi - lo))
+    return np.concatenate(V), np.concatenate(F)
+
+
+def test_a_stand_under_the_head_is_the_scene_not_skin(ict_generic, ict_head):
+    """The ICT skin (mm) on a stand larger than itself, a separate part with no landmark and away from the face:
+    left out of the fit and kept in its place; the head's expressions as without it."""
+    V, F, _, _ = ict_head
+    head, faces = V[:SKIN], F[(F < SKIN).all(axis=1)]
+    lo, hi = head.min(axis=0), head.max(axis=0)
+    width = hi - lo
+    base_lo = [lo[0] - 0.5 * width[0], lo[1] - 1.2 * width[1], lo[2] - 0.5 * width[2]]
+    base_hi = [hi[0] + 0.5 * width[0], lo[1] - 0.02 * width[1], hi[2] + 0.5 * width[2]]
+    BV, BF = _box(base_lo, base_hi)
+    m = facexfer.Mesh(np.r_[head, BV], np.r_[faces, BF + SKIN])
+    r = facexfer.transfer(ict_generic, m, expressions=NAMES)
+    (part,) = r.parts
+    assert part.motion == "still" and part.area_share > 1.0  # larger than the head itself
+    assert np.array_equal(np.sort(part.vertices), SKIN + np.arange(len(BV)))
+    said = [t for t in r.tolerated if "separate parts" in t]
+    assert len(said) == 1 and "1 large, away from the face" in said[0]
+    alone = facexfer.transfer(ict_generic, facexfer.Mesh(head, faces), expressions=NAMES)
+    for n in NAMES:
+        assert not (r.expressions[n][SKIN:] - BV).any(), n  # the stand keeps its place
+        D, D0 = r.expressions[n][:SKIN] - head, alone.expressions[n] - head
+        assert np.linalg.norm(D - D0) <= 0.01 * np.linalg.norm(D0), n
+
+
+def test_a_large_part_beside_the_face_is_still_skin(ict_generic):
+    """The back of a head modelled apart (a large part with no landmark, on the generic where the landmarks put
+    it) is fitted as skin, not left out as scene."""
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    back = V[:, 2] < np.percentile(V[:, 2], 30)  # the back third of the head, its own vertices
+    cut = back[F].all(axis=1)
+    copies = np.flatnonzero(back)
+    index = np.arange(len(V))
+    index[copies] = len(V) + np.arange(len(copies))
+    VV = np.r_[V, V[copies] + 1e-4 * g.w_eye]  # not bit-identical: the parts are not welded together
+    FF = np.r_[F[~cut & ~back[F].any(axis=1)], index[F[cut]]]
+    used = np.unique(FF)
+    remap = np.full(len(VV), -1)
+    remap[used] = np.arange(len(used))
+    m = facexfer.Mesh(VV[used], remap[FF])
+    from scipy.sparse.csgraph import connected_components
+    import scipy.sparse as sp
+
+    E = np.r_[m.F[:, [0, 1]], m.F[:, [1, 2]]]
+    n_parts, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(m.n_vertices,) * 2))
+    share = np.bincount(label[m.F[:, 0]]) / len(m.F)
+    assert n_parts >= 2 and np.sort(share)[-2] > 0.15  # a second part, and large
+    r = facexfer.transfer(g, m, expressions=["jawOpen"])
+    assert all(p.area_share < 0.1 for p in r.parts)  # nothing large left out: the back of the head is skin
