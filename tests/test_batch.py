@@ -174,11 +174,11 @@ def _height(generic):
 @pytest.fixture(scope="module")
 def held_out(ict_dir, ict_generic, tmp_path_factory):
     """An individual of the ICT identity modes, re-triangulated: one whose lids, by the report's rule, do not
-    close (the eyes issue)."""
+    close (the benchmark's moderate-1, whose eyes stay open even with the contacts: issue #22)."""
     from facexfer import ict, synth
 
     source = synth.Source(ict_generic, ict.load_identity_modes(ict_dir))
-    ind = synth.make_individual(synth.Spec("h", seed=100, sigma=1.0, remesh="retriangulate", vertices=8000,
+    ind = synth.make_individual(synth.Spec("h", seed=201, sigma=1.3, remesh="retriangulate", vertices=8000,
                                            unit="mm"), source)
     path = tmp_path_factory.mktemp("held_out") / "held.ply"
     facexfer.write_mesh(ind.target, path)
