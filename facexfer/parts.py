@@ -69,12 +69,15 @@ class Part:
         How it moves in the expressions (module docstring).
     area_share : float
         Its area over the skin's.
+    scene : bool
+        A large part away from the face (a body, a pedestal, a stand), not a small one beside the skin.
     """
 
     vertices: np.ndarray
     closed: bool
     motion: str
     area_share: float
+    scene: bool = False
 
 
 @dataclass
@@ -105,8 +108,8 @@ class Parts:
 
     def said(self) -> str:
         """What was found and what each kind does, for a user."""
-        scene = sum(p.area_share >= PART_SHARE for p in self.parts)
-        count = {m: sum(p.motion == m and p.area_share < PART_SHARE for p in self.parts) for m in ("still", "jaw", "skin")}
+        scene = sum(p.scene for p in self.parts)
+        count = {m: sum(p.motion == m and not p.scene for p in self.parts) for m in ("still", "jaw", "skin")}
         parts = []
         if scene:
             parts.append(f"{scene} large, away from the face (a body, a pedestal, a stand), keep their place")
@@ -129,7 +132,7 @@ class Parts:
         for p in self.parts:
             mask = np.zeros(int(copies.max()) + 1, dtype=bool)
             mask[p.vertices] = True
-            parts.append(Part(np.flatnonzero(mask[copies]), p.closed, p.motion, p.area_share))
+            parts.append(Part(np.flatnonzero(mask[copies]), p.closed, p.motion, p.area_share, p.scene))
         return Parts(self.skin, self.skin_vertices, self.skin_faces, parts)
 
 
@@ -190,7 +193,7 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
         closed = not open_vertex[idx].any()
         motion = "still" if scene[k] else \
             ("jaw" if jaw is not None and jaw(V[idx].mean(axis=0)) else "still") if closed else "skin"
-        parts.append(Part(idx.astype(np.int64), closed, motion, float(area[k] / area[skin].sum())))
+        parts.append(Part(idx.astype(np.int64), closed, motion, float(area[k] / area[skin].sum()), bool(scene[k])))
     keep_faces = np.flatnonzero(skin[face_label])
     keep_vertices = np.unique(F[keep_faces])
     remap = np.full(len(V), -1, dtype=np.int64)

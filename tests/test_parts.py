@@ -42,7 +42,7 @@ def test_teeth_and_eyeballs_are_found_and_named(with_parts, ict_head):
     _, _, _, index = ict_head
     motion = {}
     for p in with_parts.parts:
-        assert p.closed and 0 < p.area_share < 0.03
+        assert p.closed and 0 < p.area_share < 0.03 and not p.scene
         motion.setdefault(p.motion, []).append(p.vertices)
     assert sorted((k, len(v)) for k, v in motion.items()) == [("jaw", 16), ("still", 20)]
     assert np.array_equal(np.sort(np.concatenate(motion["jaw"])), index["lower"])
@@ -162,7 +162,7 @@ def test_a_stand_under_the_head_is_the_scene_not_skin(ict_generic, ict_head):
     m = facexfer.Mesh(np.r_[head, BV], np.r_[faces, BF + SKIN])
     r = facexfer.transfer(ict_generic, m, expressions=NAMES)
     (part,) = r.parts
-    assert part.motion == "still" and part.area_share > 1.0  # larger than the head itself
+    assert part.motion == "still" and part.scene and part.area_share > 1.0  # larger than the head itself
     assert np.array_equal(np.sort(part.vertices), SKIN + np.arange(len(BV)))
     said = [t for t in r.tolerated if "separate parts" in t]
     assert len(said) == 1 and "1 large, away from the face" in said[0]
