@@ -732,10 +732,8 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
     body = []
     for row, recs in rows.items():
         kept = [r["transfer"].get("contacts") for r in recs]
-        if any(k is None for k in kept):
-            continue
-        if any("pipeline_plain" not in k for k in kept):
-            continue  # figures from before the contacts were the default
+        if any(k is None or "pipeline_plain" not in k for k in kept):
+            continue  # no contacts figures, or figures from before the contacts were the default
         cells = [row]
         for key in ("oracle", "pipeline_plain", "pipeline_true_landmarks"):
             cells += [_pct(_mean([k[key]["mean_rel_l2"] for k in kept])), _eyelid([k[key]["functional"] for k in kept])]

@@ -23,6 +23,7 @@ only with the parts inside it. Each part of the generic's :class:`Interior` is
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -200,8 +201,7 @@ def place_interior(generic, fitted_V, alignment, skin_displacements: dict, w_eye
             S, back = _behind_lips(generic, rows, S, fitted_V, skin_displacements, moved, w_eye, view)
             moved_back[name] = back
         if name.startswith("eyeball"):  # clear of the lids in the neutral and in every expression
-            skins = [(fitted_V, gV, inner.V)] + [(fitted_V + skin_displacements[n], generic.expressions[n],
-                                                  inner.expressions[n]) for n in names]
+            skins = [(fitted_V, None)] + [(fitted_V + skin_displacements[n], n) for n in names]
             S, back = _clear_lids(generic, rows, S, skins, w_eye, view)
             moved_back[name] = back
         similarities[name] = S
@@ -238,29 +238,27 @@ def _part_surface(generic, rows):
     return faces[(faces >= 0).all(axis=1)]
 
 
-_OWN_DEPTHS: "weakref.WeakKeyDictionary" = None
+#: generic -> {(eyeball's first row, expression name or None): how deep its own skin cuts into it (w_eye)}
+_OWN_DEPTHS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
-def _own_depth(generic, rows, around, F, k, g_skin, g_inner) -> float:
-    """How deep (w_eye) the generic's skin cuts into its own eyeball ``rows`` in case ``k`` (the neutral, then
-    each expression): a fact of the generic, kept for every individual fitted with it."""
-    import weakref
-
-    global _OWN_DEPTHS
-    if _OWN_DEPTHS is None:
-        _OWN_DEPTHS = weakref.WeakKeyDictionary()
+def _own_depth(generic, rows, around, F, name) -> float:
+    """How deep (w_eye) the generic's skin cuts into its own eyeball ``rows`` in expression ``name`` (None: the
+    neutral): a fact of the generic, kept for every individual fitted with it."""
     memo = _OWN_DEPTHS.setdefault(generic, {})
-    key = (int(rows[0]), k, g_skin.ctypes.data, g_inner.ctypes.data)
+    key = (int(rows[0]), name)
     if key not in memo:
+        g_skin = generic.neutral.V if name is None else generic.expressions[name]
+        g_inner = generic.interior.V if name is None else generic.interior.expressions[name]
         memo[key] = _inside_depth(g_skin[around], g_inner[rows], F).max(initial=0.0) / generic.w_eye
     return memo[key]
 
 
 def _clear_lids(generic, rows, S, skins, w_eye, view):
     """The eyeball's similarity moved back along ``view`` until, in every one of ``skins`` (the individual's
-    fitted skin, the generic's skin and interior, in the neutral and each expression), the individual's skin
-    cuts into it no deeper than the generic's skin cuts into its own (plus :data:`EYE_CLEARANCE` w_eye);
-    returns it and how far it moved (w_eye)."""
+    fitted skin and the expression's name, None for the neutral), the individual's skin cuts into it no deeper
+    than the generic's skin cuts into its own in that expression (plus :data:`EYE_CLEARANCE` w_eye); returns it
+    and how far it moved (w_eye)."""
     from .geometry import Similarity
 
     F = _part_surface(generic, rows)
@@ -268,19 +266,15 @@ def _clear_lids(generic, rows, S, skins, w_eye, view):
     centre = P.mean(axis=0)
     radius = np.linalg.norm(P - centre, axis=1).max()
     around = np.flatnonzero(np.linalg.norm(generic.neutral.V - centre, axis=1) <= 2.0 * radius)
-    own = [_own_depth(generic, rows, around, F, k, g_skin, g_inner) for k, (_, g_skin, g_inner) in enumerate(skins)]
-
-    def excesses(cases):
-        eye = S.apply(P)
-        return np.array([_inside_depth(skins[k][0][around], eye, F).max(initial=0.0) / w_eye - own[k]
-                         for k in cases]) - EYE_CLEARANCE
-
-    back, cases = 0.0, np.arange(len(skins))
+    own = [_own_depth(generic, rows, around, F, name) for _, name in skins]
+    back = 0.0
     for _ in range(8):
-        excess = excesses(cases)
-        if excess.max(initial=-np.inf) <= 0:
+        eye = S.apply(P)
+        excess = max(_inside_depth(skin[around], eye, F).max(initial=0.0) / w_eye - o
+                     for (skin, _), o in zip(skins, own)) - EYE_CLEARANCE
+        if excess <= 0:
             break
-        step = excess.max() + 0.25 * EYE_CLEARANCE
+        step = excess + 0.25 * EYE_CLEARANCE
         S = Similarity(S.s, S.R, S.t - step * w_eye * view)
         back += step
     return S, back

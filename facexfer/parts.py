@@ -169,15 +169,16 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
     if n_parts == 1:
         return None
     face_label = label[F[:, 0]]
-    area = np.bincount(face_label, weights=np.linalg.norm(face_normals(V, F, normalize=False), axis=1) / 2,
-                       minlength=n_parts)
+    face_area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1) / 2
+    area = np.bincount(face_label, weights=face_area, minlength=n_parts)
     holds = np.zeros(n_parts, dtype=bool)
     holds[face_label[np.asarray(landmark_faces)]] = True
     # a landmark that slipped onto an eyeball does not make it skin: skin parts are the large ones holding some
     skin = holds & (area >= PART_SHARE * area[holds].max())
     large = ~skin & (area >= PART_SHARE * area[skin].sum())
-    scene = large & _away(V, F, face_label, n_parts, generic_points, w_eye) if generic_points is not None else \
-        np.zeros(n_parts, dtype=bool)
+    scene = np.zeros(n_parts, dtype=bool)
+    if generic_points is not None and large.any():
+        scene = _away(V, F, face_label, face_area, large, generic_points, w_eye)
     skin |= large & ~scene
     used = np.zeros(n_parts, dtype=bool)
     used[face_label] = True
@@ -201,16 +202,18 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
     return Parts(Mesh(V[keep_vertices], remap[F[keep_faces]], tolerant=True), keep_vertices, keep_faces, parts)
 
 
-def _away(V, F, face_label, n_parts, generic_points, w_eye) -> np.ndarray:
-    """(n_parts,) bool: less than AWAY_SHARE of the part's area within AWAY w_eye of ``generic_points``."""
+def _away(V, F, face_label, face_area, asked, generic_points, w_eye) -> np.ndarray:
+    """(n_parts,) bool: the ``asked`` parts with less than AWAY_SHARE of their area within AWAY w_eye of
+    ``generic_points`` (only their faces are queried)."""
     from scipy.spatial import cKDTree
 
-    centre = V[F].mean(axis=1)
-    area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1) / 2
-    near = cKDTree(np.asarray(generic_points, dtype=np.float64)).query(centre, distance_upper_bound=AWAY * w_eye)[0]
-    total = np.bincount(face_label, weights=area, minlength=n_parts)
-    close = np.bincount(face_label, weights=area * np.isfinite(near), minlength=n_parts)
-    return close < AWAY_SHARE * np.maximum(total, 1e-300)
+    faces = np.flatnonzero(asked[face_label])
+    area = face_area[faces]
+    near = cKDTree(np.asarray(generic_points, dtype=np.float64)).query(V[F[faces]].mean(axis=1),
+                                                                       distance_upper_bound=AWAY * w_eye)[0]
+    total = np.bincount(face_label[faces], weights=area, minlength=len(asked))
+    close = np.bincount(face_label[faces], weights=area * np.isfinite(near), minlength=len(asked))
+    return asked & (close < AWAY_SHARE * np.maximum(total, 1e-300))
 
 
 def _jaw_test(P, names, up, w_eye):

@@ -25,7 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import FUNCTIONAL_CHECKS, MEET_SLACK as LID_SLACK, NARROW_FACE_VERTICES, THROUGH as LID_THROUGH
+from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES, meets
+from .metrics import MEET_SLACK as LID_SLACK, THROUGH as LID_THROUGH
 
 __all__ = ["assess", "FIT_RESIDUAL", "COVERED", "LID_SLACK", "LID_THROUGH", "JAW_TOLERANCE", "ON_SURFACE"]
 
@@ -121,7 +122,9 @@ def _functional(result, index, on, checks, values, interpolate) -> None:
         gap = float(np.linalg.norm(closed[0] - closed[1])) / w
         signed = float(np.dot(closed[0] - closed[1], direction)) / w
         values[f"lid_gap_{side}"], values[f"lid_signed_gap_{side}"] = gap, signed
-        checks[f"eyes_close_{side}"] = bool(gap <= generic_gap(name, up, low) + LID_SLACK and signed >= -LID_THROUGH)
+        verdict = meets({f"lid_gap_{side}": gap, f"lid_signed_gap_{side}": signed},
+                        {f"lid_gap_{side}": generic_gap(name, up, low)})
+        checks[f"eyes_close_{side}"] = verdict[f"eyes_close_{side}"]
     where = on_head(*_LIPS)
     if where is None or "jawOpen" not in exprs or "jawOpen" not in g.expressions:
         checks["jaw_opens"] = checks["lips_meet"] = None
@@ -139,6 +142,7 @@ def _functional(result, index, on, checks, values, interpolate) -> None:
         closed = at(both, where)
         gb = g.expressions["jawOpen"] + g.expressions["mouthClose"] - g.neutral.V
         values["lip_gap_mouthClose"] = float(np.linalg.norm(closed[0] - closed[1])) / w
-        checks["lips_meet"] = bool(values["lip_gap_mouthClose"] <= np.linalg.norm(gb[a] - gb[b]) / wg + LID_SLACK)
+        checks["lips_meet"] = meets({"lip_gap_jawOpen_mouthClose": values["lip_gap_mouthClose"]},
+                                    {"lip_gap_jawOpen_mouthClose": np.linalg.norm(gb[a] - gb[b]) / wg})["lips_meet"]
     else:
         checks["lips_meet"] = None
