@@ -1,7 +1,9 @@
 """Individuals with known answers: ICT identities turned into realistic targets, ground truth kept.
 
 An individual is the ICT neutral plus a random combination of identity modes,
-optionally stretched (a narrower, longer or child-like face). It becomes a
+optionally stretched (a narrower, longer or child-like face), and optionally carried
+out of the identity space: a smooth random spatial warp, or a caricature (the eyes,
+nose and mouth moved apart). It becomes a
 target the way real data does: cropped to a region, remeshed (decimated,
 subdivided or re-triangulated), posed in any rotation, translation and unit,
 and spoiled with noise, holes and a ragged boundary. Through every step the
@@ -10,7 +12,7 @@ module keeps the truth that the metrics need:
 - where each generic vertex truly lies on the target (and whether the target covers it);
 - the 20 true landmark positions and the individual's eye width ``w_eye``;
 - for each expression, where every target vertex should go under the ICT
-  model (individual + expression mode, through the same stretch and pose).
+  model (individual + expression mode, through the same stretch, warp and pose).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from .generic import GenericModel
 from .geometry import Similarity, closest_points, rotation_matrix
 from .mesh import Mesh, boundary_vertices
 
-__all__ = ["Spec", "Source", "Individual", "make_individual", "UNITS"]
+__all__ = ["Spec", "Source", "Individual", "Warp", "make_individual", "UNITS"]
 
 #: Target unit -> factor from the ICT model's centimetres.
 UNITS = {"mm": 10.0, "cm": 1.0, "m": 0.01}
@@ -44,6 +46,12 @@ class Spec:
         Identity weights are drawn from N(0, sigma^2).
     anisotropy : (3,) tuple of float
         Stretch of the individual along x (width), y (height), z (depth).
+    warp : float
+        Largest displacement over the face (w_eye) of a smooth random spatial warp applied after the
+        stretch: Gaussian bumps (radius 1 w_eye) at six random points of the face. 0 for none.
+    caricature : float
+        Each feature (either eye, the nose, the mouth) moved away from their common centre by this
+        fraction of its distance to it, by a Gaussian bump (radius 0.6 w_eye) at the feature; 0 for none.
     region : {"skin", "face"}
         ``"face"`` crops the target to the ICT face region (no head or neck).
     remesh : {"none", "decimate", "subdivide", "retriangulate"}
@@ -72,6 +80,8 @@ class Spec:
     seed: int = 0
     sigma: float = 1.0
     anisotropy: tuple = (1.0, 1.0, 1.0)
+    warp: float = 0.0
+    caricature: float = 0.0
     region: str = "skin"
     remesh: str = "none"
     vertices: int = 5000
@@ -93,9 +103,57 @@ class Spec:
             raise ValueError(f"Spec.remesh must be none, decimate, subdivide or retriangulate; got {self.remesh!r}")
         if self.unit not in UNITS:
             raise ValueError(f"Spec.unit must be one of {', '.join(UNITS)}; got {self.unit!r}")
+        if self.warp < 0 or self.caricature <= -1:
+            raise ValueError(f"Spec.warp must be at least 0 and Spec.caricature above -1; got warp {self.warp!r}, "
+                             f"caricature {self.caricature!r}")
 
     def with_(self, **changes) -> "Spec":
         return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class Warp:
+    """A smooth spatial map x -> x + sum_j c_j exp(-|x - p_j|^2 / (2 rho^2)) (ICT frame, centimetres).
+
+    Attributes
+    ----------
+    centres : (k, 3) ndarray
+    coefficients : (k, 3) ndarray
+    radius : float
+    """
+
+    centres: np.ndarray
+    coefficients: np.ndarray
+    radius: float
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        d2 = ((X[:, None, :] - self.centres[None]) ** 2).sum(axis=2)
+        return X + np.exp(-d2 / (2.0 * self.radius ** 2)) @ self.coefficients
+
+
+_WARP_BUMPS, _WARP_RADIUS, _CARICATURE_RADIUS = 6, 1.0, 0.6
+#: The landmarks whose centroid is each caricatured feature's centre.
+_FEATURES = (("eye_outer_r", "eye_inner_r", "upper_lid_r"), ("eye_outer_l", "eye_inner_l", "upper_lid_l"),
+             ("nose_tip", "alar_r", "alar_l", "subnasale"),
+             ("mouth_corner_r", "mouth_corner_l", "upper_lip", "lower_lip"))
+
+
+def _random_warp(generic: GenericModel, V: np.ndarray, amplitude: float, rng) -> Warp:
+    """Gaussian bumps at random face vertices, scaled so that the largest displacement of a face vertex
+    is ``amplitude`` generic w_eye."""
+    w, face = generic.w_eye, V[:_FACE_REGION_LAST + 1]
+    centres = face[rng.choice(len(face), size=_WARP_BUMPS, replace=False)]
+    coefficients = rng.normal(size=(_WARP_BUMPS, 3))
+    unit = Warp(centres, coefficients, _WARP_RADIUS * w)
+    largest = np.linalg.norm(unit(face) - face, axis=1).max()
+    return Warp(centres, coefficients * (amplitude * w / largest), _WARP_RADIUS * w)
+
+
+def _caricature(generic: GenericModel, V: np.ndarray, factor: float) -> Warp:
+    names = generic.landmark_names
+    L = generic.landmark_positions(V)
+    centres = np.array([L[[names.index(n) for n in feature]].mean(axis=0) for feature in _FEATURES])
+    return Warp(centres, factor * (centres - centres.mean(axis=0)), _CARICATURE_RADIUS * generic.w_eye)
 
 
 @dataclass
@@ -146,6 +204,9 @@ class Individual:
         The stretched individual in the generic's topology, ICT frame (before pose).
     weights : (m,) ndarray
         The identity weights drawn.
+    warps : tuple of Warp
+        The spatial maps applied after the stretch, in order (empty for an individual of the identity space);
+        an expression's truth is the stretched individual + expression mode carried through them.
     """
 
     spec: Spec
@@ -159,18 +220,29 @@ class Individual:
     pose: Similarity
     individual: np.ndarray
     weights: np.ndarray
+    warps: tuple = ()
     _source_map: sp.csr_matrix = field(repr=False, default=None)  # target vertex <- individual vertices
     _source: Source = field(repr=False, default=None)
+    _unwarped: np.ndarray = field(repr=False, default=None)  # the stretched individual before the warps
 
     @property
     def expression_names(self) -> list[str]:
         return self._source.generic.expression_names
 
-    def expression_displacement(self, name: str) -> np.ndarray:
-        """True displacement (n_target, 3) of every target vertex under expression ``name``."""
+    def _displacement(self, name: str) -> np.ndarray:
+        """True displacement (n, 3) of the individual's generic-topology vertices under ``name`` (ICT frame)."""
         k = self.expression_names.index(name)
         stretched = self._source.displacements[k] * np.asarray(self.spec.anisotropy)
-        return self.pose.apply_vectors(self._source_map @ stretched)
+        if not self.warps:
+            return stretched
+        X = self._unwarped + stretched
+        for warp in self.warps:
+            X = warp(X)
+        return X - self.individual
+
+    def expression_displacement(self, name: str) -> np.ndarray:
+        """True displacement (n_target, 3) of every target vertex under expression ``name``."""
+        return self.pose.apply_vectors(self._source_map @ self._displacement(name))
 
     def expression(self, name: str) -> np.ndarray:
         """True positions (n_target, 3) of the target's vertices under expression ``name``."""
@@ -183,9 +255,7 @@ class Individual:
 
     def generic_truth_expression(self, name: str) -> np.ndarray:
         """True positions (n, 3) of the generic's vertices on the individual under ``name`` (target frame)."""
-        k = self.expression_names.index(name)
-        stretched = self._source.displacements[k] * np.asarray(self.spec.anisotropy)
-        return self.pose.apply(self.individual + stretched)
+        return self.pose.apply(self.individual + self._displacement(name))
 
 
 # -- steps -------------------------------------------------------------------
@@ -289,6 +359,13 @@ def make_individual(spec: Spec, source: Source) -> Individual:
     generic = source.generic
     F = generic.neutral.F
     V_ind, weights = _identity(source, spec, rng)
+    unwarped, warps = V_ind, []
+    if spec.warp > 0:
+        warps.append(_random_warp(generic, V_ind, spec.warp, np.random.default_rng([spec.seed, 5])))
+    if spec.caricature != 0:
+        warps.append(_caricature(generic, V_ind, spec.caricature))
+    for warp in warps:
+        V_ind = warp(V_ind)
     individual = Mesh(V_ind, F)
 
     # topology: a new mesh of the same surface; remember where each target vertex came from
@@ -335,5 +412,6 @@ def make_individual(spec: Spec, source: Source) -> Individual:
 
     return Individual(spec=spec, target=target, w_eye=generic.eye_width(lm), landmarks=lm,
                       covered=covered, generic_positions=positions, generic_faces=faces, generic_bary=bary,
-                      pose=pose, individual=V_ind, weights=weights, _source_map=W.tocsr(), _source=source)
+                      pose=pose, individual=V_ind, weights=weights, warps=tuple(warps), _source_map=W.tocsr(),
+                      _source=source, _unwarped=unwarped)
 

@@ -65,6 +65,42 @@ def test_anisotropy_stretches_individual_and_expressions(source):
     assert height(b) == pytest.approx(1.2 * height(a))
 
 
+def test_warp_is_a_smooth_map_of_the_given_amplitude_and_carries_the_truth(source):
+    g = source.generic
+    plain = synth.make_individual(synth.Spec("p", seed=7, sigma=1.0, remesh="none"), source)
+    warped = synth.make_individual(synth.Spec("w", seed=7, sigma=1.0, remesh="none", warp=0.3), source)
+    (warp,) = warped.warps
+    moved = np.linalg.norm(warped.individual - plain.individual, axis=1) / g.w_eye
+    assert moved[:9409].max() == pytest.approx(0.3)  # the face region's largest displacement is the amplitude
+    assert np.median(moved[:9409]) > 0.03  # and it is spread over the face, not one spot
+    # a single bump's displacement, by hand: c exp(-|x - p|^2 / (2 r^2))
+    one = synth.Warp(np.zeros((1, 3)), np.array([[0.0, 0.0, 2.0]]), 1.0)
+    assert np.allclose(one(np.array([[1.0, 0.0, 0.0]])), [[1.0, 0.0, 2.0 * np.exp(-0.5)]])
+    # the truth of an expression is the individual's composition carried through the same warp
+    for name in ("jawOpen", "eyeBlink_L"):
+        expected = warp(plain.expression(name)) - warped.target.V
+        assert np.allclose(warped.expression_displacement(name), expected, rtol=0, atol=1e-12)
+        assert np.allclose(warped.generic_truth_expression(name), warp(plain.generic_truth_expression(name)),
+                           rtol=0, atol=1e-12)
+    # smooth and one-to-one: no triangle turned over
+    n = lambda m: m.face_normals()
+    assert (np.einsum("ij,ij->i", n(warped.target), n(plain.target)) > 0.5).all()
+
+
+def test_caricature_moves_the_features_apart(source):
+    g = source.generic
+    plain = synth.make_individual(synth.Spec("p", seed=8, sigma=0.5, remesh="none"), source)
+    far = synth.make_individual(synth.Spec("c", seed=8, sigma=0.5, remesh="none", caricature=0.2), source)
+    names = g.landmark_names
+    at = lambda ind, *ks: ind.landmarks[[names.index(k) for k in ks]].mean(axis=0)
+    eyes = lambda ind: np.linalg.norm(at(ind, "eye_outer_r", "eye_inner_r") - at(ind, "eye_outer_l", "eye_inner_l"))
+    eyes_to_mouth = lambda ind: np.linalg.norm(at(ind, "mouth_corner_r", "mouth_corner_l", "upper_lip", "lower_lip")
+                                               - at(ind, "eye_outer_r", "eye_inner_r", "eye_outer_l", "eye_inner_l"))
+    assert 1.1 < eyes(far) / eyes(plain) < 1.25  # features further apart, about by the factor
+    assert 1.1 < eyes_to_mouth(far) / eyes_to_mouth(plain) < 1.25
+    assert far.w_eye == pytest.approx(plain.w_eye, rel=0.03)  # each feature moved, hardly resized
+
+
 @pytest.mark.parametrize("spec, low, high", [
     (synth.Spec("dec", seed=1, remesh="decimate", vertices=2000), 1800, 2300),
     (synth.Spec("sub", seed=2, remesh="subdivide", subdivisions=1), 40000, 50000),
@@ -113,6 +149,8 @@ def test_spec_validation():
         synth.Spec("x", unit="inch")
     with pytest.raises(ValueError, match="Spec.region must be 'skin' or 'face'"):
         synth.Spec("x", region="torso")
+    with pytest.raises(ValueError, match="Spec.warp must be at least 0 .* got warp -0.1"):
+        synth.Spec("x", warp=-0.1)
 
 
 def test_make_is_deterministic(source):
