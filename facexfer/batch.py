@@ -39,8 +39,8 @@ __all__ = ["Head", "BatchReport", "collect", "run_batch", "REPORT_FIELDS", "STAT
 STATE = ".facexfer-batch"
 #: Columns of report.csv, in order (report.json has the same and the checks' values in full).
 REPORT_FIELDS = ("name", "input", "status", "skipped", "message", "quality", "failed_checks", "attempts", "seconds",
-                 "landmarks_low_confidence", "landmarks_reason", "fit_residual", "covered", "eyes_close_L",
-                 "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output", "worker",
+                 "landmarks_low_confidence", "landmarks_reason", "uneven_stretch", "fit_residual", "covered",
+                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output", "worker",
                  "peak_memory_mb")
 _ENV_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -685,6 +685,7 @@ def _row(rec: dict) -> dict:
     row.update({"skipped": bool(rec.get("skipped")),
                 "failed_checks": " ".join(rec.get("failed_checks") or []),
                 "tolerated": "; ".join(rec.get("tolerated") or []),
+                "uneven_stretch": values.get("uneven_stretch", ""),
                 "fit_residual": values.get("fit_residual", ""), "covered": values.get("covered", ""),
                 "flipped": values.get("flipped", ""),
                 **{k: ("" if checks.get(k) is None else checks[k]) for k in ("eyes_close_L", "eyes_close_R",

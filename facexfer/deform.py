@@ -58,7 +58,7 @@ from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, face_normals, v
 from .solver import CholeskySolver
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
-           "coarse_generic", "Openings", "openings", "missing_openings"]
+           "coarse_generic", "Openings", "openings", "missing_openings", "uneven_stretch", "MAX_UNEVEN_STRETCH"]
 
 _COS_60 = 0.5
 
@@ -1037,6 +1037,81 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
             centre = generic.neutral.V[loop].mean(axis=0)
             missing.append(generic.landmark_names[int(np.argmin(np.linalg.norm(P - centre, axis=1)))])
     return missing
+
+
+#: How far around the landmarks (w_eye on the generic) :func:`uneven_stretch` looks: the face the landmarks
+#: and the animator's checks are about, not the scalp or neck a fit may stretch freely.
+STRETCH_REACH = 1.0
+#: The side (w_eye on the generic) of the cubes whose triangles :func:`uneven_stretch` takes together: a noisy
+#: scan's small wrinkles, which the fit follows triangle by triangle, do not count. On NIOSH large with noise
+#: of 1% of w_eye, triangle by triangle reads 0.247 (0.114 without the noise), cubes of 0.5 read 0.096 (0.059).
+STRETCH_CELL = 0.5
+#: A fitted vertex farther than this (w_eye) from the target has no data to be stretched by: left out.
+STRETCH_ON = 0.05
+#: An :func:`uneven_stretch` above this flags the result low confidence. Chosen on 48 development individuals
+#: (the benchmark suite's kinds with other seeds), just above the highest that met issue #22's bar (landmarks
+#: median 5%, 80% within 8% of w_eye; correspondence 6% mean, 15% p95; expression error at most 1.5 times its
+#: row's median), 0.113; with the pre-alignment residual it flags 6 of the 10 that missed the bar and none of
+#: the 38 that met it. Its catches and false alarms on the benchmark are in docs/benchmarks.md.
+MAX_UNEVEN_STRETCH = 0.12
+
+
+_NEAR_LANDMARKS = weakref.WeakKeyDictionary()  # generic -> its vertices within STRETCH_REACH of a landmark
+
+
+def _near_landmarks(generic: GenericModel) -> np.ndarray:
+    if generic not in _NEAR_LANDMARKS:
+        V0 = generic.neutral.V
+        near = np.zeros(len(V0), dtype=bool)
+        for p in generic.landmark_positions():  # one landmark at a time: no (n, k, 3) array for a large generic
+            near |= np.linalg.norm(V0 - p, axis=1) <= STRETCH_REACH * generic.w_eye
+        _NEAR_LANDMARKS[generic] = near
+    return _NEAR_LANDMARKS[generic]
+
+
+def uneven_stretch(generic: GenericModel, fitted, target: Mesh | None = None, w_eye: float | None = None) -> float:
+    """How unevenly the fit stretched the generic's face: the standard deviation of the log area change, from
+    the generic (scaled by the best similarity) to the fit, of the generic's face taken in cubes of
+    :data:`STRETCH_CELL` w_eye, over the triangles within :data:`STRETCH_REACH` w_eye of a landmark.
+
+    A uniform scale, turn or move gives 0; a fit that had to bend the generic far from its own shape, or that
+    slid along the target, gives more. On the benchmark its rank correlation with the fit's mean
+    correspondence error is about 0.8 (the pre-alignment residual's 0.7).
+
+    Parameters
+    ----------
+    generic : GenericModel
+    fitted : (n, 3) array or Mesh
+        The fitted generic (generic vertex order, any frame).
+    target, w_eye : Mesh and float, optional
+        The target it was fitted to and its eye width: fitted vertices farther than :data:`STRETCH_ON` w_eye
+        from it (where it has no data: a face mask's edge, a hole) are left out.
+
+    Returns
+    -------
+    float
+    """
+    V0, F0 = generic.neutral.V, generic.neutral.F
+    X = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    near = _near_landmarks(generic).copy()
+    if target is not None:  # the target's tree the fit built (the pipeline's last target), or a new one
+        rows = np.flatnonzero(near)
+        t = _target_index(target)
+        near[rows[t.tree.squared_distance(t.V, t.F, X[rows])[0] > (STRETCH_ON * w_eye) ** 2]] = False
+    F = F0[near[F0].all(axis=1)]
+    if len(F) < 2:
+        return 0.0
+    s = fit_similarity(V0[near], X[near]).s
+
+    def areas(V):
+        return np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    cell = np.floor(V0[F].mean(axis=1) / (STRETCH_CELL * generic.w_eye)).astype(np.int64)
+    cell -= cell.min(axis=0)
+    span = cell.max(axis=0) + 1  # one integer per cube: faster than unique rows
+    group = np.unique((cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2], return_inverse=True)[1]
+    before, after = np.bincount(group, areas(V0)) * s ** 2, np.bincount(group, areas(X))
+    ok = (before > 0) & (after > 0)
+    return float(np.std(np.log(after[ok] / before[ok])))
 
 
 def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0.25,

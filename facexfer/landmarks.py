@@ -88,7 +88,9 @@ class Landmarks:
     residual : float
         Trimmed RMS distance of the pre-alignment, in w_eye.
     low_confidence : bool
-        True when the target does not look like the generic's face (see ``reason``).
+        True when the target does not look like the generic's face (see ``reason``); in the pipeline's final
+        landmarks also when the fit stretched the generic's face unevenly
+        (:data:`facexfer.deform.MAX_UNEVEN_STRETCH`), where the benchmark measures fits less accurate.
     reason : str
     refit : FitResult or None
         The refinement pass only: the continued fit the landmarks were read off (see

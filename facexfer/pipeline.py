@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from ._files import as_path, atomic_folder
-from .deform import Correspondence, FitResult, correspond, fit, missing_openings, release_landmarks
+from .deform import (MAX_UNEVEN_STRETCH, Correspondence, FitResult, correspond, fit, missing_openings,
+                     release_landmarks, uneven_stretch)
 from .errors import FacexferError, MeshError
 from .generic import GenericModel, check_expression_name
 from .geometry import fit_similarity
@@ -536,6 +537,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         with prog.stage("fit (released from the landmarks)"):
             released = release_landmarks(generic, skin, fitted.mesh)
             fitted = replace(released, steps=fitted.steps + released.steps)
+    if landmarks is None:  # the landmarks found on a face the benchmark shows is fitted less reliably are flagged
+        final = _judge_fit(generic, fitted, skin, final)
     missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
     if missing:  # said, since what the user will see in the opening expressions comes from it
         one = len(missing) == 1
@@ -571,6 +574,20 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing,
                           tolerated=tolerated, parts=[] if parts is None else parts.as_given(copies).parts)
+
+
+def _judge_fit(generic: GenericModel, fitted: FitResult, target: Mesh, found: Landmarks) -> Landmarks:
+    """``found`` flagged low confidence, with the reason, where the fit stretched the generic's face more
+    unevenly than :data:`facexfer.deform.MAX_UNEVEN_STRETCH` (a strong identity, a face out of the generic's
+    kind, a fit that slid)."""
+    spread = uneven_stretch(generic, fitted.mesh, target, fitted.w_eye)
+    if spread <= MAX_UNEVEN_STRETCH:
+        return found
+    reason = (f"the fit stretched the generic's face unevenly (the log area change of its face near the "
+              f"landmarks spreads by {spread:.3f}, over {MAX_UNEVEN_STRETCH}): on faces this far from the "
+              f"generic's shape the benchmark measures the landmarks and the fit less accurate; check the "
+              f"landmarks, or give them")
+    return replace(found, low_confidence=True, reason="; ".join(filter(None, [found.reason, reason])))
 
 
 def _first_landmarks(generic, target, landmarks, source) -> Landmarks:

@@ -3,7 +3,8 @@
 No ground truth is needed. Each check is a yes or no (or not measurable, None), and the score is the share
 of the measurable checks that pass:
 
-- ``landmarks``: the landmark stage did not flag the head (``Landmarks.low_confidence``);
+- ``landmarks``: the pipeline did not flag the head (``Landmarks.low_confidence``: the pre-alignment, the eye
+  corners' spacing, the fit's uneven stretch, reported as ``values["uneven_stretch"]``);
 - ``fit``: the fitted generic lies on the head: its mean distance to the head's surface at most
   :data:`FIT_RESIDUAL` w_eye (over the ICT narrow face where the generic is the ICT model);
 - ``covered``: at least :data:`COVERED` of the head's vertices lie on the fitted generic;
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .deform import uneven_stretch
 from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES, meets
 from .metrics import MEET_SLACK as LID_SLACK, THROUGH as LID_THROUGH
 
@@ -64,6 +66,8 @@ def assess(result) -> dict:
     index = _ict_index(g) if g is not None else None
     checks, values = {}, {}
     checks["landmarks"] = not result.landmarks.low_confidence
+    if g is not None:
+        values["uneven_stretch"] = uneven_stretch(g, fit.mesh, target, w)
     narrow = np.arange(fit.mesh.n_vertices) if index is None else \
         np.array([i for v, i in index.items() if v < NARROW_FACE_VERTICES])
     points = [v for pair in (*_LIDS.values(), _LIPS) for v in pair]

@@ -476,3 +476,44 @@ def test_missing_openings_are_the_ones_the_target_is_closed_at(ict_generic):
     assert len(missing) == 1 and missing[0] in {"upper_lip", "lower_lip", "mouth_corner_l", "mouth_corner_r"}
     # the fitted positions are what is looked at: the generic moved away from the target finds no opening there
     assert len(missing_openings(g, V + [0, 0, 1.0 * g.w_eye], g.neutral, g.w_eye)) == 3
+
+
+def _bump(V, centre, height, radius):
+    """V moved along z by a Gaussian bump: a local, smooth change of shape."""
+    out = V.copy()
+    out[:, 2] += height * np.exp(-np.sum((V - centre) ** 2, axis=1) / (2 * radius ** 2))
+    return out
+
+
+def test_uneven_stretch_is_zero_for_a_similarity_and_grows_with_a_local_change(ict_generic):
+    from facexfer.deform import uneven_stretch
+
+    g = ict_generic
+    V, w = g.neutral.V, g.w_eye
+    assert uneven_stretch(g, V) == 0.0
+    sim = Similarity(3.0, rotation_matrix([0.3, 1.0, 0.2], np.radians(70)), np.array([5.0, -2.0, 40.0]))
+    assert uneven_stretch(g, sim.apply(V)) < 1e-12  # a uniform scale, turn and move stretch nothing unevenly
+    nose = g.landmark_positions()[g.landmark_names.index("nose_tip")]
+    small, large = (uneven_stretch(g, _bump(V, nose, h * w, 0.5 * w)) for h in (0.1, 0.4))
+    assert 0 < small < large
+    # equivariant: the same change seen in another frame and unit reads the same
+    assert uneven_stretch(g, sim.apply(_bump(V, nose, 0.4 * w, 0.5 * w))) == pytest.approx(large, rel=1e-9)
+    # a change far from every landmark (the back of the head) is not the face's
+    back = V[np.argmin(V[:, 2])]
+    assert np.linalg.norm(g.landmark_positions() - back, axis=1).min() > 3 * w
+    assert uneven_stretch(g, _bump(V, back, 0.4 * w, 0.5 * w)) < 1e-12
+
+
+def test_uneven_stretch_leaves_out_what_the_target_has_no_data_for(ict_generic):
+    from facexfer.deform import uneven_stretch
+
+    g = ict_generic
+    V, F, w = g.neutral.V, g.neutral.F, g.w_eye
+    chin = g.landmark_positions()[g.landmark_names.index("chin")]
+    X = _bump(V, chin, 0.4 * w, 0.4 * w)
+    # the target: the generic without the chin (a face mask cut above it); the fit's chin is off it
+    keep = np.linalg.norm(V[F].mean(axis=1) - chin, axis=1) > 2.0 * w  # where the bump is below 1e-5 w_eye
+    target = Mesh(V, F[keep])
+    assert uneven_stretch(g, X) > 0.02
+    assert uneven_stretch(g, X, target, w) < 1e-5  # where the fit lies on the target it is the generic
+    assert uneven_stretch(g, V, target, w) < 1e-12

@@ -127,7 +127,8 @@ def test_pipeline_keeps_the_first_pass_verdict(ict_generic):
 
     r = facexfer.transfer(ict_generic, sphere(), expressions=["jawOpen"])
     assert r.landmarks_first_pass.low_confidence and r.landmarks.low_confidence
-    assert r.landmarks.reason == r.landmarks_first_pass.reason and r.landmarks.residual > 0.15
+    # the first pass's reason stands, and what the fit showed is added to it
+    assert r.landmarks.reason.startswith(r.landmarks_first_pass.reason) and r.landmarks.residual > 0.15
 
 
 def test_batched_similarity_fits_recover_known_transforms():
