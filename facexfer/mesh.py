@@ -645,7 +645,7 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     if (counts > 2).any():
         tolerated.append(f"{int((counts > 2).sum())} non-manifold edges (shared by more than two faces): fitted "
                          f"as they are")
-    unused = len(V) - len(np.unique(F)) if not keep.all() else 0
+    unused = int((np.bincount(F.ravel(), minlength=len(V)) == 0).sum())  # unreferenced, or in faces left out
     if unused:
         tolerated.append(f"{unused} vertices are in no face that is fitted: they move with the surface nearest them")
     if keep.all() and not against.any():

@@ -39,18 +39,19 @@ def _defects(V, F):
         "the lower 40% wound the other way": (V, lower, f"{int(low.sum())} faces are wound against"),
         "5 non-manifold edges": (fins, np.vstack([F, [[F[k, 0], F[k, 1], n + k] for k in range(5)]]),
                                  "5 non-manifold edges"),
+        "20 unreferenced vertices": (np.vstack([V, V[:20] + 0.5]), F, "20 vertices are in no face that is fitted"),
     }
 
 
 CASES = ["a face repeating a vertex", "a face without area", "300 duplicated faces", "30 faces wound the other way",
-         "the lower 40% wound the other way", "5 non-manifold edges"]
+         "the lower 40% wound the other way", "5 non-manifold edges", "20 unreferenced vertices"]
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_a_defect_is_fitted_around_and_named(ict_generic, clean, case):
     V, F, ref = clean
     Vd, Fd, said = _defects(V, F)[case]
-    if "wound" not in case:  # a Mesh is strict unless told that a scan's defects may be in it
+    if "wound" not in case and "unreferenced" not in case:  # a Mesh is strict unless told that a scan's defects may be in it
         with pytest.raises(facexfer.MeshError):
             facexfer.Mesh(Vd, Fd)
     given = facexfer.Mesh(Vd, Fd, tolerant=True)
