@@ -31,7 +31,7 @@ import numpy as np
 from . import baselines, metrics, synth
 from .errors import FacexferError
 from .geometry import fit_similarity
-from .deform import Schedule, fit
+from .deform import MAX_UNEVEN_STRETCH, Schedule, fit, uneven_stretch
 from .pipeline import precompute, transfer
 from .transfer import DeformationTransfer, generic_anchors, generic_contacts
 
@@ -45,7 +45,7 @@ PAPER = {"seconds": "120-180 s per individual (2.2 GHz Core 2 Duo, ~3.8k vertice
 # -- the suite ---------------------------------------------------------------
 
 def suite() -> list[synth.Spec]:
-    """The full benchmark suite: 36 individuals, every variation, each tagged with its row.
+    """The full benchmark suite: 48 individuals, every variation, each tagged with its row.
 
     Every target is re-triangulated (about 20k vertices) unless its row is about topology: a target
     that kept the generic's own tessellation would hand vertex-matching methods the answer.
@@ -58,6 +58,20 @@ def suite() -> list[synth.Spec]:
         out.append(S(f"moderate-{i}", seed=200 + i, sigma=1.3, row="identity sigma 1.3"))
     for i in range(3):
         out.append(S(f"strong-{i}", seed=300 + i, sigma=2.0, row="identity sigma 2 (strong)"))
+    # beyond what the identity modes make at ordinary weights (issue #22): stronger identities, also at the
+    # generic's own tessellation and unposed, and faces out of the identity space
+    for i in range(2):
+        out.append(S(f"strong-own-{i}", seed=310 + i, sigma=2.0, remesh="none",
+                     row="identity sigma 2, own tessellation"))
+    for i in range(3):
+        out.append(S(f"stronger-{i}", seed=320 + i, sigma=2.5, row="identity sigma 2.5"))
+    for i in range(2):
+        out.append(S(f"stronger-own-{i}", seed=330 + i, sigma=2.5, remesh="none",
+                     row="identity sigma 2.5, own tessellation"))
+    for i, amplitude in enumerate((0.1, 0.2, 0.3)):
+        out.append(S(f"warped-{i}", seed=340 + i, warp=amplitude, row="warped (up to 0.3 w_eye)"))
+    for i, factor in enumerate((0.1, 0.2)):
+        out.append(S(f"caricature-{i}", seed=350 + i, caricature=factor, row="caricature"))
     for i, (name, a) in enumerate([("narrow", (0.88, 1.0, 1.0)), ("long", (1.0, 1.12, 1.0)),
                                    ("child", (0.9, 0.85, 0.9))]):
         out.append(S(f"aniso-{name}", seed=400 + i, sigma=1.0, anisotropy=a, row="anisotropic"))
@@ -238,6 +252,8 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
         rec["landmarks"][key] = {**metrics.summary(e, WITHIN), "per_landmark": e.tolist(),
                                  "low_confidence": lm.low_confidence, "residual": lm.residual}
     rec["fit"]["ours_detected_landmarks"] = _fit_figures(result.fit, ind, generic, None)
+    rec["confidence"] = {"low_confidence": bool(result.landmarks.low_confidence), "reason": result.landmarks.reason,
+                         "uneven_stretch": uneven_stretch(generic, result.fit.mesh, ind.target, result.fit.w_eye)}
     pipe = {n: result.expressions[n] - ind.target.V for n in names}
     rec["transfer"]["pipeline"] = {
         "rel_l2": {n: metrics.relative_l2(pipe[n], truth[n]) for n in names},
@@ -332,6 +348,49 @@ def _functional_bar(results) -> list:
         if any(total for _, total in counts):
             rows.append([label] + [f"{p} of {t}" if t else ABSENT for p, t in counts])
     return rows if any(c != ABSENT for r in rows for c in r[1:]) else []
+
+
+#: Issue #22's bar for a fit from detected landmarks: refined landmarks' median error and share within 8% of
+#: w_eye, the narrow face's correspondence mean and p95, and the expression error over its row's median.
+BAR = {"landmarks_median": 0.05, "landmarks_within": 0.80, "correspondence_mean": 0.06, "correspondence_p95": 0.15,
+       "error_over_row_median": 1.5}
+
+
+def misses_bar(rec, row_median: float) -> list:
+    """What of :data:`BAR` this individual's pipeline result misses (empty where it meets it all), or None
+    for a record without the figures."""
+    lm, fitted = rec["landmarks"].get("refined"), rec["fit"].get("ours_detected_landmarks")
+    pipe = rec["transfer"].get("pipeline")
+    if not all(isinstance(x, dict) for x in (lm, fitted, pipe)):
+        return None
+    found = {"landmarks_median": lm["median"] > BAR["landmarks_median"],
+             "landmarks_within": lm["within"] < BAR["landmarks_within"],
+             "correspondence_mean": fitted["mean"] > BAR["correspondence_mean"],
+             "correspondence_p95": fitted["p95"] > BAR["correspondence_p95"],
+             "error_over_row_median": pipe["mean_rel_l2"] > BAR["error_over_row_median"] * row_median}
+    return [k for k, v in found.items() if v]
+
+
+def _confidence_rows(rows) -> list:
+    """Per row and over all: individuals, how many miss issue #22's bar, how many are flagged low confidence,
+    the misses caught, the false alarms (flagged though meeting the bar), and the misses not caught."""
+    body, totals = [], [0, 0, 0, 0, 0]
+    for row, recs in rows.items():
+        if any("confidence" not in r for r in recs):
+            return []
+        median = statistics.median(r["transfer"]["pipeline"]["mean_rel_l2"] for r in recs)
+        misses = [misses_bar(r, median) for r in recs]
+        if any(m is None for m in misses):
+            return []
+        flagged = [r["confidence"]["low_confidence"] for r in recs]
+        counts = [len(recs), sum(bool(m) for m in misses), sum(flagged),
+                  sum(bool(m) and f for m, f in zip(misses, flagged)), sum(not m and f for m, f in zip(misses, flagged))]
+        totals = [a + b for a, b in zip(totals, counts)]
+        uncaught = [f"{r['name']} ({', '.join(m)})" for r, m, f in zip(recs, misses, flagged) if m and not f]
+        stretch = [r["confidence"]["uneven_stretch"] for r in recs]
+        body.append([row, *map(str, counts), f"{min(stretch):.3f}-{max(stretch):.3f}", "; ".join(uncaught)])
+    body.append(["all rows", *map(str, totals), "", ""])
+    return body
 
 
 def _meeting_rows(results, rows) -> list:
@@ -442,6 +501,169 @@ def face_mask(head, landmarks, w_eye: float, radius: float = MASK_RADIUS):
     return Mesh(head.V[used], F)
 
 
+def _box(lo, hi, n: int = 6):
+    """A closed box from ``lo`` to ``hi``, each side an n x n grid (two triangles a square) with its own
+    vertices, wound outwards."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    V, F, count = [], [], 0
+    s = np.linspace(0.0, 1.0, n + 1)
+    uu, vv = (a.ravel() for a in np.meshgrid(s, s, indexing="ij"))
+    i = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
+    quads = np.stack([i, i + n + 1, i + n + 2, i + 1], axis=1)
+    for axis in range(3):
+        u, v = [a for a in range(3) if a != axis]
+        for side in (0.0, 1.0):
+            P = np.zeros((len(uu), 3))
+            P[:, axis], P[:, u], P[:, v] = side, uu, vv
+            tri = np.r_[quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]] + count
+            outward = (np.cross(np.eye(3)[u], np.eye(3)[v])[axis] > 0) == (side == 1.0)
+            F.append(tri if outward else tri[:, ::-1])
+            V.append(lo + P * (hi - lo))
+            count += len(P)
+    return np.concatenate(V), np.concatenate(F)
+
+
+def _sphere(centre, radius: float, subdivisions: int = 2):
+    """A closed icosphere."""
+    import igl
+
+    t = (1.0 + 5 ** 0.5) / 2.0
+    V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
+                  [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], dtype=np.float64)
+    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
+                  [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
+                  [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
+    V, F = igl.upsample(V, F, subdivisions)
+    V = V / np.linalg.norm(V, axis=1, keepdims=True)
+    return np.asarray(centre) + radius * V, np.asarray(F, dtype=np.int64)
+
+
+def messy_variants(head, landmarks, w_eye: float, up, names, seed: int = 0) -> dict:
+    """A real head with each defect issue #22 names injected alone: name -> (V, F). The head's own vertices
+    stay first and in their order (what is added comes after them), so each variant's expressions can be
+    compared with the clean head's at those vertices.
+
+    ``landmarks`` (the clean head's, in ``names`` order), ``w_eye`` and ``up`` (the face's up direction)
+    place the holes away from the landmarks, the fringe on the brow, the eyeballs behind the lids and the
+    stand under the chin.
+    """
+    rng = np.random.default_rng(seed)
+    V, F = head.V, head.F
+    n, L = len(V), np.asarray(landmarks)
+    at = lambda *ks: L[[names.index(k) for k in ks]].mean(axis=0)
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    centroid = V[F].mean(axis=1)
+    out = {}
+    out["a face repeating a vertex"] = (V, np.r_[F, [[F[0, 0], F[0, 1], F[0, 1]]]])
+    out["7 faces without area"] = (np.r_[V, (V[F[:7, 0]] + V[F[:7, 1]]) / 2],
+                                   np.r_[F, np.c_[F[:7, 0], F[:7, 1], n + np.arange(7)]])
+    out["300 duplicated faces"] = (V, np.r_[F, F[rng.choice(len(F), 300, replace=False)]])
+    flipped = F.copy()
+    some = rng.choice(len(F), 30, replace=False)
+    flipped[some] = flipped[some][:, ::-1]
+    out["30 faces wound the other way"] = (V, flipped)
+    height = centroid @ up
+    lower = F.copy()
+    low = height < np.quantile(height, 0.4)
+    lower[low] = lower[low][:, ::-1]
+    out["the lower 40% of the faces wound the other way"] = (V, lower)
+    k = rng.choice(len(F), 5, replace=False)  # a fin on each of 5 edges: a third face on the edge
+    normal = np.cross(V[F[k, 1]] - V[F[k, 0]], V[F[k, 2]] - V[F[k, 0]])
+    tips = V[F[k, 0]] + 0.3 * w_eye * normal / np.linalg.norm(normal, axis=1, keepdims=True)
+    out["5 non-manifold edges"] = (np.r_[V, tips], np.r_[F, np.c_[F[k, 0], F[k, 1], n + np.arange(5)]])
+    # a seam: every face right of the face's middle uses its own copies of the vertices on the dividing line
+    side = (centroid - at("nasion")) @ np.cross(up, at("nose_tip") - at("nasion"))
+    right = side > 0
+    shared = np.intersect1d(F[right], F[~right])
+    copy = np.full(n, -1)
+    copy[shared] = n + np.arange(len(shared))
+    seamed = F.copy()
+    seamed[right] = np.where(copy[F[right]] >= 0, copy[F[right]], F[right])
+    out[f"a UV seam ({len(shared)} vertices split)"] = (np.r_[V, V[shared]], seamed)
+    out["500 unreferenced vertices"] = (np.r_[V, V[rng.choice(n, 500, replace=False)] + 0.01 * w_eye], F)
+    far = np.linalg.norm(V[:, None] - L[None], axis=2).min(axis=1) > 0.5 * w_eye
+    centres = V[rng.choice(np.flatnonzero(far), 60, replace=False)]
+    hit = (np.linalg.norm(centroid[:, None] - centres[None], axis=2) < 0.08 * w_eye).any(axis=1)
+    out[f"60 small holes ({int(hit.sum())} faces cut)"] = (V, F[~hit])
+    # a hair fringe: 200 little triangles floating just in front of the brow
+    brow = at("brow_outer_r", "brow_inner_r", "brow_inner_l", "brow_outer_l")
+    spots = brow + rng.normal(0.0, 0.6 * w_eye, (200, 3)) * [1.0, 0.3, 0.3] + 0.2 * w_eye * up
+    tri = spots[:, None] + rng.normal(0.0, 0.03 * w_eye, (200, 3, 3))
+    out["a hair fringe (200 islands)"] = (np.r_[V, tri.reshape(-1, 3)], np.r_[F, n + np.arange(600).reshape(-1, 3)])
+    # eyeballs: closed spheres behind each eye's lids
+    front = np.cross(at("eye_outer_l") - at("eye_outer_r"), up)
+    front /= np.linalg.norm(front)
+    balls, faces = [V], [F]
+    for s in ("r", "l"):
+        centre = at(f"eye_outer_{s}", f"eye_inner_{s}") - 0.45 * w_eye * front
+        BV, BF = _sphere(centre, 0.4 * w_eye)
+        faces.append(BF + sum(len(b) for b in balls))
+        balls.append(BV)
+    out["two eyeballs (closed parts)"] = (np.concatenate(balls), np.concatenate(faces))
+    # a stand: a box under the head, twice its width and depth, as tall as it (along the head's main up axis)
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    width, a = hi - lo, int(np.argmax(np.abs(up)))
+    size = 2.0 * width
+    size[a] = width[a]
+    base = (lo + hi) / 2 - size / 2
+    base[a] = lo[a] - 1.02 * width[a] if up[a] > 0 else hi[a] + 0.02 * width[a]
+    BV, BF = _box(np.zeros(3), np.ones(3))
+    out["a stand under the head (a box)"] = (np.r_[V, base + BV * size], np.r_[F, BF + n])
+    out["noise (1% of w_eye)"] = (V + rng.normal(0.0, 0.01 * w_eye, V.shape), F)
+    return out
+
+
+#: The expressions whose motion each messy variant is compared by with the clean head's, mouth and eyes apart:
+#: where a scan is closed over the eyes, a vertex on the line where the lids meet takes either lid's motion.
+MESSY_COMPARED = {"mouth": ("jawOpen", "mouthClose", "mouthSmile_L"), "eyes": ("eyeBlink_L", "eyeBlink_R")}
+
+
+def run_messy(path: Path, generic, log=print, defects=None) -> list:
+    """Issue #22's acceptance on a real head: each of :func:`messy_variants` through the whole pipeline (all
+    expressions). Per variant: a result or the message it was refused with (a traceback counts as refused,
+    with its type), every output finite, the vertices and faces as given, the landmarks against the clean
+    head's (median, w_eye), the largest relative difference of :data:`MESSY_COMPARED`'s motion from the clean
+    head's at the head's own vertices (mouth and eyes), what was tolerated, the low-confidence flag, and the
+    seconds. ``defects``: only these of the variants (their names' beginnings), default all."""
+    from .io import read_mesh
+    from .mesh import Mesh
+
+    head = read_mesh(path)
+    clean = transfer(generic, head)
+    w = clean.fit.w_eye
+    up = clean.fit.alignment.R @ np.array([0.0, 1.0, 0.0])
+    out = []
+    variants = messy_variants(head, clean.landmarks.positions, w, up, list(generic.landmark_names))
+    for defect, (V, F) in variants.items():
+        if defects is not None and not any(defect.startswith(d) for d in defects):
+            continue
+        rec = {"head": f"{path.parent.name}/{path.name}", "defect": defect, "n_vertices": len(V), "n_faces": len(F)}
+        start = time.perf_counter()
+        try:
+            given = Mesh(V, F, tolerant=True)
+            r = transfer(generic, given)
+        except FacexferError as e:
+            rec.update(status="refused", message=str(e))
+        except Exception as e:  # noqa: BLE001 - what the benchmark exists to catch: a traceback, not an answer
+            rec.update(status="traceback", message=f"{type(e).__name__}: {e}")
+        else:
+            used = np.unique(F[(F < len(head.V)).all(axis=1)])  # the head's own vertices still in a face
+            rec.update(
+                status="result", low_confidence=bool(r.landmarks.low_confidence), tolerated=list(r.tolerated),
+                finite=bool(all(np.isfinite(X).all() for X in r.expressions.values())),
+                unchanged=bool(np.array_equal(r.target.V, V) and np.array_equal(r.target.F, F)
+                               and all(X.shape == V.shape for X in r.expressions.values())),
+                landmarks_vs_clean=float(np.median(np.linalg.norm(r.landmarks.positions - clean.landmarks.positions,
+                                                                  axis=1)) / w),
+                motion_vs_clean={part: max(metrics.relative_l2(r.expressions[n][used] - V[used],
+                                                               clean.expressions[n][used] - head.V[used])
+                                           for n in names) for part, names in MESSY_COMPARED.items()})
+        rec["seconds"] = time.perf_counter() - start
+        out.append(rec)
+        log(f"  messy {rec['head']}: {defect}: {rec['status']}, {rec['seconds']:.1f} s")
+    return out
+
+
 def run_scan(path: Path, generic, repeats: int = 1, reference=None) -> dict:
     """The pipeline on a real head, which has no ground truth: what can still be checked is that the
     fitted model lies on the scan, has no folded triangles and covers the face, and how long it took.
@@ -501,6 +723,8 @@ def run(specs, source: synth.Source, peers=(), peer_subset=PEER_SUBSET, scaling=
         rec = run_individual(spec, source, use_peers, repeats)
         results["individuals"].append(rec)
         log(f"  [{i}/{len(specs)}] {spec.name}: {rec['n_vertices']} vertices, {time.perf_counter() - start:.1f} s")
+    if scans:
+        results["messy"] = [rec for path in scans for rec in run_messy(Path(path), source.generic, log=log)]
     for path in scans:
         whole = run_scan(Path(path), source.generic, repeats=max(repeats, 3))
         mask = run_scan(Path(path), source.generic, repeats=max(repeats, 3), reference=whole)
@@ -639,6 +863,27 @@ def _status(recs, getter):
     return _mean(values)
 
 
+def messy_table(rows) -> tuple:
+    """(title, header, body) of the messy real heads' table (:func:`run_messy`'s records)."""
+    return ("Real heads with each defect injected (issue #22: facexfer bench makes them from each real head; all 53 "
+            "expressions; the motion of jawOpen, mouthClose, mouthSmile_L and of eyeBlink_L/R against the clean "
+            "head's at its own vertices, the worst of each group)",
+            ["head", "defect", "result", "finite", "vertices and faces as given",
+             "landmarks against the clean head's (median)", "mouth motion against the clean head's", "eyes",
+             "low confidence", "tolerated", "seconds"],
+            [[r["head"], r["defect"], r["status"] if r["status"] == "result" else f"{r['status']}: {r['message']}",
+              *_messy_cells(r), f"{r['seconds']:.1f}"] for r in rows])
+
+
+def _messy_cells(r) -> tuple:
+    """A messy variant's figures for its table row (blank where it gave no result)."""
+    if r["status"] != "result":
+        return ("",) * 7
+    return ("yes" if r["finite"] else "NO", "yes" if r["unchanged"] else "NO", _pct(r["landmarks_vs_clean"]),
+            _pct(r["motion_vs_clean"]["mouth"]), _pct(r["motion_vs_clean"]["eyes"]),
+            "yes" if r["low_confidence"] else "no", "; ".join(t.split(":")[0] for t in r["tolerated"]))
+
+
 def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) for each table; used for the terminal and for the docs page."""
     rows = _rows(results)
@@ -754,6 +999,18 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                      "lips meet: ICT composition", "oracle", "pipeline", "pipeline without contacts",
                      "error over the oracle's: mean", "worst"], meeting))
 
+    confidence = _confidence_rows(rows)
+    if confidence:
+        out.append((f"Low confidence against issue #22's bar (refined landmarks median at most "
+                    f"{BAR['landmarks_median']:.0%} and at least {BAR['landmarks_within']:.0%} within 8% of w_eye; "
+                    f"correspondence from detected landmarks at most {BAR['correspondence_mean']:.0%} mean and "
+                    f"{BAR['correspondence_p95']:.0%} p95; expression error at most {BAR['error_over_row_median']} "
+                    f"times the row's median): the result's low-confidence flag (the pre-alignment residual, the eye "
+                    f"corners' spacing, and the fit's uneven stretch over {MAX_UNEVEN_STRETCH}, a bound chosen on "
+                    f"other seeds)",
+                    ["row", "individuals", "miss the bar", "flagged", "misses flagged", "flagged, meeting the bar",
+                     "uneven stretch (range)", "misses not flagged (what they miss)"], confidence))
+
     bar = _functional_bar(results)
     if bar:
         out.append((f"Functional checks against the bar (within {FUNCTIONAL_BAND:.0%} of the generic's eyelid ratio and "
@@ -773,6 +1030,9 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                       _pct(r["landmarks_vs_whole"]) if "landmarks_vs_whole" in r else "",
                       sec(r, "landmarks (first pass)"), sec(r, "fit"), sec(r, "landmarks (refinement pass)"),
                       sec(r, "deformation transfer (53 expressions)"), sec(r, "pipeline")] for r in results["scans"]]))
+
+    if results.get("messy"):
+        out.append(messy_table(results["messy"]))
 
     body = []
     for row, recs in rows.items():
@@ -1116,9 +1376,11 @@ def write_landmark_chart(results, path: Path) -> bool:
         return False
     k = len(recs[0]["landmarks"]["ideal_similarity"]["per_landmark"])
     names = results["generic"].get("landmark_names") or [f"landmark {i}" for i in range(k)]
+    beyond = {s.row for s in suite() if s.sigma >= 2.0 or s.warp or s.caricature}
     groups = [("identity sigma up to 1.3 and every pose, unit and topology row",
-               [r for r in recs if "strong" not in r["row"]]),
-              ("strong identities (sigma 2)", [r for r in recs if "strong" in r["row"]])]
+               [r for r in recs if r["row"] not in beyond]),
+              ("strong identities (sigma 2 and 2.5), warped faces and caricatures",
+               [r for r in recs if r["row"] in beyond])]
     groups = [(t, g) for t, g in groups if g]
     fig, axes = plt.subplots(len(groups), 1, figsize=(11, 3.6 * len(groups)), squeeze=False)
     x = np.arange(k)
@@ -1171,6 +1433,9 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
     parser.add_argument("--complete", action="store_true",
                         help="only the complete-head table (--topology generic with the interior placed) over the suite "
                              "and the real heads, merged into an existing --json's figures")
+    parser.add_argument("--messy", action="store_true",
+                        help="only the real heads with each defect injected (issue #22), merged into an existing "
+                             "--json's figures")
     parser.add_argument("--scans", type=Path, default=None,
                         help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
     return parser
@@ -1215,6 +1480,8 @@ def run_cli(args) -> int:
         return _big_only(args, source)
     if args.complete:
         return _complete_only(args, source)
+    if args.messy:
+        return _messy_only(args, source)
     loading = measure_loading(args.ict_dir, repeats=1 if args.quick else 3)
     # what `facexfer ict build` and ict.generic() store with the model: no individual pays for it
     _, loading["precompute_seconds"], _ = measure(lambda: precompute(source.generic), memory=False)
@@ -1255,6 +1522,17 @@ def _big_only(args, source) -> int:
     b = run_big_scan(source, scans[0], log=lambda m: print(m, file=sys.stderr))
     print(format_table(*big_table(b)))
     _merge_figures(args, lambda results: results.update(big_scan=b))
+    return 0
+
+
+def _messy_only(args, source) -> int:
+    """``bench --messy``: the messy real heads' table alone; merged into an existing ``--json``'s figures."""
+    scans = find_scans(args.scans)
+    if not scans:
+        raise FacexferError("bench --messy needs real heads: --scans, or shared/data/scans beside the checkout")
+    rows = [rec for path in scans for rec in run_messy(path, source.generic, log=lambda m: print(m, file=sys.stderr))]
+    print(format_table(*messy_table(rows)))
+    _merge_figures(args, lambda results: results.update(messy=rows))
     return 0
 
 

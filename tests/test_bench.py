@@ -13,7 +13,10 @@ from facexfer.cli import main
 def test_suite_covers_every_variation():
     specs = bench.suite()
     assert len(specs) >= 30 and len({s.name for s in specs}) == len(specs)
-    assert max(s.sigma for s in specs) == 2.0
+    assert max(s.sigma for s in specs) == 2.5  # issue #22: beyond the ordinary identity weights
+    strong = [s for s in specs if s.sigma >= 2.0]
+    assert {s.remesh for s in strong} == {"none", "retriangulate"} and len(strong) >= 8
+    assert max(s.warp for s in specs) == 0.3 and any(s.caricature for s in specs)
     assert {s.remesh for s in specs} == {"none", "decimate", "subdivide", "retriangulate"}
     assert {s.unit for s in specs} == {"mm", "cm", "m"} and {s.region for s in specs} == {"skin", "face"}
     assert max(s.rotation_deg for s in specs) == 45.0
@@ -29,7 +32,8 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
                  "--doc", str(tmp_path / "benchmarks.md")]) == 0
     text = capsys.readouterr().out
     for title in ("Targets", "Landmarks", "Fit", "Fit: what its energy prefers", "Transfer",
-                  "Transfer with and without the contacts", "Eyes close and lips meet", "Seconds per stage"):
+                  "Transfer with and without the contacts", "Eyes close and lips meet",
+                  "Low confidence against issue #22's bar", "Seconds per stage"):
         assert title in text
     results = json.loads(out.read_text())
     recs = results["individuals"]
@@ -144,6 +148,73 @@ def test_eyes_close_and_lips_meet_are_counted_by_the_rule_per_row():
     assert bar["eyes close (the lids meet): eyes"][1 + 3] == "3 of 6"  # the pipeline's column
     # figures from before the rule (no lid gaps in the generic's reference): no table, not a failure
     assert bench._meeting_rows({"generic": {"functional": {"eyelid_ratio_L": 0.2}}, "individuals": recs}, rows) == []
+
+
+def test_the_low_confidence_flag_is_counted_against_the_bar_per_row():
+    def rec(name, row, median, within, mean, p95, error, flagged):
+        return {"name": name, "row": row, "landmarks": {"refined": {"median": median, "within": within}},
+                "fit": {"ours_detected_landmarks": {"mean": mean, "p95": p95}},
+                "transfer": {"pipeline": {"mean_rel_l2": error}},
+                "confidence": {"low_confidence": flagged, "uneven_stretch": 0.1 if flagged else 0.05}}
+    # row a: one meets the bar, one misses its landmark median (5.1%), one misses nothing but its error is
+    # 1.6 times the row's median (0.1); row b: p95 of 15.1% missed and flagged, one flagged though meeting it
+    recs = [rec("a0", "a", 0.03, 0.9, 0.04, 0.1, 0.1, False), rec("a1", "a", 0.051, 0.9, 0.04, 0.1, 0.1, True),
+            rec("a2", "a", 0.03, 0.9, 0.04, 0.1, 0.16, False),
+            rec("b0", "b", 0.03, 0.8, 0.06, 0.151, 0.2, True), rec("b1", "b", 0.03, 0.8, 0.06, 0.15, 0.2, True)]
+    assert bench.misses_bar(recs[1], 0.1) == ["landmarks_median"] and bench.misses_bar(recs[0], 0.1) == []
+    assert bench.misses_bar(recs[2], 0.1) == ["error_over_row_median"]
+    body = bench._confidence_rows({"a": recs[:3], "b": recs[3:]})
+    assert body[0] == ["a", "3", "2", "1", "1", "0", "0.050-0.100", "a2 (error_over_row_median)"]
+    assert body[1] == ["b", "2", "1", "2", "1", "1", "0.100-0.100", ""]
+    assert body[2] == ["all rows", "5", "3", "3", "2", "1", "", ""]
+    # records from before the flag was measured: no table, not a failure
+    assert bench._confidence_rows({"a": [{k: v for k, v in recs[0].items() if k != "confidence"}]}) == []
+
+
+def test_messy_variants_keep_the_head_first_and_carry_each_defect(ict_generic):
+    from facexfer import Mesh
+    from facexfer.mesh import fitting_surface
+
+    g = ict_generic
+    head = Mesh(10.0 * g.neutral.V, g.neutral.F)
+    L, w = 10.0 * g.landmark_positions(), 10.0 * g.w_eye
+    variants = bench.messy_variants(head, L, w, [0.0, 1.0, 0.0], list(g.landmark_names))
+    assert len(variants) == 13
+    n = head.n_vertices
+    for defect, (V, F) in variants.items():
+        if not defect.startswith("noise"):
+            assert np.array_equal(V[:n], head.V), defect  # the head's own vertices first, in their order
+        m = Mesh(V, F, tolerant=True)
+        said = " ".join(fitting_surface(m)[2])
+        expected = {"a face repeating": "repeat a vertex", "7 faces without area": "7 faces have no area",
+                    "300 duplicated": "300 faces repeat", "30 faces wound": "30 faces are wound",
+                    "5 non-manifold": "5 non-manifold edges", "a UV seam": "vertices repeat another's position"}
+        for start, words in expected.items():
+            if defect.startswith(start):
+                assert words in said, (defect, said)
+    V, F = variants["a stand under the head (a box)"]
+    assert V[n:, 1].max() < head.V[:, 1].min()  # below the head
+    V, F = variants["two eyeballs (closed parts)"]
+    centre = V[n:].mean(axis=0)
+    assert np.linalg.norm(centre - L[[4, 5, 6, 7]].mean(axis=0)) < 0.6 * w  # between the eyes, behind the lids
+    holes = next(k for k in variants if k.startswith("60 small holes"))
+    assert 60 <= len(head.F) - len(variants[holes][1]) < 0.05 * len(head.F)
+
+
+def test_a_messy_real_head_gives_a_result_with_its_vertices_and_faces(ict_generic, tmp_path):
+    from facexfer import Mesh, write_mesh
+
+    g = ict_generic
+    path = write_mesh(Mesh(10.0 * g.neutral.V, g.neutral.F), tmp_path / "head.ply")
+    recs = bench.run_messy(path, g, log=lambda m: None, defects=("7 faces without area", "a UV seam"))
+    assert [r["defect"][:5] for r in recs] == ["7 fac", "a UV "]
+    for r in recs:
+        assert r["status"] == "result" and r["finite"] and r["unchanged"] and not r["low_confidence"]
+        assert r["landmarks_vs_clean"] < 0.01 and r["motion_vs_clean"]["mouth"] < 0.02, r
+    results = {"individuals": [], "scaling": [], "messy": recs,
+               "generic": {"functional": {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2, "jaw_opening": 1.4}}}
+    title, header, body = next(t for t in bench.tables(results) if t[0].startswith("Real heads with each defect"))
+    assert [row[2] for row in body] == ["result", "result"] and body[1][4] == "yes"
 
 
 def test_the_whole_job_is_measured_in_a_process_of_its_own(ict_generic, ict_dir, tmp_path):
