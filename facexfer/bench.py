@@ -620,8 +620,8 @@ MESSY_COMPARED = {"mouth": ("jawOpen", "mouthClose", "mouthSmile_L"), "eyes": ("
 
 def run_messy(path: Path, generic, log=print, defects=None) -> list:
     """Issue #22's acceptance on a real head: each of :func:`messy_variants` through the whole pipeline (all
-    expressions). Per variant: a result or the message it was refused with (a traceback counts as refused,
-    with its type), every output finite, the vertices and faces as given, the landmarks against the clean
+    expressions). Per variant: a result, or the message it was refused with (status "refused"), or the
+    exception that escaped (status "traceback", with its type); for a result: every output finite, the vertices and faces as given, the landmarks against the clean
     head's (median, w_eye), the largest relative difference of :data:`MESSY_COMPARED`'s motion from the clean
     head's at the head's own vertices (mouth and eyes), what was tolerated, the low-confidence flag, and the
     seconds. ``defects``: only these of the variants (their names' beginnings), default all."""

@@ -539,6 +539,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             fitted = replace(released, steps=fitted.steps + released.steps)
     if landmarks is None:  # the landmarks found on a face the benchmark shows is fitted less reliably are flagged
         final = _judge_fit(generic, fitted, skin, final)
+    if final.low_confidence:  # said when it is known, on a line of its own, not only in the command's summary
+        prog.say(f"low confidence: {final.reason}")
     missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
     if missing:  # said, since what the user will see in the opening expressions comes from it
         one = len(missing) == 1

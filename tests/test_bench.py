@@ -28,7 +28,8 @@ def test_suite_covers_every_variation():
 
 def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--quick", "--ict-dir", str(ict_dir), "--json", str(out),
+    # two of the quick suite's five (a plain head, and one turned, in metres): every table, in half the time
+    assert main(["bench", "--quick", "--only", "mild-0,rotated-0", "--ict-dir", str(ict_dir), "--json", str(out),
                  "--doc", str(tmp_path / "benchmarks.md")]) == 0
     text = capsys.readouterr().out
     for title in ("Targets", "Landmarks", "Fit", "Fit: what its energy prefers", "Transfer",
@@ -37,7 +38,7 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
         assert title in text
     results = json.loads(out.read_text())
     recs = results["individuals"]
-    assert len(recs) == 5
+    assert [r["name"] for r in recs] == ["mild-0", "rotated-0"] and recs[1]["spec"]["unit"] == "m"
     for rec in recs:
         # stages that are not built are "absent", never a number
         for stage, key in (("landmarks", "first_pass"), ("fit", "ours_true_landmarks"), ("transfer", "pipeline")):

@@ -327,20 +327,23 @@ def test_a_quad_targets_expressions_come_back_in_its_quads(ict_generic, tmp_path
     assert len(jaw.polygons) == len(runs) and all(np.array_equal(a, b) for a, b in zip(jaw.polygons, quads.polygons))
 
 
-def test_a_fit_stretched_unevenly_is_flagged_low_confidence_and_an_ordinary_one_is_not(source):
+def test_a_fit_stretched_unevenly_is_flagged_low_confidence_and_an_ordinary_one_is_not(source, capsys):
     from facexfer.deform import MAX_UNEVEN_STRETCH
     from facexfer.bench import suite
 
     specs = {s.name: s for s in suite()}
     # moderate-1 misses issue #22's bar (its eyes do not close, 5.2% mean correspondence); mild-0 meets it
     strong = synth.make_individual(specs["moderate-1"], source)
-    r = facexfer.transfer(source.generic, strong.target, expressions=["jawOpen"])
+    r = facexfer.transfer(source.generic, strong.target, expressions=["jawOpen"], progress=True)
     assert not r.landmarks_first_pass.low_confidence  # the pre-alignment alone would not have said so
     assert r.landmarks.low_confidence and "stretched the generic's face unevenly" in r.landmarks.reason
+    said = capsys.readouterr().err  # on a line of its own as the run goes, not only in a summary
+    assert f"low confidence: {r.landmarks.reason}" in said
     from facexfer import quality
     q = quality.assess(r)
     assert q["values"]["uneven_stretch"] > MAX_UNEVEN_STRETCH and "landmarks" in q["failed"]
     mild = synth.make_individual(specs["mild-0"], source)
-    r = facexfer.transfer(source.generic, mild.target, expressions=["jawOpen"])
+    r = facexfer.transfer(source.generic, mild.target, expressions=["jawOpen"], progress=True)
     assert not r.landmarks.low_confidence and r.landmarks.reason == ""
+    assert "low confidence" not in capsys.readouterr().err
     assert quality.assess(r)["values"]["uneven_stretch"] < 0.5 * MAX_UNEVEN_STRETCH
