@@ -1093,6 +1093,12 @@ def uneven_stretch(generic: GenericModel, fitted, target: Mesh | None = None, w_
     """
     V0, F0 = generic.neutral.V, generic.neutral.F
     X = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    if X.shape != V0.shape or not np.isfinite(X).all():
+        raise ValueError(f"uneven_stretch: fitted must be the generic's {len(V0)} vertices, (n, 3) and finite; got "
+                         f"shape {X.shape}{'' if X.shape != V0.shape else ' with non-finite values'}")
+    if target is not None and not (isinstance(target, Mesh) and is_positive(w_eye)):
+        raise ValueError(f"uneven_stretch: a target needs a Mesh and its eye width w_eye > 0; got "
+                         f"{type(target).__name__} and w_eye={w_eye!r}")
     near = _near_landmarks(generic).copy()
     if target is not None:  # the target's tree the fit built (the pipeline's last target), or a new one
         rows = np.flatnonzero(near)

@@ -517,3 +517,16 @@ def test_uneven_stretch_leaves_out_what_the_target_has_no_data_for(ict_generic):
     assert uneven_stretch(g, X) > 0.02
     assert uneven_stretch(g, X, target, w) < 1e-5  # where the fit lies on the target it is the generic
     assert uneven_stretch(g, V, target, w) < 1e-12
+
+
+@pytest.mark.parametrize("args, message", [
+    (lambda g: (g.neutral.V[:10],), r"fitted must be the generic's 11248 vertices, \(n, 3\) and finite; got shape \(10, 3\)"),
+    (lambda g: (g.neutral.V * np.nan,), "got shape \\(11248, 3\\) with non-finite values"),
+    (lambda g: (g.neutral.V, g.neutral, None), "a target needs a Mesh and its eye width w_eye > 0; got Mesh and w_eye=None"),
+    (lambda g: (g.neutral.V, g.neutral.V, 1.0), "got ndarray and w_eye=1.0"),
+])
+def test_uneven_stretch_names_what_is_wrong(ict_generic, args, message):
+    from facexfer.deform import uneven_stretch
+
+    with pytest.raises(ValueError, match=message):
+        uneven_stretch(ict_generic, *args(ict_generic))
