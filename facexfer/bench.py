@@ -31,7 +31,7 @@ import numpy as np
 from . import baselines, metrics, synth
 from .errors import FacexferError
 from .geometry import fit_similarity
-from .deform import MAX_UNEVEN_STRETCH, Schedule, fit, uneven_stretch
+from .deform import MAX_UNEVEN_STRETCH, Schedule, fit
 from .pipeline import precompute, transfer
 from .transfer import DeformationTransfer, generic_anchors, generic_contacts
 
@@ -253,7 +253,7 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
                                  "low_confidence": lm.low_confidence, "residual": lm.residual}
     rec["fit"]["ours_detected_landmarks"] = _fit_figures(result.fit, ind, generic, None)
     rec["confidence"] = {"low_confidence": bool(result.landmarks.low_confidence), "reason": result.landmarks.reason,
-                         "uneven_stretch": uneven_stretch(generic, result.fit.mesh, ind.target, result.fit.w_eye)}
+                         "uneven_stretch": result.uneven_stretch}
     pipe = {n: result.expressions[n] - ind.target.V for n in names}
     rec["transfer"]["pipeline"] = {
         "rel_l2": {n: metrics.relative_l2(pipe[n], truth[n]) for n in names},
@@ -523,19 +523,14 @@ def _box(lo, hi, n: int = 6):
     return np.concatenate(V), np.concatenate(F)
 
 
-def _sphere(centre, radius: float, subdivisions: int = 2):
-    """A closed icosphere."""
+def _sphere(centre, radius: float, subdivisions: int = 3):
+    """A closed sphere: an octahedron subdivided and pushed onto it."""
     import igl
 
-    t = (1.0 + 5 ** 0.5) / 2.0
-    V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
-                  [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], dtype=np.float64)
-    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2],
-                  [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5],
-                  [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], dtype=np.int64)
+    V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1.0]])
+    F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
     V, F = igl.upsample(V, F, subdivisions)
-    V = V / np.linalg.norm(V, axis=1, keepdims=True)
-    return np.asarray(centre) + radius * V, np.asarray(F, dtype=np.int64)
+    return np.asarray(centre) + radius * V / np.linalg.norm(V, axis=1, keepdims=True), np.asarray(F, dtype=np.int64)
 
 
 def messy_variants(head, landmarks, w_eye: float, up, names, seed: int = 0) -> dict:
@@ -621,10 +616,11 @@ MESSY_COMPARED = {"mouth": ("jawOpen", "mouthClose", "mouthSmile_L"), "eyes": ("
 def run_messy(path: Path, generic, log=print, defects=None) -> list:
     """Issue #22's acceptance on a real head: each of :func:`messy_variants` through the whole pipeline (all
     expressions). Per variant: a result, or the message it was refused with (status "refused"), or the
-    exception that escaped (status "traceback", with its type); for a result: every output finite, the vertices and faces as given, the landmarks against the clean
-    head's (median, w_eye), the largest relative difference of :data:`MESSY_COMPARED`'s motion from the clean
-    head's at the head's own vertices (mouth and eyes), what was tolerated, the low-confidence flag, and the
-    seconds. ``defects``: only these of the variants (their names' beginnings), default all."""
+    exception that escaped (status "traceback", with its type); for a result: every output finite, the
+    vertices and faces as given, the landmarks against the clean head's (median, w_eye), the largest relative
+    difference of :data:`MESSY_COMPARED`'s motion from the clean head's at the head's own vertices (mouth and
+    eyes), what was tolerated, the low-confidence flag, and the seconds. ``defects``: only these of the
+    variants (their names' beginnings), default all."""
     from .io import read_mesh
     from .mesh import Mesh
 

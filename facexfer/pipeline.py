@@ -76,6 +76,9 @@ class TransferResult:
     parts : list of facexfer.parts.Part
         The target's separate parts that are not skin (eyeballs, teeth, debris: :mod:`facexfer.parts`), left
         out of the fit, their vertices in the target's order, and how each moves.
+    uneven_stretch : float or None
+        How unevenly the fit stretched the generic's face (:func:`facexfer.deform.uneven_stretch`, on the skin
+        it was fitted to): above :data:`facexfer.deform.MAX_UNEVEN_STRETCH`, detected landmarks are flagged.
     """
 
     target: Mesh
@@ -91,6 +94,7 @@ class TransferResult:
     missing_openings: list = field(default_factory=list)
     tolerated: list = field(default_factory=list)
     parts: list = field(default_factory=list)
+    uneven_stretch: float | None = None
 
     def save(self, folder: str | os.PathLike, format: str = "obj", progress=False, names: str = "ict",
              unit: str = "auto", sparse: bool = False, topology: str = "target") -> Path:
@@ -537,8 +541,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         with prog.stage("fit (released from the landmarks)"):
             released = release_landmarks(generic, skin, fitted.mesh)
             fitted = replace(released, steps=fitted.steps + released.steps)
+    spread = uneven_stretch(generic, fitted.mesh, skin, fitted.w_eye)
     if landmarks is None:  # the landmarks found on a face the benchmark shows is fitted less reliably are flagged
-        final = _judge_fit(generic, fitted, skin, final)
+        final = _judge_fit(spread, final)
     if final.low_confidence:  # said when it is known, on a line of its own, not only in the command's summary
         prog.say(f"low confidence: {final.reason}")
     missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
@@ -575,14 +580,14 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing,
-                          tolerated=tolerated, parts=[] if parts is None else parts.as_given(copies).parts)
+                          tolerated=tolerated, parts=[] if parts is None else parts.as_given(copies).parts,
+                          uneven_stretch=spread)
 
 
-def _judge_fit(generic: GenericModel, fitted: FitResult, target: Mesh, found: Landmarks) -> Landmarks:
+def _judge_fit(spread: float, found: Landmarks) -> Landmarks:
     """``found`` flagged low confidence, with the reason, where the fit stretched the generic's face more
-    unevenly than :data:`facexfer.deform.MAX_UNEVEN_STRETCH` (a strong identity, a face out of the generic's
-    kind, a fit that slid)."""
-    spread = uneven_stretch(generic, fitted.mesh, target, fitted.w_eye)
+    unevenly (``spread``, :func:`facexfer.deform.uneven_stretch`) than :data:`facexfer.deform.MAX_UNEVEN_STRETCH`
+    (a strong identity, a face out of the generic's kind, a fit that slid)."""
     if spread <= MAX_UNEVEN_STRETCH:
         return found
     reason = (f"the fit stretched the generic's face unevenly (the log area change of its face near the "

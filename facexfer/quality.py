@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .deform import uneven_stretch
 from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES, meets
 from .metrics import MEET_SLACK as LID_SLACK, THROUGH as LID_THROUGH
 
@@ -66,8 +65,8 @@ def assess(result) -> dict:
     index = _ict_index(g) if g is not None else None
     checks, values = {}, {}
     checks["landmarks"] = not result.landmarks.low_confidence
-    if g is not None:
-        values["uneven_stretch"] = uneven_stretch(g, fit.mesh, target, w)
+    if result.uneven_stretch is not None:  # measured by the pipeline on the skin it fitted
+        values["uneven_stretch"] = result.uneven_stretch
     narrow = np.arange(fit.mesh.n_vertices) if index is None else \
         np.array([i for v, i in index.items() if v < NARROW_FACE_VERTICES])
     points = [v for pair in (*_LIDS.values(), _LIPS) for v in pair]

@@ -6,6 +6,7 @@ import pytest
 
 import facexfer
 from facexfer import ict
+from facexfer.bench import _box  # a closed box, each side its own vertices (welded where they meet)
 from facexfer.parts import separate_parts
 
 NAMES = ["jawOpen", "jawForward", "mouthClose", "eyeBlink_L", "eyeLookUp_L"]
@@ -124,29 +125,6 @@ def test_a_small_part_holding_a_landmark_is_still_a_part():
     assert [(list(p.vertices), p.closed, p.motion) for p in parts.parts] == [([4, 5, 6], False, "skin")]
     assert parts.skin.n_vertices == 4 and np.array_equal(parts.skin_faces, [0, 1])
     assert parts.parts[0].area_share == pytest.approx(0.5 / 100.0)
-
-
-def _box(lo, hi, n=6):
-    """A closed box from ``lo`` to ``hi``, each side an n x n grid of squares (two triangles each) with its own
-    vertices: the sides meet at bit-identical positions, which the fitting surface welds."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    V, F = [], []
-    for axis in range(3):
-        for side in (0, 1):
-            u, v = [a for a in range(3) if a != axis]
-            s = np.linspace(0, 1, n + 1)
-            uu, vv = np.meshgrid(s, s, indexing="ij")
-            P = np.zeros(((n + 1) ** 2, 3))
-            P[:, axis] = side
-            P[:, u], P[:, v] = uu.ravel(), vv.ravel()
-            i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]
-            q = np.stack([i, i + n + 1, i + n + 2, i + 1], axis=-1).reshape(-1, 4) + sum(len(x) for x in V)
-            tri = np.r_[q[:, [0, 1, 2]], q[:, [0, 2, 3]]]
-            # outward: flip where the grid's normal (u x v) points inwards
-            flip = (np.cross(np.eye(3)[u], np.eye(3)[v])[axis] > 0) != (side == 1)
-            F.append(tri[:, ::-1] if flip else tri)
-            V.append(lo + P * (hi - lo))
-    return np.concatenate(V), np.concatenate(F)
 
 
 def test_a_stand_under_the_head_is_the_scene_not_skin(ict_generic, ict_head):
