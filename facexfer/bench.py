@@ -409,6 +409,11 @@ def _meeting_rows(results, rows) -> list:
                 cells.append(f"{p} of {t}" if t else ABSENT)
         ratio = [r["transfer"]["pipeline"]["mean_rel_l2"] / r["transfer"]["oracle"]["mean_rel_l2"] for r in recs]
         cells += [_num(_mean(ratio), "{:.2f}"), _num(max(ratio), "{:.2f}")]
+        for key in ("ours_detected_landmarks", "ours_true_landmarks"):
+            found = [(r.get("fit") or {}).get(key) for r in recs]
+            lids = [f.get("lid_centres") if isinstance(f, dict) else None for f in found]
+            cells.append(ABSENT if None in lids or not lids else
+                         f"{_mean([x['upper'] for x in lids]):.3f} / {_mean([x['lower'] for x in lids]):.3f}")
         body.append(cells)
     return body
 
@@ -440,7 +445,28 @@ def _fit_figures(fitted, ind, generic, seconds) -> dict:
     e = metrics.correspondence_errors(fitted.mesh.V, ind.generic_positions, ind.covered, ind.w_eye, NARROW_FACE)
     covered = NARROW_FACE[ind.covered[NARROW_FACE]]
     return {**metrics.summary(e), "residual": metrics.fit_residual(fitted.mesh, ind.target, ind.w_eye, covered),
-            "flipped": _flipped(fitted, generic), "seconds": seconds}
+            "flipped": _flipped(fitted, generic), "seconds": seconds,
+            "lid_centres": lid_centre_errors(fitted.mesh.V, ind, generic)}
+
+
+#: The ICT vertices at the lid centres that issue #22's eye rule measures: upper lids, lower lids (left, right).
+LID_CENTRES = {"upper": tuple(metrics.FUNCTIONAL_CHECKS[f"lid_gap_{s}"][1] for s in "LR"),
+               "lower": tuple(metrics.FUNCTIONAL_CHECKS[f"lid_gap_{s}"][2] for s in "LR")}
+
+
+def lid_centre_errors(V, ind: synth.Individual, generic) -> dict | None:
+    """How far a fit (generic vertex order, target frame) puts the lid-centre points from their true places
+    on the target: ``{"upper": mean, "lower": mean}`` over both eyes, in w_eye; None where the generic or the
+    target lacks one of them. A lid the fit places off its margin keeps that offset when it closes, so these
+    bound how well the eyes can close from that fit."""
+    index = {int(v): i for i, v in enumerate(generic.source_index)}
+    out = {}
+    for lid, ict in LID_CENTRES.items():
+        rows = [index.get(v) for v in ict]
+        if None in rows or not ind.covered[rows].all():
+            return None
+        out[lid] = float(np.mean(np.linalg.norm(np.asarray(V)[rows] - ind.generic_positions[rows], axis=1)) / ind.w_eye)
+    return out
 
 
 def fit_path_figures(generic, ind: synth.Individual, fitted) -> dict:
@@ -990,10 +1016,12 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                     f"{ref['lid_gap_L']:.3f} + {metrics.MEET_SLACK} w_eye and the upper lid not through the lower by "
                     f"more than {metrics.THROUGH}; in jawOpen + mouthClose the lips at most the generic's "
                     f"{ref['lip_gap_jawOpen_mouthClose']:.3f} + {metrics.MEET_SLACK}), per row; the pipeline's "
-                    "expression error over the oracle's (mean, worst individual)",
+                    "expression error over the oracle's (mean, worst individual); how far the fit puts the "
+                    "lid-centre points from their true places (upper / lower, mean over the row's eyes, w_eye)",
                     ["row", "eyes close: ICT composition", "oracle", "pipeline", "pipeline without contacts",
                      "lips meet: ICT composition", "oracle", "pipeline", "pipeline without contacts",
-                     "error over the oracle's: mean", "worst"], meeting))
+                     "error over the oracle's: mean", "worst", "lid centres off: fit from detected landmarks",
+                     "fit from true landmarks"], meeting))
 
     confidence = _confidence_rows(rows)
     if confidence:
@@ -1496,7 +1524,7 @@ def run_cli(args) -> int:
                   scaling_repeats=args.scaling_repeats, log=lambda m: print(m, file=sys.stderr), scans=scans)
     results["loading"] = loading
     results["total_seconds"] = time.perf_counter() - start
-    if args.json and args.json.is_file():  # the partial runs' tables (--batch, --big, --complete, --writing) stay
+    if args.json and args.json.is_file():  # the partial runs' tables (--batch, --big, --complete, --messy, --writing) stay
         results = carry_partial(json.loads(args.json.read_text()), results)
     print(format_text(results))
     print(f"total: {results['total_seconds']:.1f} s")
@@ -1544,7 +1572,7 @@ def _complete_only(args, source) -> int:
 
 
 #: What the partial runs (--batch, --big, --complete) write into the figures; a full run does not measure them.
-PARTIAL = ("batch", "big_scan", "complete")
+PARTIAL = ("batch", "big_scan", "complete", "messy")
 
 
 def carry_partial(previous: dict, results: dict) -> dict:

@@ -483,7 +483,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         Close the gaps that the generic's expressions close across its openings (the lids in a blink, the
         lips where they press) to the same fraction on the individual (:func:`facexfer.transfer.contact_pairs`).
         On by default: measured by what an animator sees (the lid-centre points meet in ``eyeBlink``), it
-        closes 64 of the benchmark's 72 eyes from detected landmarks, against 45 without (docs/method.md).
+        closes 82 of the benchmark's 96 eyes from detected landmarks, against 51 without (docs/method.md).
         ``False`` gives the plain deformation transfer.
 
     Returns

@@ -96,6 +96,23 @@ def test_the_transfer_at_the_true_correspondence_is_measured_against_the_truth(i
         assert np.allclose(list(errors.values()), abs(1 - scale))
 
 
+def test_lid_centre_errors_are_the_distance_from_the_true_lid_centres(ict_dir):
+    from facexfer import synth
+
+    src = synth.Source.from_ict(ict_dir)
+    g = src.generic
+    ind = synth.make_individual(synth.Spec("s", seed=5, remesh="decimate", vertices=2000), src)
+    V = np.where(ind.covered[:, None], ind.generic_positions, 0.0)
+    assert bench.lid_centre_errors(V, ind, g) == {"upper": 0.0, "lower": 0.0}
+    index = {int(v): i for i, v in enumerate(g.source_index)}
+    moved = V.copy()
+    moved[index[bench.LID_CENTRES["upper"][0]]] += [0.0, 0.2 * ind.w_eye, 0.0]  # the left upper lid only
+    got = bench.lid_centre_errors(moved, ind, g)
+    assert np.isclose(got["upper"], 0.1) and got["lower"] == 0.0  # the mean over both eyes
+    ind.covered[index[bench.LID_CENTRES["lower"][1]]] = False  # a lid centre the target lacks
+    assert bench.lid_centre_errors(V, ind, g) is None
+
+
 def test_report_rewrites_the_page_from_json(tmp_path):
     results = {"machine": {"python": "3.11", "platform": "test", "processor": "x"}, "date": "2026-01-01",
                "paper": bench.PAPER, "within": 0.08, "peak_rss_mb": 1.0, "scaling": [],
@@ -131,20 +148,26 @@ def test_eyes_close_and_lips_meet_are_counted_by_the_rule_per_row():
     ref = {"eyelid_ratio_L": 0.2, "eyelid_ratio_R": 0.2, "jaw_opening": 1.4, "lid_gap_L": 0.085,
            "lid_gap_R": 0.085, "lip_gap_jawOpen_mouthClose": 0.8}
 
-    def rec(row, lids, lips, error):
+    def rec(row, lids, lips, error, off=None):
         (gl, sl), (gr, sr) = lids
         f = {"lid_gap_L": gl, "lid_signed_gap_L": sl, "lid_gap_R": gr, "lid_signed_gap_R": sr,
              "lip_gap_jawOpen_mouthClose": lips}
-        return {"row": row, "transfer": {"ict_composition": {"functional": f}, "oracle": {"functional": f, "mean_rel_l2": 0.1},
-                                         "pipeline": {"functional": f, "mean_rel_l2": error}}}
+        fit = {} if off is None else {"ours_detected_landmarks": {"lid_centres": {"upper": off[0], "lower": off[1]}},
+                                      "ours_true_landmarks": {"lid_centres": None}}
+        return {"row": row, "fit": fit, "transfer": {"ict_composition": {"functional": f},
+                                                     "oracle": {"functional": f, "mean_rel_l2": 0.1},
+                                                     "pipeline": {"functional": f, "mean_rel_l2": error}}}
     # 0.085 + 0.02: 0.104 closes, 0.106 does not; a signed gap of -0.011 is through the lower lid; lips 0.8 + 0.02
-    recs = [rec("a", ((0.104, 0.05), (0.106, 0.05)), 0.819, 0.12), rec("a", ((0.05, -0.011), (0.05, -0.009)), 0.821, 0.13),
+    recs = [rec("a", ((0.104, 0.05), (0.106, 0.05)), 0.819, 0.12, (0.01, 0.02)),
+            rec("a", ((0.05, -0.011), (0.05, -0.009)), 0.821, 0.13, (0.03, 0.05)),
             rec("b", ((0.2, 0.1), (0.09, 0.0)), 0.5, 0.1)]
     results = {"generic": {"functional": ref}, "individuals": recs}
     rows = {"a": recs[:2], "b": recs[2:]}
     body = bench._meeting_rows(results, rows)
-    assert body[0] == ["a", "2 of 4", "2 of 4", "2 of 4", "absent", "1 of 2", "1 of 2", "1 of 2", "absent", "1.25", "1.30"]
-    assert body[1][:4] == ["b", "1 of 2", "1 of 2", "1 of 2"] and body[1][5] == "1 of 1" and body[1][-2:] == ["1.00", "1.00"]
+    assert body[0] == ["a", "2 of 4", "2 of 4", "2 of 4", "absent", "1 of 2", "1 of 2", "1 of 2", "absent", "1.25", "1.30",
+                       "0.020 / 0.035", "absent"]  # the lid centres' mean offsets; a fit without them is absent
+    assert body[1][:4] == ["b", "1 of 2", "1 of 2", "1 of 2"] and body[1][5] == "1 of 1"
+    assert body[1][-4:] == ["1.00", "1.00", "absent", "absent"]
     bar = {r[0]: r for r in bench._functional_bar(results)}
     assert bar["eyes close (the lids meet): eyes"][1 + 3] == "3 of 6"  # the pipeline's column
     # figures from before the rule (no lid gaps in the generic's reference): no table, not a failure
@@ -346,11 +369,13 @@ def test_the_complete_head_rows_hold_the_issues_bounds(ict_dir, scans_dir):
 
 def test_a_full_run_keeps_the_partial_runs_figures():
     previous = {"batch": {"runs": [1]}, "complete": [{"name": "x"}], "individuals": [{"name": "old"}],
+                "messy": [{"scan": "s", "defect": "d"}],
                 "scaling": [{"name": "scale-3k", "writing": {"glb": 1.0}}, {"name": "gone", "writing": {}}]}
     new = {"individuals": [{"name": "new"}], "scaling": [{"name": "scale-3k", "seconds": {}}, {"name": "scale-11k"}],
            "complete": [{"name": "measured again"}]}
     got = bench.carry_partial(previous, new)
     assert got["batch"] == {"runs": [1]} and got["complete"] == [{"name": "measured again"}] and "big_scan" not in got
+    assert got["messy"] == [{"scan": "s", "defect": "d"}]
     assert got["individuals"] == [{"name": "new"}]
     assert got["scaling"] == [{"name": "scale-3k", "seconds": {}, "writing": {"glb": 1.0}}, {"name": "scale-11k"}]
     assert "writing" not in new["scaling"][0]  # the run's own figures are not changed in place
