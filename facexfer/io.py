@@ -223,7 +223,7 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     except (Exception, SystemExit) as exc:  # meshio's parsers raise many types; all mean "malformed"
         detail = said.getvalue().split("\n")[0].strip() if isinstance(exc, SystemExit) else exc
         # files common exporters write that meshio does not read: a maintained reader of the format reads them
-        m, other = _other_reader(data, fmt) if fmt in ("stl", "ply") else (None, None)
+        m, other = _other_reader(data, fmt) if fmt in ("stl", "ply", "off") else (None, None)
         if m is None:
             raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
     blocks = _surface_blocks(m.cells, str(path))
@@ -233,7 +233,7 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
     # the file's own polygons are kept for writing the results back in them, and an OBJ's text and appearance
     template, appearance = (_obj_extras(data, V, F, path) if fmt == "obj" else
                             _ply_extras(m, data, V, F, path, other.get("face_uv"), blocks, other.get("notes", []))
-                            if fmt == "ply" else (None, None))
+                            if fmt == "ply" else (None, _noted(other.get("notes"))))
     return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None,
                 appearance=appearance, template=template, tolerant=True)
 
@@ -260,10 +260,23 @@ def _other_reader(data: bytes, fmt: str):
     """(a meshio.Mesh, per-face texture coordinates or None) read by the format's maintained reader where
     meshio's cannot: numpy-stl for STL (an ASCII STL as trimesh and others write it), plyfile for PLY (faces
     with more properties than their corners: colours, MeshLab's texture coordinates, a list named
-    ``vertex_index``); (None, None) where that reader cannot either."""
+    ``vertex_index``), trimesh for OFF (colours after a vertex or a face, as MeshLab writes them, a COFF or
+    NOFF header, faces of four or more corners: triangulated); (None, None) where that reader cannot either."""
     import meshio
 
     try:
+        if fmt == "off":
+            from trimesh.exchange.off import load_off
+
+            got = load_off(io.BytesIO(data))
+            faces = np.asarray(got["faces"], dtype=np.int64).reshape(-1, 3)
+            triangles, extra = _off_lines(data)
+            # it passes over a face line it cannot read (an edge, a line cut short): a face dropped is not a reading
+            if len(faces) != triangles:
+                return None, None
+            notes = [f"the values after each {', '.join(extra)} (colours, normals or texture coordinates) are not "
+                     f"carried into the outputs"] if extra else []
+            return meshio.Mesh(np.asarray(got["vertices"], dtype=np.float64), [("triangle", faces)]), {"notes": notes}
         if fmt == "stl":
             from stl import mesh as stl_mesh
 
@@ -302,6 +315,35 @@ def _other_reader(data: bytes, fmt: str):
         return None, None
     except Exception:  # that reader's many kinds of "malformed": the caller says meshio's words
         return None, None
+
+
+def _noted(notes):
+    """An appearance that holds only what a file had that is not carried (None where nothing)."""
+    from .appearance import Appearance
+
+    return Appearance(notes=tuple(notes)) if notes else None
+
+
+def _off_lines(data: bytes) -> tuple[int, list]:
+    """How many triangles an OFF file's face lines make (a face of k corners, k - 2), or -1 where a face line
+    is missing, names fewer than three corners, or is shorter than the corners it names; and which of its
+    lines carry values beyond their own ("vertex", "face": colours, normals, texture coordinates)."""
+    text = data[3:] if data.startswith(b"\xef\xbb\xbf") else data
+    lines = [t for t in (ln.split(b"#", 1)[0].split() for ln in text.splitlines()) if t]
+    try:
+        start = 1 if lines[0][0].endswith(b"OFF") and len(lines[0]) == 1 else 0  # counts may follow the keyword
+        counts = lines[start] if start else lines[0][1:]
+        n_vertices, n_faces = int(counts[0]), int(counts[1])
+        points = lines[start + 1:start + 1 + n_vertices]
+        rows = lines[start + 1 + n_vertices:start + 1 + n_vertices + n_faces]
+        sizes = [int(t[0]) for t in rows]
+    except (IndexError, ValueError):
+        return -1, []
+    if len(rows) < n_faces or any(k < 3 or len(t) < k + 1 for k, t in zip(sizes, rows)):
+        return -1, []
+    extra = [name for name, more in (("vertex", any(len(t) > 3 for t in points)),
+                                     ("face", any(len(t) > k + 1 for k, t in zip(sizes, rows)))) if more]
+    return sum(k - 2 for k in sizes), extra
 
 
 def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_uv=None, blocks=None, notes=()):

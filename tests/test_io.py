@@ -409,3 +409,50 @@ def test_an_stl_neither_reader_takes_is_refused_with_meshios_words(tmp_path):
     path.write_text("solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0\nendloop\nendfacet\nendsolid x\n")
     with pytest.raises(MeshFileError, match=r"bad\.stl: could not be read as STL"):
         read_mesh(path)
+
+
+# ---- OFF files meshio does not read, read by trimesh's reader ---------------------------------------------
+
+def _off(V, F, keyword="OFF", vertex_extra="", face_extra="", comment=False):
+    lines = [keyword, *(["# written by a scanner"] if comment else []), f"{len(V)} {len(F)} 0"]
+    lines += [f"{x:.17g} {y:.17g} {z:.17g}{vertex_extra}" for x, y, z in V]
+    lines += [f"{len(f)} {' '.join(map(str, f))}{face_extra}" for f in F]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("keyword, vertex_extra, face_extra, comment", [
+    ("COFF", " 128 128 128 255", "", False),  # a colour after each vertex
+    ("OFF", "", " 255 0 0", True),  # a colour after each face (MeshLab), a comment line
+    ("NOFF", " 0 0 1", "", False),  # a normal after each vertex
+])
+def test_an_off_with_colours_or_normals_keeps_its_vertices_and_faces(grid, tmp_path, keyword, vertex_extra, face_extra,
+                                                                     comment):
+    path = tmp_path / "scan.off"
+    path.write_text(_off(grid.V, grid.F, keyword, vertex_extra, face_extra, comment))
+    back = read_mesh(path)
+    assert np.array_equal(back.V, grid.V) and np.array_equal(back.F, grid.F)
+    where = "vertex" if vertex_extra else "face"
+    assert back.appearance.notes == (f"the values after each {where} (colours, normals or texture coordinates) are "
+                                     f"not carried into the outputs",)
+
+
+def test_an_off_of_quads_is_read_as_their_triangles(tmp_path):
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0.5]], dtype=float)
+    quads = [[0, 1, 2, 3], [1, 4, 5, 2]]
+    path = tmp_path / "q.off"
+    path.write_text(_off(V, quads))
+    back = read_mesh(path)
+
+    def turned(T):  # each triangle from its smallest corner, keeping its winding
+        return sorted(tuple(np.roll(t, -int(np.argmin(t)))) for t in np.asarray(T))
+    assert np.array_equal(back.V, V) and turned(back.F) == turned([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
+    assert back.appearance is None  # nothing but positions and faces: nothing left out
+
+
+@pytest.mark.parametrize("faces", [["3 0 1 2", "3 0 2"], ["3 0 1 2", "2 0 2"], ["3 0 1 2"]],
+                         ids=["a line cut short", "an edge", "a face missing"])
+def test_an_off_whose_faces_neither_reader_takes_is_refused(tmp_path, faces):
+    path = tmp_path / "bad.off"
+    path.write_text("OFF\n4 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n" + "\n".join(f + " 255 0 0" for f in faces) + "\n")
+    with pytest.raises(MeshFileError, match=r"bad\.off: could not be read as OFF"):
+        read_mesh(path)
