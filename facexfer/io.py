@@ -424,12 +424,13 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
         is written by facexfer (:mod:`facexfer.obj`): a mesh read from an OBJ as that file with new ``v``
         lines (its ``vt``, ``vn``, ``f v/vt/vn``, materials and every other line unchanged), else ``v`` and
         ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits of the largest one
-        (the original text where the positions are the file's own). The others are written by meshio:
-        PLY keeps ``V`` bit for bit, STL stores float32; STL and OFF hold triangles, OBJ and PLY
-        ``mesh.polygons`` where it has them (quads stay quads).
+        (the original text where the positions are the file's own). An OFF is written by facexfer too,
+        ``V`` to every bit. PLY and STL are written by meshio: PLY keeps ``V`` bit for bit, STL stores
+        float32; STL and OFF hold triangles, OBJ and PLY ``mesh.polygons`` where it has them (quads stay
+        quads).
     faces_text : bytes, optional
-        The ``f`` lines of this mesh's faces (:func:`facexfer.obj.face_lines`), when many meshes of one
-        topology are written: made once.
+        The face lines of this mesh's faces in the file's format (OBJ: :func:`facexfer.obj.face_lines`;
+        OFF: its triangles'), when many meshes of one topology are written: made once.
 
     Returns
     -------
@@ -441,12 +442,27 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
     path = as_path(path, "the mesh file's path")
     fmt, compressed = _format_of(path)
     with atomic_path(path) as tmp:
-        if fmt == "obj":
-            data = _obj_file(mesh, faces_text)
+        if fmt in ("obj", "off"):
+            data = _obj_file(mesh, faces_text) if fmt == "obj" else _off_file(mesh, faces_text)
             tmp.write_bytes(gzip.compress(data, mtime=0) if compressed else data)
         else:
             _meshio_write(mesh, tmp, fmt, compressed)
     return path
+
+
+def _off_faces(F: np.ndarray) -> bytes:
+    """An OFF file's face lines for triangles F."""
+    return "".join(f"3 {a} {b} {c}\n" for a, b, c in F.tolist()).encode()
+
+
+def _off_file(mesh: Mesh, faces_text: bytes | None = None) -> bytes:
+    """The OFF file of ``mesh``: its vertices to every bit (the shortest text that reads back as the same
+    float64) and its triangles; ``faces_text`` its face lines (:func:`_off_faces`) when made once for many.
+    Written by facexfer rather than meshio, whose writer formats each number as a numpy scalar (a 10k-vertex
+    head's 54 files: 5.3 s with meshio's writer, 2.7 s with this one)."""
+    head = f"OFF\n{mesh.n_vertices} {mesh.n_faces} 0\n".encode()
+    points = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in mesh.V.tolist()).encode()
+    return head + points + (_off_faces(mesh.F) if faces_text is None else faces_text)
 
 
 def _blocks(mesh: Mesh, fmt: str) -> tuple:
@@ -492,7 +508,7 @@ def _has_obj_template(mesh: Mesh) -> bool:
 
 
 def write_meshes(jobs) -> list[Path]:
-    """:func:`write_mesh` for each ``(mesh, path)``, in one process; the ``f`` lines of OBJ files whose
+    """:func:`write_mesh` for each ``(mesh, path)``, in one process; the face lines of OBJ and OFF files whose
     meshes share their faces (the expressions of one individual) are made once.
 
     Parameters
@@ -514,10 +530,16 @@ def write_meshes(jobs) -> list[Path]:
     out = []
     for mesh, path in jobs:
         text = None
-        if _format_of(path)[0] == "obj" and not _has_obj_template(mesh):
-            key = (id(mesh.F), id(mesh.polygons), id(mesh.appearance))
+        fmt = _format_of(path)[0]
+        if fmt == "obj" and not _has_obj_template(mesh):
+            key = ("obj", id(mesh.F), id(mesh.polygons), id(mesh.appearance))
             if key not in faces:
                 faces[key] = (faces_text_of(_blocks(mesh, "obj"), mesh.appearance), mesh)  # kept: its ids stay its own
+            text = faces[key][0]
+        elif fmt == "off":
+            key = ("off", id(mesh.F))
+            if key not in faces:
+                faces[key] = (_off_faces(mesh.F), mesh)
             text = faces[key][0]
         out.append(write_mesh(mesh, path, text))
     return out

@@ -456,3 +456,20 @@ def test_an_off_whose_faces_neither_reader_takes_is_refused(tmp_path, faces):
     path.write_text("OFF\n4 2 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n" + "\n".join(f + " 255 0 0" for f in faces) + "\n")
     with pytest.raises(MeshFileError, match=r"bad\.off: could not be read as OFF"):
         read_mesh(path)
+
+
+def test_an_off_written_by_facexfer_reads_in_meshio_as_the_same_mesh(grid, tmp_path):
+    import meshio
+
+    from facexfer.io import write_meshes
+
+    moved = Mesh(grid.V + 0.1, grid.F)
+    paths = write_meshes([(grid, tmp_path / "a.off"), (moved, tmp_path / "b.off"), (moved, tmp_path / "c.off.gz")])
+    for mesh, path in zip((grid, moved), paths):  # the second file's face lines are the first's, made once
+        back = meshio.read(path)
+        assert np.array_equal(back.points, mesh.V) and np.array_equal(back.cells_dict["triangle"], mesh.F)
+    assert np.array_equal(read_mesh(paths[2]).V, moved.V)
+    quads = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float), np.array([[0, 1, 2], [0, 2, 3]]),
+                 polygons=(np.array([[0, 1, 2, 3]]),))
+    back = meshio.read(write_mesh(quads, tmp_path / "q.off"))  # OFF holds the triangles
+    assert np.array_equal(back.cells_dict["triangle"], quads.F)
