@@ -466,8 +466,8 @@ def _off_file(mesh: Mesh, faces_text: bytes | None = None) -> bytes:
 
 
 def _blocks(mesh: Mesh, fmt: str) -> tuple:
-    """The faces to write: the file's own polygons where the format holds them (OFF is read as triangles
-    only, STL has no others), else the triangles."""
+    """The faces to write: the file's own polygons where the format holds them (OBJ, PLY; STL has no others),
+    else the triangles."""
     return mesh.polygons if mesh.polygons is not None and fmt in ("obj", "ply") else (mesh.F,)
 
 
@@ -480,6 +480,7 @@ def _obj_file(mesh: Mesh, faces_text: bytes | None) -> bytes:
 
 
 def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
+    """A binary PLY or STL through meshio (OBJ and OFF are written by facexfer)."""
     import meshio
 
     blocks = _blocks(mesh, fmt)
@@ -489,13 +490,12 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
     point_data = mesh.template.point_data if fmt == "ply" and isinstance(mesh.template, PlyTemplate) else None
     m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks],
                     point_data=point_data)
-    kwargs = {"binary": True} if fmt in ("ply", "stl") else {}
     if not compressed:
-        meshio.write(tmp, m, file_format=fmt, **kwargs)
+        meshio.write(tmp, m, file_format=fmt, binary=True)
         return
     buf_path = tmp.with_name(tmp.name[: -len(".gz")])
     try:
-        meshio.write(buf_path, m, file_format=fmt, **kwargs)
+        meshio.write(buf_path, m, file_format=fmt, binary=True)
         tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
     finally:
         buf_path.unlink(missing_ok=True)
