@@ -30,9 +30,21 @@ apt_install() {  # apt_install WHY PACKAGE...
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "$@" >/dev/null
 }
 
+fast_blas() {  # is the system's libblas.so.3 (the one CHOLMOD calls) OpenBLAS, MKL or BLIS?
+  local lib
+  lib=$(ldconfig -p 2>/dev/null | awk '/libblas\.so\.3 /{print $NF; exit}')
+  [ -n "$lib" ] && readlink -f "$lib" | grep -qi -e openblas -e mkl -e blis
+}
+
 system_packages() {
   # scikit-sparse compiles against SuiteSparse's CHOLMOD headers.
   if [ ! -f /usr/include/suitesparse/cholmod.h ]; then apt_install "CHOLMOD for scikit-sparse" libsuitesparse-dev; fi
+  # the fit's large systems factor supernodal, in dense blocks: twice as fast on OpenBLAS as on the reference
+  # BLAS that libsuitesparse-dev brings (docs/method.md); one thread, as the batch's workers share the cores
+  if ! fast_blas; then
+    if command -v apt-get >/dev/null; then apt_install "a fast BLAS for CHOLMOD" libopenblas0-serial
+    else say "tip: install OpenBLAS as the system BLAS: the fit factors twice as fast"; fi
+  fi
 }
 
 test_tools() {

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import baselines, metrics, synth
+from . import baselines, metrics, quality, synth
 from .errors import FacexferError
 from .geometry import fit_similarity
 from .deform import MAX_UNEVEN_STRETCH, Schedule, fit
@@ -254,6 +254,8 @@ def run_individual(spec: synth.Spec, source: synth.Source, peers=(), repeats: in
     rec["fit"]["ours_detected_landmarks"] = _fit_figures(result.fit, ind, generic, None)
     rec["confidence"] = {"low_confidence": bool(result.landmarks.low_confidence), "reason": result.landmarks.reason,
                          "uneven_stretch": result.uneven_stretch}
+    own = quality.assess(result)  # the result's own checks, without the ground truth (what a batch reports)
+    rec["quality"] = {"checks": own["checks"], "values": own["values"]}
     pipe = {n: result.expressions[n] - ind.target.V for n in names}
     rec["transfer"]["pipeline"] = {
         "rel_l2": {n: metrics.relative_l2(pipe[n], truth[n]) for n in names},
@@ -390,6 +392,39 @@ def _confidence_rows(rows) -> list:
         stretch = [r["confidence"]["uneven_stretch"] for r in recs]
         body.append([row, *map(str, counts), f"{min(stretch):.3f}-{max(stretch):.3f}", "; ".join(uncaught)])
     body.append(["all rows", *map(str, totals), "", ""])
+    return body
+
+
+#: The result's own checks (:func:`facexfer.quality.assess`) set against the truth: label, the checks' names.
+SELF_CHECKS = (("eyes close (eyes)", EYES), ("lips meet (individuals)", LIPS),
+               ("jaw opens (individuals)", ("jaw_opens",)))
+
+
+def _self_check_rows(results) -> list:
+    """Per check of :data:`SELF_CHECKS`, over every individual: what the result's own check said against what
+    the ground truth says of the pipeline's result (issue #22's rule for the lids and lips, the jaw within
+    FUNCTIONAL_BAND of the generic's opening): measured by both, said and true alike (pass, fail), said to pass
+    but failing (a confident wrong answer), said to fail but passing, and the names of the first kind."""
+    ref = results["generic"]["functional"]
+    if "lid_gap_L" not in ref or any("quality" not in r for r in results["individuals"]):
+        return []
+    body = []
+    for label, keys in SELF_CHECKS:
+        counts, wrong = [0, 0, 0, 0, 0], []
+        for rec in results["individuals"]:
+            found = _functional_of(rec, ("pipeline",)) or {}
+            truth = metrics.meets(found, ref)
+            if "jaw_opening" in found:
+                truth["jaw_opens"] = abs(found["jaw_opening"] / ref["jaw_opening"] - 1) <= FUNCTIONAL_BAND
+            for k in keys:
+                said, true = rec["quality"]["checks"].get(k), truth.get(k)
+                if said is None or true is None:
+                    continue
+                counts[0] += 1
+                counts[1 if said and true else 2 if not said and not true else 3 if said else 4] += 1
+                if said and not true:
+                    wrong.append(rec["name"] + (f" {k[-1]}" if k.startswith("eyes") else ""))
+        body.append([label, *map(str, counts), ", ".join(wrong)])
     return body
 
 
@@ -1022,6 +1057,13 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                      "lips meet: ICT composition", "oracle", "pipeline", "pipeline without contacts",
                      "error over the oracle's: mean", "worst", "lid centres off: fit from detected landmarks",
                      "fit from true landmarks"], meeting))
+
+    own = _self_check_rows(results)
+    if own:
+        out.append(("The result's own checks (facexfer.quality.assess, as a batch's report gives them, no ground "
+                    "truth) against the truth of the same result, over every row",
+                    ["check", "measured", "both pass", "both fail", "said to pass, failing", "said to fail, passing",
+                     "said to pass, failing: who"], own))
 
     confidence = _confidence_rows(rows)
     if confidence:

@@ -55,7 +55,7 @@ from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, barycentric, closest_on_segments, closest_on_triangles,
                        closest_points, fit_similarity, interpolate, onto_vertex_planes)
 from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, face_normals, vertex_normals
-from .solver import CholeskySolver
+from .solver import CholeskySolver, supernodal_pays
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
            "coarse_generic", "Openings", "openings", "missing_openings", "uneven_stretch", "MAX_UNEVEN_STRETCH"]
@@ -81,6 +81,12 @@ OPENING_WEIGHT = 16.0
 _COS_45 = np.cos(np.radians(45.0))
 
 
+#: A fit's system of at least this many vertices is factored supernodal where CHOLMOD has a fast BLAS
+#: (:func:`facexfer.solver.supernodal_pays`). Inside the pipeline (OpenBLAS, one thread) the full 11,248-vertex ICT
+#: skin's 2-ring bending system factors in 46 ms instead of 72, the landmark stage's 2,032-vertex one in the same
+#: time either way (5.5, 5.6 ms; alone 6 against 10), and the 1,025-vertex coarse model's in 2.5 ms instead of
+#: 2.0, so it stays simplicial.
+SUPERNODAL_FROM = 2000
 #: The per-step weights of a :class:`Schedule`.
 _WEIGHTS = ("ks", "kb", "km", "kc", "kc_back", "max_distance")
 #: A coarse generic needs enough triangles to keep the face's shape (the default uses 2,000).
@@ -380,7 +386,7 @@ class _Operators:
         self.landmark = self.pattern.values(*_Pattern.coo((self.B.T @ self.B).tocsc()))
         self.boundary = boundary_vertices(F, n)
         self.openings = _generic_openings(generic)
-        self.solvers = {}  # backend -> CholeskySolver, analysed once
+        self.solvers = {}  # (backend, mode) -> CholeskySolver, analysed once
 
 
 _OPERATORS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -765,17 +771,24 @@ class DeformableModel:
             contrib = a[:, None, None] * b[:, :, None] * r[:, None, :]
             np.add.at(rhs, f.ravel(), contrib.reshape(-1, 3))
         A = self.pattern.matrix(data)
-        solver = self.ops.solvers.get(self.backend)
+        solver = self.solver
         if solver is None:
-            solver = self.ops.solvers[self.backend] = CholeskySolver(A, backend=self.backend, ordering="nesdis")
+            solver = self.ops.solvers[self._solver_key] = CholeskySolver(A, backend=self.backend, ordering="nesdis",
+                                                                         mode=self._solver_key[1])
         else:
             solver.refactor(A, check=False)  # same pattern, symmetric by construction
         return V0 + solver.solve(rhs)
 
     @property
+    def _solver_key(self) -> tuple:
+        """(backend, CHOLMOD's factorisation kind) of this model's systems."""
+        n = len(self.V0)
+        return self.backend, "supernodal" if n >= SUPERNODAL_FROM and supernodal_pays() else "simplicial"
+
+    @property
     def solver(self) -> CholeskySolver | None:
         """The CHOLMOD (or fallback) solver this model factors with (shared by fits of the same generic)."""
-        return self.ops.solvers.get(self.backend)
+        return self.ops.solvers.get(self._solver_key)
 
     def to_target_frame(self, X) -> np.ndarray:
         return X * self.w_eye + self.origin

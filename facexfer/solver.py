@@ -9,6 +9,8 @@ what the annealed fit and the per-individual transfer need.
 
 from __future__ import annotations
 
+import functools
+import os
 import warnings
 
 import numpy as np
@@ -16,10 +18,13 @@ import scipy.sparse as sp
 
 from .errors import NotPositiveDefiniteError, SolverError
 
-__all__ = ["CholeskySolver", "solve_spd", "default_backend", "BACKENDS"]
+__all__ = ["CholeskySolver", "solve_spd", "default_backend", "cholmod_blas", "supernodal_pays", "BACKENDS"]
 
 BACKENDS = ("cholmod", "scipy")
 _warned_fallback = False
+#: Names in the file of a BLAS that does dense blocks fast (threaded or not): with one, CHOLMOD's supernodal
+#: factorisation beats its simplicial one on the fit's large systems (docs/method.md).
+FAST_BLAS = ("openblas", "mkl", "blis")
 
 
 def _cholmod():
@@ -35,6 +40,38 @@ def _cholmod():
 def default_backend() -> str:
     """``"cholmod"`` if scikit-sparse's CHOLMOD imports, else ``"scipy"``."""
     return "cholmod" if _cholmod() is not None else "scipy"
+
+
+def cholmod_blas() -> str | None:
+    """The file of the BLAS library in this process beside CHOLMOD (the system's ``libblas.so.3`` as the
+    loader resolved it), or None where that cannot be read (not Linux, or no CHOLMOD)."""
+    if _cholmod() is None:
+        return None
+    try:
+        with open("/proc/self/maps") as f:
+            return _blas_file(f)
+    except OSError:
+        return None
+
+
+def _blas_file(maps) -> str | None:
+    """The system BLAS among the lines of a ``/proc/<pid>/maps``, leaving out the one NumPy's and SciPy's wheels
+    carry for themselves (in a ``*.libs`` folder), which CHOLMOD does not use."""
+    paths = {line.split(maxsplit=5)[-1].strip() for line in maps if "/" in line}
+    for path in sorted(paths):
+        folder, name = os.path.split(path)
+        if not folder.endswith(".libs") and name.startswith(("libblas", "libopenblas", "libmkl_rt", "libblis")):
+            return path
+    return None
+
+
+@functools.cache  # the process's libraries do not change
+def supernodal_pays() -> bool:
+    """True when CHOLMOD's BLAS is one of :data:`FAST_BLAS`: then a large system with much fill (the fit's
+    bending systems) factors faster supernodal; with the reference BLAS, or one that cannot be told, simplicial
+    is (docs/method.md)."""
+    path = cholmod_blas()
+    return path is not None and any(k in path.lower() for k in FAST_BLAS)
 
 
 def _resolve_backend(backend: str) -> str:
@@ -92,14 +129,18 @@ class CholeskySolver:
         CHOLMOD's fill-reducing ordering (``"default"``, ``"nesdis"``, ``"metis"``,
         ``"amd"``...); ``"nesdis"`` factors the fit's 2-ring systems about 40% faster.
     mode : {"simplicial", "supernodal", "auto"}
-        CHOLMOD's factorisation kind. Simplicial LDL' measured fastest on facexfer's
-        systems here (60 ms against 150 ms supernodal for the fit's 11k-vertex
-        bending system); positive definiteness is checked on its pivots.
+        CHOLMOD's factorisation kind. Simplicial LDL' is the default: fastest on facexfer's
+        systems but the fit's large bending ones, which factor faster supernodal where
+        CHOLMOD has a fast BLAS (:func:`supernodal_pays`; the fit's 11k-vertex system in
+        45 ms against 80 ms with OpenBLAS, 93 against 81 ms with the reference BLAS).
+        Positive definiteness is checked on the pivots either way.
 
     Attributes
     ----------
     backend : str
         The backend in use, ``"cholmod"`` or ``"scipy"``.
+    mode : str
+        CHOLMOD's factorisation kind asked for (``mode``), or ``"lu"`` for SciPy's SuperLU.
     n : int
         Size of the system.
 
@@ -117,6 +158,7 @@ class CholeskySolver:
         if mode not in ("simplicial", "supernodal", "auto"):
             raise SolverError(f"mode must be 'simplicial', 'supernodal' or 'auto'; got {mode!r}")
         self.backend = _resolve_backend(backend)
+        self.mode = mode if self.backend == "cholmod" else "lu"
         A = _check_matrix(A, "A")
         self.n = A.shape[0]
         self._pattern = (A.indptr.copy(), A.indices.copy())

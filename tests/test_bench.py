@@ -34,7 +34,7 @@ def test_quick_bench_smoke(ict_dir, tmp_path, capsys):
     text = capsys.readouterr().out
     for title in ("Targets", "Landmarks", "Fit", "Fit: what its energy prefers", "Transfer",
                   "Transfer with and without the contacts", "Eyes close and lips meet",
-                  "Low confidence against issue #22's bar", "Seconds per stage"):
+                  "Low confidence against issue #22's bar", "The result's own checks", "Seconds per stage"):
         assert title in text
     results = json.loads(out.read_text())
     recs = results["individuals"]
@@ -172,6 +172,27 @@ def test_eyes_close_and_lips_meet_are_counted_by_the_rule_per_row():
     assert bar["eyes close (the lids meet): eyes"][1 + 3] == "3 of 6"  # the pipeline's column
     # figures from before the rule (no lid gaps in the generic's reference): no table, not a failure
     assert bench._meeting_rows({"generic": {"functional": {"eyelid_ratio_L": 0.2}}, "individuals": recs}, rows) == []
+
+
+def test_the_results_own_checks_are_counted_against_the_truth():
+    ref = {"jaw_opening": 1.4, "lid_gap_L": 0.085, "lid_gap_R": 0.085, "lip_gap_jawOpen_mouthClose": 0.8}
+
+    def rec(name, lids, jaw, said):
+        f = {"lid_gap_L": lids[0], "lid_signed_gap_L": 0.0, "lid_gap_R": lids[1], "lid_signed_gap_R": 0.0,
+             "lip_gap_jawOpen_mouthClose": 0.81, "jaw_opening": jaw}
+        return {"name": name, "transfer": {"pipeline": {"functional": f}},
+                "quality": {"checks": dict(zip(("eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet"), said))}}
+    # truth: a's eyes close (0.1 <= 0.105) and its jaw is within 15% (1.6 / 1.4 = 1.14); b's left eye stays open
+    # (0.2) and its jaw does not (1.1 / 1.4 = 0.79); c's checks were not measured on the result
+    recs = [rec("a", (0.1, 0.1), 1.6, (True, False, True, True)),
+            rec("b", (0.2, 0.1), 1.1, (True, True, False, False)),
+            rec("c", (0.1, 0.1), 1.4, (None, None, None, None))]
+    body = bench._self_check_rows({"generic": {"functional": ref}, "individuals": recs})
+    assert body == [["eyes close (eyes)", "4", "2", "0", "1", "1", "b L"],
+                    ["lips meet (individuals)", "2", "1", "0", "0", "1", ""],
+                    ["jaw opens (individuals)", "2", "1", "1", "0", "0", ""]]
+    # records from before the result's own checks were kept: no table
+    assert bench._self_check_rows({"generic": {"functional": ref}, "individuals": [recs[0], {"name": "d"}]}) == []
 
 
 def test_the_low_confidence_flag_is_counted_against_the_bar_per_row():

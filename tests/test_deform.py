@@ -37,6 +37,25 @@ def test_cholmod_and_fallback_agree(ict_generic):
     assert np.abs(a.mesh.V - g.neutral.V).max() > 0.01 * a.w_eye  # and it did move
 
 
+def test_supernodal_and_simplicial_fits_agree(ict_generic, monkeypatch):
+    # the fit's large systems factor supernodal where CHOLMOD's BLAS is fast: the same solves, to solver precision
+    from facexfer import deform
+
+    g = ict_generic
+    target = Mesh(g.neutral.V * [1.05, 0.97, 1.0], g.neutral.F)
+    P = g.landmark_positions(target.V)
+    # one step: the same system from the same pairs (a later step's pairs could differ at a threshold)
+    one = Schedule(ks=(0.5,), kb=(2.0,), km=(500.0,), kc=(1000.0,), kc_back=(0.0,), max_distance=(0.3,))
+    fits = {}
+    for pays in (False, True):
+        monkeypatch.setattr(deform, "supernodal_pays", lambda: pays)
+        fits[pays] = fit(g, target, P, schedule=one).mesh.V
+        mode = "supernodal" if pays else "simplicial"
+        assert deform._operators(g, True).solvers[("auto", mode)].mode == mode  # the fit's default backend
+    assert np.abs(fits[True] - fits[False]).max() < 1e-9 * np.ptp(fits[True], axis=0).max()
+    assert np.abs(fits[True] - g.neutral.V).max() > 0.01 * g.w_eye  # and it did move
+
+
 def test_fit_beats_the_similarity_start(ict_dir):
     source = synth.Source.from_ict(ict_dir)
     ind = synth.make_individual(synth.Spec("f", seed=8, sigma=1.0, remesh="retriangulate", vertices=15000), source)

@@ -1,3 +1,4 @@
+import os
 import warnings
 
 import numpy as np
@@ -69,6 +70,58 @@ def test_refactor_reuses_analysis(backend):
 def test_not_positive_definite(backend, M):
     with pytest.raises(NotPositiveDefiniteError, match=r"matrix \(2x2\) is not positive definite"):
         CholeskySolver(sp.csc_matrix(M), backend=backend)
+
+
+@pytest.mark.parametrize("mode", ["simplicial", "supernodal", "auto"])
+def test_cholmod_modes_solve_refactor_and_refuse_alike(mode):
+    A = laplacian_plus_identity(300, seed=4)
+    B = np.random.default_rng(2).standard_normal((300, 3))
+    s = CholeskySolver(A, mode=mode)
+    assert s.mode == mode
+    assert np.allclose(s.solve(B), np.linalg.solve(A.toarray(), B), rtol=0, atol=1e-10)
+    A2 = A.copy()
+    A2.data *= 3.0
+    assert np.allclose(s.refactor(A2).solve(B), np.linalg.solve(A2.toarray(), B), rtol=0, atol=1e-10)
+    indefinite = (A - 2.0 * A.diagonal().max() * sp.identity(300)).tocsc()
+    with pytest.raises(NotPositiveDefiniteError, match=r"matrix \(300x300\) is not positive definite"):
+        s.refactor(indefinite)
+    with pytest.raises(SolverError, match="mode must be 'simplicial', 'supernodal' or 'auto'; got 'dense'"):
+        CholeskySolver(A, mode="dense")
+
+
+def _maps(*paths):
+    return [f"7f00-7f10 r-xp 00000000 08:01 1234    {p}\n" for p in paths] + ["7f20-7f30 rw-p 00000000 00:00 0\n"]
+
+
+@pytest.mark.parametrize("paths, blas, fast", [
+    # Debian's reference BLAS beside NumPy's own OpenBLAS (which CHOLMOD does not use)
+    (("/venv/site-packages/numpy.libs/libscipy_openblas64_-32a4.so",
+      "/usr/lib/x86_64-linux-gnu/blas/libblas.so.3.11.0", "/usr/lib/x86_64-linux-gnu/libcholmod.so.3.0.14"),
+     "/usr/lib/x86_64-linux-gnu/blas/libblas.so.3.11.0", False),
+    (("/usr/lib/x86_64-linux-gnu/openblas-serial/libopenblas-r0.3.21.so",),
+     "/usr/lib/x86_64-linux-gnu/openblas-serial/libopenblas-r0.3.21.so", True),
+    (("/opt/conda/lib/libmkl_rt.so.2",), "/opt/conda/lib/libmkl_rt.so.2", True),
+    (("/venv/site-packages/scipy.libs/libscipy_openblas-c128ec02.so",), None, False),
+])
+def test_the_blas_beside_cholmod_is_read_off_the_process_maps(monkeypatch, paths, blas, fast):
+    assert solver._blas_file(_maps(*paths)) == blas
+    monkeypatch.setattr(solver, "cholmod_blas", lambda: blas)
+    solver.supernodal_pays.cache_clear()
+    try:
+        assert solver.supernodal_pays() is fast
+    finally:
+        solver.supernodal_pays.cache_clear()
+
+
+def test_ci_has_a_fast_blas_for_cholmod():
+    # ./run.sh installs OpenBLAS where the system's BLAS is the reference one: the fit's large systems are
+    # then factored supernodal (docs/method.md)
+    path = solver.cholmod_blas()
+    if not os.environ.get("CI") and path is None:
+        pytest.skip("the BLAS beside CHOLMOD cannot be read here (not Linux)")
+    assert path is not None and os.path.exists(path)
+    if os.environ.get("CI"):
+        assert solver.supernodal_pays(), f"CHOLMOD's BLAS is {path}: ./run.sh should have installed OpenBLAS"
 
 
 def test_input_errors():
