@@ -39,11 +39,12 @@ fast_blas() {  # is the system's libblas.so.3 (the one CHOLMOD calls) OpenBLAS, 
 system_packages() {
   # scikit-sparse compiles against SuiteSparse's CHOLMOD headers.
   if [ ! -f /usr/include/suitesparse/cholmod.h ]; then apt_install "CHOLMOD for scikit-sparse" libsuitesparse-dev; fi
-  # the fit's large systems factor supernodal, in dense blocks: twice as fast on OpenBLAS as on the reference
-  # BLAS that libsuitesparse-dev brings (docs/method.md); one thread, as the batch's workers share the cores
+  # the fit's large systems factor supernodal, in dense blocks: on OpenBLAS in 45 ms, against 81 ms on the
+  # reference BLAS that libsuitesparse-dev brings (docs/method.md); one thread, as the batch's workers share
+  # the cores
   if ! fast_blas; then
     if command -v apt-get >/dev/null; then apt_install "a fast BLAS for CHOLMOD" libopenblas0-serial
-    else say "tip: install OpenBLAS as the system BLAS: the fit factors twice as fast"; fi
+    else say "tip: install OpenBLAS as the system BLAS: the fit's large factorisations take about half the time"; fi
   fi
 }
 
