@@ -6,7 +6,7 @@ separately and has no vertex list, so meshio merges bit-identical corners in
 order of first appearance. Polygons are triangulated as fans (face order is
 kept within each run of equal-sized polygons) for everything facexfer computes,
 and kept as ``Mesh.polygons``: a mesh read from a file is written back in its
-own polygons (OBJ, PLY), so a user's quads stay quads.
+own polygons (OBJ, PLY, OFF), so a user's quads stay quads.
 """
 
 from __future__ import annotations
@@ -270,13 +270,15 @@ def _other_reader(data: bytes, fmt: str):
 
             got = load_off(io.BytesIO(data))
             faces = np.asarray(got["faces"], dtype=np.int64).reshape(-1, 3)
-            triangles, extra = _off_lines(data)
+            polygons, extra = _off_lines(data)
             # it passes over a face line it cannot read (an edge, a line cut short): a face dropped is not a reading
-            if len(faces) != triangles:
+            if polygons is None or len(faces) != sum(P.shape[0] * (P.shape[1] - 2) for _, P in polygons):
                 return None, None
             notes = [f"the values after each {', '.join(extra)} (colours, normals or texture coordinates) are not "
                      f"carried into the outputs"] if extra else []
-            return meshio.Mesh(np.asarray(got["vertices"], dtype=np.float64), [("triangle", faces)]), {"notes": notes}
+            # its faces as the file lists them (trimesh triangulates quads in an order of its own): polygons are
+            # kept, and fanned as an OBJ's and a PLY's are
+            return meshio.Mesh(np.asarray(got["vertices"], dtype=np.float64), polygons), {"notes": notes}
         if fmt == "stl":
             from stl import mesh as stl_mesh
 
@@ -299,12 +301,7 @@ def _other_reader(data: bytes, fmt: str):
         corners = next((n for n in ("vertex_indices", "vertex_index") if n in lists), lists[0] if lists else None)
         if corners is None:
             return None, None
-        polygons = [np.asarray(f, dtype=np.int64) for f in face[corners]]
-        blocks, start = [], 0
-        for i in range(1, len(polygons) + 1):  # runs of faces of one size, in file order
-            if i == len(polygons) or len(polygons[i]) != len(polygons[start]):
-                blocks.append(("triangle" if len(polygons[start]) == 3 else "polygon", np.stack(polygons[start:i])))
-                start = i
+        blocks = _runs(list(face[corners]))
         point_data = {p.name: np.asarray(vertex[p.name]) for p in vertex.properties if p.name not in ("x", "y", "z")}
         uv = [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in face["texcoord"]] \
             if "texcoord" in lists else None
@@ -317,6 +314,21 @@ def _other_reader(data: bytes, fmt: str):
         return None, None
 
 
+def _runs(polygons: list) -> list:
+    """meshio cell blocks of faces (each a sequence of its corners' indices, as ints or their text): runs of
+    one size, in file order, as (k, c) int64 arrays."""
+    blocks, start = [], 0
+    for i in range(1, len(polygons) + 1):
+        if i == len(polygons) or len(polygons[i]) != len(polygons[start]):
+            run = polygons[start:i]
+            if isinstance(run[0][0], bytes):  # a file's text: parsed once for the whole run
+                run = np.fromstring(b" ".join(b" ".join(t) for t in run), dtype=np.int64, sep=" ").reshape(len(run), -1)
+            run = np.array(run, dtype=np.int64)
+            blocks.append(("triangle" if run.shape[1] == 3 else "polygon", run))
+            start = i
+    return blocks
+
+
 def _noted(notes):
     """An appearance that holds only what a file had that is not carried (None where nothing)."""
     from .appearance import Appearance
@@ -324,10 +336,10 @@ def _noted(notes):
     return Appearance(notes=tuple(notes)) if notes else None
 
 
-def _off_lines(data: bytes) -> tuple[int, list]:
-    """How many triangles an OFF file's face lines make (a face of k corners, k - 2), or -1 where a face line
-    is missing, names fewer than three corners, or is shorter than the corners it names; and which of its
-    lines carry values beyond their own ("vertex", "face": colours, normals, texture coordinates)."""
+def _off_lines(data: bytes) -> tuple[list | None, list]:
+    """An OFF file's faces (meshio cell blocks: :func:`_runs`), or None where a face line is
+    missing, names fewer than three corners, or is shorter than the corners it names; and which of its lines
+    carry values beyond their own ("vertex", "face": colours, normals, texture coordinates)."""
     text = data[3:] if data.startswith(b"\xef\xbb\xbf") else data
     lines = [t for t in (ln.split(b"#", 1)[0].split() for ln in text.splitlines()) if t]
     try:
@@ -337,13 +349,14 @@ def _off_lines(data: bytes) -> tuple[int, list]:
         points = lines[start + 1:start + 1 + n_vertices]
         rows = lines[start + 1 + n_vertices:start + 1 + n_vertices + n_faces]
         sizes = [int(t[0]) for t in rows]
+        if len(rows) < n_faces or any(k < 3 or len(t) < k + 1 for k, t in zip(sizes, rows)):
+            return None, []
+        polygons = _runs([t[1:k + 1] for k, t in zip(sizes, rows)])
     except (IndexError, ValueError):
-        return -1, []
-    if len(rows) < n_faces or any(k < 3 or len(t) < k + 1 for k, t in zip(sizes, rows)):
-        return -1, []
+        return None, []
     extra = [name for name, more in (("vertex", any(len(t) > 3 for t in points)),
                                      ("face", any(len(t) > k + 1 for k, t in zip(sizes, rows)))) if more]
-    return sum(k - 2 for k in sizes), extra
+    return polygons, extra
 
 
 def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_uv=None, blocks=None, notes=()):
@@ -426,11 +439,11 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
         ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits of the largest one
         (the original text where the positions are the file's own). An OFF is written by facexfer too,
         ``V`` to every bit. PLY and STL are written by meshio: PLY keeps ``V`` bit for bit, STL stores
-        float32; STL and OFF hold triangles, OBJ and PLY ``mesh.polygons`` where it has them (quads stay
+        float32; STL holds triangles, OBJ, PLY and OFF ``mesh.polygons`` where it has them (quads stay
         quads).
     faces_text : bytes, optional
         The face lines of this mesh's faces in the file's format (OBJ: :func:`facexfer.obj.face_lines`;
-        OFF: its triangles'), when many meshes of one topology are written: made once.
+        OFF: :func:`_off_faces`), when many meshes of one topology are written: made once.
 
     Returns
     -------
@@ -450,25 +463,31 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
     return path
 
 
-def _off_faces(F: np.ndarray) -> bytes:
-    """An OFF file's face lines for triangles F."""
-    return "".join(f"3 {a} {b} {c}\n" for a, b, c in F.tolist()).encode()
+def _off_faces(blocks) -> bytes:
+    """An OFF file's face lines for faces ``blocks`` ((k, c) arrays, in order: :func:`_blocks`)."""
+    lines = []
+    for P in blocks:
+        line = f"{P.shape[1]}" + " {}" * P.shape[1] + "\n"
+        lines.extend(line.format(*f) for f in P.tolist())
+    return "".join(lines).encode()
 
 
 def _off_file(mesh: Mesh, faces_text: bytes | None = None) -> bytes:
     """The OFF file of ``mesh``: its vertices to every bit (the shortest text that reads back as the same
-    float64) and its triangles; ``faces_text`` its face lines (:func:`_off_faces`) when made once for many.
-    Written by facexfer rather than meshio, whose writer formats each number as a numpy scalar (a 10k-vertex
-    head's 54 files: 5.3 s with meshio's writer, 2.7 s with this one)."""
-    head = f"OFF\n{mesh.n_vertices} {mesh.n_faces} 0\n".encode()
+    float64) and its faces (the file's own polygons where it has them); ``faces_text`` its face lines
+    (:func:`_off_faces`) when made once for many. Written by facexfer rather than meshio, whose writer holds
+    triangles only and formats each number as a numpy scalar (a 10k-vertex head's 54 files: 5.3 s with
+    meshio's writer, 2.7 s with this one)."""
+    blocks = _blocks(mesh, "off")
+    head = f"OFF\n{mesh.n_vertices} {sum(len(P) for P in blocks)} 0\n".encode()
     points = "".join(f"{x!r} {y!r} {z!r}\n" for x, y, z in mesh.V.tolist()).encode()
-    return head + points + (_off_faces(mesh.F) if faces_text is None else faces_text)
+    return head + points + (_off_faces(blocks) if faces_text is None else faces_text)
 
 
 def _blocks(mesh: Mesh, fmt: str) -> tuple:
-    """The faces to write: the file's own polygons where the format holds them (OBJ, PLY; STL has no others),
-    else the triangles."""
-    return mesh.polygons if mesh.polygons is not None and fmt in ("obj", "ply") else (mesh.F,)
+    """The faces to write: the file's own polygons where the format holds them (OBJ, PLY, OFF; STL has no
+    others), else the triangles."""
+    return mesh.polygons if mesh.polygons is not None and fmt in ("obj", "ply", "off") else (mesh.F,)
 
 
 def _obj_file(mesh: Mesh, faces_text: bytes | None) -> bytes:
@@ -537,9 +556,9 @@ def write_meshes(jobs) -> list[Path]:
                 faces[key] = (faces_text_of(_blocks(mesh, "obj"), mesh.appearance), mesh)  # kept: its ids stay its own
             text = faces[key][0]
         elif fmt == "off":
-            key = ("off", id(mesh.F))
+            key = ("off", id(mesh.F), id(mesh.polygons))
             if key not in faces:
-                faces[key] = (_off_faces(mesh.F), mesh)
+                faces[key] = (_off_faces(_blocks(mesh, "off")), mesh)
             text = faces[key][0]
         out.append(write_mesh(mesh, path, text))
     return out

@@ -400,7 +400,7 @@ class Mesh:
     polygons : sequence of (k_i, c_i) int arrays, optional
         The faces as a file had them (quads, larger polygons), in blocks of equal size, whose fans
         ``(0, i, i + 1)`` are ``F`` in order. :func:`facexfer.read_mesh` keeps them when a file has
-        faces other than triangles, and :func:`facexfer.write_mesh` writes them back (OBJ, PLY), so
+        faces other than triangles, and :func:`facexfer.write_mesh` writes them back (OBJ, PLY, OFF), so
         a user's quads stay quads. Everything else works on ``F``.
     appearance : facexfer.appearance.Appearance, optional
         Texture coordinates, normals, colours and materials (read from the file), written with every

@@ -247,7 +247,7 @@ def test_a_folder_is_said_to_be_one_whatever_its_name(tmp_path):
         read_mesh(tmp_path / "scans")
 
 
-@pytest.mark.parametrize("suffix", [".obj", ".ply", ".obj.gz"])
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".off", ".obj.gz", ".off.gz"])
 def test_a_files_own_polygons_are_written_back(tmp_path, suffix):
     import meshio
 
@@ -265,8 +265,8 @@ def test_a_files_own_polygons_are_written_back(tmp_path, suffix):
     assert all(np.array_equal(a, b) for a, b in zip(back.polygons, m.polygons))
     if suffix == ".ply":
         assert [c.type for c in meshio.read(tmp_path / "out.ply").cells] == ["quad", "triangle", "quad"]
-    # formats that hold triangles only get the triangles; a triangle mesh has no polygons to keep
-    assert read_mesh(write_mesh(moved, tmp_path / "out.off")).polygons is None
+    # STL holds triangles only; a triangle mesh has no polygons to keep
+    assert read_mesh(write_mesh(moved, tmp_path / "out.stl")).polygons is None
     assert read_mesh(write_mesh(Mesh(m.V, m.F), tmp_path / "tri.obj")).polygons is None
 
 
@@ -436,17 +436,31 @@ def test_an_off_with_colours_or_normals_keeps_its_vertices_and_faces(grid, tmp_p
                                      f"not carried into the outputs",)
 
 
-def test_an_off_of_quads_is_read_as_their_triangles(tmp_path):
-    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0.5]], dtype=float)
-    quads = [[0, 1, 2, 3], [1, 4, 5, 2]]
+def test_an_off_of_quads_keeps_them_and_fans_them_as_an_obj_does(tmp_path):
+    from trimesh.exchange.off import load_off
+
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0.5], [3, 0, 0]], dtype=float)
+    faces = [[0, 1, 2, 3], [1, 4, 5, 2], [4, 6, 5]]
     path = tmp_path / "q.off"
-    path.write_text(_off(V, quads))
+    path.write_text(_off(V, faces))
     back = read_mesh(path)
+    # the same triangles, in the same order, as the OBJ of these faces gives
+    obj = tmp_path / "q.obj"
+    obj.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in V) + "".join(
+        "f " + " ".join(str(i + 1) for i in f) + "\n" for f in faces))
+    assert np.array_equal(back.V, V) and np.array_equal(back.F, read_mesh(obj).F)
+    assert np.array_equal(back.F, [[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2], [4, 6, 5]])
+    assert [P.tolist() for P in back.polygons] == [faces[:2], faces[2:]]
+    assert back.appearance is None  # nothing but positions and faces: nothing left out
+    # written back as the file's faces: its lines as given, read by trimesh as the same triangles
+    out = write_mesh(back.with_vertices(back.V * 2), tmp_path / "out.off")
+    assert out.read_text().splitlines()[-3:] == ["4 0 1 2 3", "4 1 4 5 2", "3 4 6 5"]
+    with open(out, "rb") as fh:
+        got = load_off(fh)
 
     def turned(T):  # each triangle from its smallest corner, keeping its winding
         return sorted(tuple(np.roll(t, -int(np.argmin(t)))) for t in np.asarray(T))
-    assert np.array_equal(back.V, V) and turned(back.F) == turned([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
-    assert back.appearance is None  # nothing but positions and faces: nothing left out
+    assert np.array_equal(got["vertices"], V * 2) and turned(got["faces"]) == turned(back.F)
 
 
 @pytest.mark.parametrize("faces", [["3 0 1 2", "3 0 2"], ["3 0 1 2", "2 0 2"], ["3 0 1 2"]],
@@ -471,5 +485,4 @@ def test_an_off_written_by_facexfer_reads_in_meshio_as_the_same_mesh(grid, tmp_p
     assert np.array_equal(read_mesh(paths[2]).V, moved.V)
     quads = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float), np.array([[0, 1, 2], [0, 2, 3]]),
                  polygons=(np.array([[0, 1, 2, 3]]),))
-    back = meshio.read(write_mesh(quads, tmp_path / "q.off"))  # OFF holds the triangles
-    assert np.array_equal(back.cells_dict["triangle"], quads.F)
+    assert write_mesh(quads, tmp_path / "q.off").read_text().splitlines()[-1] == "4 0 1 2 3"  # meshio reads none

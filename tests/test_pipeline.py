@@ -325,6 +325,9 @@ def test_a_quad_targets_expressions_come_back_in_its_quads(ict_generic, tmp_path
     jaw = facexfer.read_mesh(out / "jawOpen.obj")
     assert np.abs(jaw.V - r.expressions["jawOpen"]).max() <= 1e-11 * np.abs(jaw.V).max() and np.array_equal(jaw.F, F)
     assert len(jaw.polygons) == len(runs) and all(np.array_equal(a, b) for a, b in zip(jaw.polygons, quads.polygons))
+    off = facexfer.read_mesh(r.save(tmp_path / "off", format="off") / "jawOpen.off")  # OFF holds them too
+    assert np.array_equal(off.V, r.expressions["jawOpen"]) and np.array_equal(off.F, F)
+    assert all(np.array_equal(a, b) for a, b in zip(off.polygons, quads.polygons))
 
 
 def test_a_fit_stretched_unevenly_is_flagged_low_confidence_and_an_ordinary_one_is_not(source, capsys):
