@@ -145,11 +145,17 @@ def _check_header(data: bytes, fmt: str, path: Path) -> None:
         lines = [ln for ln in data[:1 << 16].splitlines() if ln.strip() and not ln.lstrip().startswith(b"#")]
         if len(lines) < 2:
             raise MeshFileError(f"{path}: malformed OFF: no vertex and face counts after its header")
-    if fmt == "stl" and len(data) >= 84 and not data.lstrip().startswith(b"solid"):
+    if fmt == "stl" and len(data) >= 84 and not _ascii_stl(data):
         n = int.from_bytes(data[80:84], "little")  # binary STL: 80-byte header, count, 50 bytes a triangle
         if len(data) != 84 + 50 * n:
             raise MeshFileError(f"{path}: malformed binary STL: {n} triangles need {84 + 50 * n} bytes, the file "
                                 f"has {len(data)} (truncated?)")
+
+
+def _ascii_stl(data: bytes) -> bool:
+    """Whether an STL's bytes begin as an ASCII one: ``solid`` in any case (older CAD exporters write their
+    keywords in capitals, which numpy-stl reads)."""
+    return data.lstrip()[:5].lower() == b"solid"
 
 
 def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
@@ -158,7 +164,7 @@ def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
     # a UTF-8 mark before a text file's first line (Notepad's): meshio would lose that line (a binary
     # STL's free 80-byte header may start with the same bytes: it is left alone)
     bom = data.startswith(b"\xef\xbb\xbf") and (fmt in ("obj", "off") or data[3:8] in (b"ply\n", b"ply\r")
-                                                 or data[3:].lstrip().startswith(b"solid"))
+                                                 or _ascii_stl(data[3:]))
     if bom:
         data = data[3:]
     _check_header(data, fmt, path)

@@ -348,10 +348,11 @@ def _ascii_stl(V, F, blank_before_end=True):
     return "\n".join(lines) + ("\n\n" if blank_before_end else "\n") + "endsolid mesh\n"
 
 
-@pytest.mark.parametrize("blank", [True, False])
-def test_an_ascii_stl_as_trimesh_writes_it(grid, tmp_path, blank):
+@pytest.mark.parametrize("blank, capitals", [(True, False), (False, False), (False, True)])
+def test_an_ascii_stl_as_trimesh_writes_it(grid, tmp_path, blank, capitals):
     path = tmp_path / "head.stl"
-    path.write_text(_ascii_stl(grid.V, grid.F, blank))
+    text = _ascii_stl(grid.V, grid.F, blank)
+    path.write_text(text.upper() if capitals else text)  # SOLID, FACET NORMAL ...: as older CAD exporters write
     back = read_mesh(path)
     # every triangle, in the file's order, with its corners where the file puts them (merged where they meet)
     assert np.allclose(back.V[back.F], grid.V[grid.F], atol=1e-12) and back.n_vertices == grid.n_vertices
