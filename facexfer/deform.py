@@ -83,10 +83,10 @@ _COS_45 = np.cos(np.radians(45.0))
 
 #: A fit's system of at least this many vertices is factored supernodal where CHOLMOD has a fast BLAS
 #: (:func:`facexfer.solver.supernodal_pays`). Inside the pipeline (OpenBLAS, one thread) the full 11,248-vertex ICT
-#: skin's 2-ring bending system factors in 46 ms instead of 72, the landmark stage's 2,032-vertex one in the same
-#: time either way (5.5, 5.6 ms; alone 6 against 10), and the 1,025-vertex coarse model's in 2.5 ms instead of
-#: 2.0, so it stays simplicial.
-SUPERNODAL_FROM = 2000
+#: skin's 2-ring bending system factors in 46 ms instead of 72. The landmark stage's 2,032-vertex one stays
+#: simplicial: its 10 factorisations and 60 solves a head took 68 and 26 ms simplicial, 72 and 35 supernodal
+#: (supernodal solves cost more), and the 1,025-vertex coarse model's factors in 2.0 ms instead of 2.5.
+SUPERNODAL_FROM = 5000
 #: The per-step weights of a :class:`Schedule`.
 _WEIGHTS = ("ks", "kb", "km", "kc", "kc_back", "max_distance")
 #: A coarse generic needs enough triangles to keep the face's shape (the default uses 2,000).
