@@ -63,6 +63,7 @@ class Appearance:
     face_material: np.ndarray | None = None
     files: tuple = ()
     notes: tuple = ()
+    _cache: dict = field(default_factory=dict, init=False, repr=False)
 
     def check(self, n_vertices: int, n_faces: int, source: str | None = None) -> None:
         """Raise MeshError unless the arrays fit a mesh of ``n_vertices`` and ``n_faces`` triangles."""
@@ -88,6 +89,55 @@ class Appearance:
         if self.face_material is not None and (self.face_material.shape != (n_faces,) or
                                                self.face_material.max(initial=-1) >= len(self.materials)):
             fail(f"face_material must be ({n_faces},) indices into the {len(self.materials)} materials")
+
+    def turned(self, F: np.ndarray, before: np.ndarray, after: np.ndarray) -> "Appearance":
+        """This appearance with its normals turned as the surface turned from ``before`` to ``after``.
+
+        Each normal (made unit) gains the mean change of the surface's own unit vertex normals at the
+        corners that use it, and is made unit again: as a glTF morph target's normals add to the base
+        ones, so an expression's file is lit as the glTF shows it, and a file's own normals (hard
+        edges, custom shading) keep their difference from the surface's. A normal no corner uses is kept.
+
+        Parameters
+        ----------
+        F : (m, 3) int array
+            The mesh's triangles (``corner_normal`` is aligned with them).
+        before, after : (n, 3) arrays
+            The surface's unit vertex normals where these normals were given, and where they go.
+
+        Returns
+        -------
+        Appearance
+            A copy with new ``normals`` (everything else shared); this one where it has no normals.
+        """
+        if self.normals is None:
+            return self
+        from dataclasses import replace
+
+        mean, used = self._corner_mean(F, len(before))
+        N = self.normals / np.maximum(np.linalg.norm(self.normals, axis=1, keepdims=True), 1e-300)
+        N = N + mean @ (np.asarray(after) - np.asarray(before))
+        length = np.linalg.norm(N, axis=1, keepdims=True)
+        # a normal turned right round (or a file's zero normal): nothing to turn it by, so it is kept
+        N = np.where((length > 1e-9) & used[:, None], N / np.maximum(length, 1e-300), self.normals)
+        return replace(self, normals=N)
+
+    def _corner_mean(self, F, n: int):
+        """(k, n) sparse: each normal row's mean over the vertices of the corners that use it (made once
+        for a mesh's ``F``: every expression of it turns by the same), and whether any corner uses it."""
+        import scipy.sparse as sp
+
+        F = np.asarray(F)
+        got = self._cache.get("corner_mean")
+        if got is not None and got[0] is F and got[1].shape[1] == n:
+            return got[1:]
+        corners = self.corner_normal.ravel()
+        keep = corners >= 0
+        rows, vertices, k = corners[keep], F.ravel()[keep], len(self.normals)
+        count = np.bincount(rows, minlength=k)
+        mean = sp.csr_matrix((1.0 / count[rows], (rows, vertices)), shape=(k, n))
+        self._cache["corner_mean"] = (F, mean, count > 0)
+        return mean, count > 0
 
     @property
     def texture(self) -> Path | None:

@@ -257,6 +257,8 @@ class PlyTemplate:
     point_data: dict = field(repr=False)
 
 
+#: A PLY's vertex normals.
+_PLY_NORMAL = ("nx", "ny", "nz")
 #: PLY vertex properties that are texture coordinates, by the names exporters use.
 _PLY_UV = (("s", "t"), ("u", "v"), ("texture_u", "texture_v"), ("texture_s", "texture_t"))
 _PLY_TEXTURE = re.compile(rb"^comment\s+TextureFile\s+(\S.*?)\s*$", re.MULTILINE)
@@ -384,8 +386,8 @@ def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_u
         sizes = np.array([len(t) for t in face_uv])
         fan = [(o, o + i, o + i + 1) for o, k in zip(offsets, sizes) for i in range(1, k - 1)]
         corner_uv = np.array(fan, dtype=np.int64)
-    normals = np.column_stack([pd[k] for k in ("nx", "ny", "nz")]).astype(np.float64) \
-        if all(k in pd for k in ("nx", "ny", "nz")) else None
+    normals = np.column_stack([pd[k] for k in _PLY_NORMAL]).astype(np.float64) \
+        if all(k in pd for k in _PLY_NORMAL) else None
     colors = None
     if all(k in pd for k in ("red", "green", "blue")):
         colors = np.column_stack([pd[k] for k in ("red", "green", "blue")]).astype(np.float64)
@@ -429,6 +431,10 @@ def _obj_extras(data: bytes, V: np.ndarray, F: np.ndarray, path: Path):
             warnings.warn(f"{path}: its texture coordinates, normals or materials are left out ({exc})",
                           stacklevel=3)
             appearance = None
+    if template is not None and appearance is not None and appearance.normals is not None:
+        from dataclasses import replace
+
+        template = replace(template, normals=appearance.normals)  # the file's own: written as its lines were
     return template, appearance
 
 
@@ -441,8 +447,9 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
     path : str or path-like
         ``.obj``, ``.ply`` (binary), ``.stl`` (binary) or ``.off``, optionally followed by ``.gz``. An OBJ
         is written by facexfer (:mod:`facexfer.obj`): a mesh read from an OBJ as that file with new ``v``
-        lines (its ``vt``, ``vn``, ``f v/vt/vn``, materials and every other line unchanged), else ``v`` and
-        ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits of the largest one
+        lines (its ``vt``, ``f v/vt/vn``, materials and every other line unchanged; its ``vn`` lines too,
+        unless the mesh's normals were turned for new positions, :meth:`Mesh.with_vertices`), else ``v``
+        (``vn``, ``vt``) and ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits of the largest one
         (the original text where the positions are the file's own). An OFF is written by facexfer too,
         ``V`` to every bit. PLY and STL are written by meshio: PLY keeps ``V`` bit for bit, STL stores
         float32; STL holds triangles, OBJ, PLY and OFF ``mesh.polygons`` where it has them (quads stay
@@ -500,8 +507,18 @@ def _obj_file(mesh: Mesh, faces_text: bytes | None) -> bytes:
     from .obj import obj_bytes
 
     if _has_obj_template(mesh):
-        return mesh.template.render(mesh.V)
+        return mesh.template.render(mesh.V, _turned_normals(mesh, mesh.template.n_normals))
     return obj_bytes(mesh.V, _blocks(mesh, "obj"), faces_text, mesh.appearance)
+
+
+def _turned_normals(mesh: Mesh, rows: int):
+    """The normals to write in place of the file's own (``rows`` of them): the appearance's, where
+    :meth:`Mesh.with_vertices` turned them for new positions; None where they are the file's."""
+    a, own = mesh.appearance, mesh.template.normals
+    if a is None or a.normals is None or len(a.normals) != rows or a.normals is own or \
+            (own is not None and np.array_equal(a.normals, own)):
+        return None
+    return a.normals
 
 
 def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
@@ -513,6 +530,8 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
         blocks = [P.astype(np.int32) for P in blocks]  # PLY has no 64-bit integers; meshio would cast with a warning
     # a PLY's own vertex properties (colours, texture coordinates) go back into every PLY written of it
     point_data = mesh.template.point_data if fmt == "ply" and isinstance(mesh.template, PlyTemplate) else None
+    if point_data is not None and all(k in point_data for k in _PLY_NORMAL):
+        point_data = _ply_normals(point_data, mesh.appearance)
     m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks],
                     point_data=point_data)
     if not compressed:
@@ -524,6 +543,16 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
         tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
     finally:
         buf_path.unlink(missing_ok=True)
+
+
+def _ply_normals(point_data: dict, appearance) -> dict:
+    """A PLY's vertex properties with its normals (``nx``, ``ny``, ``nz``, one per vertex) the appearance's,
+    where :meth:`Mesh.with_vertices` turned them for new positions; else as the file had them."""
+    own = np.column_stack([point_data[k] for k in _PLY_NORMAL])
+    N = None if appearance is None else appearance.normals
+    if N is None or N.shape != own.shape or np.array_equal(N, own.astype(np.float64)):
+        return point_data
+    return {**point_data, **{k: N[:, i].astype(point_data[k].dtype) for i, k in enumerate(_PLY_NORMAL)}}
 
 
 def _has_obj_template(mesh: Mesh) -> bool:
@@ -557,9 +586,11 @@ def write_meshes(jobs) -> list[Path]:
         text = None
         fmt = _format_of(path)[0]
         if fmt == "obj" and not _has_obj_template(mesh):
-            key = ("obj", id(mesh.F), id(mesh.polygons), id(mesh.appearance))
+            a = mesh.appearance  # an expression's has its own normals, the rest shared with the neutral's
+            key = ("obj", id(mesh.F), id(mesh.polygons)) + (() if a is None else tuple(
+                id(x) for x in (a.uv, a.corner_uv, a.corner_normal, a.materials, a.face_material)))
             if key not in faces:
-                faces[key] = (faces_text_of(_blocks(mesh, "obj"), mesh.appearance), mesh)  # kept: its ids stay its own
+                faces[key] = (faces_text_of(_blocks(mesh, "obj"), a), mesh)  # kept: its ids stay its own
             text = faces[key][0]
         elif fmt == "off":
             key = ("off", id(mesh.F), id(mesh.polygons))

@@ -457,7 +457,9 @@ class Mesh:
 
     def with_vertices(self, V) -> "Mesh":
         """The same triangles (and polygons, appearance, template) with new vertex positions ((n, 3), same
-        n); the faces are shared, not checked again."""
+        n); the faces are shared, not checked again. A file's own normals (``appearance.normals``) are
+        turned as the surface turns (:meth:`facexfer.appearance.Appearance.turned`), so that an
+        expression's OBJ or PLY is not lit with the neutral's normals."""
         V = _as_vertices(V, "with_vertices")
         if V.shape != self.V.shape:
             raise MeshError(f"with_vertices: V must have shape {self.V.shape} like the mesh; got {V.shape}")
@@ -466,8 +468,11 @@ class Mesh:
                             f"or inf coordinates")
         V = V.copy()
         V.flags.writeable = False
+        appearance = self.appearance
+        if appearance is not None and appearance.normals is not None and not np.array_equal(V, self.V):
+            appearance = appearance.turned(self.F, self.vertex_normals(), vertex_normals(V, self.F))
         out = object.__new__(Mesh)
-        for name, value in (("V", V), ("F", self.F), ("polygons", self.polygons), ("appearance", self.appearance),
+        for name, value in (("V", V), ("F", self.F), ("polygons", self.polygons), ("appearance", appearance),
                             ("template", self.template), ("tolerant", self.tolerant), ("_cache", {})):
             object.__setattr__(out, name, value)
         return out

@@ -6,8 +6,9 @@ meshio reads an OBJ's positions and faces (``facexfer.io``), but drops what a te
 Here:
 
 - :class:`ObjTemplate`: the file's text with its vertex lines cut out, so that an expression is the same
-  file with new ``v`` lines: every ``vt``, ``vn``, ``f v/vt/vn``, ``mtllib``, ``usemtl``, group and comment
-  line is kept byte for byte, and so is what follows x y z on a vertex line (a colour).
+  file with new ``v`` lines, and new ``vn`` lines where its normals turned with the surface: every ``vt``,
+  ``f v/vt/vn``, ``mtllib``, ``usemtl``, group and comment line is kept byte for byte, and so is what
+  follows x y z on a vertex line (a colour).
 - :func:`read_appearance`: texture coordinates, normals and each triangle corner's indices into them
   (aligned with the mesh's fan-triangulated ``F``), vertex colours, and the materials of the ``mtllib``
   files (colour and texture image), for the glTF.
@@ -190,32 +191,40 @@ def _float_lines(key: bytes, X) -> bytes:
 
 
 def appearance_text(appearance) -> tuple[bytes, tuple] | None:
-    """The ``vt``/``vn`` lines of a triangle mesh's appearance and its corners' rows into them,
-    ``(lines, (corner_uv, corner_normal))``; None where it has neither texture coordinates nor normals."""
+    """The ``vt`` lines of a triangle mesh's appearance and its corners' rows into them and its normals,
+    ``(lines, (corner_uv, corner_normal))``; None where it has neither texture coordinates nor normals.
+    The ``vn`` lines are not among them: they change with every expression (:func:`obj_bytes`)."""
     if appearance is None or (appearance.corner_uv is None and appearance.corner_normal is None):
         return None
     head = b""
     if appearance.uv is not None:
         head += _float_lines(b"vt", appearance.uv)
-    if appearance.normals is not None:
-        head += _float_lines(b"vn", appearance.normals)
     return head, (appearance.corner_uv, appearance.corner_normal)
+
+
+def _has_corners(blocks) -> bool:
+    """Whether faces ``blocks`` are a triangle mesh's ``F`` alone, the faces an appearance's corners are of."""
+    return len(blocks) == 1 and blocks[0].shape[1] == 3
 
 
 def obj_bytes(V, blocks, faces_text: bytes | None = None, appearance=None) -> bytes:
     """An OBJ file's bytes: ``v`` lines of ``V`` and ``f`` lines of the face ``blocks`` (or their text,
     ``faces_text``, made once for many files: :func:`faces_text_of`). With an ``appearance`` by corner
-    (a triangle mesh's: ``blocks`` is its ``F`` alone), ``vt`` and ``vn`` lines and ``f v/t/n`` corners."""
+    (a triangle mesh's: ``blocks`` is its ``F`` alone), ``vt`` and ``vn`` lines and ``f v/t/n`` corners;
+    the ``vn`` lines, this mesh's own normals, after the ``v`` lines."""
     if faces_text is None:
         faces_text = faces_text_of(blocks, appearance)
-    return vertex_lines(V) + faces_text
+    normals = b""
+    if appearance is not None and appearance.normals is not None and _has_corners(blocks):
+        normals = _float_lines(b"vn", appearance.normals)
+    return vertex_lines(V) + normals + faces_text
 
 
 def faces_text_of(blocks, appearance=None) -> bytes:
-    """Everything of an OBJ after its ``v`` lines: the faces, and the appearance's lines where it has any
-    (``vt``, ``vn``, ``f v/t/n``, and ``usemtl`` before each run of faces of one material, the materials in
-    :data:`MTL_NAME`, :func:`material_files`)."""
-    triangles = len(blocks) == 1 and blocks[0].shape[1] == 3
+    """Everything of an OBJ after its ``v`` and ``vn`` lines: the faces, and the appearance's lines where it
+    has any (``vt``, ``f v/t/n``, and ``usemtl`` before each run of faces of one material, the materials in
+    :data:`MTL_NAME`, :func:`material_files`): what the expressions of one mesh share."""
+    triangles = _has_corners(blocks)
     extra = appearance_text(appearance) if triangles else None
     if extra is None:
         return face_lines(blocks)
@@ -271,15 +280,19 @@ def material_files(appearance, images: dict | None = None) -> dict:
 # ---------------------------------------------------------------------------------------------- template
 
 _VERTEX_LINE = re.compile(rb"^v[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)([^\r\n]*)(\r?\n|$)", re.MULTILINE)
+_NORMAL_LINE = re.compile(rb"^vn[ \t][^\r\n]*(?:\r?\n|$)", re.MULTILINE)
 
 
 @dataclass(frozen=True, eq=False)
 class ObjTemplate:
-    """An OBJ file's text with its vertex lines cut out.
+    """An OBJ file's text with its vertex lines cut out (and its normal lines found).
 
     ``chunks[i]`` comes before the vertex run ``runs[i]`` (a range of vertex indices); ``chunks[-1]`` ends
     the file. ``tails``: what followed x y z on each vertex line, line ending included, or None when every
     line ended in ``newline`` alone. ``original``: the file's bytes, written as they are for the neutral.
+    ``normal_runs``: the runs of ``vn`` lines, ``(chunk, start, end, first, last)`` each (their bytes
+    ``chunks[chunk][start:end]``, normal rows ``first`` to ``last``), in file order; ``n_normals`` their
+    count; ``normals`` the normals read from them (:func:`read_appearance`), where they were.
     """
 
     chunks: tuple
@@ -288,6 +301,9 @@ class ObjTemplate:
     newline: bytes
     original: bytes = field(repr=False)
     V: np.ndarray = field(repr=False)
+    normal_runs: tuple = ()
+    n_normals: int = 0
+    normals: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
     def from_bytes(cls, data: bytes, V: np.ndarray) -> "ObjTemplate | None":
@@ -314,29 +330,53 @@ class ObjTemplate:
         chunks[0] = bom + chunks[0]
         newline = b"\r\n" if tails[0].endswith(b"\r\n") else b"\n"
         plain = all(t == newline for t in tails)  # the usual file: nothing after z, one kind of line ending
+        normal_runs, n_normals = [], 0
+        for i, chunk in enumerate(chunks):
+            for m in _NORMAL_LINE.finditer(chunk):
+                if normal_runs and normal_runs[-1][0] == i and normal_runs[-1][2] == m.start():
+                    normal_runs[-1][2] = m.end()
+                    normal_runs[-1][4] += 1
+                else:
+                    normal_runs.append([i, m.start(), m.end(), n_normals, n_normals + 1])
+                n_normals += 1
         return cls(chunks=tuple(chunks), runs=tuple(runs), tails=None if plain else tuple(tails),
-                   newline=newline, original=data, V=V)
+                   newline=newline, original=data, V=V, normal_runs=tuple(map(tuple, normal_runs)),
+                   n_normals=n_normals)
 
     @property
     def n_vertices(self) -> int:
         return len(self.V)
 
-    def render(self, V) -> bytes:
-        """The file with the vertex positions ``V`` (n, 3)."""
+    def render(self, V, normals=None) -> bytes:
+        """The file with the vertex positions ``V`` (n, 3), and its ``vn`` lines made from ``normals``
+        ((:attr:`n_normals`, 3); None: the file's own lines)."""
         V = np.asarray(V)
-        if V is self.V or np.array_equal(V, self.V):
+        if normals is not None and len(normals) != self.n_normals:
+            raise ValueError(f"the template has {self.n_normals} normal lines; got {len(normals)} normals")
+        if (V is self.V or np.array_equal(V, self.V)) and normals is None:
             return self.original
         d = format_decimals(V)
+        chunks = self.chunks if normals is None else self._with_normals(normals)
         out = []
-        for chunk, (a, b) in zip(self.chunks, self.runs):
+        for chunk, (a, b) in zip(chunks, self.runs):
             out.append(chunk)
             if self.tails is None:
                 out.append(vertex_lines(V[a:b], d, self.newline))
             else:
                 lines = vertex_lines(V[a:b], d, b"\n").split(b"\n")
                 out.append(b"".join(line + tail for line, tail in zip(lines, self.tails[a:b])))
-        out.append(self.chunks[-1])
+        out.append(chunks[-1])
         return b"".join(out)
+
+    def _with_normals(self, normals) -> list:
+        """The chunks with their ``vn`` runs made from ``normals``."""
+        chunks = list(self.chunks)
+        for i, start, end, first, last in reversed(self.normal_runs):  # from the end: offsets stay valid
+            text = _float_lines(b"vn", normals[first:last])
+            if self.newline != b"\n":
+                text = text.replace(b"\n", self.newline)
+            chunks[i] = chunks[i][:start] + text + chunks[i][end:]
+        return chunks
 
 
 # ---------------------------------------------------------------------------------------------- attributes

@@ -487,3 +487,74 @@ def test_an_off_written_by_facexfer_reads_in_meshio_as_the_same_mesh(grid, tmp_p
     quads = Mesh(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float), np.array([[0, 1, 2], [0, 2, 3]]),
                  polygons=(np.array([[0, 1, 2, 3]]),))
     assert write_mesh(quads, tmp_path / "q.off").read_text().splitlines()[-1] == "4 0 1 2 3"  # meshio reads none
+
+
+# ---- a file's own normals turn with the surface in every expression written ------------------------------
+
+def _turn(V, degrees=90.0):
+    """V turned about z through its centre, and the rotation."""
+    c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    centre = V.mean(axis=0)
+    return (V - centre) @ R.T + centre, R
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", "ply->.obj"])
+def test_a_files_normals_turn_with_the_mesh_in_its_outputs(grid, tmp_path, suffix):
+    from facexfer.mesh import vertex_normals
+
+    V, F = grid.V, grid.F
+    N = vertex_normals(V, F)
+    src = tmp_path / ("head.ply" if suffix.startswith("ply") else f"head{suffix}")
+    if src.suffix == ".obj":  # a normal per vertex, as exporters write them: f v//n
+        src.write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in V.tolist()) + "".join(
+            f"vn {x!r} {y!r} {z!r}\n" for x, y, z in N.tolist()) + "".join(
+            f"f {a + 1}//{a + 1} {b + 1}//{b + 1} {c + 1}//{c + 1}\n" for a, b, c in F))
+    else:
+        _ply(src, V, F)
+        from plyfile import PlyData, PlyElement
+
+        vert = np.empty(len(V), dtype=[(k, "f8") for k in ("x", "y", "z", "nx", "ny", "nz")])
+        for k, col in zip(("x", "y", "z", "nx", "ny", "nz"), np.c_[V, N].T):
+            vert[k] = col
+        ply = PlyData.read(str(src))
+        PlyData([PlyElement.describe(vert, "vertex"), ply["face"]], text=False).write(str(src))
+    head = read_mesh(src)
+    assert np.allclose(head.appearance.normals, N, atol=1e-12)
+    turned, R = _turn(V)
+    out_suffix = ".obj" if suffix.endswith(".obj") else suffix
+    moved = head.with_vertices(turned)
+    # the surface turned rigidly: every normal turns with it (the file's normals are its own, so exactly)
+    assert np.allclose(moved.appearance.normals, N @ R.T, atol=1e-12)
+    assert head.with_vertices(V).appearance is head.appearance  # the neutral's are the file's
+    back = read_mesh(write_mesh(moved, tmp_path / f"moved{out_suffix}"))
+    assert np.allclose(back.appearance.normals[back.appearance.corner_normal],
+                       (N @ R.T)[F], atol=1e-9)
+    neutral = write_mesh(head.with_vertices(V), tmp_path / f"neutral{out_suffix}")
+    if suffix == ".obj":  # the neutral is the file as it was, its own vn lines included
+        assert neutral.read_bytes() == src.read_bytes()
+    assert np.allclose(read_mesh(neutral).appearance.normals[read_mesh(neutral).appearance.corner_normal], N[F],
+                       atol=1e-9)
+
+
+def test_normals_turn_by_the_surfaces_own_change_and_keep_their_difference():
+    from facexfer.appearance import Appearance
+
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    before = np.array([[0, 0, 1.0]] * 4)  # the surface's own unit vertex normals, then turned:
+    after = np.array([[0, 0, 1.0], [0, 0, 1], [0, 0.6, 0.8], [1, 0, 0]])  # vertex 2 a little, vertex 3 to x
+    # row 0 on vertex 3's corner alone (a file's normal of length 2); row 1 on every other corner (two of
+    # them vertex 2's); row 2 on none
+    a = Appearance(normals=np.array([[0, 0, 2.0], [0, 0, 1], [0, 1, 0]]), corner_normal=np.array([[1, 1, 1], [1, 1, 0]]))
+    t = a.turned(F, before, after)
+    assert np.allclose(t.normals[0], [1, 0, 0])  # (0, 0, 1) + (1, 0, -1)
+    mean = 2 * np.array([0, 0.6, -0.2]) / 5  # vertex 2's change over row 1's five corners
+    assert np.allclose(t.normals[1], (np.array([0, 0, 1]) + mean) / np.linalg.norm(np.array([0, 0, 1]) + mean))
+    assert np.array_equal(t.normals[2], [0, 1, 0])  # no corner: kept
+    assert t.corner_normal is a.corner_normal and a.normals[0, 2] == 2.0  # the rest shared, the original kept
+    # a file's normal tilted from the surface's keeps its tilt: it turns by the surface's change
+    tilt = np.array([0.0, np.sin(0.3), np.cos(0.3)])
+    b = Appearance(normals=np.array([tilt, [0, 0, 1.0]]), corner_normal=np.array([[1, 1, 1], [1, 1, 0]]))
+    want = tilt + [1, 0, -1]
+    assert np.allclose(b.turned(F, before, after).normals[0], want / np.linalg.norm(want))
+    assert Appearance(uv=np.zeros((1, 2)), corner_uv=np.zeros((2, 3), np.int64)).turned(F, before, after).normals is None

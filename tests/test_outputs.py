@@ -30,23 +30,40 @@ def _lines(path):
     return path.read_bytes().splitlines(True)
 
 
-def test_obj_outputs_differ_from_the_input_only_in_v_lines(saved, textured_head):
+def test_obj_outputs_differ_from_the_input_only_in_v_and_vn_lines(saved, textured_head):
     source = _lines(textured_head)
     assert (saved / "neutral.obj").read_bytes() == textured_head.read_bytes()
     objs = sorted(saved.glob("*.obj"))
     assert len(objs) == 51 + 4 + 1  # ARKit's shapes but tongueOut, the four halves, the neutral
-    other = [i for i, ln in enumerate(source) if not ln.startswith(b"v ")]
-    vertex = sorted(set(range(len(source))) - set(other))
+    other = [i for i, ln in enumerate(source) if not ln.startswith((b"v ", b"vn "))]
     for path in objs:
         lines = _lines(path)
         assert len(lines) == len(source), path.name
         assert [lines[i] for i in other] == [source[i] for i in other], path.name
-        assert all(lines[i].startswith(b"v ") for i in vertex), path.name
-    jaw = [a != b for a, b in zip(_lines(saved / "jawOpen.obj"), source)]
-    assert sum(jaw) > 1000  # the jaw's vertices moved
+        assert all(a.split(b" ", 1)[0] == b.split(b" ", 1)[0] for a, b in zip(lines, source)), path.name  # v, vn
+    jaw = _lines(saved / "jawOpen.obj")
+    assert sum(a != b for a, b in zip(jaw, source) if a.startswith(b"v ")) > 1000  # the jaw's vertices moved
+    assert sum(a != b for a, b in zip(jaw, source) if a.startswith(b"vn ")) > 1000  # and their normals turned
     # the material and its texture are beside them, as the input had them
     for rel in ("head.mtl", "textures/skin.png"):
         assert (saved / rel).read_bytes() == (textured_head.parent / rel).read_bytes()
+
+
+def test_an_expressions_obj_is_lit_as_the_glb_lights_that_morph_target(saved, textured_result):
+    # Blender and three.js light an OBJ by its vn lines: the expression's, as the glTF's base normals plus
+    # its morph target's normal change give them, not the neutral's
+    r = textured_result
+    g = read_glb(saved / "expressions.glb")
+    tri = g["indices"].reshape(-1)
+    a = r.target.appearance
+    for name in ("jawOpen", "eyeBlinkLeft"):
+        back = facexfer.read_mesh(saved / f"{name}.obj").appearance
+        assert np.array_equal(back.corner_normal, a.corner_normal)
+        glb = g["normals"][tri] + g["target_normals"][name][tri]
+        glb /= np.linalg.norm(glb, axis=1, keepdims=True)
+        obj = back.normals[back.corner_normal].reshape(-1, 3)
+        assert np.abs(obj - glb).max() < 1e-4, name  # float32 in the glb
+        assert np.abs(obj - a.normals[a.corner_normal].reshape(-1, 3)).max() > 0.1, name  # and they did turn
 
 
 def test_obj_outputs_read_back_as_the_expressions_with_their_appearance(saved, textured_result):
@@ -254,7 +271,9 @@ def test_a_textured_glb_head_comes_back_textured_in_its_own_vertex_order(ict_gen
     # its OBJ outputs carry its texture coordinates and normals by corner, and its material with the texture
     back = facexfer.read_mesh(out / "jawOpen.obj").appearance
     assert np.allclose(back.uv[back.corner_uv], a.uv[a.corner_uv], atol=1e-9)
-    assert np.allclose(back.normals[back.corner_normal], a.normals[a.corner_normal], atol=1e-9)
+    turned = head.with_vertices(r.expressions["jawOpen"]).appearance  # the normals turned with the jaw
+    assert np.allclose(back.normals[back.corner_normal], turned.normals[turned.corner_normal], atol=1e-9)
+    assert np.abs(turned.normals - a.normals).max() > 0.1
     assert [m.name for m in back.materials] == [m.name for m in a.materials] and back.texture is not None
     assert back.texture.read_bytes() == a.materials[0].image and np.array_equal(back.face_material, a.face_material)
 
