@@ -12,7 +12,7 @@ import pytest
 import facexfer
 from facexfer.gltf import read_glb
 from facexfer.names import ARKIT
-from tools import assert_valid_glb, blender_import, blender_obj_to_glb, livelink_csv, three_view
+from tools import assert_valid_glb, blender_import, blender_obj_normals, blender_obj_to_glb, livelink_csv, three_view
 
 
 @pytest.fixture(scope="module")
@@ -199,6 +199,18 @@ def test_blender_imports_shape_keys_uvs_and_material(saved):
     # Blender is Z up: its (x, y, z) is glTF's (x, -z, y)
     want = g["targets"]["jawOpen"][:, [0, 2, 1]] * [1, -1, 1]
     assert np.abs(D - want).max() < 1e-6
+
+
+@pytest.mark.heavy
+def test_blender_lights_an_expressions_obj_with_its_own_turned_normals(saved, textured_result):
+    # Blender takes an OBJ's vn lines as custom normals: the neutral's would light the opened jaw as closed
+    r = textured_result
+    neutral, jaw = (blender_obj_normals(saved / f"{n}.obj") for n in ("neutral", "jawOpen"))
+    assert jaw["custom"] and np.array_equal(jaw["vertices"], neutral["vertices"])
+    want = r.target.with_vertices(r.expressions["jawOpen"]).appearance.normals  # the head's vn is per vertex
+    assert np.degrees(np.arccos(np.clip(np.sum(jaw["normals"] * want[jaw["vertices"]], axis=1), -1, 1))).max() < 0.5
+    turned = np.degrees(np.arccos(np.clip(np.sum(jaw["normals"] * neutral["normals"], axis=1), -1, 1)))
+    assert (turned > 20).sum() > 1000  # the jaw's corners are lit as the opened jaw
 
 
 @pytest.mark.heavy

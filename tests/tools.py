@@ -199,6 +199,31 @@ os._exit(0)
 """
 
 
+_BLENDER_OBJ_NORMALS = r"""
+import json, os, sys
+import bpy
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.wm.obj_import(filepath=sys.argv[1], forward_axis="Y", up_axis="Z")  # the file's own axes
+me = [o for o in bpy.context.scene.objects if o.type == "MESH"][0].data
+out = {"custom": me.has_custom_normals, "vertices": [l.vertex_index for l in me.loops],
+       "normals": [list(c.vector) for c in me.corner_normals]}
+print("FACEXFER-JSON " + json.dumps(out), flush=True)
+os._exit(0)
+"""
+
+
+def blender_obj_normals(obj: Path) -> dict:
+    """Import an OBJ with Blender's own importer (in its own axes) and return how Blender lights it: whether it
+    took the file's normals as custom normals (``custom``), and each face corner's vertex and normal."""
+    require(bpy_available(), "Blender as a Python module (pip install bpy)")
+    out = subprocess.run([sys.executable, "-c", _BLENDER_OBJ_NORMALS, str(obj)], capture_output=True, text=True,
+                         timeout=600)
+    line = next((ln for ln in out.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)
+    assert line is not None, f"Blender did not import {obj}: {out.stderr[-2000:]}"
+    got = json.loads(line[len("FACEXFER-JSON "):])
+    return {"custom": got["custom"], "vertices": np.array(got["vertices"]), "normals": np.array(got["normals"])}
+
+
 def blender_obj_to_glb(obj: Path, glb: Path, rigged: bool = False) -> Path:
     """Export an OBJ (with its MTL and texture) as a .glb with Blender, as a game artist would; ``rigged``:
     skinned to a two-bone armature, with a morph target of its own."""
