@@ -28,7 +28,7 @@ from ._files import as_path, atomic_path
 from .errors import MeshError, MeshFileError
 from .mesh import Mesh, fan_triangles, validate_mesh
 
-__all__ = ["read_mesh", "write_mesh", "write_meshes", "MESH_FORMATS"]
+__all__ = ["read_mesh", "write_mesh", "write_meshes", "not_carried", "MESH_FORMATS"]
 
 #: File suffix -> meshio format name.
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
@@ -529,9 +529,13 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
     if fmt == "ply" and mesh.n_vertices < 2**31:
         blocks = [P.astype(np.int32) for P in blocks]  # PLY has no 64-bit integers; meshio would cast with a warning
     # a PLY's own vertex properties (colours, texture coordinates) go back into every PLY written of it
-    point_data = mesh.template.point_data if fmt == "ply" and isinstance(mesh.template, PlyTemplate) else None
-    if point_data is not None and all(k in point_data for k in _PLY_NORMAL):
-        point_data = _ply_normals(point_data, mesh.appearance)
+    point_data = None
+    if fmt == "ply" and isinstance(mesh.template, PlyTemplate):
+        point_data = mesh.template.point_data
+        if all(k in point_data for k in _PLY_NORMAL):
+            point_data = _ply_normals(point_data, mesh.appearance)
+    elif fmt == "ply" and mesh.appearance is not None:  # a head read from another format: what PLY can hold
+        point_data = _appearance_point_data(mesh) or None
     m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks],
                     point_data=point_data)
     if not compressed:
@@ -543,6 +547,73 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
         tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
     finally:
         buf_path.unlink(missing_ok=True)
+
+
+def _per_vertex(table, corners, F: np.ndarray, n: int):
+    """(n, c) values of ``table`` at each vertex where every corner of it has the same one (``corners``: each
+    triangle corner's row, -1 none), and whether every vertex in a face has one: (values, True), else
+    (None, False)."""
+    if table is None or (corners < 0).any():
+        return None, False
+    at = table[corners].reshape(-1, table.shape[1])
+    vertex = F.ravel()
+    first = np.full(n, -1, dtype=np.int64)
+    first[vertex[::-1]] = np.arange(len(vertex))[::-1]  # each vertex's first corner
+    values = np.zeros((n, table.shape[1]))
+    used = first >= 0
+    values[used] = at[first[used]]
+    return (values, True) if np.array_equal(at, values[vertex]) else (None, False)
+
+
+def _appearance_point_data(mesh: Mesh) -> dict:
+    """The vertex properties a PLY of a mesh not read from a PLY carries of its appearance: ``red green blue``
+    (uchar), ``nx ny nz`` (each vertex's corners' normals averaged) and ``s t`` where each vertex has one
+    texture coordinate (:func:`not_carried` says what it cannot hold)."""
+    a, F, n = mesh.appearance, mesh.F, mesh.n_vertices
+    out = {}
+    if a.colors is not None:
+        rgb = np.clip(np.round(a.colors * 255.0), 0, 255).astype(np.uint8)
+        out.update({k: rgb[:, i] for i, k in enumerate(("red", "green", "blue"))})
+    if a.normals is not None:
+        corners = a.corner_normal.ravel()
+        keep = corners >= 0
+        summed = np.column_stack([np.bincount(F.ravel()[keep], a.normals[corners[keep]][:, i], minlength=n)
+                                  for i in range(3)])
+        length = np.linalg.norm(summed, axis=1, keepdims=True)
+        N = np.where(length > 0, summed / np.maximum(length, 1e-300), 0.0).astype(np.float32)
+        out.update({k: N[:, i] for i, k in enumerate(_PLY_NORMAL)})
+    uv, ok = _per_vertex(a.uv, a.corner_uv, F, n) if a.uv is not None else (None, False)
+    if ok:
+        out.update({"s": uv[:, 0].astype(np.float32), "t": uv[:, 1].astype(np.float32)})
+    return out
+
+
+def not_carried(mesh: Mesh, fmt: str) -> list:
+    """What of ``mesh``'s appearance mesh files of format ``fmt`` (obj, ply, stl, off) leave out, one sentence
+    each (the glTF carries it all); empty where nothing."""
+    a = mesh.appearance
+    if a is None or fmt == "obj":
+        return []
+    has = [name for name, there in (("texture coordinates", a.uv is not None), ("normals", a.normals is not None),
+                                    ("vertex colours", a.colors is not None), ("materials", bool(a.materials)))
+           if there]
+    if not has:
+        return []
+    if fmt in ("stl", "off"):
+        listed = has[0] if len(has) == 1 else f"{', '.join(has[:-1])} and {has[-1]}"
+        return [f"{fmt.upper()} holds positions and faces only: the {fmt.upper()} outputs leave out its {listed}, "
+                f"which expressions.glb carries"]
+    notes = []
+    own = mesh.template.point_data if isinstance(mesh.template, PlyTemplate) else None
+    carried = (any(u in own and v in own for u, v in _PLY_UV) if own is not None else
+               _per_vertex(a.uv, a.corner_uv, mesh.F, mesh.n_vertices)[1] if a.uv is not None else True)
+    if a.uv is not None and not carried:
+        notes.append("its texture coordinates are split at seams (a vertex with two or more), which a PLY's "
+                     "vertex properties cannot hold: the PLY outputs leave them out, expressions.glb carries them")
+    if a.materials:
+        notes.append("the PLY outputs do not name its material or texture image (meshio writes their header); "
+                     "expressions.glb carries them")
+    return notes
 
 
 def _ply_normals(point_data: dict, appearance) -> dict:

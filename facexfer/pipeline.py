@@ -23,7 +23,7 @@ from .errors import FacexferError, MeshError
 from .generic import GenericModel, check_expression_name
 from .geometry import fit_similarity
 from .interpolate import coverage_weights, interpolate_displacements
-from .io import MESH_FORMATS, read_mesh, write_meshes
+from .io import MESH_FORMATS, not_carried, read_mesh, write_meshes
 from .landmarks import LandmarkError, Landmarks, detect_landmarks, patches
 from .mesh import NOISY, NOISY_RINGS, Mesh, fitting_surface
 from .parts import jaw_motion, jaw_region, moves_jaw, separate_parts
@@ -212,7 +212,7 @@ class TransferResult:
         if fmt != "glb":
             write_meshes([(self.target, out / f"neutral.{fmt}")] +
                          [(self.target.with_vertices(V + D), out / f"{name}.{fmt}") for name, D in shapes.items()])
-            notes += self._write_materials(out, fmt)
+            notes += self._write_materials(out, fmt) + not_carried(self.target, fmt)
         tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
         own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
         if own is not None:  # the target's own glTF, its skin and morph targets kept, gains the expressions
@@ -273,6 +273,7 @@ class TransferResult:
             if fmt == "obj":
                 for rel, data in material_files(look, images=images).items():
                     (out / rel).write_bytes(data)
+            notes += [f"{note} (the generic's topology)" for note in not_carried(mesh, fmt)]
         write_glb(out / "expressions.glb", mesh.V, mesh.F, shapes, appearance=mesh.appearance, scale=scale,
                   sparse=SPARSE_TOLERANCE * self.fit.w_eye if sparse else None,
                   extras={"facexfer": extras}, notes=notes)

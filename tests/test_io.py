@@ -558,3 +558,40 @@ def test_normals_turn_by_the_surfaces_own_change_and_keep_their_difference():
     want = tilt + [1, 0, -1]
     assert np.allclose(b.turned(F, before, after).normals[0], want / np.linalg.norm(want))
     assert Appearance(uv=np.zeros((1, 2)), corner_uv=np.zeros((2, 3), np.int64)).turned(F, before, after).normals is None
+
+
+def test_a_ply_of_an_obj_head_carries_its_colours_normals_and_texture_coordinates(grid, tmp_path):
+    import meshio
+
+    from facexfer.io import not_carried
+
+    V, F = grid.V, grid.F
+    uv = V[:, :2] * 0.5 + 0.25
+    rgb = np.round(np.random.default_rng(1).random((len(V), 3)) * 255) / 255
+    src = tmp_path / "head.obj"  # a texture coordinate and a normal per vertex, and a colour after x y z
+    from facexfer.mesh import vertex_normals
+
+    N = vertex_normals(V, F)
+    src.write_text("".join(f"v {x!r} {y!r} {z!r} {r!r} {g!r} {b!r}\n" for (x, y, z), (r, g, b) in
+                           zip(V.tolist(), rgb.tolist())) + "".join(f"vt {u!r} {v!r}\n" for u, v in uv.tolist()) +
+                   "".join(f"vn {x!r} {y!r} {z!r}\n" for x, y, z in N.tolist()) +
+                   "".join(f"f {a + 1}/{a + 1}/{a + 1} {b + 1}/{b + 1}/{b + 1} {c + 1}/{c + 1}/{c + 1}\n"
+                           for a, b, c in F.tolist()))
+    head = read_mesh(src)
+    assert not_carried(head, "ply") == [] and not_carried(head, "obj") == []
+    out = write_mesh(head, tmp_path / "head.ply")
+    props = meshio.read(out).point_data
+    assert props["red"].dtype == np.uint8 and np.array_equal(props["red"], np.round(rgb[:, 0] * 255))
+    back = read_mesh(out).appearance
+    assert np.allclose(back.uv[back.corner_uv], uv[F], atol=1e-7)  # float32
+    assert np.allclose(back.normals[back.corner_normal], N[F], atol=1e-7)
+    assert np.allclose(back.colors, rgb, atol=1e-12)
+    # what a format cannot hold is said: STL and OFF hold positions and faces; a PLY's vertices one uv each
+    assert not_carried(head, "stl") == ["STL holds positions and faces only: the STL outputs leave out its texture "
+                                        "coordinates, normals and vertex colours, which expressions.glb carries"]
+    seams = tmp_path / "seams.obj"  # vertex 0's corners in two texture coordinates
+    text = src.read_text().replace("f 1/1/1 ", "f 1/2/1 ", 1)
+    seams.write_text(text)
+    split = read_mesh(seams)
+    assert [n.startswith("its texture coordinates are split at seams") for n in not_carried(split, "ply")] == [True]
+    assert "s" not in meshio.read(write_mesh(split, tmp_path / "seams.ply")).point_data

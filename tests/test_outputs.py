@@ -78,6 +78,23 @@ def test_obj_outputs_read_back_as_the_expressions_with_their_appearance(saved, t
     assert np.abs(summed - halves).max() <= 1e-10 * np.abs(r.target.V).max()
 
 
+def test_what_a_ply_or_stl_output_cannot_hold_of_the_head_is_said(textured_result, tmp_path):
+    import meshio
+
+    r = textured_result
+    with pytest.warns(UserWarning) as said:
+        out = r.save(tmp_path / "ply", format="ply")
+    notes = [str(w.message) for w in said]
+    assert any("texture coordinates are split at seams" in n for n in notes)  # the head has UV seams
+    assert any("do not name its material or texture image" in n for n in notes)
+    jaw = meshio.read(out / "jawOpen.ply").point_data  # the turned normals, one per vertex
+    want = r.target.with_vertices(r.expressions["jawOpen"]).appearance.normals
+    assert np.abs(np.column_stack([jaw[k] for k in ("nx", "ny", "nz")]) - want).max() < 1e-6
+    with pytest.warns(UserWarning, match=r"STL holds positions and faces only: the STL outputs leave out its "
+                                         r"texture coordinates, normals and materials, which expressions\.glb"):
+        r.save(tmp_path / "stl", format="stl")
+
+
 def test_the_glb_carries_texture_coordinates_normals_and_the_texture(saved, textured_result, textured_head):
     r = textured_result
     g = read_glb(saved / "expressions.glb")
