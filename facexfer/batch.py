@@ -28,6 +28,7 @@ import os
 import sys
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,8 +41,8 @@ STATE = ".facexfer-batch"
 #: Columns of report.csv, in order (report.json has the same and the checks' values in full).
 REPORT_FIELDS = ("name", "input", "status", "skipped", "message", "quality", "failed_checks", "attempts", "seconds",
                  "landmarks_low_confidence", "landmarks_reason", "uneven_stretch", "fit_residual", "covered",
-                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output", "worker",
-                 "peak_memory_mb")
+                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output_notes",
+                 "output", "worker", "peak_memory_mb")
 _ENV_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -279,9 +280,12 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
         rejected = settings.get("min_quality") is not None and q["score"] < settings["min_quality"]
         folder = out / "rejected" / head.name if rejected else out / head.name
         t0 = time.perf_counter()
-        result.save(folder, format=settings.get("format", "glb"), names=settings.get("names", "ict"),
-                    unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False),
-                    topology=settings.get("topology", "target"))
+        with warnings.catch_warnings(record=True) as said:  # what the outputs leave out: into the report
+            warnings.simplefilter("always")
+            result.save(folder, format=settings.get("format", "glb"), names=settings.get("names", "ict"),
+                        unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False),
+                        topology=settings.get("topology", "target"))
+        output_notes = [str(w.message)[len(f"{folder}: "):] for w in said if str(w.message).startswith(f"{folder}: ")]
         timings = {**result.timings, "writing": time.perf_counter() - t0}
         lm = result.landmarks
         tolerated = list(result.tolerated)
@@ -292,7 +296,7 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
                             f"{', '.join(q['failed'])}") if rejected else "",
                    quality=q["score"], failed_checks=q["failed"], checks=q["checks"], values=q["values"],
                    timings=timings, landmarks_low_confidence=bool(lm.low_confidence), landmarks_reason=lm.reason or "",
-                   tolerated=tolerated, output=str(folder.relative_to(out)))
+                   tolerated=tolerated, output_notes=output_notes, output=str(folder.relative_to(out)))
     except (FacexferError, MeshError) as exc:
         rec.update(status="refused", message=str(exc))
     except MemoryError:
@@ -685,6 +689,7 @@ def _row(rec: dict) -> dict:
     row.update({"skipped": bool(rec.get("skipped")),
                 "failed_checks": " ".join(rec.get("failed_checks") or []),
                 "tolerated": "; ".join(rec.get("tolerated") or []),
+                "output_notes": "; ".join(rec.get("output_notes") or []),
                 "uneven_stretch": values.get("uneven_stretch", ""),
                 "fit_residual": values.get("fit_residual", ""), "covered": values.get("covered", ""),
                 "flipped": values.get("flipped", ""),

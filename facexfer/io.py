@@ -538,15 +538,31 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
         point_data = _appearance_point_data(mesh) or None
     m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks],
                     point_data=point_data)
-    if not compressed:
+    texture = _ply_texture(mesh) if fmt == "ply" else None
+    if not compressed and texture is None:
         meshio.write(tmp, m, file_format=fmt, binary=True)
         return
-    buf_path = tmp.with_name(tmp.name[: -len(".gz")])
+    buf_path = tmp.with_name(tmp.name[: -len(".gz")]) if compressed else tmp
     try:
         meshio.write(buf_path, m, file_format=fmt, binary=True)
-        tmp.write_bytes(gzip.compress(buf_path.read_bytes(), mtime=0))
+        data = buf_path.read_bytes()
+        if texture is not None:  # MeshLab's comment naming the texture image, which meshio does not write
+            at = data.index(b"\n", data.index(b"\nformat ") + 1) + 1
+            data = data[:at] + b"comment TextureFile " + texture.encode() + b"\n" + data[at:]
+        tmp.write_bytes(gzip.compress(data, mtime=0) if compressed else data)
     finally:
-        buf_path.unlink(missing_ok=True)
+        if compressed:
+            buf_path.unlink(missing_ok=True)
+
+
+def _ply_texture(mesh: Mesh) -> str | None:
+    """The texture image a PLY of ``mesh`` names (MeshLab's ``comment TextureFile``): its one material's image,
+    where it is a file copied beside the outputs (``appearance.files``); None otherwise."""
+    a = mesh.appearance
+    if a is None or len(a.materials) != 1 or a.materials[0].texture is None:
+        return None
+    rel = next((r for source, r in a.files if Path(source) == Path(a.materials[0].texture)), None)
+    return None if rel is None else Path(rel).as_posix()
 
 
 def _per_vertex(table, corners, F: np.ndarray, n: int):
@@ -610,9 +626,9 @@ def not_carried(mesh: Mesh, fmt: str) -> list:
     if a.uv is not None and not carried:
         notes.append("its texture coordinates are split at seams (a vertex with two or more), which a PLY's "
                      "vertex properties cannot hold: the PLY outputs leave them out, expressions.glb carries them")
-    if a.materials:
-        notes.append("the PLY outputs do not name its material or texture image (meshio writes their header); "
-                     "expressions.glb carries them")
+    if a.materials and _ply_texture(mesh) is None:
+        notes.append("the PLY outputs do not name its material or texture image (a PLY names one image file, "
+                     "beside it); expressions.glb carries them")
     return notes
 
 

@@ -330,3 +330,26 @@ def test_ctrl_c_keeps_finished_heads_and_leaves_no_partial_folder(generic_file, 
     names = {r["name"] for r in read_report(out)}
     assert all(not (out / n).exists() for n in ("a", "b", "c") if n not in names)
     _no_half_files(out)
+
+
+def test_what_a_heads_outputs_leave_out_is_in_the_report(ict_generic, generic_file, tmp_path):
+    # an OBJ head with texture coordinates and normals, written as STL: the report says what STL leaves out
+    from facexfer.mesh import vertex_normals
+
+    V, F = ict_generic.neutral.V * 10.0, ict_generic.neutral.F
+    N = vertex_normals(V, F)
+    head = tmp_path / "heads" / "tex.obj"
+    head.parent.mkdir()
+    head.write_text("".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in V.tolist()) +
+                    "".join(f"vt {x!r} {y!r}\n" for x, y, _ in V.tolist()) +
+                    "".join(f"vn {x!r} {y!r} {z!r}\n" for x, y, z in N.tolist()) +
+                    "".join("f " + " ".join(f"{i + 1}/{i + 1}/{i + 1}" for i in f) + "\n" for f in F.tolist()))
+    out = tmp_path / "out"
+    report = run_batch(generic_file, [head.parent], out, workers=0, expressions=["jawOpen"], format="stl")
+    rec = report.records[0]
+    assert rec["status"] == "done"
+    assert rec["output_notes"] == ["STL holds positions and faces only: the STL outputs leave out its texture "
+                                   "coordinates and normals, which expressions.glb carries"]
+    assert read_report(out)[0]["output_notes"] == rec["output_notes"]
+    csv_text = (out / "report.csv").read_text()
+    assert "output_notes" in csv_text.splitlines()[0] and "STL holds positions and faces only" in csv_text

@@ -403,6 +403,14 @@ def test_a_meshlab_textured_ply_keeps_a_texture_coordinate_per_face_corner(grid,
     for j in range(3):
         assert np.allclose(look.uv[look.corner_uv[:, j]], tex[:, 2 * j:2 * j + 2].astype(np.float32))
     assert look.texture is not None and look.texture.name == "skin.png"
+    # its PLY outputs name the texture as it did (its face corners' coordinates cannot be vertex properties:
+    # said, and in the glTF)
+    from facexfer.io import not_carried
+
+    out = write_mesh(back.with_vertices(back.V * 2), tmp_path / "out" / "moved.ply.gz")
+    import gzip
+    assert b"\ncomment TextureFile skin.png\n" in gzip.decompress(out.read_bytes())[:300]
+    assert [n.split(" (")[0] for n in not_carried(back, "ply")] == ["its texture coordinates are split at seams"]
 
 
 def test_an_stl_neither_reader_takes_is_refused_with_meshios_words(tmp_path):

@@ -86,7 +86,10 @@ def test_what_a_ply_or_stl_output_cannot_hold_of_the_head_is_said(textured_resul
         out = r.save(tmp_path / "ply", format="ply")
     notes = [str(w.message) for w in said]
     assert any("texture coordinates are split at seams" in n for n in notes)  # the head has UV seams
-    assert any("do not name its material or texture image" in n for n in notes)
+    assert not any("texture image" in n for n in notes)
+    # its texture named as MeshLab names one, and beside the PLY: read back, the PLY is textured
+    assert b"\ncomment TextureFile textures/skin.png\n" in (out / "jawOpen.ply").read_bytes()[:400]
+    assert facexfer.read_mesh(out / "jawOpen.ply").appearance.texture == (out / "textures" / "skin.png").resolve()
     jaw = meshio.read(out / "jawOpen.ply").point_data  # the turned normals, one per vertex
     want = r.target.with_vertices(r.expressions["jawOpen"]).appearance.normals
     assert np.abs(np.column_stack([jaw[k] for k in ("nx", "ny", "nz")]) - want).max() < 1e-6

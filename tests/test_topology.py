@@ -69,7 +69,8 @@ def test_jaw_open_opens_the_generic_topology_without_stretching(ict_generic, sca
 def test_the_generic_onto_itself_gives_its_own_expressions(ict_generic, tmp_path):
     g = ict_generic
     r = facexfer.transfer(g, facexfer.Mesh(g.neutral.V * 10.0, g.neutral.F), expressions=NAMES)
-    r.save(tmp_path / "self", topology="generic", format="ply")
+    with pytest.warns(UserWarning, match=r"its texture coordinates are split at seams .* \(the generic's topology\)"):
+        r.save(tmp_path / "self", topology="generic", format="ply")  # the generic's UVs have seams: said
     assert not (tmp_path / "self" / "generic").exists()
     for n in NAMES:
         X = facexfer.read_mesh(tmp_path / "self" / f"{n}.ply").V[:g.neutral.n_vertices]
