@@ -145,7 +145,7 @@ def measure(fn, repeats: int = 1, memory: bool = True):
 
 def _locator(ind: synth.Individual, generic):
     """ICT vertex -> (face, barycentric) of its true position on the target, None if not covered."""
-    index = {int(v): i for i, v in enumerate(generic.source_index)}
+    index = generic.source_rows()
 
     def locate(ict_vertex):
         i = index.get(ict_vertex)
@@ -158,7 +158,7 @@ def _locator(ind: synth.Individual, generic):
 def _generic_locator(generic):
     from .generic import landmark_at_vertex
 
-    index = {int(v): i for i, v in enumerate(generic.source_index)}
+    index = generic.source_rows()
     return lambda v: landmark_at_vertex(generic.neutral, index[v]) if v in index else None
 
 
@@ -302,6 +302,11 @@ FUNCTIONAL_SOURCES = (("naive", ("naive",)), ("oracle", ("oracle",)), ("ICT comp
                       ("contacts: pipeline, true landmarks", ("contacts", "pipeline_true_landmarks")))
 
 
+def _within_band(found: dict, ref: dict, key: str) -> bool:
+    """Whether a functional figure is within FUNCTIONAL_BAND of the generic's own."""
+    return abs(found[key] / ref[key] - 1) <= FUNCTIONAL_BAND
+
+
 def _functional_of(rec, path):
     """A record's functional-check figures at ``path`` under "transfer", or None where it has none."""
     node = rec.get("transfer")
@@ -342,7 +347,7 @@ def _functional_bar(results) -> list:
                 for k in keys:
                     if found is not None and k in found:
                         total += 1
-                        passed += abs(found[k] / ref[k] - 1) <= FUNCTIONAL_BAND
+                        passed += _within_band(found, ref, k)
             cells.append(f"{passed} of {total}" if total else ABSENT)
         rows.append(cells)
     for label, keys in (("eyes close (the lids meet): eyes", EYES), ("lips meet (jawOpen + mouthClose): individuals", LIPS)):
@@ -415,7 +420,7 @@ def _self_check_rows(results) -> list:
             found = _functional_of(rec, ("pipeline",)) or {}
             truth = metrics.meets(found, ref)
             if "jaw_opening" in found:
-                truth["jaw_opens"] = abs(found["jaw_opening"] / ref["jaw_opening"] - 1) <= FUNCTIONAL_BAND
+                truth["jaw_opens"] = _within_band(found, ref, "jaw_opening")
             for k in keys:
                 said, true = rec["quality"]["checks"].get(k), truth.get(k)
                 if said is None or true is None:
@@ -494,7 +499,7 @@ def lid_centre_errors(V, ind: synth.Individual, generic) -> dict | None:
     on the target: ``{"upper": mean, "lower": mean}`` over both eyes, in w_eye; None where the generic or the
     target lacks one of them. A lid the fit places off its margin keeps that offset when it closes, so these
     bound how well the eyes can close from that fit."""
-    index = {int(v): i for i, v in enumerate(generic.source_index)}
+    index = generic.source_rows()
     out = {}
     for lid, ict in LID_CENTRES.items():
         rows = [index.get(v) for v in ict]

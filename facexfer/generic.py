@@ -207,6 +207,11 @@ class GenericModel:
     def expression_names(self) -> list[str]:
         return list(self.expressions)
 
+    def source_rows(self) -> dict:
+        """Vertex of the model it was cut from (an ICT vertex) -> this generic's vertex (:attr:`source_index`
+        inverted); a source vertex the cut left out is not a key."""
+        return {int(v): i for i, v in enumerate(self.source_index.tolist())}
+
     def landmark_positions(self, V=None) -> np.ndarray:
         """Landmark positions (k, 3) on the neutral, or on ``V`` (n, 3) of the same topology."""
         V = self.neutral.V if V is None else np.asarray(V, dtype=np.float64)

@@ -44,8 +44,7 @@ def _ict_index(generic) -> dict | None:
     """ICT vertex -> this generic's vertex, for a generic cut from the ICT model; else None."""
     if "ICT" not in str(generic.metadata.get("source", "")):
         return None
-    src = generic.source_index if generic.source_index is not None else np.arange(generic.neutral.n_vertices)
-    return {int(v): i for i, v in enumerate(src)}
+    return generic.source_rows()
 
 
 def assess(result) -> dict:

@@ -61,6 +61,7 @@ def test_save_load_keeps_every_array(tmp_path):
     assert np.array_equal(h.landmark_faces, g.landmark_faces)
     assert np.array_equal(h.landmark_bary, g.landmark_bary)
     assert np.array_equal(h.source_index, g.source_index)
+    assert h.source_rows()[21] == 3 and 22 not in h.source_rows() and len(h.source_rows()) == 30  # 7 x 3 is row 3
     assert h.metadata == g.metadata
     assert set(h.cache) == {"patch/eye_outer_r"} and np.array_equal(h.cache["patch/eye_outer_r"], np.arange(4))
 
