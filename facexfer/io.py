@@ -655,6 +655,8 @@ def write_meshes(jobs) -> list[Path]:
     Parameters
     ----------
     jobs : iterable of (Mesh, str or path-like)
+        A job's mesh may also be a function of no arguments that returns it, called when its file is
+        written: the expressions of a large scan are then made one at a time, not all held at once.
 
     Returns
     -------
@@ -665,11 +667,16 @@ def write_meshes(jobs) -> list[Path]:
 
     jobs = [(mesh, as_path(path, "the mesh file's path")) for mesh, path in jobs]
     for mesh, _ in jobs:  # refused before any file is written
-        if not isinstance(mesh, Mesh):
+        if not (isinstance(mesh, Mesh) or callable(mesh)):
             raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
     faces = {}  # id of a shared F -> its f lines
     out = []
     for mesh, path in jobs:
+        if not isinstance(mesh, Mesh):
+            mesh = mesh()
+            if not isinstance(mesh, Mesh):
+                raise TypeError(f"write_meshes: the function for {path} returned a {type(mesh).__name__}, "
+                                f"not a facexfer.Mesh")
         text = None
         fmt = _format_of(path)[0]
         if fmt == "obj" and not _has_obj_template(mesh):

@@ -35,6 +35,8 @@ __all__ = ["ObjTemplate", "read_appearance", "obj_bytes", "faces_text_of", "mate
 
 #: Significant digits, of the largest coordinate's magnitude, that written coordinates keep.
 SIGNIFICANT = 12
+#: Decimals of a unit normal's components in ``vn`` lines: a glTF's float32 holds no more.
+NORMAL_DECIMALS = 7
 
 
 
@@ -179,12 +181,12 @@ def corner_face_lines(F: np.ndarray, corner_uv=None, corner_normal=None) -> byte
     return _join(rows)
 
 
-def _float_lines(key: bytes, X) -> bytes:
-    """``key a b ...`` lines of the rows of ``X``."""
+def _float_lines(key: bytes, X, decimals: int | None = None) -> bytes:
+    """``key a b ...`` lines of the rows of ``X`` (``decimals``: default :func:`format_decimals` of ``X``)."""
     X = np.asarray(X, dtype=np.float64)
     if len(X) == 0:
         return b""
-    cols = number_slots(X, format_decimals(X)).reshape(len(X), -1)
+    cols = number_slots(X, format_decimals(X) if decimals is None else decimals).reshape(len(X), -1)
     table = np.concatenate([np.full((len(X), 1), _slots([key])[0], dtype=np.uint32), cols,
                             np.full((len(X), 1), _NEWLINE, dtype=np.uint32)], axis=1)
     return _join(table)
@@ -216,7 +218,7 @@ def obj_bytes(V, blocks, faces_text: bytes | None = None, appearance=None) -> by
         faces_text = faces_text_of(blocks, appearance)
     normals = b""
     if appearance is not None and appearance.normals is not None and _has_corners(blocks):
-        normals = _float_lines(b"vn", appearance.normals)
+        normals = _float_lines(b"vn", appearance.normals, NORMAL_DECIMALS)
     return vertex_lines(V) + normals + faces_text
 
 
@@ -372,7 +374,7 @@ class ObjTemplate:
         """The chunks with their ``vn`` runs made from ``normals``."""
         chunks = list(self.chunks)
         for i, start, end, first, last in reversed(self.normal_runs):  # from the end: offsets stay valid
-            text = _float_lines(b"vn", normals[first:last])
+            text = _float_lines(b"vn", normals[first:last], NORMAL_DECIMALS)
             if self.newline != b"\n":
                 text = text.replace(b"\n", self.newline)
             chunks[i] = chunks[i][:start] + text + chunks[i][end:]

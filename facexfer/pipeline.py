@@ -12,6 +12,7 @@ from collections.abc import Mapping
 import json
 import os
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,11 @@ FALLOFF = (0.1, 0.5)
 #: Expressions carried to the target this many at a time (one sparse product each): the target's displacements
 #: of all 53 are not held beside its expressions (820 MB each on a 1M-face scan).
 INTERPOLATE_AT_ONCE = 8
+
+
+def _moved(mesh: Mesh, shapes, name: str) -> Mesh:
+    """``mesh`` displaced by ``shapes[name]`` (made when asked for: :func:`facexfer.io.write_meshes`)."""
+    return mesh.with_vertices(mesh.V + shapes[name])
 
 
 @dataclass
@@ -210,8 +216,9 @@ class TransferResult:
 
         V = self.target.V
         if fmt != "glb":
+            # each expression's mesh made as its file is written: a large scan's 53 are gigabytes
             write_meshes([(self.target, out / f"neutral.{fmt}")] +
-                         [(self.target.with_vertices(V + D), out / f"{name}.{fmt}") for name, D in shapes.items()])
+                         [(partial(_moved, self.target, shapes, name), out / f"{name}.{fmt}") for name in shapes])
             notes += self._write_materials(out, fmt) + not_carried(self.target, fmt)
         tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
         own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
@@ -269,7 +276,7 @@ class TransferResult:
         mesh = Mesh(V, F, appearance=look, tolerant=True)
         if fmt != "glb":
             write_meshes([(mesh, out / f"neutral.{fmt}")] +
-                         [(mesh.with_vertices(mesh.V + D), out / f"{name}.{fmt}") for name, D in shapes.items()])
+                         [(partial(_moved, mesh, shapes, name), out / f"{name}.{fmt}") for name in shapes])
             if fmt == "obj":
                 for rel, data in material_files(look, images=images).items():
                     (out / rel).write_bytes(data)

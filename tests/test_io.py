@@ -537,12 +537,12 @@ def test_a_files_normals_turn_with_the_mesh_in_its_outputs(grid, tmp_path, suffi
     assert head.with_vertices(V).appearance is head.appearance  # the neutral's are the file's
     back = read_mesh(write_mesh(moved, tmp_path / f"moved{out_suffix}"))
     assert np.allclose(back.appearance.normals[back.appearance.corner_normal],
-                       (N @ R.T)[F], atol=1e-9)
+                       (N @ R.T)[F], atol=1e-7)  # vn lines to 7 decimals (obj.NORMAL_DECIMALS)
     neutral = write_mesh(head.with_vertices(V), tmp_path / f"neutral{out_suffix}")
     if suffix == ".obj":  # the neutral is the file as it was, its own vn lines included
         assert neutral.read_bytes() == src.read_bytes()
     assert np.allclose(read_mesh(neutral).appearance.normals[read_mesh(neutral).appearance.corner_normal], N[F],
-                       atol=1e-9)
+                       atol=1e-7)
 
 
 def test_normals_turn_by_the_surfaces_own_change_and_keep_their_difference():
@@ -603,3 +603,22 @@ def test_a_ply_of_an_obj_head_carries_its_colours_normals_and_texture_coordinate
     split = read_mesh(seams)
     assert [n.startswith("its texture coordinates are split at seams") for n in not_carried(split, "ply")] == [True]
     assert "s" not in meshio.read(write_mesh(split, tmp_path / "seams.ply")).point_data
+
+
+def test_write_meshes_makes_a_mesh_when_its_file_is_written(grid, tmp_path):
+    from facexfer.io import write_meshes
+
+    made = []
+
+    def later(k):
+        def make():
+            made.append(k)
+            return grid.with_vertices(grid.V + k)
+        return make
+    paths = write_meshes([(grid, tmp_path / "a.obj"), (later(1.0), tmp_path / "b.obj"), (later(2.0), tmp_path / "c.off")])
+    assert made == [1.0, 2.0] and np.array_equal(read_mesh(paths[2]).V, grid.V + 2.0)
+    with pytest.raises(TypeError, match=r"the function for .*d\.obj returned a str, not a facexfer\.Mesh"):
+        write_meshes([(lambda: "no mesh", tmp_path / "d.obj")])
+    with pytest.raises(TypeError, match=r"write_mesh expects a facexfer\.Mesh; got int"):
+        write_meshes([(grid, tmp_path / "e.obj"), (3, tmp_path / "f.obj")])
+    assert not (tmp_path / "e.obj").exists()  # refused before any file is written

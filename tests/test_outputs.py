@@ -304,7 +304,7 @@ def test_a_textured_glb_head_comes_back_textured_in_its_own_vertex_order(ict_gen
     back = facexfer.read_mesh(out / "jawOpen.obj").appearance
     assert np.allclose(back.uv[back.corner_uv], a.uv[a.corner_uv], atol=1e-9)
     turned = head.with_vertices(r.expressions["jawOpen"]).appearance  # the normals turned with the jaw
-    assert np.allclose(back.normals[back.corner_normal], turned.normals[turned.corner_normal], atol=1e-9)
+    assert np.allclose(back.normals[back.corner_normal], turned.normals[turned.corner_normal], atol=1e-7)
     assert np.abs(turned.normals - a.normals).max() > 0.1
     assert [m.name for m in back.materials] == [m.name for m in a.materials] and back.texture is not None
     assert back.texture.read_bytes() == a.materials[0].image and np.array_equal(back.face_material, a.face_material)
