@@ -1123,7 +1123,7 @@ def uneven_stretch(generic: GenericModel, fitted, target: Mesh | None = None, w_
     s = fit_similarity(V0[near], X[near]).s
 
     def areas(V):
-        return np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+        return np.linalg.norm(face_normals(V, F, normalize=False), axis=1)
     cell = np.floor(V0[F].mean(axis=1) / (STRETCH_CELL * generic.w_eye)).astype(np.int64)
     cell -= cell.min(axis=0)
     span = cell.max(axis=0) + 1  # one integer per cube: faster than unique rows

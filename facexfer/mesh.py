@@ -82,7 +82,7 @@ def _degenerate(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Masks (m,) of the faces that repeat a vertex, and of those with zero area (to :data:`_ZERO_AREA_RTOL`
     of the bounding box's squared diagonal)."""
     repeated = (F[:, 0] == F[:, 1]) | (F[:, 1] == F[:, 2]) | (F[:, 0] == F[:, 2])
-    double_area = np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    double_area = np.linalg.norm(face_normals(V, F, normalize=False), axis=1)
     return repeated, double_area <= _ZERO_AREA_RTOL * float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
 
 
