@@ -358,27 +358,34 @@ class ObjTemplate:
         if (V is self.V or np.array_equal(V, self.V)) and normals is None:
             return self.original
         d = format_decimals(V)
-        chunks = self.chunks if normals is None else self._with_normals(normals)
+        chunks = [[c] for c in self.chunks] if normals is None else self._with_normals(normals)
         out = []
-        for chunk, (a, b) in zip(chunks, self.runs):
-            out.append(chunk)
+        for pieces, (a, b) in zip(chunks, self.runs):
+            out.extend(pieces)
             if self.tails is None:
                 out.append(vertex_lines(V[a:b], d, self.newline))
             else:
                 lines = vertex_lines(V[a:b], d, b"\n").split(b"\n")
                 out.append(b"".join(line + tail for line, tail in zip(lines, self.tails[a:b])))
-        out.append(chunks[-1])
+        out.extend(chunks[-1])
         return b"".join(out)
 
     def _with_normals(self, normals) -> list:
-        """The chunks with their ``vn`` runs made from ``normals``."""
-        chunks = list(self.chunks)
-        for i, start, end, first, last in reversed(self.normal_runs):  # from the end: offsets stay valid
-            text = _float_lines(b"vn", normals[first:last], NORMAL_DECIMALS)
-            if self.newline != b"\n":
-                text = text.replace(b"\n", self.newline)
-            chunks[i] = chunks[i][:start] + text + chunks[i][end:]
-        return chunks
+        """Each chunk as its pieces, its ``vn`` runs made from ``normals`` (joined once, with the rest)."""
+        runs = {}
+        for i, start, end, first, last in self.normal_runs:
+            runs.setdefault(i, []).append((start, end, first, last))
+        out = []
+        for i, chunk in enumerate(self.chunks):
+            pieces, at = [], 0
+            for start, end, first, last in runs.get(i, ()):
+                text = _float_lines(b"vn", normals[first:last], NORMAL_DECIMALS)
+                if self.newline != b"\n":
+                    text = text.replace(b"\n", self.newline)
+                pieces += [chunk[at:start], text]
+                at = end
+            out.append(pieces + [chunk[at:]] if pieces else [chunk])
+        return out
 
 
 # ---------------------------------------------------------------------------------------------- attributes
