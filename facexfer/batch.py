@@ -285,7 +285,8 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
             result.save(folder, format=settings.get("format", "glb"), names=settings.get("names", "ict"),
                         unit=settings.get("unit", "auto"), sparse=settings.get("sparse", False),
                         topology=settings.get("topology", "target"))
-        output_notes = [str(w.message)[len(f"{folder}: "):] for w in said if str(w.message).startswith(f"{folder}: ")]
+        prefix = f"{folder}: "  # the save's notes name the folder first
+        output_notes = [str(w.message)[len(prefix):] for w in said if str(w.message).startswith(prefix)]
         timings = {**result.timings, "writing": time.perf_counter() - t0}
         lm = result.landmarks
         tolerated = list(result.tolerated)

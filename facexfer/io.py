@@ -449,11 +449,13 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
         is written by facexfer (:mod:`facexfer.obj`): a mesh read from an OBJ as that file with new ``v``
         lines (its ``vt``, ``f v/vt/vn``, materials and every other line unchanged; its ``vn`` lines too,
         unless the mesh's normals were turned for new positions, :meth:`Mesh.with_vertices`), else ``v``
-        (``vn``, ``vt``) and ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits of the largest one
-        (the original text where the positions are the file's own). An OFF is written by facexfer too,
-        ``V`` to every bit. PLY and STL are written by meshio: PLY keeps ``V`` bit for bit, STL stores
-        float32; STL holds triangles, OBJ, PLY and OFF ``mesh.polygons`` where it has them (quads stay
-        quads).
+        (``vn``, ``vt``) and ``f`` lines; coordinates to :data:`facexfer.obj.SIGNIFICANT` significant digits
+        of the largest one (the original text where the positions are the file's own). An OFF is written by
+        facexfer too, ``V`` to every bit. PLY and STL are written by meshio: PLY keeps ``V`` bit for bit and
+        a PLY's own vertex properties (of a mesh read from another format: its vertex colours, normals and
+        texture coordinates where each vertex has one, and the name of its texture image); STL stores
+        float32. STL holds triangles, OBJ, PLY and OFF ``mesh.polygons`` where it has them (quads stay
+        quads). :func:`not_carried` says what a format leaves out.
     faces_text : bytes, optional
         The face lines of this mesh's faces in the file's format (OBJ: :func:`facexfer.obj.face_lines`;
         OFF: :func:`_off_faces`), when many meshes of one topology are written: made once.

@@ -553,7 +553,8 @@ def test_normals_turn_by_the_surfaces_own_change_and_keep_their_difference():
     after = np.array([[0, 0, 1.0], [0, 0, 1], [0, 0.6, 0.8], [1, 0, 0]])  # vertex 2 a little, vertex 3 to x
     # row 0 on vertex 3's corner alone (a file's normal of length 2); row 1 on every other corner (two of
     # them vertex 2's); row 2 on none
-    a = Appearance(normals=np.array([[0, 0, 2.0], [0, 0, 1], [0, 1, 0]]), corner_normal=np.array([[1, 1, 1], [1, 1, 0]]))
+    a = Appearance(normals=np.array([[0, 0, 2.0], [0, 0, 1], [0, 1, 0]]),
+                   corner_normal=np.array([[1, 1, 1], [1, 1, 0]]))
     t = a.turned(F, before, after)
     assert np.allclose(t.normals[0], [1, 0, 0])  # (0, 0, 1) + (1, 0, -1)
     mean = 2 * np.array([0, 0.6, -0.2]) / 5  # vertex 2's change over row 1's five corners
@@ -565,7 +566,8 @@ def test_normals_turn_by_the_surfaces_own_change_and_keep_their_difference():
     b = Appearance(normals=np.array([tilt, [0, 0, 1.0]]), corner_normal=np.array([[1, 1, 1], [1, 1, 0]]))
     want = tilt + [1, 0, -1]
     assert np.allclose(b.turned(F, before, after).normals[0], want / np.linalg.norm(want))
-    assert Appearance(uv=np.zeros((1, 2)), corner_uv=np.zeros((2, 3), np.int64)).turned(F, before, after).normals is None
+    plain = Appearance(uv=np.zeros((1, 2)), corner_uv=np.zeros((2, 3), np.int64))
+    assert plain.turned(F, before, after) is plain  # no normals: nothing to turn
 
 
 def test_a_ply_of_an_obj_head_carries_its_colours_normals_and_texture_coordinates(grid, tmp_path):
@@ -615,7 +617,8 @@ def test_write_meshes_makes_a_mesh_when_its_file_is_written(grid, tmp_path):
             made.append(k)
             return grid.with_vertices(grid.V + k)
         return make
-    paths = write_meshes([(grid, tmp_path / "a.obj"), (later(1.0), tmp_path / "b.obj"), (later(2.0), tmp_path / "c.off")])
+    paths = write_meshes([(grid, tmp_path / "a.obj"), (later(1.0), tmp_path / "b.obj"),
+                          (later(2.0), tmp_path / "c.off")])
     assert made == [1.0, 2.0] and np.array_equal(read_mesh(paths[2]).V, grid.V + 2.0)
     with pytest.raises(TypeError, match=r"the function for .*d\.obj returned a str, not a facexfer\.Mesh"):
         write_meshes([(lambda: "no mesh", tmp_path / "d.obj")])
