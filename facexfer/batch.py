@@ -535,13 +535,18 @@ def _check_out(out: Path) -> None:
 
 
 def _clean_in_flight(out: Path, names) -> None:
-    """Remove what a head in flight left when its worker was stopped: its temporary folders and claim."""
+    """Remove what a head in flight left when its worker was stopped: its temporary folders, its record half
+    written (a worker stopped inside :func:`_write_record`) and its claim."""
+    import glob
     import shutil
 
     for name in names:
+        pattern = glob.escape(f".{name}.")  # a head's name may hold [ or *
         for parent in (out, out / "rejected"):
-            for tmp in parent.glob(f".{name}.*.tmp"):
+            for tmp in parent.glob(pattern + "*.tmp"):
                 shutil.rmtree(tmp, ignore_errors=True)
+        for tmp in (out / STATE / "heads").glob(pattern + "json.*.tmp.json"):
+            tmp.unlink(missing_ok=True)
         (out / STATE / "running" / f"{name}.json").unlink(missing_ok=True)
 
 

@@ -353,3 +353,21 @@ def test_what_a_heads_outputs_leave_out_is_in_the_report(ict_generic, generic_fi
     assert read_report(out)[0]["output_notes"] == rec["output_notes"]
     csv_text = (out / "report.csv").read_text()
     assert "output_notes" in csv_text.splitlines()[0] and "STL holds positions and faces only" in csv_text
+
+
+def test_a_head_stopped_mid_write_leaves_nothing_behind(tmp_path):
+    # a worker stopped (terminated) inside a write leaves its temporary files: the batch removes them, and
+    # only them, also for a head whose name is a glob pattern
+    out = tmp_path / "out"
+    state = out / batch.STATE
+    (state / "heads").mkdir(parents=True)
+    (state / "running").mkdir()
+    for name in ("h[1]", "other"):
+        (out / f".{name}.abc123.tmp").mkdir()  # its output folder, in flight
+        (state / "heads" / f".{name}.json.x1y2.tmp.json").write_text("{")  # its record, half written
+        (state / "running" / f"{name}.json").write_text("{}")  # its claim
+    (state / "heads" / "h1.json").write_text("{}")  # another head's finished record
+    batch._clean_in_flight(out, ["h[1]"])
+    assert sorted(p.name for p in out.iterdir()) == [".facexfer-batch", ".other.abc123.tmp"]
+    assert sorted(p.name for p in (state / "heads").iterdir()) == [".other.json.x1y2.tmp.json", "h1.json"]
+    assert [p.name for p in (state / "running").iterdir()] == ["other.json"]
