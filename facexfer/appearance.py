@@ -120,24 +120,31 @@ class Appearance:
         length = np.linalg.norm(N, axis=1, keepdims=True)
         # a normal turned right round (or a file's zero normal): nothing to turn it by, so it is kept
         N = np.where((length > 1e-9) & used[:, None], N / np.maximum(length, 1e-300), self.normals)
-        return replace(self, normals=N)
+        turned = replace(self, normals=N)
+        object.__setattr__(turned, "_cache", self._cache)  # what hangs on the corners, not on the normals
+        return turned
+
+    def by_corners(self, key: str, F, n: int, make):
+        """``make()``, made once for a mesh's triangles ``F`` (n vertices) and kept with this appearance and
+        the copies :meth:`turned` makes of it: what depends on the corners alone (texture coordinates and
+        colours by vertex, how normals average), the same for every expression of the mesh."""
+        got = self._cache.get(key)
+        if got is None or got[0] is not F or got[1] != n:
+            got = self._cache[key] = (F, n, make())
+        return got[2]
 
     def _corner_mean(self, F, n: int):
-        """(k, n) sparse: each normal row's mean over the vertices of the corners that use it (made once
-        for a mesh's ``F``: every expression of it turns by the same), and whether any corner uses it."""
+        """(k, n) sparse: each normal row's mean over the vertices of the corners that use it, and whether
+        any corner uses it (:meth:`by_corners`: every expression turns by the same)."""
         import scipy.sparse as sp
 
-        F = np.asarray(F)
-        got = self._cache.get("corner_mean")
-        if got is not None and got[0] is F and got[1].shape[1] == n:
-            return got[1:]
-        corners = self.corner_normal.ravel()
-        keep = corners >= 0
-        rows, vertices, k = corners[keep], F.ravel()[keep], len(self.normals)
-        count = np.bincount(rows, minlength=k)
-        mean = sp.csr_matrix((1.0 / count[rows], (rows, vertices)), shape=(k, n))
-        self._cache["corner_mean"] = (F, mean, count > 0)
-        return mean, count > 0
+        def make():
+            corners = self.corner_normal.ravel()
+            keep = corners >= 0
+            rows, vertices, k = corners[keep], np.asarray(F).ravel()[keep], len(self.normals)
+            count = np.bincount(rows, minlength=k)
+            return sp.csr_matrix((1.0 / count[rows], (rows, vertices)), shape=(k, n)), count > 0
+        return self.by_corners("corner_mean", F, n, make)
 
     @property
     def texture(self) -> Path | None:

@@ -588,10 +588,7 @@ def _appearance_point_data(mesh: Mesh) -> dict:
     (uchar), ``nx ny nz`` (each vertex's corners' normals averaged) and ``s t`` where each vertex has one
     texture coordinate (:func:`not_carried` says what it cannot hold)."""
     a, F, n = mesh.appearance, mesh.F, mesh.n_vertices
-    out = {}
-    if a.colors is not None:
-        rgb = np.clip(np.round(a.colors * 255.0), 0, 255).astype(np.uint8)
-        out.update({k: rgb[:, i] for i, k in enumerate(("red", "green", "blue"))})
+    out = dict(_ply_still_properties(mesh))
     if a.normals is not None:
         corners = a.corner_normal.ravel()
         keep = corners >= 0
@@ -600,10 +597,24 @@ def _appearance_point_data(mesh: Mesh) -> dict:
         length = np.linalg.norm(summed, axis=1, keepdims=True)
         N = np.where(length > 0, summed / np.maximum(length, 1e-300), 0.0).astype(np.float32)
         out.update({k: N[:, i] for i, k in enumerate(_PLY_NORMAL)})
-    uv, ok = _per_vertex(a.uv, a.corner_uv, F, n) if a.uv is not None else (None, False)
-    if ok:
-        out.update({"s": uv[:, 0].astype(np.float32), "t": uv[:, 1].astype(np.float32)})
     return out
+
+
+def _ply_still_properties(mesh: Mesh) -> dict:
+    """The vertex properties of :func:`_appearance_point_data` that no expression changes: ``red green blue``
+    and, where each vertex has one texture coordinate, ``s t`` (made once for a mesh's expressions)."""
+    a, F, n = mesh.appearance, mesh.F, mesh.n_vertices
+
+    def make():
+        out = {}
+        if a.colors is not None:
+            rgb = np.clip(np.round(a.colors * 255.0), 0, 255).astype(np.uint8)
+            out.update({k: rgb[:, i] for i, k in enumerate(("red", "green", "blue"))})
+        uv, ok = _per_vertex(a.uv, a.corner_uv, F, n) if a.uv is not None else (None, False)
+        if ok:
+            out.update({"s": uv[:, 0].astype(np.float32), "t": uv[:, 1].astype(np.float32)})
+        return out
+    return a.by_corners("ply_vertex_properties", F, n, make)
 
 
 def not_carried(mesh: Mesh, fmt: str) -> list:
@@ -624,7 +635,7 @@ def not_carried(mesh: Mesh, fmt: str) -> list:
     notes = []
     own = mesh.template.point_data if isinstance(mesh.template, PlyTemplate) else None
     carried = (any(u in own and v in own for u, v in _PLY_UV) if own is not None else
-               _per_vertex(a.uv, a.corner_uv, mesh.F, mesh.n_vertices)[1] if a.uv is not None else True)
+               "s" in _ply_still_properties(mesh) if a.uv is not None else True)
     if a.uv is not None and not carried:
         notes.append("its texture coordinates are split at seams (a vertex with two or more), which a PLY's "
                      "vertex properties cannot hold: the PLY outputs leave them out, expressions.glb carries them")

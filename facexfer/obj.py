@@ -193,8 +193,8 @@ def _float_lines(key: bytes, X, decimals: int | None = None) -> bytes:
 
 
 def appearance_text(appearance) -> tuple[bytes, tuple] | None:
-    """The ``vt`` lines of a triangle mesh's appearance and its corners' rows into them and its normals,
-    ``(lines, (corner_uv, corner_normal))``; None where it has neither texture coordinates nor normals.
+    """The ``vt`` lines of a triangle mesh's appearance, and its corners' rows into its texture coordinates
+    and normals, ``(lines, (corner_uv, corner_normal))``; None where it has neither.
     The ``vn`` lines are not among them: they change with every expression (:func:`obj_bytes`)."""
     if appearance is None or (appearance.corner_uv is None and appearance.corner_normal is None):
         return None
@@ -293,8 +293,8 @@ class ObjTemplate:
     the file. ``tails``: what followed x y z on each vertex line, line ending included, or None when every
     line ended in ``newline`` alone. ``original``: the file's bytes, written as they are for the neutral.
     ``normal_runs``: the runs of ``vn`` lines, ``(chunk, start, end, first, last)`` each (their bytes
-    ``chunks[chunk][start:end]``, normal rows ``first`` to ``last``), in file order; ``n_normals`` their
-    count; ``normals`` the normals read from them (:func:`read_appearance`), where they were.
+    ``chunks[chunk][start:end]``, normal rows ``first`` to ``last``), in file order; ``normals`` the
+    normals read from them (:func:`read_appearance`), where they were.
     """
 
     chunks: tuple
@@ -304,7 +304,6 @@ class ObjTemplate:
     original: bytes = field(repr=False)
     V: np.ndarray = field(repr=False)
     normal_runs: tuple = ()
-    n_normals: int = 0
     normals: np.ndarray | None = field(default=None, repr=False)
 
     @classmethod
@@ -342,12 +341,16 @@ class ObjTemplate:
                     normal_runs.append([i, m.start(), m.end(), n_normals, n_normals + 1])
                 n_normals += 1
         return cls(chunks=tuple(chunks), runs=tuple(runs), tails=None if plain else tuple(tails),
-                   newline=newline, original=data, V=V, normal_runs=tuple(map(tuple, normal_runs)),
-                   n_normals=n_normals)
+                   newline=newline, original=data, V=V, normal_runs=tuple(map(tuple, normal_runs)))
 
     @property
     def n_vertices(self) -> int:
         return len(self.V)
+
+    @property
+    def n_normals(self) -> int:
+        """How many ``vn`` lines the file has."""
+        return self.normal_runs[-1][4] if self.normal_runs else 0
 
     def render(self, V, normals=None) -> bytes:
         """The file with the vertex positions ``V`` (n, 3), and its ``vn`` lines made from ``normals``
