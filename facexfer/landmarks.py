@@ -34,11 +34,11 @@ import numpy as np
 from ._checks import is_count, is_positive
 from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, release_landmarks
 from .errors import FacexferError
-from .generic import GenericModel
+from .generic import EYE_CORNERS, GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
 from .mesh import Mesh, _LastMeshMemo
 
-__all__ = ["Landmarks", "prealign", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
+__all__ = ["Landmarks", "prealign", "mirror_residual", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
 _COS_60 = 0.5
 #: Fewer target vertices than this cannot hold 20 landmark patches.
@@ -267,6 +267,13 @@ PREALIGN_SCALES = (0.6, 1.0)
 #: of the ears has 0.4-0.5 of a head's extent. Tried always, they cost landmarks on two of the benchmark's
 #: face crops (docs/method.md).
 PREALIGN_SMALL_SCALES = (1 / 0.6, 1 / 0.4)
+#: Tried as well only when those leave a residual above :data:`MAX_RESIDUAL`, and kept if the face it finds is more
+#: nearly mirror-symmetric (:func:`mirror_residual`): a head much bigger than its features (a strong identity:
+#: stronger-2's head is 1.4 times the generic's for the same eye width) lies between the two first guesses, and
+#: the trimmed ICP from 0.6 settles on a shrunken generic 2.9 w_eye to one side, at a residual (0.249) no better
+#: than the right pose's (0.245): the residual cannot choose, the symmetry can (docs/method.md). Tried always,
+#: they move the pose of half the benchmark's individuals.
+PREALIGN_MIDDLE_SCALES = (0.8,)
 
 #: Pre-alignment stages: (hypotheses kept after it, sample points, k-d tree vertices (None: all), ICP iterations,
 #: trimmed fraction, distance bound in w_eye). Keeping one hypothesis after the second stage instead of two gave
@@ -288,7 +295,9 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     (:data:`PREALIGN_SCALES`) and placement (2) are refined by symmetric trimmed ICP in rounds of
     successive halving (:data:`_PREALIGN_STAGES`: all of them together, briefly, on small samples and
     small k-d trees, the best ones longer on larger ones); the lowest residual wins, and a last ICP of
-    the generic's face alone fixes the pose. If that leaves a residual above :data:`MAX_RESIDUAL`, the
+    the generic's face alone fixes the pose. If that leaves a residual above :data:`MAX_RESIDUAL`, a scale
+    between the first two (:data:`PREALIGN_MIDDLE_SCALES`) is tried, and kept if the face it finds is more nearly
+    mirror-symmetric (:func:`mirror_residual`); then the
     scales of a small face mask (:data:`PREALIGN_SMALL_SCALES`) are tried too, and kept if their residual
     is within it; if still above, the search runs again around each of the 23 quarter turns of the axes
     (a head exported Z-up, lying down, facing away: about 3 s more), kept on the same condition. The
@@ -297,6 +306,10 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     tgt = _target or _Surface(target)
     gen = _generic or _Surface(generic.neutral)
     T, err = _prealign(generic, target, tgt, gen, PREALIGN_SCALES)
+    if err > MAX_RESIDUAL:
+        T_middle, err_middle = _prealign(generic, target, tgt, gen, PREALIGN_MIDDLE_SCALES)
+        if mirror_residual(generic, T_middle, tgt) < mirror_residual(generic, T, tgt):
+            T, err = T_middle, err_middle
     if err > MAX_RESIDUAL:
         T_small, err_small = _prealign(generic, target, tgt, gen, PREALIGN_SMALL_SCALES)
         # taken only if it makes the target look like a face: on a strong identity (strong-1, 0.21) a shrunken
@@ -311,6 +324,49 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
         if err_turn <= MAX_RESIDUAL:
             T, err = T_turn, err_turn
     return T, err
+
+
+#: The mirror residual: target points within this many eye widths of the face's midpoint, at most this many of
+#: them, the closest share kept.
+MIRROR_RADIUS, MIRROR_POINTS, MIRROR_TRIM = 2.5, 2000, 0.8
+
+
+def mirror_residual(generic: GenericModel, alignment: Similarity, target) -> float:
+    """How far the target's face is from its own mirror image across the generic's midplane placed by
+    ``alignment`` (trimmed RMS distance in w_eye; a point with no target within one eye width counts as one).
+
+    The midplane halves the eye corners (:data:`facexfer.generic.EYE_CORNERS`): it passes through their centre,
+    across the line from the right eye's corners to the left's. A face is nearly symmetric, so a pose that puts
+    the midplane through the face reads low whatever the face's shape, and one that puts it to one side reads
+    high (stronger-2: 0.005 at its true pose, 0.038 at a pose 0.5 w_eye off, 0.18 at one 2.9 w_eye off).
+
+    Parameters
+    ----------
+    generic : GenericModel
+    alignment : Similarity
+        Generic -> target.
+    target : Mesh or _Surface
+
+    Returns
+    -------
+    float
+    """
+    tgt = target if isinstance(target, _Surface) else _surface(target)
+    P = generic.landmark_positions()
+    at = {n: P[k] for k, n in enumerate(generic.landmark_names)}
+    (r_out, r_in), (l_in, l_out) = ((at[a], at[b]) for a, b in EYE_CORNERS)
+    centre = alignment.apply(np.mean([r_out, r_in, l_in, l_out], axis=0))
+    across = alignment.R @ (l_in + l_out - r_in - r_out)
+    across /= np.linalg.norm(across)
+    w = alignment.s * generic.w_eye
+    near = np.flatnonzero(np.linalg.norm(tgt.V - centre, axis=1) < MIRROR_RADIUS * w)
+    if len(near) == 0:
+        return np.inf
+    Q = tgt.V[near[_subsample(len(near), MIRROR_POINTS, 4)]]
+    mirrored = Q - 2.0 * ((Q - centre) @ across)[:, None] * across
+    d = np.minimum(tgt.closest(mirrored, w)[0], w)
+    d = np.sort(d)[:max(1, int(MIRROR_TRIM * len(d)))]
+    return float(np.sqrt(np.mean(d ** 2)) / w)
 
 
 def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface, scales,

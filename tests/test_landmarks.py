@@ -258,6 +258,43 @@ def test_a_target_turned_beyond_45_degrees_is_found(source, axis, degrees):
     assert np.median(e) < 0.08 and not L.low_confidence, (np.median(e), L.reason)
 
 
+def test_mirror_residual_reads_where_the_midplane_cuts_the_face(ict_generic):
+    from facexfer.landmarks import mirror_residual
+
+    g = ict_generic
+    w = g.w_eye
+    at_rest = mirror_residual(g, Similarity(1.0, np.eye(3), np.zeros(3)), g.neutral)
+    # the generic's left and right halves nearly mirror each other across its midplane; moved sideways by
+    # half an eye width, the plane cuts the face off its middle
+    aside = mirror_residual(g, Similarity(1.0, np.eye(3), np.array([0.5 * w, 0.0, 0.0])), g.neutral)
+    assert at_rest < 0.01 and aside > 0.05, (at_rest, aside)
+    # in eye widths, so the same in any pose and unit: the head and the alignment moved together
+    sim = Similarity(25.4, rotation_matrix([0.3, 1.0, 0.2], np.radians(70.0)), np.array([3.0, -900.0, 12.0]))
+    posed = Mesh(sim.apply(g.neutral.V), g.neutral.F)
+    moved = Similarity(sim.s, sim.R, sim.apply(np.array([0.5 * w, 0.0, 0.0])))  # sim after the sideways move
+    assert mirror_residual(g, sim, posed) == pytest.approx(at_rest, rel=0.1, abs=1e-4)
+    assert mirror_residual(g, moved, posed) == pytest.approx(aside, rel=0.1)
+
+
+def test_a_head_much_bigger_than_its_features_is_not_fitted_shrunken_to_one_side(source):
+    from facexfer.landmarks import MAX_RESIDUAL, PREALIGN_SCALES, _prealign, _Surface
+
+    # a strong identity (sigma 2.5): its head is 1.4 times the generic's for the same eye width, between the
+    # first search's two scale guesses, and the one from 0.6 ends a shrunken generic an eye width to one side
+    ind = synth.make_individual(synth.Spec("big", seed=322, sigma=2.5, remesh="retriangulate", vertices=8000),
+                                source)
+    g = source.generic
+
+    def off(T):
+        return np.median(np.linalg.norm(T.apply(g.landmark_positions()) - ind.landmarks, axis=1)) / ind.w_eye
+
+    T_first, residual = _prealign(g, ind.target, _Surface(ind.target), _Surface(g.neutral), PREALIGN_SCALES)
+    assert residual > MAX_RESIDUAL and off(T_first) > 0.9
+    # the middle scale is searched too, and its pose kept because it puts the midplane through the face
+    T, residual = prealign(g, ind.target)
+    assert off(T) < 0.6 and residual > MAX_RESIDUAL  # still not the generic's face: flagged downstream
+
+
 def test_a_stray_part_far_off_does_not_move_the_alignment(ict_generic):
     g = ict_generic
     V, F = g.neutral.V, g.neutral.F
