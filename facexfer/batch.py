@@ -496,7 +496,9 @@ def _dask(tasks, scheduler: str, workers: int, on_record) -> None:
     cluster = None
     with dask.config.set({"distributed.scheduler.allowed-failures": 1}):  # a head whose worker dies: once more
         if scheduler == "local":
-            with _one_thread():
+            # the workers' statistical profiler (it samples each task's stack every 10 ms, for a dashboard that
+            # is off here) costs a head about 6% in a worker: 12 heads, 4 alternated runs (docs/cli.md)
+            with _one_thread(), dask.config.set({"distributed.worker.profile.enabled": False}):
                 cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                        dashboard_address=None)
             client = Client(cluster)
