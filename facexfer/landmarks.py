@@ -270,9 +270,9 @@ PREALIGN_SMALL_SCALES = (1 / 0.6, 1 / 0.4)
 #: Tried as well only when those leave a residual above :data:`MAX_RESIDUAL`, and kept if the face it finds is more
 #: nearly mirror-symmetric (:func:`mirror_residual`): a head much bigger than its features (a strong identity:
 #: stronger-2's head is 1.4 times the generic's for the same eye width) lies between the two first guesses, and
-#: the trimmed ICP from 0.6 settles on a shrunken generic 2.9 w_eye to one side, at a residual (0.249) no better
-#: than the right pose's (0.245): the residual cannot choose, the symmetry can (docs/method.md). Tried always,
-#: they move the pose of half the benchmark's individuals.
+#: the trimmed ICP from 0.6 settles on a shrunken generic 2.9 w_eye to one side, at a residual (0.249) hardly above
+#: that of the pose from 0.8 (0.245, 0.49 w_eye off): the residual cannot choose, the symmetry can (docs/method.md).
+#: Tried always, they move the pose of half the benchmark's individuals.
 PREALIGN_MIDDLE_SCALES = (0.8,)
 
 #: Pre-alignment stages: (hypotheses kept after it, sample points, k-d tree vertices (None: all), ICP iterations,
@@ -338,7 +338,7 @@ def mirror_residual(generic: GenericModel, alignment: Similarity, target) -> flo
     The midplane halves the eye corners (:data:`facexfer.generic.EYE_CORNERS`): it passes through their centre,
     across the line from the right eye's corners to the left's. A face is nearly symmetric, so a pose that puts
     the midplane through the face reads low whatever the face's shape, and one that puts it to one side reads
-    high (stronger-2: 0.005 at its true pose, 0.038 at a pose 0.5 w_eye off, 0.18 at one 2.9 w_eye off).
+    high (stronger-2: 0.006 at its true pose, 0.043 at a pose 0.5 w_eye off, 0.137 at one 2.9 w_eye off).
 
     Parameters
     ----------
