@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -75,9 +76,9 @@ def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, spar
     (``moved``: the lengths to compare, default ``D``'s) or whose normal turns by more than
     :data:`SPARSE_NORMAL`, the two sharing one index list."""
     if sparse is None:
-        t = {"POSITION": buf.accessor(D.astype(np.float32), "VEC3", _ARRAY_BUFFER, True)}
+        t = {"POSITION": buf.accessor(D.astype(np.float32, copy=False), "VEC3", _ARRAY_BUFFER, True)}
         if N is not None:
-            t["NORMAL"] = buf.accessor(N.astype(np.float32), "VEC3", _ARRAY_BUFFER)
+            t["NORMAL"] = buf.accessor(N.astype(np.float32, copy=False), "VEC3", _ARRAY_BUFFER)
         return t
     keep = np.linalg.norm(D, axis=1) if moved is None else moved
     keep = keep > sparse
@@ -89,6 +90,33 @@ def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, spar
     if N is not None:
         t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
     return t
+
+
+def _threads() -> int:
+    """Threads that make morph targets: the cores (at most 4), or one where ``OMP_NUM_THREADS=1`` says the
+    process shares them (a batch's workers)."""
+    if os.environ.get("OMP_NUM_THREADS") == "1":
+        return 1
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def _in_order(fn, items: list, threads: int):
+    """``fn`` of each item, yielded in order; with ``threads`` > 1, made that many at a time ahead of the
+    caller (numpy's gathers and the sparse product let go of the GIL), never more than that held."""
+    if threads <= 1 or len(items) <= 1:
+        yield from map(fn, items)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as pool:
+        ahead = deque(pool.submit(fn, x) for x in items[:threads])
+        for x in items[threads:]:
+            got = ahead.popleft().result()
+            ahead.append(pool.submit(fn, x))
+            yield got
+        while ahead:
+            yield ahead.popleft().result()
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
@@ -289,13 +317,21 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
         if colors.max(initial=0) > 1.0:  # 0-255 values
             colors = colors / 255.0
         attributes["COLOR_0"] = buf.accessor(np.clip(colors[src], 0, 1).astype(np.float32), "VEC3", _ARRAY_BUFFER)
-    morphs = []
-    for key, D in targets.items():
-        D = np.asarray(D, dtype=np.float64)
-        dn = (vertex_normals(V + D) - base_n)[src]
-        # sparse compares the motion in the mesh's units, before the scale to metres
-        moved = np.linalg.norm(D[src], axis=1) if sparse is not None else None
-        morphs.append(_target_accessors(buf, D[src] * scale, dn, len(src), sparse, moved))
+    identity = corners is None  # one glTF vertex per mesh vertex: no gathers
+
+    def morph(key):
+        """A target's displacement and normal change in the glTF's vertices (float32 for a dense one) and, for
+        a sparse one, the motion in the mesh's units (compared before the scale to metres)."""
+        D = np.asarray(targets[key], dtype=np.float64)
+        dn = vertex_normals(V + D) - base_n
+        if not identity:
+            D, dn = D[src], dn[src]
+        if sparse is None:
+            return (D * scale).astype(np.float32), dn.astype(np.float32), None
+        return D * scale, dn, np.linalg.norm(D, axis=1)
+
+    morphs = [_target_accessors(buf, D, dn, len(src), sparse, moved)
+              for D, dn, moved in _in_order(morph, list(targets), _threads())]
     doc_materials, images, textures = [], [], []
     groups = [(None, np.arange(len(tris)))]
     if appearance is not None and appearance.materials and appearance.face_material is not None:

@@ -167,6 +167,46 @@ def test_sparse_targets_are_smaller_and_within_their_tolerance(saved, textured_r
         assert err <= tol * (1 + 1e-4), name
 
 
+@pytest.mark.parametrize("sparse", [False, True])
+def test_the_glb_is_the_same_made_on_one_thread_or_several(textured_result, tmp_path, monkeypatch, sparse):
+    import facexfer.gltf as gltf
+
+    got = {}
+    for threads in (1, 3):
+        monkeypatch.setattr(gltf, "_threads", lambda: threads)
+        for topology in ("target", "generic"):  # a glTF vertex per corner (its seams and normals), and per vertex
+            out = textured_result.save(tmp_path / f"{threads}-{topology}", format="glb", sparse=sparse,
+                                       topology=topology)
+            got[threads, topology] = (out / "expressions.glb").read_bytes()
+    assert got[1, "target"] == got[3, "target"] and got[1, "generic"] == got[3, "generic"]
+
+
+def test_morph_targets_are_made_ahead_in_order_and_an_error_is_raised():
+    import threading
+    import time
+
+    from facexfer.gltf import _in_order
+
+    lock, started = threading.Lock(), [0]
+
+    def slow(x):
+        with lock:
+            started[0] += 1
+        time.sleep(0.01 * (x % 3))  # later items may finish first
+        if x == 7:
+            raise ValueError("item 7")
+        return x * x
+
+    gen = _in_order(slow, list(range(10)), 3)
+    assert next(gen) == 0
+    time.sleep(0.2)
+    assert started[0] == 4  # the first one taken and three ahead, not all ten held at once
+    assert [next(gen) for _ in range(6)] == [x * x for x in range(1, 7)]
+    with pytest.raises(ValueError, match="item 7"):
+        next(gen)
+    assert list(_in_order(slow, list(range(5)), 1)) == [0, 1, 4, 9, 16]
+
+
 def test_arkit_and_livelink_names_against_apples_list(saved, textured_result, tmp_path):
     manifest = json.loads((saved / "names.json").read_text())
     written = list(read_glb(saved / "expressions.glb")["targets"])
