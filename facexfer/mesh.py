@@ -639,7 +639,8 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
         return welded, index, tolerated  # nothing to fit: the stages refuse it with their reason
     F = np.ascontiguousarray(F[keep])
     directed = np.concatenate([F[:, 0] * n + F[:, 1], F[:, 1] * n + F[:, 2], F[:, 2] * n + F[:, 0]])
-    if len(np.unique(directed)) == len(directed):  # no edge run twice the same way: wound one way throughout
+    directed.sort()  # numpy's unique (hashed) takes 4.8 s on a million-face scan's edges, the sort 0.07 s
+    if not (directed[1:] == directed[:-1]).any():  # no edge run twice the same way: wound one way throughout
         oriented, patch = F, None
     else:
         oriented, patch = igl.bfs_orient(F)
