@@ -354,20 +354,22 @@ class TransferResult:
                  corr_covered=self.correspondence.covered,
                  landmarks=self.landmarks.positions, landmarks_first_pass=self.landmarks_first_pass.positions,
                  expression_names=np.array(list(self.expressions), dtype=np.str_),
-                 **({} if self.expressions else {"expressions": np.zeros((0, 0, 3))}),
+                 **({} if self.expressions else {"displacements": np.zeros((0, 0, 3), dtype=np.float32)}),
                  # the complete head of a generic-topology result, for the viewer and the renders
                  **({} if complete is None else {"complete_V": complete[0], "complete_F": complete[1],
                                                  "complete_n_skin": np.array(self.deformed.n_faces),
                                                  "complete_part": g.interior.part,
                                                  "complete_part_names": np.array(g.interior.names, dtype=np.str_),
                                                  "complete_displacements": complete[2]}))
-        if self.expressions:  # (E, n, 3) written an expression at a time, not stacked in memory first
+        if self.expressions:
+            # (E, n, 3) written an expression at a time, not stacked in memory first; float32 displacements, what
+            # the viewer and the renders show, at half the size of float64 positions (26 MB of a 20k head's 42)
             shape = (len(self.expressions), *self.target.V.shape)
-            with zipfile.ZipFile(path, "a") as zf, zf.open("expressions.npy", "w", force_zip64=True) as fh:
-                np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype("<f8").str, "fortran_order": False,
+            with zipfile.ZipFile(path, "a") as zf, zf.open("displacements.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array_header_1_0(fh, {"descr": np.dtype("<f4").str, "fortran_order": False,
                                                           "shape": shape})
                 for X in self.expressions.values():
-                    fh.write(np.ascontiguousarray(X, dtype="<f8").tobytes())
+                    fh.write((X - self.target.V).astype("<f4").tobytes())
 
 
 class _Joined(Mapping):

@@ -87,6 +87,16 @@ def load(folder) -> ResultView:
                             f"again with `facexfer transfer`") from None
 
 
+def _displacements(a: dict) -> np.ndarray:
+    """(E, n, 3) float64 expression displacements: float32 displacements as facexfer writes them, or the
+    float64 positions of a folder written before (``expressions``)."""
+    if "displacements" in a:
+        D = a["displacements"]
+    else:
+        D = a["expressions"] - a["target_V"][None] if len(a["expressions"]) else a["expressions"]
+    return D.astype(np.float64) if len(D) else np.zeros((0,) + a["target_V"].shape)
+
+
 def _view(a: dict, info: dict) -> ResultView:
     off = a["patch_offsets"]
     return ResultView(
@@ -96,7 +106,7 @@ def _view(a: dict, info: dict) -> ResultView:
         deformed_V=a["deformed_V"], steps_V=a["steps_V"], corr_faces=a["corr_faces"], corr_bary=a["corr_bary"],
         landmarks=a["landmarks"], landmarks_first_pass=a["landmarks_first_pass"],
         names=[str(s) for s in a["expression_names"]],
-        displacements=a["expressions"] - a["target_V"][None] if len(a["expressions"]) else np.zeros((0,) + a["target_V"].shape),
+        displacements=_displacements(a),
         w_eye=float(info["w_eye"]), w_eye_generic=float(info["w_eye_generic"]), view=np.asarray(info["view"]),
         up=np.asarray(info["up"]), complete_V=a.get("complete_V"), complete_F=a.get("complete_F"),
         complete_skin_faces=int(a.get("complete_n_skin", 0)), complete_part=a.get("complete_part"),

@@ -30,11 +30,31 @@ def test_load_round_trips_the_result(saved):
     assert rv.names == ["jawOpen", "eyeBlink_L", "mouthSmile_L"]
     assert np.array_equal(rv.target_V, r.target.V) and np.array_equal(rv.deformed_V, r.deformed.V)
     assert len(rv.steps_V) == len(r.fit.steps) and len(rv.patches) == 20
+    # the displacements are stored as float32: within a millionth of the largest
+    tol = 1e-6 * max(np.abs(X - r.target.V).max() for X in r.expressions.values())
     ind, gen = rv.mix([1.0, 0.0, 0.0])
-    assert np.allclose(ind, r.expressions["jawOpen"])
+    assert np.allclose(ind, r.expressions["jawOpen"], rtol=0, atol=tol)
     ind, gen = rv.mix([0.5, 0.0, 0.5])  # mixing is linear in the weights
     assert np.allclose(ind - r.target.V, 0.5 * (r.expressions["jawOpen"] - r.target.V)
-                       + 0.5 * (r.expressions["mouthSmile_L"] - r.target.V))
+                       + 0.5 * (r.expressions["mouthSmile_L"] - r.target.V), rtol=0, atol=tol)
+
+
+def test_result_arrays_hold_float32_displacements_and_older_folders_still_load(saved, tmp_path):
+    import shutil
+
+    r, folder = saved
+    with np.load(folder / "result.npz") as z:
+        stored = {k: z[k] for k in z.files}
+    D = stored.pop("displacements")
+    assert D.dtype == np.float32 and "expressions" not in stored
+    truth = np.stack([r.expressions[n] - r.target.V for n in ["jawOpen", "eyeBlink_L", "mouthSmile_L"]])
+    assert np.abs(D - truth).max() <= 1e-6 * np.abs(truth).max()
+    # a folder written before: float64 positions under "expressions"
+    old = tmp_path / "old"
+    shutil.copytree(folder, old)
+    np.savez(old / "result.npz", **stored, expressions=truth + r.target.V[None])
+    assert np.allclose(viewer.load(old).displacements, truth, rtol=0, atol=1e-12 * np.abs(r.target.V).max())
+    assert np.abs(viewer.load(folder).displacements - truth).max() <= 1e-6 * np.abs(truth).max()
 
 
 def test_chessboard_hand_computed():
@@ -89,11 +109,12 @@ def test_window_controls_headless(saved):
     window = viewer._Window(ps, rv)
     ps.set_user_callback(window.callback)
     ps.frame_tick()  # the callback runs: every slider and the button exist
+    tol = 1e-6 * max(np.abs(X - r.target.V).max() for X in r.expressions.values())  # float32 displacements
     window.set_weights([0.0, 1.0, 0.0])
-    assert np.allclose(window.individual, r.expressions["eyeBlink_L"])
+    assert np.allclose(window.individual, r.expressions["eyeBlink_L"], rtol=0, atol=tol)
     window.set_weights([0.5, 0.0, 1.0])
     assert np.allclose(window.individual - r.target.V, 0.5 * (r.expressions["jawOpen"] - r.target.V)
-                       + (r.expressions["mouthSmile_L"] - r.target.V))
+                       + (r.expressions["mouthSmile_L"] - r.target.V), rtol=0, atol=tol)
     assert not np.allclose(window.generic, rv.generic_V)  # the generic beside it does the same
     window.reset()
     assert np.array_equal(window.individual, r.target.V) and not window.weights.any()
