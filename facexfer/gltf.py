@@ -50,10 +50,16 @@ def _pack_glb(doc: dict, binary: bytes) -> bytes:
     return _container_head(doc, len(binary)) + binary
 
 
-def _container_head(doc: dict, length: int) -> bytes:
-    """A glTF binary container up to its BIN chunk's bytes (of ``length``): the header, the JSON chunk, the
-    BIN chunk's own header."""
-    js = _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
+def _json_chunk(doc: dict) -> bytes:
+    return _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
+
+
+def _container_head(doc: dict, length: int, room: int | None = None) -> bytes:
+    """A glTF binary container up to its BIN chunk's bytes (of ``length``): the header, the JSON chunk (padded
+    with spaces to ``room`` bytes, a multiple of 4 at least its length, if given), the BIN chunk's own header."""
+    js = _json_chunk(doc)
+    if room is not None:
+        js += b" " * (room - len(js))
     return (struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + length) + struct.pack("<II", len(js), 0x4E4F534A)
             + js + struct.pack("<II", length, 0x004E4942))
 
@@ -379,21 +385,54 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
 
 
 def write_glb(path, V, F, targets: dict, name: str = "facexfer", **options):
-    """Write :func:`glb_bytes` (``options`` as there) to ``path`` atomically. The binary chunk goes to a
-    temporary file beside it as it is made, then after the JSON it describes: a large mesh's targets are
-    not held in memory (nor copied into one bytes object)."""
-    import shutil
-    import tempfile
-
+    """Write :func:`glb_bytes` (``options`` as there) to ``path`` atomically. The binary chunk is written in
+    its place as it is made, after room kept for the JSON that describes it (known only at the end, then
+    padded with spaces to fill the room): a large mesh's targets are neither held in memory nor written
+    twice. A JSON longer than the room moves the chunk up once, in the file."""
     from ._files import atomic_path
 
-    with atomic_path(path) as tmp, tempfile.TemporaryFile(dir=tmp.parent) as sink:
-        doc, _ = _glb_document(V, F, targets, name, sink=sink, **options)
-        with open(tmp, "wb") as f:
-            f.write(_container_head(doc, sink.tell()))
-            sink.seek(0)
-            shutil.copyfileobj(sink, f, 1 << 24)
+    room = _json_room(targets, options)
+    with atomic_path(path) as tmp, open(tmp, "w+b") as f:
+        start = _HEAD + room
+        f.seek(start)
+        doc, _ = _glb_document(V, F, targets, name, sink=f, **options)
+        length = f.tell() - start
+        needed = len(_json_chunk(doc))
+        if needed > room:
+            _move_up(f, start, length, needed - room)
+            room = needed
+        f.seek(0)
+        f.write(_container_head(doc, length, room))
     return path
+
+
+#: Bytes of a glb before its JSON (the header and the JSON chunk's own) and after it (the BIN chunk's).
+_HEAD = 12 + 8 + 8
+
+
+def _json_room(targets, options) -> int:
+    """Bytes that :func:`write_glb` keeps for the JSON: enough for its accessors and views (about 150 and 60
+    bytes each, two of each per target; a sparse one more), names and extras, with a margin."""
+    names = sum(len(json.dumps(str(k))) for k in targets)
+    extras = len(json.dumps(options.get("extras") or {}, default=str))
+    return _pad_length(4096 + 2 * names + extras + 600 * (len(targets) + 4))
+
+
+def _pad_length(n: int) -> int:
+    return n + (-n) % 4
+
+
+def _move_up(f, start: int, length: int, by: int, block: int = 1 << 24) -> None:
+    """The ``length`` bytes at ``start`` of ``f`` moved ``by`` bytes on, a ``block`` at a time, the last first
+    (so that none is overwritten before it moved)."""
+    end = start + length
+    while end > start:
+        n = min(block, end - start)
+        end -= n
+        f.seek(end)
+        data = f.read(n)
+        f.seek(end + by)
+        f.write(data)
 
 
 def read_glb(path) -> dict:

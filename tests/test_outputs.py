@@ -181,6 +181,39 @@ def test_the_glb_is_the_same_made_on_one_thread_or_several(textured_result, tmp_
     assert got[1, "target"] == got[3, "target"] and got[1, "generic"] == got[3, "generic"]
 
 
+@pytest.mark.parametrize("room", ["kept", "too small"])
+def test_a_written_glb_holds_what_glb_bytes_makes_whether_or_not_its_json_fits_the_room(tmp_path, monkeypatch, room):
+    import struct
+
+    import facexfer.gltf as gltf
+
+    rng = np.random.default_rng(3)
+    V = rng.normal(size=(40, 3))
+    F = np.array([[i, i + 1, i + 2] for i in range(38)])
+    targets = {f"shape{i}": rng.normal(size=(40, 3)) * 0.01 for i in range(6)}
+    if room == "too small":  # the chunk, already written, moves up once to make way for the JSON
+        monkeypatch.setattr(gltf, "_json_room", lambda targets, options: 16)
+        monkeypatch.setattr(gltf, "_move_up", _small_blocks(gltf._move_up))
+    path = gltf.write_glb(tmp_path / "t.glb", V, F, targets, extras={"note": "x" * 50})
+    data, want = path.read_bytes(), gltf.glb_bytes(V, F, targets, extras={"note": "x" * 50})
+    doc, binary, _ = gltf._unpack_glb(data)
+    want_doc, want_binary, _ = gltf._unpack_glb(want)
+    assert doc == want_doc and binary == want_binary
+    length, (jlen,) = struct.unpack_from("<III", data)[2], struct.unpack_from("<I", data, 12)
+    assert length == len(data) and jlen % 4 == 0
+    js = data[20:20 + jlen]
+    assert js.rstrip(b" ") == json.dumps(want_doc, separators=(",", ":")).encode()  # padded with spaces alone
+    if room == "too small":
+        assert data == want
+    else:
+        assert len(data) > len(want)  # the room's spaces
+
+
+def _small_blocks(move_up):
+    """:func:`facexfer.gltf._move_up` in blocks of 64 bytes: a chunk of several blocks moved, the last first."""
+    return lambda f, start, length, by: move_up(f, start, length, by, block=64)
+
+
 def test_morph_targets_are_made_ahead_in_order_and_an_error_is_raised():
     import threading
     import time
