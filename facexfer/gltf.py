@@ -411,11 +411,16 @@ _HEAD = 12 + 8 + 8
 
 
 def _json_room(targets, options) -> int:
-    """Bytes that :func:`write_glb` keeps for the JSON: enough for its accessors and views (about 150 and 60
-    bytes each, two of each per target; a sparse one more), names and extras, with a margin."""
+    """Bytes that :func:`write_glb` keeps for the JSON: its accessors and views (a dense target's about 300
+    bytes, a sparse one's 500), each primitive's list of targets and their names (a primitive per material),
+    the extras, with a third more and 4 KB for the rest."""
     names = sum(len(json.dumps(str(k))) for k in targets)
     extras = len(json.dumps(options.get("extras") or {}, default=str))
-    return _pad_length(4096 + 2 * names + extras + 600 * (len(targets) + 4))
+    appearance = options.get("appearance")
+    primitives = 1 + len(getattr(appearance, "materials", None) or ())
+    per_target = 500 if options.get("sparse") is not None else 300
+    need = len(targets) * per_target + primitives * (40 * len(targets) + names) + names + extras
+    return _pad_length(4096 + need * 4 // 3)
 
 
 def _pad_length(n: int) -> int:
