@@ -71,6 +71,18 @@ def test_fourth_vertices_by_hand():
     assert np.allclose(P[3, :3] - X[0], triangle_frames(X, F)[0][:, 2])
 
 
+def test_fourth_vertices_of_many_expressions_are_each_ones_own_bit_for_bit(ict_generic):
+    from facexfer.transfer import _frame_edges, with_fourth_vertices
+
+    F = ict_generic.neutral.F
+    shapes = [ict_generic.expressions[n] for n in ict_generic.expression_names[:5]]
+    P = with_fourth_vertices(shapes, F)
+    n = ict_generic.neutral.n_vertices
+    for i, X in enumerate(shapes):  # one expression at a time, as triangle_frames makes the fourth vertex
+        v1, _, _, e3 = _frame_edges(X, F)
+        assert np.array_equal(P[:n, 3 * i:3 * i + 3], X) and np.array_equal(P[n:, 3 * i:3 * i + 3], v1 + e3)
+
+
 def test_cached_expression_gradients_give_the_same_transfer(ict_generic):
     from facexfer.transfer import expression_gradients, transfer_generic_expressions
 
