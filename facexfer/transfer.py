@@ -83,7 +83,7 @@ def with_fourth_vertices(expressions, F) -> np.ndarray:
     X = np.stack([np.asarray(x, dtype=np.float64) for x in expressions], axis=1)  # (n, k, 3)
     n, k = X.shape[:2]
     # _frame_edges' arithmetic, bit for bit (tested), on one coordinate at a time: contiguous (m, k) gathers
-    # and no temporaries of np.cross, four times faster for a generic's 53 expressions (0.7 to 0.17 s)
+    # and no temporaries of np.cross (a generic's 53 expressions: 0.09 s against 0.22 s, memory warm)
     x, y, z = (np.ascontiguousarray(X[:, :, i]) for i in range(3))
     f0, f1, f2 = F[:, 0], F[:, 1], F[:, 2]
     x0, y0, z0 = x[f0], y[f0], z[f0]
