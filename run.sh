@@ -5,7 +5,7 @@
 #   ./run.sh test [ARGS]   the test suite (what CI runs), with the tools it checks the outputs in: Chromium
 #                          (apt), the Khronos glTF validator and three.js (npm, tests/js), Blender (bpy wheel),
 #                          ffmpeg (imageio-ffmpeg wheel, for the MP4 of a capture), Dask distributed (batches)
-#   ./run.sh bench [ARGS]  the full benchmark with its peers (installs the [bench] extras), writes
+#   ./run.sh bench [ARGS]  the full benchmark with its peers (installs the [bench] and [dask] extras), writes
 #                          docs/benchmarks.md
 #   ./run.sh setup         set-up only
 #
@@ -92,7 +92,7 @@ case "$task" in
   demo) system_packages; python_env; exec "$VENV/bin/facexfer" demo "$@" ;;
   bench)
     system_packages; python_env
-    "$VENV/bin/python" -m pip install -q -e ".[test,bench]"
+    "$VENV/bin/python" -m pip install -q -e ".[test,bench,dask]"
     exec "$VENV/bin/facexfer" bench --json docs/benchmarks.json --doc docs/benchmarks.md "$@" ;;
   *) echo "usage: ./run.sh demo|test|bench|setup [ARGS]" >&2; exit 2 ;;
 esac
