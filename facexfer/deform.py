@@ -1037,7 +1037,8 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
     """
     V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
     mine = _generic_openings(generic)
-    theirs = openings(target.V, target.F, w_eye)
+    # a closed target (a scan) has no loop to look for: 0.5 s of boundary_loop_all on a million faces
+    theirs = openings(target.V, target.F, w_eye) if target.boundary_mask().any() else _NO_OPENINGS
     centres = np.array([target.V[theirs.vertices[theirs.loop == j]].mean(axis=0)
                         for j in range(theirs.loop.max() + 1 if len(theirs) else 0)]).reshape(-1, 3)
     P = generic.landmark_positions()

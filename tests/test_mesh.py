@@ -257,3 +257,22 @@ def test_cached_edges_and_boundary_are_the_functions_and_frozen(grid):
     for a in (E, counts, grid.boundary_mask()):
         with pytest.raises(ValueError):
             a[0] = 0
+
+
+def test_merge_identical_groups_as_numpy_unique_in_the_order_of_first_copies():
+    from facexfer.mesh import merge_identical
+
+    P = np.array([[1.0, 2, 3], [0, 0, 0], [1, 2, 3], [-0.0, 0, 0], [5, 5, 5], [0, 0, 0]])
+    points, index = merge_identical(P)  # by hand: (1,2,3) first, then the origin (-0.0 is 0.0), then (5,5,5)
+    assert points.tolist() == [[1, 2, 3], [0, 0, 0], [5, 5, 5]] and index.tolist() == [0, 1, 0, 1, 2, 1]
+    rng = np.random.default_rng(5)
+    Q = rng.integers(-3, 4, size=(5000, 3)).astype(np.float64) * 0.5  # many repeats, some -0.0
+    Q[rng.random(5000) < 0.1, 0] *= -1.0
+    points, index = merge_identical(Q)
+    _, first, inverse = np.unique(Q, axis=0, return_index=True, return_inverse=True)
+    assert len(points) == len(first) and np.array_equal(np.sort(first), np.sort(np.unique(index, return_index=True)[1]))
+    assert np.array_equal(points[index], Q)  # every point is its group's position
+    firsts = np.unique(index, return_index=True)[1]
+    assert np.all(np.diff(firsts) > 0)  # groups numbered in the order of their first copies
+    assert np.array_equal(inverse.ravel()[firsts][index], inverse.ravel())  # the same groups as numpy's
+    assert merge_identical(np.zeros((0, 3)))[0].shape == (0, 3)
