@@ -12,7 +12,10 @@ of the measurable checks that pass:
 - ``eyes_close_L``, ``eyes_close_R``: in ``eyeBlink_L``/``eyeBlink_R`` the lids meet: the gap between the
   lid-centre points (ICT vertices 4161/3768 left, 1961/1554 right) at most the generic's own closed gap
   + :data:`LID_SLACK` w_eye, and the upper lid not through the lower (the signed gap along the neutral's
-  lid-to-lid direction at least -:data:`LID_THROUGH` w_eye);
+  lid-to-lid direction at least -:data:`LID_THROUGH` w_eye). The points are where the fit puts those
+  vertices, which can lie a few hundredths of w_eye along the lid from the head's own; so the gap is each
+  point's distance to the other lid near the other point (its closed skin vertices within
+  :data:`LID_REACH` w_eye of it at rest), where that is less than the distance between the points;
 - ``jaw_opens``: in ``jawOpen`` the lips part by the generic's opening to within :data:`JAW_TOLERANCE`;
 - ``lips_meet``: in ``mouthClose`` with ``jawOpen`` the lips are as close as the generic's + LID_SLACK.
 
@@ -29,12 +32,18 @@ import numpy as np
 from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES, meets
 from .metrics import MEET_SLACK as LID_SLACK, THROUGH as LID_THROUGH
 
-__all__ = ["assess", "FIT_RESIDUAL", "COVERED", "LID_SLACK", "LID_THROUGH", "JAW_TOLERANCE", "ON_SURFACE"]
+__all__ = ["assess", "FIT_RESIDUAL", "COVERED", "LID_SLACK", "LID_THROUGH", "LID_REACH", "JAW_TOLERANCE",
+           "ON_SURFACE"]
 
 FIT_RESIDUAL = 0.05
 COVERED = 0.5
 JAW_TOLERANCE = 0.15
 ON_SURFACE = 0.05
+#: How far along a lid (w_eye, at rest) the eye check looks for the other lid's point. Chosen on 48 development
+#: individuals (the benchmark's kinds, seeds + 5000) against the truth's rule at the true lid centres: with
+#: 0.03 the check says "fail" of 17 eyes that close (35 measured point to point) and "pass" of 9 that do not
+#: (9 point to point); with 0.05, 4 and 11. Its figures on the benchmark are in docs/benchmarks.md.
+LID_REACH = 0.03
 # the ICT vertices the benchmark's functional checks measure at: each eye's lid centres, the lips
 _LIDS = {side: FUNCTIONAL_CHECKS[f"eyelid_ratio_{side}"][1:3] for side in ("L", "R")}
 _LIPS = FUNCTIONAL_CHECKS["jaw_opening"][1:3]
@@ -112,6 +121,9 @@ def _functional(result, index, on, checks, values, interpolate) -> None:
         return float(np.linalg.norm(X[index[a]] - X[index[b]])) / wg
 
     exprs = result.expressions
+    skin = np.ones(target.n_vertices, dtype=bool)
+    for part in getattr(result, "parts", None) or ():
+        skin[part.vertices] = False
     for side, (up, low) in _LIDS.items():
         name = f"eyeBlink_{side}"
         where = on_head(up, low)
@@ -122,6 +134,11 @@ def _functional(result, index, on, checks, values, interpolate) -> None:
         closed = at(exprs[name], where)
         direction = (rest[0] - rest[1]) / max(np.linalg.norm(rest[0] - rest[1]), 1e-300)
         gap = float(np.linalg.norm(closed[0] - closed[1])) / w
+        for k in (0, 1):  # to the other lid near the other point (its skin, not an eyeball beside it)
+            near = np.flatnonzero(np.linalg.norm(target.V - rest[1 - k], axis=1) <= LID_REACH * w)
+            near = near[skin[near]]
+            if len(near):
+                gap = min(gap, float(np.linalg.norm(exprs[name][near] - closed[k], axis=1).min()) / w)
         signed = float(np.dot(closed[0] - closed[1], direction)) / w
         values[f"lid_gap_{side}"], values[f"lid_signed_gap_{side}"] = gap, signed
         verdict = meets({f"lid_gap_{side}": gap, f"lid_signed_gap_{side}": signed},

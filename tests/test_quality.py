@@ -62,3 +62,25 @@ def test_a_generic_not_cut_from_the_ict_model_is_not_measured_there(onto_itself)
     q = assess(replace(r, generic=g))
     assert all(q["checks"][k] is None for k in ("eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet"))
     assert q["score"] == 1.0  # over the four checks that need no ICT vertices
+
+
+def test_the_lid_gap_is_to_the_other_lid_near_its_centre_on_the_skin(onto_itself, monkeypatch):
+    import facexfer.quality as quality
+
+    r = onto_itself
+    g, idx = r.generic, r.generic.source_rows()
+    V, X, w = r.target.V, r.expressions["eyeBlink_L"], r.fit.w_eye
+    up, low = idx[4161], idx[3768]  # onto itself, the fit's lid-centre points are the head's own vertices
+    by_hand = np.linalg.norm(X[up] - X[low]) / w
+    for a, b in ((up, low), (low, up)):  # each closed point to the other lid's closed vertices near it at rest
+        near = np.linalg.norm(V - V[b], axis=1) <= quality.LID_REACH * w
+        by_hand = min(by_hand, np.linalg.norm(X[near] - X[a], axis=1).min() / w)
+    assert assess(r)["values"]["lid_gap_L"] == pytest.approx(by_hand, rel=1e-9)
+    assert by_hand < np.linalg.norm(X[up] - X[low]) / w - 0.005  # the lids' nearest points, not the two vertices'
+    # both lids' vertices there marked as a separate part (an eyeball scanned over them, say): not looked at
+    both = np.flatnonzero(np.minimum(np.linalg.norm(V - V[up], axis=1), np.linalg.norm(V - V[low], axis=1))
+                          <= 0.1 * g.w_eye)
+    apart = replace(r, parts=[facexfer.parts.Part(vertices=both, closed=True, motion="still", area_share=0.01)])
+    assert assess(apart)["values"]["lid_gap_L"] == pytest.approx(np.linalg.norm(X[up] - X[low]) / w, rel=1e-9)
+    monkeypatch.setattr(quality, "LID_REACH", 0.0)  # and without the reach, the two points' own distance
+    assert assess(r)["values"]["lid_gap_L"] == pytest.approx(np.linalg.norm(X[up] - X[low]) / w, rel=1e-9)
