@@ -47,19 +47,16 @@ def _pad(b: bytes, fill: bytes = b"\x00") -> bytes:
 
 def _pack_glb(doc: dict, binary: bytes) -> bytes:
     """A glTF binary container: the 12-byte header, the JSON chunk, the BIN chunk."""
-    return _container_head(doc, len(binary)) + binary
+    return _container_head(_json_chunk(doc), len(binary)) + binary
 
 
 def _json_chunk(doc: dict) -> bytes:
     return _pad(json.dumps(doc, separators=(",", ":")).encode(), b" ")
 
 
-def _container_head(doc: dict, length: int, room: int | None = None) -> bytes:
-    """A glTF binary container up to its BIN chunk's bytes (of ``length``): the header, the JSON chunk (padded
-    with spaces to ``room`` bytes, a multiple of 4 at least its length, if given), the BIN chunk's own header."""
-    js = _json_chunk(doc)
-    if room is not None:
-        js += b" " * (room - len(js))
+def _container_head(js: bytes, length: int) -> bytes:
+    """A glTF binary container up to its BIN chunk's bytes (of ``length``): the header, the JSON chunk ``js``
+    (:func:`_json_chunk`, its length a multiple of 4), the BIN chunk's own header."""
     return (struct.pack("<III", 0x46546C67, 2, 12 + 8 + len(js) + 8 + length) + struct.pack("<II", len(js), 0x4E4F534A)
             + js + struct.pack("<II", length, 0x004E4942))
 
@@ -397,12 +394,11 @@ def write_glb(path, V, F, targets: dict, name: str = "facexfer", **options):
         f.seek(start)
         doc, _ = _glb_document(V, F, targets, name, sink=f, **options)
         length = f.tell() - start
-        needed = len(_json_chunk(doc))
-        if needed > room:
-            _move_up(f, start, length, needed - room)
-            room = needed
+        js = _json_chunk(doc)
+        if len(js) > room:
+            _move_up(f, start, length, len(js) - room)
         f.seek(0)
-        f.write(_container_head(doc, length, room))
+        f.write(_container_head(js.ljust(room, b" "), length))  # the room's spaces after the JSON
     return path
 
 
@@ -420,11 +416,8 @@ def _json_room(targets, options) -> int:
     primitives = 1 + len(getattr(appearance, "materials", None) or ())
     per_target = 500 if options.get("sparse") is not None else 300
     need = len(targets) * per_target + primitives * (40 * len(targets) + names) + names + extras
-    return _pad_length(4096 + need * 4 // 3)
-
-
-def _pad_length(n: int) -> int:
-    return n + (-n) % 4
+    room = 4096 + need * 4 // 3
+    return room + -room % 4  # a JSON chunk's length is a multiple of 4
 
 
 def _move_up(f, start: int, length: int, by: int, block: int = 1 << 24) -> None:

@@ -559,8 +559,8 @@ class Mesh:
 
 
 def merge_identical(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points (n, 3) at bit-identical positions merged: (the distinct points, in the order of their first
-    copy; each point's row in them)."""
+    """Points (n, 3) at one position merged (equal coordinates, so -0.0 and 0.0 are one): (the distinct points,
+    in the order of their first copy; each point's row in them)."""
     P = np.asarray(P)
     if len(P) == 0:
         return P.copy(), np.zeros(0, dtype=np.int64)
@@ -583,7 +583,7 @@ def weld(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None]:
 
     A glTF or an OBJ exported with its vertices split at UV seams, or an unwelded triangle soup, repeats a
     vertex where the surface goes on; fitted as it is, the surface would have cracks there. Vertices at
-    bit-identical positions are merged (the first of each in the mesh's order stands for them, in that
+    one position (:func:`merge_identical`) are merged (the first of each in the mesh's order stands for them, in that
     order); the faces stay as they are, in their order. Nothing of the mesh itself changes: its results
     are carried back to every copy (``welded`` index below), so each copy moves as one.
 

@@ -122,7 +122,7 @@ def _functional(result, index, on, checks, values, interpolate) -> None:
 
     exprs = result.expressions
     skin = np.ones(target.n_vertices, dtype=bool)
-    for part in getattr(result, "parts", None) or ():
+    for part in result.parts:
         skin[part.vertices] = False
     for side, (up, low) in _LIDS.items():
         name = f"eyeBlink_{side}"
