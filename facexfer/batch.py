@@ -332,16 +332,75 @@ def _plain(x):
 
 
 def _worker_main(conn, generic_path):  # pragma: no cover - runs in the worker processes
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the workers
     _generic(generic_path)
     conn.send(("ready", None))
     while True:
-        task = conn.recv()
+        try:
+            task = conn.recv()
+        except EOFError:  # the parent is gone
+            return
         if task is None:
             return
         conn.send(("done", run_head(*task)))
+
+
+#: What a worker process runs: the parent's import path, then the worker loop on the connection it was given.
+#: Ctrl-C is the parent's to handle (it stops the workers), so the worker ignores it from its first line.
+_WORKER_CODE = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                "import json, sys; fd, generic_path, sys.path[:] = int(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])\n"
+                "from multiprocessing.connection import Connection\n"
+                "from facexfer.batch import _worker_main; _worker_main(Connection(fd), generic_path)\n")
+
+
+class _Worker:
+    """A worker process of the local pool, started as a fresh interpreter that imports facexfer alone.
+
+    Not multiprocessing's spawn: that runs the caller's ``__main__`` again in every worker, so a script that
+    calls :func:`run_batch` without an ``if __name__ == "__main__":`` guard would start workers that start
+    workers. The process's pidfd (where the system has them) tells the parent it ended, as does the pipe.
+    """
+
+    def __init__(self, generic_path: str):
+        import multiprocessing as mp
+        import subprocess
+
+        self.conn, child = mp.Pipe()
+        env = {**os.environ, **{k: "1" for k in _ENV_THREADS}}  # one BLAS thread: the heads in flight share the cores
+        try:
+            self.proc = subprocess.Popen([sys.executable, "-c", _WORKER_CODE, str(child.fileno()), generic_path,
+                                          json.dumps(sys.path)], pass_fds=(child.fileno(),), env=env,
+                                         stdin=subprocess.DEVNULL)
+        finally:
+            child.close()
+        self.ready = False
+        self.task = None
+        try:
+            self.sentinel = os.pidfd_open(self.proc.pid)
+        except (AttributeError, OSError):  # no pidfds: the pipe's end alone says the worker is gone
+            self.sentinel = None
+
+    def waitables(self) -> list:
+        return [self.conn] + ([self.sentinel] if self.sentinel is not None else [])
+
+    @property
+    def exitcode(self):
+        return self.proc.poll()
+
+    def end(self, timeout: float | None = None, kill: bool = False) -> None:
+        """Wait for the process to end (at most ``timeout``, then terminate it; at once with ``kill``)."""
+        import subprocess
+
+        if kill and self.proc.poll() is None:
+            self.proc.terminate()
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            self.proc.wait()
+        self.conn.close()
+        if self.sentinel is not None:
+            os.close(self.sentinel)
+            self.sentinel = None
 
 
 # ---- in the parent ----------------------------------------------------------------------------------------
@@ -401,81 +460,69 @@ class _Progress:
 def _local(tasks, workers: int, generic_path: str, on_record) -> None:
     """Run ``tasks`` on ``workers`` processes of our own; a task whose worker dies is tried once more on a
     new worker, then recorded as failed."""
-    import multiprocessing as mp
     from multiprocessing.connection import wait
 
-    ctx = mp.get_context("spawn")  # no fork of a parent holding threads and CHOLMOD state
     queue = list(tasks)
     attempts = {t[0].name: 0 for t in queue}
-    slots = {}  # conn -> [process, task or None]
-
-    def start():
-        parent, child = ctx.Pipe()
-        with _one_thread():
-            p = ctx.Process(target=_worker_main, args=(child, generic_path), daemon=True)
-            p.start()
-        child.close()
-        slots[parent] = [p, None, False]
+    pool: list[_Worker] = []
 
     for _ in range(min(workers, len(queue))):
-        start()
+        pool.append(_Worker(generic_path))
     unborn = 0  # workers that died before they were ready: the generic or facexfer cannot load there
     try:
-        while queue or any(s[1] is not None for s in slots.values()):
-            for conn, slot in list(slots.items()):  # hand idle, ready workers a head
-                if slot[2] and slot[1] is None and queue:
-                    slot[1] = queue.pop(0)
-                    attempts[slot[1][0].name] += 1
-                    conn.send(slot[1])
-            ready = wait(list(slots) + [s[0].sentinel for s in slots.values()])
-            for conn, slot in list(slots.items()):
-                p, task, _ = slot
-                if conn in ready:
+        while queue or any(w.task is not None for w in pool):
+            for w in pool:  # hand idle, ready workers a head
+                if w.ready and w.task is None and queue:
+                    w.task = queue.pop(0)
+                    attempts[w.task[0].name] += 1
                     try:
-                        kind, rec = conn.recv()
+                        w.conn.send(w.task)
+                    except OSError:  # it died since: seen below
+                        pass
+            ready = set(wait([x for w in pool for x in w.waitables()]))
+            for w in list(pool):
+                task = w.task
+                if w.conn in ready:
+                    try:
+                        kind, rec = w.conn.recv()
                     except (EOFError, OSError):
                         kind, rec = "died", None
                     if kind == "ready":
-                        slot[2] = True
+                        w.ready = True
                         continue
                     if kind == "done":
                         rec["attempts"] = attempts[task[0].name]
                         on_record(rec)
-                        slot[1] = None
+                        w.task = None
                         continue
-                if p.sentinel in ready or not p.is_alive():
-                    p.join(timeout=1)
-                    del slots[conn]
-                    conn.close()
-                    if not slot[2]:
-                        unborn += 1
-                        if unborn >= 3:
-                            raise FacexferError(f"the batch's worker processes exit as they start (exit code "
-                                                f"{p.exitcode}): {generic_path} or facexfer cannot be loaded there")
-                    if task is not None:
-                        head = task[0]
-                        if attempts[head.name] < 2:
-                            queue.insert(0, task)  # once more, on another worker
-                        else:
-                            on_record(_died(head, task, attempts[head.name], p.exitcode))
-                    if queue or any(s[1] is not None for s in slots.values()) or task is not None:
-                        start()
+                elif w.sentinel not in ready:
+                    continue
+                w.end(timeout=10)  # it has gone (its pipe or its pidfd says so): its exit code
+                pool.remove(w)
+                if not w.ready:
+                    unborn += 1
+                    if unborn >= 3:
+                        raise FacexferError(f"the batch's worker processes exit as they start (exit code "
+                                            f"{w.exitcode}): {generic_path} or facexfer cannot be loaded there")
+                if task is not None:
+                    head = task[0]
+                    if attempts[head.name] < 2:
+                        queue.insert(0, task)  # once more, on another worker
+                    else:
+                        on_record(_died(head, task, attempts[head.name], w.exitcode))
+                if queue or any(x.task is not None for x in pool) or task is not None:
+                    pool.append(_Worker(generic_path))
     except BaseException:  # Ctrl-C, SIGTERM, or our own error: the heads in flight are stopped, not finished
-        for p, _, _ in slots.values():
-            p.terminate()
-        for p, _, _ in slots.values():
-            p.join()
+        for w in pool:
+            w.end(kill=True)
         raise
-    for conn, (p, _, _) in slots.items():  # all done: the idle workers are told to end
+    for w in pool:  # all done: the idle workers are told to end
         try:
-            conn.send(None)
+            w.conn.send(None)
         except OSError:
             pass
-    for p, _, _ in slots.values():
-        p.join(timeout=10)
-        if p.is_alive():
-            p.terminate()
-            p.join()
+    for w in pool:
+        w.end(timeout=10)
 
 
 def _died(head: Head, task, attempts: int, exitcode) -> dict:

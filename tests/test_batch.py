@@ -217,6 +217,24 @@ def test_report_table_and_contact_sheet(generic_file, heads, tmp_path):
     assert (tmp_path / "sheet.png").is_file()
 
 
+def test_a_script_without_a_main_guard_runs_its_batch_once(generic_file, heads, tmp_path):
+    """The workers are fresh interpreters that import facexfer, not the caller's script: a script that calls
+    run_batch at its top level (no ``if __name__ == "__main__":``) runs it once, and its heads are done."""
+    ran = tmp_path / "ran.txt"
+    script = tmp_path / "my_batch.py"
+    script.write_text(f"from facexfer.batch import run_batch\n"
+                      f"with open({str(ran)!r}, 'a') as f:\n    f.write('top\\n')\n"
+                      f"report = run_batch({str(generic_file)!r}, [{str(heads / 'a.ply')!r}, {str(heads / 'broken.obj')!r}], "
+                      f"{str(tmp_path / 'out')!r}, workers=2, expressions=['jawOpen'])\n"
+                      f"print(report.summary())\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert ran.read_text() == "top\n"  # the script's top level ran in this process only
+    recs = {r["name"]: r["status"] for r in read_report(tmp_path / "out")}
+    assert recs == {"a": "done", "broken": "refused"}
+    assert (tmp_path / "out" / "a" / "expressions.glb").is_file()
+
+
 def test_batch_refuses_what_it_cannot_do(generic_file, heads, tmp_path, monkeypatch):
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "mine.txt").write_text("keep me")
