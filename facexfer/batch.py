@@ -546,8 +546,14 @@ def _dask(tasks, scheduler: str, workers: int, on_record) -> None:
             # the workers' statistical profiler (it samples each task's stack every 10 ms, for a dashboard that
             # is off here) costs a head about 6% in a worker: 12 heads, 4 alternated runs (docs/cli.md)
             with _one_thread(), dask.config.set({"distributed.worker.profile.enabled": False}):
-                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                try:
+                    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                           dashboard_address=None)
+                except Exception as exc:  # Dask's workers did not start: say what it said, and the usual cause
+                    raise FacexferError(f"--scheduler local: Dask's LocalCluster did not start its workers "
+                                        f"({type(exc).__name__}: {exc})"
+                                        + (f"; if your script calls run_batch at its top level, {_GUARD}"
+                                           if _script_main() else "")) from None
             client = Client(cluster)
         else:
             try:
@@ -572,6 +578,25 @@ def _dask(tasks, scheduler: str, workers: int, on_record) -> None:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+_GUARD = ("put the call under `if __name__ == \"__main__\":` (multiprocessing's spawn, with which Dask starts "
+          "its workers, runs the calling script again in each worker)")
+
+
+def _not_while_a_worker_starts() -> None:
+    """A batch asked for while multiprocessing starts this process (it runs the parent's script again: a
+    Dask worker of a script without a ``__main__`` guard) would start workers of its own: say so instead."""
+    import multiprocessing as mp
+
+    if getattr(mp.current_process(), "_inheriting", False):
+        raise FacexferError(f"run_batch was called while this process was being started as a worker: {_GUARD}")
+
+
+def _script_main() -> bool:
+    """Whether ``__main__`` is a script file, which multiprocessing's spawn runs again in each worker."""
+    main = sys.modules.get("__main__")
+    return getattr(main, "__spec__", None) is None and getattr(main, "__file__", None) is not None
 
 
 def _check_out(out: Path) -> None:
@@ -617,7 +642,10 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         Processes here, or a LocalCluster's workers (default: one per core); 0 runs each head in this
         process, one after another.
     scheduler : str, optional
-        A Dask scheduler's address (``tcp://host:8786``) or ``"local"``.
+        A Dask scheduler's address (``tcp://host:8786``) or ``"local"``. A LocalCluster's workers are
+        started by Dask with multiprocessing's spawn, which runs the calling script again in each, so a
+        script that asks for one calls ``run_batch`` under ``if __name__ == "__main__":``; the local
+        pool's workers import facexfer alone and need no guard.
     force : bool
         Redo heads already done.
     min_quality : float, optional
@@ -636,6 +664,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     """
     from ._files import as_path
 
+    _not_while_a_worker_starts()
     out = as_path(out, "the batch output folder").absolute()
     generic_path = str(as_path(generic, "the generic model").resolve())
     if not Path(generic_path).is_file():

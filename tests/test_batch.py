@@ -235,6 +235,33 @@ def test_a_script_without_a_main_guard_runs_its_batch_once(generic_file, heads, 
     assert (tmp_path / "out" / "a" / "expressions.glb").is_file()
 
 
+def test_a_script_without_a_main_guard_is_told_what_dask_needs(generic_file, heads, tmp_path):
+    """Dask starts a LocalCluster's workers with multiprocessing's spawn, which runs the calling script again:
+    without the guard, the batch ends with facexfer's error naming it (in the workers and in the script),
+    not Dask's 'Nanny failed to start' alone."""
+    pytest.importorskip("distributed")
+    script = tmp_path / "my_dask_batch.py"
+    script.write_text(f"from facexfer.batch import run_batch\n"
+                      f"run_batch({str(generic_file)!r}, [{str(heads / 'a.ply')!r}], {str(tmp_path / 'out')!r}, "
+                      f"workers=1, scheduler='local', expressions=['jawOpen'])\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 1
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("facexfer.errors.FacexferError: --scheduler local: Dask's LocalCluster did not start")
+    assert 'if __name__ == "__main__":' in last
+    assert "run_batch was called while this process was being started as a worker" in proc.stderr
+    with pytest.raises(facexfer.FacexferError, match="being started as a worker"):  # the workers' side, here
+        import multiprocessing as mp
+
+        me = mp.current_process()
+        me._inheriting = True
+        try:
+            run_batch(generic_file, [heads / "a.ply"], tmp_path / "never")
+        finally:
+            del me._inheriting
+    assert not (tmp_path / "never").exists()
+
+
 def test_batch_refuses_what_it_cannot_do(generic_file, heads, tmp_path, monkeypatch):
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "mine.txt").write_text("keep me")
