@@ -30,12 +30,12 @@ __all__ = [
 #: Modules loaded on first use (``facexfer.synth.make_individual`` after ``import facexfer``), so that the
 #: package itself imports only what the pipeline needs. ``facexfer.transfer`` is the pipeline function; its
 #: stage-3 module is ``from facexfer.transfer import DeformationTransfer``.
-_LAZY = ("baselines", "bench", "gltf", "ict", "metrics", "render", "synth", "viewer", "interpolate", "geometry", "parts", "bake", "interior")
+#: Every public module of the package is one (``facexfer.batch.run_batch``, ``facexfer.quality.assess``, ...).
 
 
 def __getattr__(name):
-    if name in _LAZY:
-        import importlib
+    import importlib.util
 
+    if not name.startswith("_") and importlib.util.find_spec(f"{__name__}.{name}") is not None:
         return importlib.import_module(f"{__name__}.{name}")
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,8 +1,10 @@
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
+import facexfer
 from facexfer import GenericModel, ict
 from facexfer.cli import main
 from facexfer._files import MARKER
@@ -205,6 +207,15 @@ def test_modules_load_on_first_use():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     assert result.stdout.splitlines() == ["True", "module 'facexfer' has no attribute 'no_such_thing'"]
+    # every public module, as the README names them (facexfer.batch.run_batch, facexfer.quality.assess, ...)
+    public = sorted(p.stem for p in Path(facexfer.__file__).parent.glob("*.py") if not p.stem.startswith("_"))
+    code = ("import sys, facexfer, types; names = sys.argv[1:]; "
+            "print(all(isinstance(getattr(facexfer, n), (types.ModuleType, types.FunctionType)) for n in names)); "
+            "print(facexfer.batch.run_batch.__name__, facexfer.quality.assess.__name__, facexfer.export.export_fbx.__name__)")
+    result = subprocess.run([sys.executable, "-c", code, *public], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == ["True", "run_batch assess export_fbx"]
+    assert {"batch", "quality", "export", "units", "obj", "appearance"} <= set(public)
 
 
 def test_transfer_closes_the_eyes_by_default_and_no_contacts_gives_the_plain_transfer(ict_generic, tmp_path):
