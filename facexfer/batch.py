@@ -101,13 +101,15 @@ def _stem(path: Path) -> str:
     return Path(name).stem
 
 
-def collect(inputs) -> list[Head]:
+def collect(inputs, skip=None) -> list[Head]:
     """The heads of ``inputs``: mesh files, folders (every mesh file in them, recursively, by extension),
     and manifests (``.csv`` with a ``path`` column, or ``.json``: a list of objects with ``path``; each
     optionally with ``name``, ``expressions`` (comma-separated in a CSV) and ``landmarks`` (a JSON file of
     landmark name -> [x, y, z], or the list itself in JSON); relative paths are from the manifest's folder).
 
-    Names are the files' stems; heads of one stem are told apart by the folders they are in.
+    Names are the files' stems; heads of one stem are told apart by the folders they are in. ``inputs`` may
+    be one path. ``skip``: a folder not looked into (a batch's ``OUT`` inside an input folder: its outputs
+    are not heads).
 
     Raises
     ------
@@ -117,12 +119,16 @@ def collect(inputs) -> list[Head]:
     """
     from ._files import as_path
 
+    if isinstance(inputs, (str, os.PathLike)):  # one path, not its characters
+        inputs = [inputs]
+    skip = None if skip is None else Path(skip).resolve()
     heads = []
     for item in inputs:
         p = as_path(item, "a batch input")
         if p.is_dir():
             found = sorted(q for q in p.rglob("*") if q.is_file() and _mesh_suffix(q)
-                           and not any(part.startswith(".") for part in q.relative_to(p).parts))
+                           and not any(part.startswith(".") for part in q.relative_to(p).parts)
+                           and not (skip is not None and skip in q.resolve().parents))
             heads += [Head(_stem(q), q) for q in found]
         elif p.is_file() and p.suffix.lower() in (".csv", ".json") and not _mesh_suffix(p):
             heads += _manifest(p)
@@ -184,6 +190,9 @@ def _manifest(path: Path) -> list[Head]:
     if not isinstance(entries, list) or not entries:
         raise FacexferError(f"{path}: a manifest lists heads: a CSV with a 'path' column, or JSON: a list of "
                             f"{{\"path\": ...}} (or {{\"heads\": [...]}}); found none")
+    if path.suffix.lower() == ".csv" and "path" not in entries[0]:
+        raise FacexferError(f"{path}: a CSV manifest has a 'path' column; its columns are "
+                            f"{', '.join(repr(c) for c in entries[0])}")
     heads, names = [], {}
     for i, e in enumerate(entries):
         where = f"{path}: {'row' if path.suffix.lower() == '.csv' else 'entry'} {i + 1}"
@@ -205,6 +214,9 @@ def _manifest(path: Path) -> list[Head]:
         if isinstance(landmarks, dict):
             landmarks = {"names": list(landmarks), "positions": list(landmarks.values())}
         name = e.get("name") or _stem(p)
+        if not isinstance(name, str) or name in (".", "..") or any(c in name for c in "/\\\0"):
+            raise FacexferError(f"{where}: name {name!r} is not a folder name: a head's name is its folder in the "
+                                f"batch's output, one name without '/' or '\\' (and not '.' or '..')")
         if name in names and e.get("name"):
             raise FacexferError(f"{where}: name {name!r} is also row {names[name] + 1}'s; give each head its own name")
         names[name] = i
@@ -606,6 +618,9 @@ def _check_out(out: Path) -> None:
     if out.is_dir() and any(out.iterdir()) and not (out / STATE).is_dir():
         raise FacexferError(f"-o {out}: holds files a facexfer batch did not write; give a new or empty folder, or "
                             f"an earlier batch's")
+    from ._files import _writable_parent
+
+    _writable_parent(out / "report.json")  # a read-only folder or mount: said now, by name
 
 
 def _clean_in_flight(out: Path, names) -> None:
@@ -669,10 +684,9 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     generic_path = str(as_path(generic, "the generic model").resolve())
     if not Path(generic_path).is_file():
         raise FacexferError(f"{generic}: no such generic model file (.npz)")
-    from .pipeline import TOPOLOGIES
+    from .pipeline import check_save_options
 
-    if topology not in TOPOLOGIES:
-        raise FacexferError(f"unknown topology {topology!r}; expected one of {', '.join(TOPOLOGIES)}")
+    check_save_options(format, names, unit, topology)  # before the first head, not after every head's fit
     if min_quality is not None and not 0 <= min_quality <= 1:
         raise FacexferError(f"min_quality is a share of checks passed, from 0 to 1; got {min_quality!r}")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
@@ -681,7 +695,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     from .generic import GenericModel
 
     GenericModel.load(generic_path)  # refused here, by name, rather than by every worker
-    heads = collect(inputs)
+    heads = collect(inputs, skip=out)
     for h in heads:
         if out == h.path.resolve() or out in h.path.resolve().parents:
             raise FacexferError(f"-o {out}: holds the input {h.path}; give a folder apart from the inputs")
@@ -690,6 +704,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     from ._files import file_sha256
 
     generic_sha = file_sha256(generic_path)
+    created = not out.exists()  # removed again if the run fails before any head has a record
     (out / STATE / "heads").mkdir(parents=True, exist_ok=True)
     _clean_in_flight(out, [h.name for h in heads])  # what an earlier, stopped run left
     records, tasks = {}, []
@@ -713,6 +728,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
 
     workers = (os.cpu_count() or 1) if workers is None else workers
     started = time.time()
+    ran = False
     try:
         if not tasks:
             pass
@@ -725,8 +741,9 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
                 on_record(rec)
         else:
             _local(tasks, workers, generic_path, on_record)
+        ran = True
     except KeyboardInterrupt:
-        report.interrupted = True
+        report.interrupted = ran = True
     finally:
         for t in tasks:  # a head its worker finished as the run was stopped: its record and folder are written
             rec = None if t[0].name in records else _read_record(out, t[0].name)
@@ -737,7 +754,12 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         _clean_in_flight(out, [t[0].name for t in tasks if records.get(t[0].name, {}).get("status")
                                not in ("done", "rejected")])
         report.records = [records[h.name] for h in heads if h.name in records]
-        _write_reports(out, report.records)
+        if not ran and created and not report.records:  # failed before any head (a scheduler not there): no trace
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            _write_reports(out, report.records)
     if report.interrupted:
         raise KeyboardInterrupt
     return report

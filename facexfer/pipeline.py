@@ -147,15 +147,7 @@ class TransferResult:
         from .names import rename
         from .units import resolve_unit
 
-        if not isinstance(format, str):
-            raise FacexferError(f"format must be a string such as 'obj' or 'glb'; got {type(format).__name__}")
-        fmt = format.lower().lstrip(".")
-        if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
-            raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
-                                f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
-        if topology not in TOPOLOGIES:
-            raise FacexferError(f"unknown topology {topology!r}; expected one of {', '.join(TOPOLOGIES)} (whose "
-                                f"vertices and faces the outputs have)")
+        fmt = check_save_options(format, names, unit, topology)
         generic_names = self.generic.expression_names if self.generic is not None else None
         if topology != "target" and (self.generic is None or any(n not in self.generic_expressions
                                                                  for n in self.expressions)):
@@ -445,6 +437,34 @@ def precompute(generic: GenericModel) -> bool:
     generic_anchors(generic)
     generic_contacts(generic)  # the transfer keeps them by default: 2 s for the ICT model's 53 expressions
     return set(generic.cache) != before
+
+
+def check_save_options(format="obj", names="ict", unit="auto", topology="target") -> str:
+    """Refuse what :meth:`TransferResult.save` would refuse of these options, before any work (a batch checks
+    them before its first head); returns the format as ``save`` reads it (``"obj"``, ``"glb"``...).
+
+    Raises
+    ------
+    FacexferError
+        An unknown format, expression naming, unit or topology, named.
+    """
+    from .names import SCHEMES
+    from .units import UNITS
+
+    if not isinstance(format, str):
+        raise FacexferError(f"format must be a string such as 'obj' or 'glb'; got {type(format).__name__}")
+    fmt = format.lower().lstrip(".")
+    if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
+        raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
+                            f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
+    if not isinstance(names, str) or names not in SCHEMES:
+        raise FacexferError(f"unknown expression naming {names!r}; expected one of {', '.join(SCHEMES)}")
+    if unit != "auto" and (not isinstance(unit, str) or unit not in UNITS):
+        raise FacexferError(f"unknown unit {unit!r}; expected auto or one of {', '.join(UNITS)}")
+    if not isinstance(topology, str) or topology not in TOPOLOGIES:
+        raise FacexferError(f"unknown topology {topology!r}; expected one of {', '.join(TOPOLOGIES)} (whose "
+                            f"vertices and faces the outputs have)")
+    return fmt
 
 
 def _as_generic(generic) -> GenericModel:

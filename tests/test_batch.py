@@ -73,11 +73,17 @@ def test_collect_folders_files_and_manifests(heads, tmp_path):
     assert got[0].landmarks == {"names": ["eye_outer_r"], "positions": [[0, 0, 0]]} and got[1].path == tmp_path / "x" / "head.ply"
     (tmp_path / "m.json").write_text(json.dumps([{"path": "x/head.ply", "expressions": ["jawOpen"]}]))
     assert collect([tmp_path / "m.json"])[0].expressions == ["jawOpen"]
+    # one path, not a list: that path (not its characters); a folder skipped (a batch's OUT inside an input)
+    assert [h.name for h in collect(str(tmp_path / "y"))] == [h.name for h in collect(tmp_path / "y")] == ["head"]
+    assert sorted(h.name for h in collect(tmp_path, skip=tmp_path / "x")) == ["head"]
 
 
 @pytest.mark.parametrize("case, message", [
     ("missing", "no such file or folder"), ("empty_folder", "no heads found"), ("no_path", "row 1: has no path"),
     ("not_a_file", "is not a file"), ("twice", "name 'h' is also row 1's"), ("text", "not a mesh file"),
+    ("no_path_column", "a CSV manifest has a 'path' column; its columns are 'file', 'name'"),
+    ("up", "row 1: name 'x/../../escaped' is not a folder name"), ("parent", r"row 1: name '\.\.' is not a folder name"),
+    ("absolute", "entry 1: name '/evil' is not a folder name"), ("number", "entry 1: name 3 is not a folder name"),
 ])
 def test_collect_errors(tmp_path, heads, case, message):
     (tmp_path / "empty").mkdir()
@@ -85,7 +91,12 @@ def test_collect_errors(tmp_path, heads, case, message):
             "no_path": lambda: _write(tmp_path / "m.csv", "path,name\n,h\n"),
             "not_a_file": lambda: _write(tmp_path / "m.csv", "path\nnope.ply\n"),
             "twice": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},h\n{heads / 'c.ply'},h\n"),
-            "text": lambda: _write(tmp_path / "notes.txt", "hello")}
+            "text": lambda: _write(tmp_path / "notes.txt", "hello"),
+            "no_path_column": lambda: _write(tmp_path / "m.csv", f"file,name\n{heads / 'a.ply'},h\n"),
+            "up": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},x/../../escaped\n"),
+            "parent": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},..\n"),
+            "absolute": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"), "name": "/evil"}])),
+            "number": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"), "name": 3}]))}
     with pytest.raises(facexfer.FacexferError, match=message):
         collect([make[case]()])
 
@@ -215,6 +226,36 @@ def test_report_table_and_contact_sheet(generic_file, heads, tmp_path):
             assert np.abs(cell - 255).mean() > 5, (r, c)
     assert main(["report", str(out), "--sheet", str(tmp_path / "sheet.png")]) == 0
     assert (tmp_path / "sheet.png").is_file()
+
+
+def test_a_batch_checks_its_options_and_its_output_folder_before_any_head(generic_file, heads, tmp_path, monkeypatch):
+    """Output options save() would refuse, and an output folder that cannot be written, refused before any head
+    runs (not once per head after its fit); a run that fails before any head leaves no folder."""
+    ran = []
+    monkeypatch.setattr(batch, "run_head", lambda *a: ran.append(a))
+    for options, message in (({"format": "fbx"}, "unknown output format 'fbx'"),
+                             ({"names": "apple"}, "unknown expression naming 'apple'"),
+                             ({"unit": "ft"}, "unknown unit 'ft'"), ({"topology": "mesh"}, "unknown topology 'mesh'")):
+        with pytest.raises(facexfer.FacexferError, match=message):
+            run_batch(generic_file, [heads / "a.ply"], tmp_path / "out", workers=0, **options)
+    # a folder nobody may write in, root included (sysfs), as a read-only mount would be
+    with pytest.raises(facexfer.FacexferError, match=r"/sys/facexfer-out/report.json: cannot be written"):
+        run_batch(generic_file, [heads / "a.ply"], "/sys/facexfer-out", workers=0)
+    with pytest.raises(facexfer.FacexferError, match="cannot reach a Dask scheduler"):
+        pytest.importorskip("distributed")
+        run_batch(generic_file, [heads / "a.ply"], tmp_path / "out", scheduler="tcp://127.0.0.1:1")
+    assert ran == [] and not (tmp_path / "out").exists()
+
+
+def test_a_batch_whose_output_is_inside_its_input_folder_runs_again(generic_file, heads, tmp_path):
+    """OUT inside an input folder: its outputs are not taken for heads, so the second run skips."""
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    (inputs / "a.ply").write_bytes((heads / "a.ply").read_bytes())
+    first = run_batch(generic_file, [inputs], inputs / "out", workers=0, expressions=["jawOpen"], format="obj")
+    again = run_batch(generic_file, [inputs], inputs / "out", workers=0, expressions=["jawOpen"], format="obj")
+    assert [r["name"] for r in first.records] == [r["name"] for r in again.records] == ["a"]
+    assert first.records[0]["status"] == "done" and again.records[0]["skipped"]
 
 
 def test_a_script_without_a_main_guard_runs_its_batch_once(generic_file, heads, tmp_path):
