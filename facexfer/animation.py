@@ -122,6 +122,7 @@ class Animation:
             parts.append(f"{self.clamped} weights clamped to [0, 1]")
         if self.dropped:
             parts.append(f"{self.dropped} dropped frames bridged")
+        parts += self.notes  # what was done to the capture: a guessed rate, frames skipped, smoothing, a cut
         return "; ".join(parts)
 
 

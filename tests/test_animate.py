@@ -179,6 +179,10 @@ def test_dropped_frames_are_bridged_not_invented(saved, tmp_path):
     back = read_animation(tmp_path / "anim.glb")
     assert np.allclose(back["times"], np.array(frames) / 30, atol=1e-6)
     assert got.dropped == 3 and "3 dropped frames" in got.summary()
+    # what was done to the capture is in the command's line too: a rate guessed from a take under a second
+    short = animate(saved["ict"], livelink_csv(tmp_path / "short.csv", W, frames=frames), tmp_path / "short.glb")
+    assert short.notes and all(note in short.summary() for note in short.notes)
+    assert "shorter than a second" in short.summary()
     # between the keyframes the viewer and renders interpolate linearly, as glTF's LINEAR sampler does (three.js
     # plays the file itself in test_animation_plays_in_three_js)
     play = Playback(read_capture(tmp_path / "take.csv", fps=30), SHAPES, np.eye(3), np.zeros(3), 1.0)
