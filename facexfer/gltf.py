@@ -530,6 +530,9 @@ def read_gltf_mesh(path):
         data = path.read_bytes()
     except OSError as exc:
         raise MeshFileError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    problem = _container_problem(data)
+    if problem:  # said in glTF's terms, before trimesh says it in its own (an IndexError, a missing model.gltf)
+        raise MeshFileError(f"{path}: could not be read as glTF: {problem}")
     try:
         import io
 
@@ -602,6 +605,32 @@ def _material(material, name, Material):
         image.save(buf, format="PNG")
         data = buf.getvalue()
     return Material(getattr(material, "name", None) or name, color, None, data)
+
+
+def _container_problem(data: bytes) -> str | None:
+    """What is wrong with a .glb's container or a .gltf's JSON, in the format's terms; None if nothing is."""
+    if not data:
+        return "the file is empty"
+    if data[:4] == b"glTF":
+        if len(data) < 20:
+            return f"a .glb header is 12 bytes and its JSON chunk's 8 more; the file has {len(data)} bytes"
+        version, length, jlen, jtype = struct.unpack_from("<IIII", data, 4)
+        if version != 2:
+            return f"a glTF {version} binary; facexfer reads glTF 2.0"
+        if length > len(data):
+            return f"truncated: its header says {length} bytes, the file has {len(data)}"
+        if jtype != 0x4E4F534A or 20 + jlen > len(data):
+            return "its first chunk is not a JSON chunk within the file"
+        text = data[20:20 + jlen]
+    else:
+        text = data
+    try:
+        doc = json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return f"{'its JSON chunk' if data[:4] == b'glTF' else 'a .gltf is JSON, and this'} is not valid JSON ({exc})"
+    if not isinstance(doc, dict) or "asset" not in doc:
+        return "its JSON has no 'asset' (every glTF says its version there): not a glTF document"
+    return None
 
 
 def _gltf_json(data: bytes) -> tuple[dict, bytes | None]:

@@ -57,6 +57,28 @@ def test_glb_reader_names_the_file_it_cannot_read(tmp_path):
         read_glb(tmp_path / "d.glb")
 
 
+def test_a_gltf_head_that_cannot_be_read_is_said_in_gltf_terms(tmp_path):
+    """An input glTF that is empty, truncated or not JSON: the reason in the format's terms, not trimesh's
+    (an IndexError, or 'model.gltf' not found for a file that is there)."""
+    pytest.importorskip("trimesh")
+    import facexfer
+
+    V, F = grid_mesh(4, 3)
+    write_glb(tmp_path / "good.glb", V, F, {})
+    good = (tmp_path / "good.glb").read_bytes()
+    cases = {"empty.glb": (b"", "the file is empty"),
+             "header.glb": (good[:12], "a .glb header is 12 bytes and its JSON chunk's 8 more; the file has 12 bytes"),
+             "cut.glb": (good[:-8], f"truncated: its header says {len(good)} bytes, the file has {len(good) - 8}"),
+             "v1.glb": (good[:4] + (1).to_bytes(4, "little") + good[8:], "a glTF 1 binary; facexfer reads glTF 2.0"),
+             "broken.gltf": (b"not json", "a .gltf is JSON, and this is not valid JSON"),
+             "other.gltf": (b'{"meshes": []}', "its JSON has no 'asset'")}
+    for name, (data, message) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(MeshFileError, match=f"{name}: could not be read as glTF: {message}"):
+            facexfer.read_mesh(tmp_path / name)
+    assert len(facexfer.read_mesh(tmp_path / "good.glb").F) == len(F)  # the checks pass a good file
+
+
 def test_coverage_weights_check_their_band():
     with pytest.raises(ValueError, match=r"coverage weights need 0 <= near < far, both finite; got near=1.0, far=0.5"):
         coverage_weights(np.zeros(3), 1.0, 0.5)
