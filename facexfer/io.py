@@ -38,15 +38,19 @@ _SURFACE_CELLS = {"triangle", "quad", "polygon"}
 _CELL_TYPE = {3: "triangle", 4: "quad"}
 
 
-def _format_of(path: Path) -> tuple[str, bool]:
-    """The meshio format for ``path`` and whether it is gzip-compressed."""
+def _format_of(path: Path, writing: bool = False) -> tuple[str, bool]:
+    """The meshio format for ``path`` and whether it is gzip-compressed (``writing``: what the writers take)."""
     suffixes = [s.lower() for s in path.suffixes]
     compressed = bool(suffixes) and suffixes[-1] == ".gz"
     if compressed:
         suffixes = suffixes[:-1]
     suffix = suffixes[-1] if suffixes else ""
+    if suffix not in MESH_FORMATS and writing and suffix in GLTF_SUFFIXES:
+        raise MeshFileError(f"{path}: write_mesh writes {', '.join(MESH_FORMATS)} (each optionally .gz); a .glb "
+                            f"with the expressions as morph targets is TransferResult.save(folder, format='glb'), "
+                            f"a mesh alone facexfer.gltf.write_glb(path, V, F, {{}})")
     if suffix not in MESH_FORMATS:
-        known = ", ".join(MESH_FORMATS) + " (each optionally .gz), .glb, .gltf"
+        known = ", ".join(MESH_FORMATS) + " (each optionally .gz)" + ("" if writing else ", .glb, .gltf")
         got = f"'{suffix}'" if suffix else "no suffix"
         raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}")
     return MESH_FORMATS[suffix], compressed
@@ -468,7 +472,7 @@ def write_mesh(mesh: Mesh, path: str | os.PathLike, faces_text: bytes | None = N
     if not isinstance(mesh, Mesh):
         raise TypeError(f"write_mesh expects a facexfer.Mesh; got {type(mesh).__name__}")
     path = as_path(path, "the mesh file's path")
-    fmt, compressed = _format_of(path)
+    fmt, compressed = _format_of(path, writing=True)
     with atomic_path(path) as tmp:
         if fmt in ("obj", "off"):
             data = _obj_file(mesh, faces_text) if fmt == "obj" else _off_file(mesh, faces_text)
@@ -691,7 +695,7 @@ def write_meshes(jobs) -> list[Path]:
                 raise TypeError(f"write_meshes: the function for {path} returned a {type(mesh).__name__}, "
                                 f"not a facexfer.Mesh")
         text = None
-        fmt = _format_of(path)[0]
+        fmt = _format_of(path, writing=True)[0]
         if fmt == "obj" and not _has_obj_template(mesh):
             a = mesh.appearance  # an expression's has its own normals, the rest shared with the neutral's
             key = ("obj", id(mesh.F), id(mesh.polygons)) + (() if a is None else tuple(

@@ -157,8 +157,14 @@ def test_write_needs_a_mesh(tmp_path):
 
 
 def test_write_unknown_format(grid, tmp_path):
-    with pytest.raises(MeshFileError, match="unknown mesh format"):
+    with pytest.raises(MeshFileError, match=r"unknown mesh format \('\.vtk'\); expected one of \.obj, \.ply, \.stl, "
+                                            r"\.off \(each optionally \.gz\)$"):
         write_mesh(grid, tmp_path / "x.vtk")
+    for name in ("x.glb", "x.gltf"):  # read, but written another way: said which
+        with pytest.raises(MeshFileError, match=r"write_mesh writes \.obj, .*TransferResult.save\(folder, "
+                                                r"format='glb'\), a mesh alone facexfer.gltf.write_glb"):
+            write_mesh(grid, tmp_path / name)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_failed_write_leaves_nothing_and_keeps_old_file(grid, tmp_path, monkeypatch):
