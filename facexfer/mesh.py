@@ -25,6 +25,8 @@ NOISY_RINGS = 2
 #: :func:`surface_problem`: a mesh with more than this share of its edges in one face only is a triangle soup
 #: (the benchmark's targets, crops and holes included, have at most 0.036; an unwelded export has 1).
 SOUP_EDGES = 0.5
+#: ... and has at least this many triangles (fewer are far too few for a face, which the landmark stage says).
+SOUP_MIN_FACES = 20
 #: ... and one whose main part's normals point this far towards its middle (area-weighted cosine with the
 #: direction from its area centroid) is inside out: heads, faces and busts read 0.46-0.76, the same wound the
 #: other way -0.76, a flat sheet 0.
@@ -273,7 +275,8 @@ def _surface_problem(V, F, counts, part=None) -> str | None:
     if not len(F):
         return None
     lone = int((counts == 1).sum())
-    if lone > SOUP_EDGES * len(counts):
+    # a handful of triangles (a single one) is too small to be a face before it is a soup: said further on
+    if lone > SOUP_EDGES * len(counts) and len(F) >= SOUP_MIN_FACES:
         return (f"{lone} of its {len(counts)} edges belong to one triangle only: its triangles do not share "
                 f"vertices (an unwelded triangle soup, as some exporters write); weld the vertices (merge "
                 f"by distance) and export again")

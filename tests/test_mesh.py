@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+import facexfer
 from facexfer import Mesh, MeshError, validate_mesh
 
 from conftest import grid_mesh
@@ -225,6 +226,10 @@ def test_surface_problem_names_a_triangle_soup_and_an_inside_out_mesh(ict_generi
     assert soup is not None and "triangle soup" in soup and f"{3 * len(F)} of its {3 * len(F)} edges" in soup
     inside_out = surface_problem(V, F[:, ::-1])
     assert inside_out is not None and "inside out" in inside_out
+    # one triangle is far too small to be a face before it is a soup: that is what the pipeline says
+    assert surface_problem(np.eye(3), np.array([[0, 1, 2]])) is None
+    with pytest.raises(facexfer.FacexferError, match="only 3 vertices: far too few"):
+        facexfer.transfer(ict_generic, Mesh(np.eye(3), np.array([[0, 1, 2]])))
     # a flat sheet has no inside: either winding is fine; a closed ball is checked by hand
     gV, gF = grid_mesh(8, 8)
     gV[:, 2] = 0.0
