@@ -149,6 +149,31 @@ def atomic_path(path: str | os.PathLike):
         tmp.unlink(missing_ok=True)
 
 
+def _writer_prefix(path: Path) -> str:
+    """The hidden name a temporary folder for ``path`` starts with: the folder's name, this machine and process
+    (so that a later run can tell the folders of a writer that was killed from those of one still writing)."""
+    return f".{path.name}.{os.uname().nodename}-{os.getpid()}."
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove the temporary folders for ``path`` that a writer on this machine left when it was killed (SIGKILL,
+    out of memory: no clean-up ran); a writer still running, or on another machine, keeps its own."""
+    import glob
+
+    host = f"{os.uname().nodename}-"
+    for tmp in path.parent.glob(glob.escape(f".{path.name}.{host}") + "*"):
+        rest = tmp.name[len(f".{path.name}.{host}"):].split(".")
+        if len(rest) != 3 or rest[2] not in ("tmp", "old") or not rest[0].isdigit() or not tmp.is_dir():
+            continue
+        try:
+            os.kill(int(rest[0]), 0)
+            continue  # its writer is alive
+        except ProcessLookupError:
+            shutil.rmtree(tmp, ignore_errors=True)
+        except OSError:  # alive, another user's
+            continue
+
+
 @contextlib.contextmanager
 def atomic_folder(path: str | os.PathLike):
     """Yield a temporary folder beside ``path``; it replaces ``path`` only on success.
@@ -158,9 +183,10 @@ def atomic_folder(path: str | os.PathLike):
     its :data:`MARKER`), so that nothing else is ever deleted.
     """
     path = _through_link(check_output_folder(path, probe=False))  # writing it is the test
+    _remove_stale(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+        tmp = Path(tempfile.mkdtemp(prefix=_writer_prefix(path), suffix=".tmp", dir=path.parent))
     except OSError as exc:
         raise _cannot_write(path, exc) from None
     old = None
@@ -173,7 +199,7 @@ def atomic_folder(path: str | os.PathLike):
         try:
             if path.exists():
                 check_output_folder(path, probe=False)  # nothing else has appeared there meanwhile
-                old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+                old = Path(tempfile.mkdtemp(prefix=_writer_prefix(path), suffix=".old", dir=path.parent))
                 os.replace(path, old / path.name)
             os.replace(tmp, path)
         except BaseException as exc:  # an interrupt between the two moves too

@@ -23,6 +23,33 @@ def test_a_folder_facexfer_wrote_is_replaced_whole_and_marked(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no temporary or old folder left
 
 
+def test_what_a_killed_writer_left_is_removed_by_the_next_write_and_nothing_else(tmp_path):
+    """A writer killed mid-write (SIGKILL: no clean-up runs) leaves its hidden temporary folder; the next write
+    of the same folder removes it. A writer still running, one on another machine, and other files stay."""
+    import subprocess
+    import sys
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()  # a process id that has ended
+    alive = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        host = os.uname().nodename
+        left = {f".out.{host}-{gone.pid}.k1ll3d00.tmp": "stale", f".out.{host}-{gone.pid}.k1ll3d01.old": "stale",
+                f".out.{host}-{alive.pid}.runn1ng0.tmp": "kept", f".out.other-host-{gone.pid}.elsewh3r.tmp": "kept",
+                ".out.mine.tmp": "kept", f".outer.{host}-{gone.pid}.n0tth1s0.tmp": "kept"}
+        for name in left:
+            (tmp_path / name).mkdir()
+            (tmp_path / name / "jawOpen.obj").write_text("half")
+        _write(tmp_path / "out")
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["out"] + [n for n, v in left.items() if v == "kept"])
+        # the writer's own temporary folder is named so (this machine, this process)
+        with atomic_folder(tmp_path / "new") as tmp:
+            assert tmp.name.startswith(f".new.{host}-{os.getpid()}.") and tmp.name.endswith(".tmp")
+    finally:
+        alive.kill()
+        alive.wait()
+
+
 def test_an_empty_folder_and_earlier_outputs_without_the_marker_are_replaced(tmp_path):
     (tmp_path / "empty").mkdir()
     (tmp_path / "result").mkdir()
