@@ -275,6 +275,9 @@ def _demo(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="facexfer", description="Give any 3D face mesh the expressions "
                                      "of a generic face model, automatically.")
+    from . import __version__
+
+    parser.add_argument("--version", action="version", version=f"facexfer {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     ict_p = sub.add_parser("ict", help="the ICT Face Model: fetch it, build a generic model from it")

@@ -1,5 +1,6 @@
 import subprocess
 import sys
+import pytest
 from pathlib import Path
 
 import numpy as np
@@ -240,3 +241,45 @@ def test_transfer_closes_the_eyes_by_default_and_no_contacts_gives_the_plain_tra
         X = read_mesh(out / "eyeBlink_L.obj").V
         gaps[bool(flag)] = np.linalg.norm(X[up] - X[low]) / g.w_eye
     assert gaps[False] <= closed + MEET_SLACK < gaps[True]  # closed by default, left open without the contacts
+
+
+def test_every_option_of_every_command_is_in_its_docs_row():
+    """docs/cli.md's table names each command's options as its --help does (a BooleanOptionalAction by its
+    --no- form, --output as -o; view and render take animate's capture options, as their rows say)."""
+    import argparse
+    import re
+
+    rows = [r for r in (Path(__file__).parents[1] / "docs" / "cli.md").read_text().splitlines()
+            if r.startswith("| `facexfer ")]
+
+    def commands(parser, words):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    yield from commands(sub, words + [name])
+                return
+        yield words, parser
+
+    def usage(words):  # the usage cells of the rows of this command (render has two)
+        key = "| `facexfer " + " ".join(words)
+        return " ".join(r.split("` |")[0] for r in rows if r.startswith(key + " ") or r.startswith(key + "`"))
+
+    missing = {}
+    for words, parser in commands(facexfer.cli.build_parser(), []):
+        cell = usage(words)
+        assert cell, f"docs/cli.md has no row for facexfer {' '.join(words)}"
+        if words[0] in ("view", "render"):
+            cell += " " + usage(["animate"])
+        for action in parser._actions:
+            forms = [o for o in action.option_strings if o != "--help" and o != "-h"]
+            if isinstance(action, argparse.BooleanOptionalAction):
+                forms = [o for o in forms if o.startswith("--no-")] + forms
+            if forms and not any(re.search(re.escape(o) + r"(?![\w-])", cell) for o in forms):
+                missing.setdefault(" ".join(words), []).append(forms[0])
+    assert missing == {}
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0 and capsys.readouterr().out == f"facexfer {facexfer.__version__}\n"
