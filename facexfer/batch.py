@@ -683,7 +683,9 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     out = as_path(out, "the batch output folder").absolute()
     generic_path = str(as_path(generic, "the generic model").resolve())
     if not Path(generic_path).is_file():
-        raise FacexferError(f"{generic}: no such generic model file (.npz)")
+        raise FacexferError(f"{generic}: no such generic model file (.npz)"
+                            + ("; in Python the ICT generic's file is facexfer.ict.generic_file() (the command line's "
+                               "'ict')" if str(generic) == "ict" else ""))
     from .pipeline import check_save_options
 
     check_save_options(format, names, unit, topology)  # before the first head, not after every head's fit

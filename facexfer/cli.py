@@ -78,7 +78,15 @@ def _load_generic(spec: str, ict_dir):
 
     if spec == "ict":
         return _ict_generic(ict_dir)[0]
+    _no_ict_dir(spec, ict_dir)
     return GenericModel.load(spec)
+
+
+def _no_ict_dir(spec, ict_dir) -> None:
+    """--ict-dir names where the ICT model is for GENERIC ``ict``; with a generic's .npz it would do nothing."""
+    if ict_dir is not None:
+        raise FacexferError(f"--ict-dir {ict_dir}: is where the ICT model is read from for GENERIC 'ict'; the generic "
+                            f"here is {spec}, which holds its own model: give one or the other")
 
 
 def _expression_list(text):
@@ -129,6 +137,7 @@ def _batch(args) -> int:
 
         generic = ict.generic_file(args.ict_dir, progress=True)
     else:
+        _no_ict_dir(args.generic, args.ict_dir)
         generic = Path(args.generic)
     report = run_batch(generic, args.inputs, args.output, workers=args.workers, scheduler=args.scheduler,
                        force=args.force, min_quality=args.min_quality, format=args.format, names=args.names,

@@ -71,6 +71,10 @@ N_IDENTITIES = 20
 def _model_folder(folder: str | os.PathLike) -> Path:
     """Accept the FaceXModel folder itself or a folder that contains it."""
     folder = Path(folder)
+    if folder.is_file():
+        raise ModelDataError(f"{folder}: is a file; expected an ICT-FaceKit FaceXModel folder"
+                             + (" (a generic-model .npz is read with facexfer.GenericModel.load)"
+                                if folder.suffix.lower() == ".npz" else ""))
     if not folder.is_dir():
         raise ModelDataError(f"{folder}: no such folder (expected an ICT-FaceKit FaceXModel folder)")
     if (folder / "FaceXModel").is_dir():

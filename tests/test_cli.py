@@ -111,6 +111,20 @@ def test_transfer_command_failure_is_one_line(ict_generic, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"facexfer: error: {tmp_path / 'missing.obj'}: no such file"] and not out.exists()
     assert main(["transfer", str(model), str(model), "-o", str(out), "--expressions", "frown"]) == 1
+    capsys.readouterr()
+    # --ict-dir is where GENERIC 'ict' is read from: with a generic's .npz it would do nothing, so it is refused
+    for command in (["transfer", str(model), str(tmp_path / "missing.obj")], ["batch", str(model), str(tmp_path)]):
+        assert main(command + ["-o", str(out), "--ict-dir", str(tmp_path)]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "is where the ICT model is read from for GENERIC 'ict'" in err[0] and not out.exists()
+    # the Python names of what the command line calls 'ict', and a .npz where a FaceXModel folder is expected
+    with pytest.raises(facexfer.FacexferError, match=r"ict: no such generic model file \(\.npz\); in Python the ICT "
+                                                     r"generic's file is facexfer.ict.generic_file\(\)"):
+        facexfer.batch.run_batch("ict", [tmp_path], out)
+    with pytest.raises(facexfer.FacexferError, match=r"generic.npz: is a file; expected an ICT-FaceKit FaceXModel "
+                                                     r"folder \(a generic-model .npz is read with "
+                                                     r"facexfer.GenericModel.load\)"):
+        ict.load_generic(model)
 
 
 def test_transfer_refuses_an_output_folder_it_would_wipe_before_any_work(ict_generic, tmp_path, capsys):
