@@ -669,9 +669,22 @@ def _check_expression_names(names, known) -> None:
     unknown = [n for n in names if n not in known]
     if not unknown:
         return
+    from .names import ARKIT, arkit_name
+
     by_case = {k.lower(): k for k in known}
+    theirs = {}  # an ARKit or Live Link name (any case) -> the generic's shapes it is made of
+    for k in known:
+        a = arkit_name(k) or (k[:-2] if k[-2:] in ("_L", "_R") and k[:-2] in ARKIT else None)  # or its halves
+        if a:
+            theirs.setdefault(a.lower(), []).append(k)
     said = []
     for n in unknown:
+        if n.lower() in theirs and n.lower() not in by_case:
+            mine = theirs[n.lower()]
+            said.append(f"{n!r} (an ARKit or Live Link name: the generic's is {' with '.join(map(repr, mine))}; "
+                        f"expressions are chosen by the generic's names, and --names arkit or livelink writes "
+                        f"them with the other names)")
+            continue
         parts = [p for p in re.split(r"[\s,;]+", n) if p]
         if len(parts) > 1 and all(p in known for p in parts):  # several names in one string
             said.append(f"{n!r} (several names in one: give them as a list, or comma-separated on the command "

@@ -160,6 +160,11 @@ def test_bad_inputs(ict_generic, tmp_path):
     with pytest.raises(FacexferError, match=r"unknown expressions 'eyeblink_l' \(did you mean 'eyeBlink_L'\?\), "
                                             r"'jawOpn' \(did you mean 'jawOpen'\?\); the generic has 53"):
         facexfer.transfer(g, g.neutral, expressions=["jawOpen", "eyeblink_l", "jawOpn"])
+    # an ARKit or Live Link name is answered with the generic's own (the halves of one ARKit sums)
+    with pytest.raises(FacexferError, match=r"'eyeBlinkLeft' \(an ARKit or Live Link name: the generic's is "
+                                            r"'eyeBlink_L'; .*'BrowInnerUp' \(an ARKit or Live Link name: the "
+                                            r"generic's is 'browInnerUp_L' with 'browInnerUp_R'"):
+        facexfer.transfer(g, g.neutral, expressions=["eyeBlinkLeft", "BrowInnerUp"])
     with pytest.raises(FacexferError, match=r"landmarks must have shape \(20, 3\)"):
         facexfer.transfer(g, g.neutral, landmarks=np.zeros((3, 3)))
     with pytest.raises(facexfer.MeshFileError, match="no such file"):
