@@ -88,16 +88,16 @@ def _degenerate(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return repeated, double_area <= _ZERO_AREA_RTOL * float(np.sum((V.max(axis=0) - V.min(axis=0)) ** 2))
 
 
-def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None) -> None:
+def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None, hint: str = "") -> None:
     repeated, zero = _degenerate(V, F)
     if repeated.any():
         f = int(np.argmax(repeated))
         raise _fail(source, f"{int(repeated.sum())} degenerate faces repeat a vertex; "
-                            f"first at face {f}: {F[f].tolist()}")
+                            f"first at face {f}: {F[f].tolist()}{hint}")
     if zero.any():
         f = int(np.argmax(zero))
         raise _fail(source, f"{int(zero.sum())} degenerate faces have zero area (collinear or coincident "
-                            f"corners); first at face {f}: {F[f].tolist()}")
+                            f"corners); first at face {f}: {F[f].tolist()}{hint}")
 
 
 def edge_counts(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,13 +119,15 @@ def boundary_vertices(F: np.ndarray, n: int, edges=None) -> np.ndarray:
     return mask
 
 
-def _check_manifold_edges(F: np.ndarray, source: str | None) -> None:
+def _check_manifold_edges(F: np.ndarray, source: str | None, hint: str = "") -> None:
     uniq, counts = edge_counts(F)
     bad = counts > 2
     if bad.any():
         e = uniq[np.argmax(bad)]
-        raise _fail(source, f"{int(bad.sum())} non-manifold edges are shared by more than two faces; "
-                            f"first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces")
+        twice = len(F) - len(np.unique(np.sort(F, axis=1), axis=0))  # a face given again makes its edges so
+        raise _fail(source, f"{int(bad.sum())} non-manifold edges are shared by more than two faces"
+                            + (f" ({twice} faces repeat another face's corners)" if twice else "")
+                            + f"; first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces{hint}")
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
@@ -352,7 +354,7 @@ def _check_polygons(polygons, F: np.ndarray, n: int) -> tuple:
     return tuple(blocks)
 
 
-def validate_mesh(V, F, source: str | None = None, defects: str = "refuse") -> tuple[np.ndarray, np.ndarray]:
+def validate_mesh(V, F, source: str | None = None, defects: str = "refuse", _hint: str = "") -> tuple[np.ndarray, np.ndarray]:
     """Check a triangle mesh and convert it to facexfer's dtypes.
 
     Parameters
@@ -393,8 +395,8 @@ def validate_mesh(V, F, source: str | None = None, defects: str = "refuse") -> t
                             f"first at vertex {v}: {V[v].tolist()}")
     _check_indices(V, F, source)
     if defects == "refuse":
-        _check_degenerate(V, F, source)
-        _check_manifold_edges(F, source)
+        _check_degenerate(V, F, source, _hint)
+        _check_manifold_edges(F, source, _hint)
     elif defects != "allow":
         raise ValueError(f"defects must be 'refuse' or 'allow'; got {defects!r}")
     return V, F
@@ -443,7 +445,8 @@ class Mesh:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        V, F = validate_mesh(self.V, self.F, defects="allow" if self.tolerant else "refuse")
+        V, F = validate_mesh(self.V, self.F, defects="allow" if self.tolerant else "refuse",
+                             _hint="; Mesh(V, F, tolerant=True) takes them (as facexfer.read_mesh takes a scan's)")
         V = V.copy() if V is self.V else V
         F = F.copy() if F is self.F else F
         V.flags.writeable = False

@@ -82,8 +82,17 @@ def test_non_manifold_edge_named():
     # three triangles share the edge (0, 1)
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
     F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
-    with pytest.raises(MeshError, match=r"1 non-manifold edges .* first: edge \(0, 1\) in 3 faces"):
+    with pytest.raises(MeshError, match=r"1 non-manifold edges .* first: edge \(0, 1\) in 3 faces$"):
         validate_mesh(V, F)
+    # a face given twice (its corners in another order): said, and a Mesh says what takes it
+    twice = np.vstack([F[:2], F[1, ::-1]])
+    with pytest.raises(MeshError, match=r"1 non-manifold edges are shared by more than two faces \(1 faces repeat "
+                                        r"another face's corners\); first: .*; Mesh\(V, F, tolerant=True\) takes them"):
+        Mesh(V, twice)
+    assert Mesh(V, twice, tolerant=True).n_faces == 3
+    with pytest.raises(MeshError, match=r"degenerate faces repeat a vertex; first at face 0: \[0, 1, 1\]; "
+                                        r"Mesh\(V, F, tolerant=True\) takes them"):
+        Mesh(V, np.array([[0, 1, 1], [0, 1, 2]]))
 
 
 def test_source_prefixes_message():
