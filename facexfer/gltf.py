@@ -348,7 +348,9 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
                 if image is None:
                     notes.append(why)
                 else:
-                    images.append({"bufferView": buf.view(image[0]), "mimeType": image[1]})
+                    images.append({"bufferView": buf.view(image[0]), "mimeType": image[1],
+                                   # the file's name, which importers name the image by (Blender: not Image_0)
+                                   **({"name": Path(mat.texture).stem} if mat.texture is not None else {})})
                     textures.append({"source": len(images) - 1, "sampler": 0})
                     pbr["baseColorTexture"] = {"index": len(textures) - 1}
             doc_materials.append({"name": mat.name, "pbrMetallicRoughness": pbr})

@@ -223,8 +223,9 @@ class TransferResult:
                              f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
                              f"large; its own units are kept, since its nodes and skin are in them")
         else:
-            write_glb(out / "expressions.glb", V, self.target.F, shapes, appearance=self.target.appearance,
-                      scale=scale, sparse=tolerance, extras={"facexfer": extras}, notes=notes)
+            write_glb(out / "expressions.glb", V, self.target.F, shapes, name=_object_name(self.target),
+                      appearance=self.target.appearance, scale=scale, sparse=tolerance, extras={"facexfer": extras},
+                      notes=notes)
         return own
 
     def _write_generic(self, out: Path, fmt: str, renamed, extras: dict, scale, sparse, notes, prog):
@@ -437,6 +438,20 @@ def precompute(generic: GenericModel) -> bool:
     generic_anchors(generic)
     generic_contacts(generic)  # the transfer keeps them by default: 2 s for the ICT model's 53 expressions
     return set(generic.cache) != before
+
+
+def _object_name(mesh: Mesh) -> str:
+    """The glTF node's and mesh's name: an OBJ's first object (``o head``), as Blender names the object it
+    imports from it; else "facexfer"."""
+    import re
+
+    from .obj import ObjTemplate
+
+    if isinstance(mesh.template, ObjTemplate):
+        found = re.search(rb"^o[ \t]+([^\r\n]*\S)", mesh.template.original, re.M)
+        if found:
+            return found.group(1).decode("utf-8", "replace")
+    return "facexfer"
 
 
 def check_save_options(format="obj", names="ict", unit="auto", topology="target") -> str:

@@ -119,6 +119,8 @@ def test_the_glb_carries_texture_coordinates_normals_and_the_texture(saved, text
     assert g["images"] == [(textured_head.parent / "textures" / "skin.png").read_bytes()]
     material = doc["materials"][doc["meshes"][0]["primitives"][0]["material"]]
     assert material["name"] == "skin" and material["pbrMetallicRoughness"]["baseColorTexture"] == {"index": 0}
+    # named as the OBJ names them: its object ("o head"), its texture's file (importers name things so)
+    assert doc["nodes"][0]["name"] == doc["meshes"][0]["name"] == "head" and doc["images"][0]["name"] == "skin"
     assert doc["meshes"][0]["weights"] == [0.0] * len(g["targets"])
     assert doc["meshes"][0]["primitives"][0]["extras"]["targetNames"] == list(g["targets"])
     # each target: the displacement in metres and the change of the normals
