@@ -343,6 +343,19 @@ def _mediapipe_csv(path, header, rows) -> Capture:
                       where=lambda r: f"line {rows.line[r]}, column 'timestamp_ms'")
 
 
+def _kind(x) -> str:
+    """A JSON value's kind, as JSON names it: a number (5), a string ('x'), null, ..."""
+    if x is None:
+        return "null"
+    if isinstance(x, bool):
+        return f"{str(x).lower()}"
+    if isinstance(x, (int, float)):
+        return f"a number ({x!r})"
+    if isinstance(x, str):
+        return f"a string ({x[:40]!r})"
+    return "an object" if isinstance(x, dict) else type(x).__name__
+
+
 def _mediapipe_json(path, text) -> Capture:
     try:
         data = json.loads(text)
@@ -350,9 +363,14 @@ def _mediapipe_json(path, text) -> Capture:
         raise CaptureError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
     frames = data.get("frames") if isinstance(data, dict) else data
     if not isinstance(frames, list) or not frames:
+        if isinstance(data, dict) and "frames" not in data:
+            got = f"an object without 'frames' (its keys: {', '.join(map(repr, list(data)[:6]))})"
+        elif isinstance(data, dict):
+            got = f"'frames' holding {'an empty list' if frames == [] else _kind(frames)}"
+        else:
+            got = "an empty list" if frames == [] else _kind(frames)
         raise CaptureError(f"{path}: expected MediaPipe blendshapes: a list of frames (or {{\"frames\": [...]}}), "
-                           f"each {{\"timestamp_ms\": t, \"blendshapes\": [...]}}; got "
-                           f"{'an empty list' if isinstance(frames, list) else type(frames).__name__}")
+                           f"each {{\"timestamp_ms\": t, \"blendshapes\": [...]}}; got {got}")
     names, times, values, empty, frame_of = [], [], [], 0, []
     for i, fr in enumerate(frames):
         where = f"{path}: frame {i}"

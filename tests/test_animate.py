@@ -314,6 +314,9 @@ BAD = {
     "bad.json": ("[{\"timestamp_ms\": 0, \"blendshapes\": {\"jawOpen\": \"high\"}}]", "frame 0, jawOpen"),
     "broken.json": ("[{\"timestamp_ms\": 0,", "not valid JSON"),
     "nobody.json": ("[{\"timestamp_ms\": 0, \"blendshapes\": []}]", "no frame has blendshapes"),
+    "no_frames.json": ("{\"foo\": 1}", "got an object without 'frames' \\(its keys: 'foo'\\)"),
+    "number_frames.json": ("{\"frames\": 5}", "got 'frames' holding a number \\(5\\)"),
+    "empty_frames.json": ("{\"frames\": []}", "got 'frames' holding an empty list"),
 }
 
 
