@@ -68,7 +68,8 @@ class TransferResult:
     missing_openings : list of str
         The generic's openings (eyes, mouth) that the target is closed at, each named by the generic
         landmark nearest it (:func:`facexfer.deform.missing_openings`): expressions that open them
-        stretch the target's surface across.
+        stretch the target's surface across, and those that close them further fold it (a blink on a shut
+        eye: the upper lid's skin moves down over the scan's own lid, which the generic's eyeball was).
     generic_expressions : dict of str -> (n_generic, 3) ndarray
         Each expression's displacement on the fitted generic (its vertex order, the target's frame and
         unit), as stage 3 gave it and before stage 4 carried it to the target.
@@ -596,7 +597,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         one = len(missing) == 1
         prog.say(f"the target is closed where the generic has {'an opening' if one else 'openings'} (near "
                  f"{', '.join(missing)}): expressions that open {'it' if one else 'them'} stretch the target's "
-                 f"surface across")
+                 f"surface across, and those that close {'it' if one else 'them'} further (eyeBlink on a shut eye, "
+                 f"mouthClose and the lip rolls on closed lips) fold it where the lids or lips would pass")
     # 3. deformation transfer onto the fitted generic, all expressions in one solve
     with prog.stage(f"deformation transfer ({len(names)} expressions)"):
         dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic),
