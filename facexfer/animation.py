@@ -109,7 +109,8 @@ class Animation:
 
     def summary(self) -> str:
         """One line for the command's output: what plays, and each thing not used."""
-        parts = [f"{self.frames} frames, {self.duration:.2f} s at {self.fps:g} fps, {len(self.driven)} shapes driven"
+        parts = [f"{self.frames} frame{'' if self.frames == 1 else 's'}, {self.duration:.2f} s at {self.fps:g} fps, "
+                 f"{len(self.driven)} shape{'' if len(self.driven) == 1 else 's'} driven"
                  + (", head rotation" if self.head else "")]
         if self.missing:
             parts.append(f"not in the result: {', '.join(self.missing)}")

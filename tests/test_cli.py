@@ -102,6 +102,8 @@ def test_transfer_command_says_where_a_scan_is_closed(ict_generic, scans_dir, tm
     captured = capsys.readouterr()
     assert "[facexfer] the target is closed where the generic has openings (near upper_lid_l, upper_lid_r" in captured.err
     assert "; the target is closed near upper_lid_l, upper_lid_r" in captured.out.splitlines()[-1]
+    assert captured.out.splitlines()[-1].startswith("wrote 1 expression for ")  # one: not "1 expressions"
+    assert "and those that close them further (eyeBlink on a shut eye" in captured.err
 
 
 def test_transfer_command_failure_is_one_line(ict_generic, tmp_path, capsys):
