@@ -371,6 +371,24 @@ def _off_lines(data: bytes) -> tuple[list | None, list]:
     return polygons, extra
 
 
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+              "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4",
+              "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _ply_vertex_types(data: bytes) -> dict:
+    """The numpy type each scalar property of a PLY's vertex element is declared with, from its header."""
+    end = data.find(b"end_header")
+    types, inside = {}, False
+    for line in data[:end if end >= 0 else 0].decode("ascii", errors="replace").splitlines():
+        words = line.split()
+        if words[:1] == ["element"]:
+            inside = words[1:2] == ["vertex"]
+        elif inside and len(words) == 3 and words[0] == "property" and words[1] in _PLY_TYPES:
+            types[words[2]] = np.dtype(_PLY_TYPES[words[1]])
+    return types
+
+
 def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_uv=None, blocks=None, notes=()):
     """A PLY's :class:`PlyTemplate` and :class:`~facexfer.appearance.Appearance` (texture coordinates,
     normals and colours per vertex, or MeshLab's texture coordinates per face corner ``face_uv``, a
@@ -378,6 +396,12 @@ def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_u
     from .appearance import Appearance, Material
 
     pd = {k: np.asarray(v) for k, v in m.point_data.items() if np.asarray(v).shape[:1] == (len(V),)}
+    declared = _ply_vertex_types(data)
+    for k, v in pd.items():  # meshio 5.3 reads a binary PLY's uchar as int8: colours over 127 turned negative
+        want = declared.get(k)
+        if want is not None and v.dtype != want and v.dtype.itemsize == want.itemsize and v.dtype.kind in "iu" \
+                and want.kind in "iu":
+            pd[k] = v.view(want.newbyteorder("="))
     if not pd and face_uv is None and not notes:
         return None, None
     uv = next((np.column_stack([pd[a], pd[b]]).astype(np.float64) for a, b in _PLY_UV if a in pd and b in pd), None)

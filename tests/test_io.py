@@ -339,6 +339,17 @@ def test_a_ply_scans_colours_and_texture_coordinates_are_kept(tmp_path):
     write_glb(tmp_path / "scan.glb", m.V, m.F, {}, appearance=m.appearance)
     doc = read_glb(tmp_path / "scan.glb")["json"]
     assert "COLOR_0" in doc["meshes"][0]["primitives"][0]["attributes"]
+    # the colours declared 'uchar', as Blender and scanners write them (meshio reads those as int8: 255 as -1)
+    data = (tmp_path / "scan.ply").read_bytes()
+    head, body = data.split(b"end_header", 1)
+    (tmp_path / "uchar.ply").write_bytes(head.replace(b"property uint8 red", b"property uchar red")
+                                         .replace(b"property uint8 green", b"property uchar green")
+                                         .replace(b"property uint8 blue", b"property uchar blue") + b"end_header" + body)
+    assert b"property uchar red" in (tmp_path / "uchar.ply").read_bytes()
+    u = read_mesh(tmp_path / "uchar.ply")
+    assert np.allclose(u.appearance.colors, m.appearance.colors) and u.template.point_data["red"].dtype == np.uint8
+    again = meshio.read(write_mesh(u.with_vertices(2 * u.V), tmp_path / "uchar_moved.ply"))
+    assert np.array_equal(again.point_data["red"], red) and np.array_equal(again.point_data["blue"], pd["blue"])
 
 
 # ---- files meshio does not read, read by the format's maintained reader (numpy-stl, plyfile) ----------------
