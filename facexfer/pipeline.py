@@ -224,6 +224,9 @@ class TransferResult:
                              f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
                              f"large; its own units are kept, since its nodes and skin are in them")
         else:
+            said = _up_note(self.landmarks.alignment.R)
+            if said:
+                notes.append(said)
             write_glb(out / "expressions.glb", V, self.target.F, shapes, name=_object_name(self.target),
                       appearance=self.target.appearance, scale=scale, sparse=tolerance, extras={"facexfer": extras},
                       notes=notes)
@@ -439,6 +442,20 @@ def precompute(generic: GenericModel) -> bool:
     generic_anchors(generic)
     generic_contacts(generic)  # the transfer keeps them by default: 2 s for the ICT model's 53 expressions
     return set(generic.cache) != before
+
+
+def _up_note(R) -> str | None:
+    """What to say when the face's up (the found alignment ``R`` turns the generic's +Y there) is along one of
+    the file's axes other than +Y, glTF's up: Blender's STL and PLY are Z-up, and the .glb, written in the
+    file's axes, then lies on its back in every glTF viewer."""
+    up = np.asarray(R, dtype=np.float64) @ [0.0, 1.0, 0.0]
+    k = int(np.argmax(np.abs(up)))
+    if abs(up[k]) < 0.8 or (k == 1 and up[1] > 0):
+        return None
+    axis = f"{'+' if up[k] > 0 else '-'}{'XYZ'[k]}"
+    return (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's axes, so "
+            f"glTF viewers and importers show the head {'upside down' if k == 1 else 'lying down'}; export the "
+            f"head Y-up (Blender: Up +Y) for an upright .glb")
 
 
 def _object_name(mesh: Mesh) -> str:

@@ -539,3 +539,24 @@ def test_a_vrm_1_avatar_gains_custom_expressions_bound_to_its_mesh_node(tmp_path
     from tools import validate_glb
     report = validate_glb(tmp_path / "out.vrm")[0]
     assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
+
+
+def test_a_head_whose_up_is_not_the_files_y_is_said_to_lie_down_in_the_glb(ict_generic, tmp_path):
+    """glTF is Y-up and the .glb keeps the file's axes: a Z-up head (Blender's STL and PLY) is said to lie down
+    in glTF viewers; a Y-up one, and one tilted off every axis, say nothing."""
+    import warnings
+
+    from facexfer.pipeline import _up_note
+
+    turn = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # +Y to +Z: the generic as a Z-up file has it
+    assert "the file's +Z" in _up_note(turn) and "lying down" in _up_note(turn)
+    assert "the file's -Y" in _up_note(np.diag([1.0, -1, -1])) and "upside down" in _up_note(np.diag([1.0, -1, -1]))
+    c, s = np.cos(np.radians(45)), np.sin(np.radians(45))
+    assert _up_note(np.eye(3)) is None and _up_note(np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])) is None
+    g = ict_generic
+    zup = facexfer.Mesh(g.neutral.V @ turn.T, g.neutral.F)
+    r = facexfer.transfer(g, zup, expressions=["jawOpen"], landmarks=g.landmark_positions() @ turn.T)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        r.save(tmp_path / "zup", format="glb")
+    assert any("the face's up is the file's +Z" in str(w.message) for w in said)
