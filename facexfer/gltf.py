@@ -549,11 +549,22 @@ def read_gltf_mesh(path):
     # the file's own normals, where every primitive has them (trimesh computes them where it has none)
     has_normals = all("NORMAL" in p.get("attributes", {}) for m in doc.get("meshes", []) for p in m.get("primitives", []))
     pieces = []  # (vertex offset, count, the transform trimesh placed it by, its local vertices)
+    # a skinned mesh is drawn where its joints put it, and glTF ignores its node's transform (and its
+    # parents'): at rest, where its vertices are; the meshes only skinned nodes draw, by the names trimesh
+    # gives their geometry
+    nodes, meshes = doc.get("nodes", []), doc.get("meshes", [])
+    drawn = {}
+    for nd in nodes:
+        if isinstance(nd, dict) and isinstance(nd.get("mesh"), int) and 0 <= nd["mesh"] < len(meshes):
+            drawn.setdefault(meshes[nd["mesh"]].get("name"), set()).add("skin" in nd)
+    skinned = {m for m, kinds in drawn.items() if m is not None and kinds == {True}}
     for node in scene.graph.nodes_geometry:
         T, name = scene.graph[node]
         g = scene.geometry[name]
         if not hasattr(g, "faces") or len(g.faces) == 0:
             continue
+        if name in skinned:
+            T = np.eye(4)
         V = trimesh.transform_points(np.asarray(g.vertices, dtype=np.float64), T)
         n = len(V)
         pieces.append((offset, n, np.asarray(T, dtype=np.float64), np.asarray(g.vertices, dtype=np.float64)))

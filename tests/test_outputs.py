@@ -560,3 +560,32 @@ def test_a_head_whose_up_is_not_the_files_y_is_said_to_lie_down_in_the_glb(ict_g
         warnings.simplefilter("always")
         r.save(tmp_path / "zup", format="glb")
     assert any("the face's up is the file's +Z" in str(w.message) for w in said)
+
+
+@pytest.mark.heavy
+def test_a_skinned_mesh_is_read_where_its_joints_draw_it_not_moved_by_its_nodes(rigged_head, tmp_path):
+    """glTF draws a skinned mesh by its joints and ignores the transform of its node and its parents: a rig
+    node moved 150 units (or scaled 0.01, as rigs from FBX are) does not move the head that is read."""
+    glb, _ = rigged_head
+    base = facexfer.read_mesh(glb)
+    doc = read_glb(glb)["json"]
+    skinned = [i for i, n in enumerate(doc["nodes"]) if "skin" in n]
+    parents = [i for i, n in enumerate(doc["nodes"]) if set(n.get("children", [])) & set(skinned)]
+    assert skinned, "the fixture's head is skinned"
+
+    def moved(d):
+        for i in skinned + parents:
+            d["nodes"][i]["translation"] = [0.0, -150.0, 0.0]
+            d["nodes"][i]["scale"] = [0.01, 0.01, 0.01]
+            d["nodes"][i].pop("matrix", None)
+
+    (tmp_path / "moved.glb").write_bytes(_with_json(glb, moved))
+    got = facexfer.read_mesh(tmp_path / "moved.glb")
+    assert np.allclose(got.V, base.V) and np.array_equal(got.F, base.F)
+    # a mesh node without a skin is still placed by its node (as glTF draws it)
+    def unskinned(d):
+        moved(d)
+        for i in skinned:
+            d["nodes"][i].pop("skin")
+    (tmp_path / "plain.glb").write_bytes(_with_json(glb, unskinned))
+    assert not np.allclose(facexfer.read_mesh(tmp_path / "plain.glb").V, base.V)
