@@ -173,10 +173,16 @@ def _source(result):
         raise FacexferError(f"{folder}: not a facexfer result (expected a folder that `facexfer transfer` wrote, "
                             f"with expressions.glb and landmarks.json)")
     try:
-        return glb.read_bytes(), json.loads(info.read_text()), str(folder)
+        data, got = glb.read_bytes(), json.loads(info.read_text())
     except (OSError, ValueError) as exc:
         raise FacexferError(f"{folder}: a damaged facexfer result ({type(exc).__name__}: {exc}); write it again "
                             f"with `facexfer transfer`") from None
+    from .gltf import _container_problem
+
+    problem = _container_problem(data) or (None if data[:4] == b"glTF" else "not a glTF binary")
+    if problem:  # a file cut short would be copied into an animation that no viewer loads
+        raise FacexferError(f"{glb}: a damaged facexfer result ({problem}); write it again with `facexfer transfer`")
+    return data, got, str(folder)
 
 
 def head_axes(view, up) -> np.ndarray:
@@ -231,6 +237,11 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
     path = check_output_file(as_path(path, "the animation file"))
     if path.suffix.lower() != ".glb":
         raise FacexferError(f"{path}: expected a path ending in .glb")
+    if not (hasattr(result, "save") and hasattr(result, "expressions")):
+        src = as_path(result, "the result")
+        if path.resolve() in ((src / "expressions.glb").resolve(), (src / "expressions.vrm").resolve()):
+            raise FacexferError(f"{path}: is the result's own {path.name}, which the animation is made from; give "
+                                f"another path")
     with prog.stage("reading the capture"):
         cap = capture if isinstance(capture, Capture) else read_capture(capture, fps=capture_fps)
         cap = cap.prepared(neutral_frame=neutral_frame, smooth=smooth, fps=fps, start=start, end=end)

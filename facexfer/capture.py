@@ -191,6 +191,9 @@ def read_capture(path, fps: float | None = None) -> Capture:
     from ._files import as_path
 
     path = as_path(path, "the capture file")
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float, np.integer, np.floating))
+                            or not np.isfinite(fps) or fps <= 0):
+        raise CaptureError(f"fps (the capture's frame rate) must be a positive number; got {fps!r}")
     try:
         text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark is not part of the header
     except OSError as exc:

@@ -451,3 +451,31 @@ def test_animation_imports_into_blender_with_its_action(saved, tmp_path):
     frames = np.array([f for f, _ in jaw])
     assert np.allclose(np.diff(frames), got["fps"] / 24, atol=1e-3)  # one keyframe per capture frame
     assert any(name.startswith("rotation_quaternion") for name in keys)  # the head's turn, on its own object
+
+
+def test_a_damaged_result_its_own_file_as_output_and_a_bad_rate_are_refused(saved, tmp_path):
+    """A result whose expressions.glb is cut short or empty is refused (it was copied into an animation no viewer
+    loads, with exit 0, or raised struct's and json's errors); so is writing over the result's own glb, and a
+    capture rate that is not a positive number."""
+    import shutil
+
+    take = livelink_csv(tmp_path / "take.csv", _weights(40), rate=30)
+    whole = (saved["ict"] / "expressions.glb").read_bytes()
+    for name, data, message in (("cut", whole[:40000], f"truncated: its header says {len(whole)} bytes"),
+                                ("empty", b"", "the file is empty"), ("header", whole[:12], "a .glb header is 12 bytes"),
+                                ("json", whole[:8] + (1000).to_bytes(4, "little") + whole[12:1000],
+                                 "its first chunk is not a JSON chunk within the file")):
+        folder = tmp_path / name
+        shutil.copytree(saved["ict"], folder)
+        (folder / "expressions.glb").write_bytes(data)
+        with pytest.raises(facexfer.FacexferError, match=f"expressions.glb: a damaged facexfer result \\({message}"):
+            animate(folder, take, tmp_path / f"{name}.glb")
+        assert not (tmp_path / f"{name}.glb").exists()
+    own = tmp_path / "own"
+    shutil.copytree(saved["ict"], own)
+    with pytest.raises(facexfer.FacexferError, match="is the result's own expressions.glb, which the animation is made"):
+        animate(own, take, own / "expressions.glb")
+    assert (own / "expressions.glb").read_bytes() == whole
+    for bad in ("60", 0, -60, float("nan"), True):
+        with pytest.raises(CaptureError, match=r"fps \(the capture's frame rate\) must be a positive number"):
+            animate(saved["ict"], take, tmp_path / "rate.glb", capture_fps=bad)
