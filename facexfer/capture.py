@@ -86,6 +86,10 @@ class Capture:
     def duration(self) -> float:
         return float(self.times[-1]) if len(self.times) else 0.0
 
+    def __repr__(self) -> str:  # a take's arrays are thousands of numbers: what it is, not all of them
+        return (f"Capture({self.source!r}, {self.kind}, {len(self.times)} frames, {self.duration:.2f} s at "
+                f"{self.fps:g} fps, {len(self.names)} shape{'' if len(self.names) == 1 else 's'}, rotations: {', '.join(self.rotations) or 'none'})")
+
     def weight(self, name: str) -> np.ndarray:
         """The weights of ARKit shape ``name`` (camelCase) per frame."""
         return self.weights[:, self.names.index(name)]

@@ -222,6 +222,9 @@ def _render(args) -> int:
         _no_capture_options(args)
         if args.frames != 8:
             raise FacexferError("--frames is the frame strip's, of a capture; give --capture CAPTURE")
+        if args.output.suffix.lower() in (".png", ".mp4", ".jpg", ".jpeg"):
+            raise FacexferError(f"-o {args.output}: without --capture, render writes the viewer's views, a picture "
+                                f"each, into a folder; give a folder (or --capture CAPTURE for one {args.output.suffix})")
         paths = render(args.result, args.output)
         print(f"wrote {len(paths)} pictures to {args.output}")
         return 0

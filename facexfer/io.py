@@ -34,6 +34,9 @@ __all__ = ["read_mesh", "write_mesh", "write_meshes", "not_carried", "MESH_FORMA
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
 #: glTF files, read (not written) as meshes: by trimesh (:func:`facexfer.gltf.read_gltf_mesh`).
 GLTF_SUFFIXES = (".glb", ".gltf")
+#: Modelling tools' and interchange scene files facexfer does not read (an unknown-format error says what to export).
+_SCENE_FORMATS = (".fbx", ".blend", ".dae", ".usd", ".usda", ".usdc", ".usdz", ".ma", ".mb", ".max", ".c4d", ".3ds",
+                  ".ztl", ".abc", ".x3d", ".vrml", ".wrl")
 _SURFACE_CELLS = {"triangle", "quad", "polygon"}
 _CELL_TYPE = {3: "triangle", 4: "quad"}
 
@@ -52,7 +55,10 @@ def _format_of(path: Path, writing: bool = False) -> tuple[str, bool]:
     if suffix not in MESH_FORMATS:
         known = ", ".join(MESH_FORMATS) + " (each optionally .gz)" + ("" if writing else ", .glb, .gltf")
         got = f"'{suffix}'" if suffix else "no suffix"
-        raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}")
+        scene = suffix in _SCENE_FORMATS and not writing  # a modelling tool's own file: what to export instead
+        raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}"
+                            + ("; export the head from its tool as glTF (.glb: its UVs, texture, skin and shape "
+                               "keys kept) or OBJ" if scene else ""))
     return MESH_FORMATS[suffix], compressed
 
 

@@ -430,6 +430,10 @@ def _patch_field(rv: ResultView) -> np.ndarray:
     return patch
 
 
+#: The most frames a capture's strip holds (each ``size`` pixels wide).
+STRIP_MOST = 64
+
+
 def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backend: str = "openGL3_egl",
                    head: bool = True, **prepare) -> Path:
     """A capture played on a saved result, headless: a frame strip (``out`` ending in ``.png``: ``frames``
@@ -461,8 +465,14 @@ def render_capture(folder, capture, out, frames: int = 8, size: int = 320, backe
         except ImportError:
             raise FacexferError("an MP4 is written through imageio-ffmpeg: pip install 'facexfer[video]' "
                                 "(or write a .png frame strip)") from None
+    if kind == ".png" and frames > STRIP_MOST:
+        raise FacexferError(f"frames {frames}: a strip holds at most {STRIP_MOST} ({frames} would make a picture "
+                            f"{frames * size} pixels wide); every frame of a capture is an .mp4")
     rv = load(folder)
     play = playback(rv, capture, head=head, **prepare)
+    if kind == ".png" and frames > len(play.capture.times):
+        raise FacexferError(f"frames {frames}: the capture has {len(play.capture.times)}; a strip shows at most "
+                            f"those")
     rate = play.capture.fps if play.capture.fps > 0 else 30.0
     # a strip: evenly spaced in time; a video: every 1/rate s, so it plays at the capture's speed across
     # dropped frames and uneven timestamps

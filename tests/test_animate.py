@@ -84,6 +84,8 @@ def test_drivers_hand_cases():
 def test_a_rate_guessed_from_less_than_a_second_says_so(tmp_path):
     cap = read_capture(livelink_csv(tmp_path / "take.csv", _weights(30), rate=60))
     assert cap.fps == 30 and "shorter than a second" in cap.notes[0]  # frames 0..29: 30 fps is the smallest fit
+    assert repr(cap).startswith(f"Capture({str(tmp_path / 'take.csv')!r}, livelink, 30 frames, 0.97 s at 30 fps, ")
+    assert len(repr(cap)) < 200  # what it is, not its thousands of weights
     assert read_capture(tmp_path / "take.csv", fps=60).duration == pytest.approx(29 / 60)
     with pytest.raises(CaptureError, match="rate is above 29 fps"):
         read_capture(tmp_path / "take.csv", fps=25)
@@ -388,7 +390,7 @@ def test_viewer_plays_a_capture(saved, tmp_path):
     ps.remove_all_structures()
 
 
-def test_render_a_frame_strip_and_a_video(saved, tmp_path):
+def test_render_a_frame_strip_and_a_video(saved, tmp_path, capsys):
     pytest.importorskip("PIL")
     from PIL import Image
 
@@ -405,6 +407,17 @@ def test_render_a_frame_strip_and_a_video(saved, tmp_path):
     assert np.abs(cells[3] - cells[0]).mean() > np.abs(cells[1] - cells[0]).mean() > 0  # the jaw opens
     with pytest.raises(facexfer.FacexferError, match=r"\.png \(a frame strip\) or a \.mp4"):
         viewer.render_capture(saved["ict"], path, tmp_path / "x.gif")
+    # a strip of more frames than the capture has, or than a picture holds, is refused before any drawing
+    with pytest.raises(facexfer.FacexferError, match=r"frames 32: the capture has 31; a strip shows at most those"):
+        viewer.render_capture(saved["ict"], path, tmp_path / "many.png", frames=32)
+    with pytest.raises(facexfer.FacexferError, match=r"frames 500: a strip holds at most 64 \(500 would make a "
+                                                     r"picture 160000 pixels wide\)"):
+        viewer.render_capture(saved["ict"], path, tmp_path / "many.png", frames=500)
+    from facexfer.cli import main
+
+    assert main(["render", str(saved["ict"]), "-o", str(tmp_path / "views.png")]) == 1
+    assert "without --capture, render writes the viewer's views, a picture each, into a folder" in capsys.readouterr().err
+    assert not (tmp_path / "many.png").exists() and not (tmp_path / "views.png").exists()
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
     # frames 10 to 14 dropped: the video still lasts the take's second, a frame every 1/30 s
     kept = [i for i in range(31) if not 10 <= i < 15]

@@ -112,7 +112,13 @@ def test_unreadable_file(tmp_path, monkeypatch):
 @pytest.mark.parametrize("name, got", [("m.xyz", "'.xyz'"), ("mesh", "no suffix"), ("m.gz", "no suffix")])
 def test_unknown_format(tmp_path, name, got):
     with pytest.raises(MeshFileError, match=rf"unknown mesh format \({got}\); expected one of \.obj, \.ply, "
-                                            r"\.stl, \.off \(each optionally \.gz\), \.glb, \.gltf"):
+                                            r"\.stl, \.off \(each optionally \.gz\), \.glb, \.gltf$"):
+        read_mesh(tmp_path / name)
+
+
+@pytest.mark.parametrize("name", ["head.fbx", "head.FBX", "head.blend", "head.usdz"])
+def test_a_modelling_tools_file_is_answered_with_what_to_export(tmp_path, name):
+    with pytest.raises(MeshFileError, match=r"unknown mesh format .*; export the head from its tool as glTF \(\.glb"):
         read_mesh(tmp_path / name)
 
 
