@@ -24,6 +24,11 @@ import bpy
 source, target = sys.argv[1], sys.argv[2]
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_scene.gltf(filepath=source)
+# the importer draws a skin's bones with a mesh of its own (an icosphere): not the head's, not exported
+shapes = {b.custom_shape for o in bpy.context.scene.objects if o.type == "ARMATURE" for b in o.pose.bones
+          if b.custom_shape is not None}
+for o in shapes:
+    bpy.data.objects.remove(o, do_unlink=True)
 meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
 keys = [k.name for o in meshes if o.data.shape_keys for k in o.data.shape_keys.key_blocks]
 # FBX's shape keys as blend shapes; the mesh in its glTF frame, scaled as the importing engine expects

@@ -481,6 +481,11 @@ def test_a_rigged_glb_keeps_its_skin_and_morph_targets_and_gains_the_expressions
     assert new["numErrors"] == 0 and {m["code"] for m in new["messages"]} <= {m["code"] for m in orig["messages"]}
     got = blender_import(out / "expressions.glb", key="jawOpen")
     assert got["shape_keys"] == ["Basis", "puffy", "eyeBlinkLeft", "jawOpen"] and got["uv_layers"]
+    # as FBX: the head alone, its blend shapes (not the mesh Blender's importer draws the bones with)
+    from facexfer.export import export_fbx
+
+    fbx = export_fbx(out, tmp_path / "rigged.fbx")
+    assert fbx["meshes"] == 1 and fbx["shape_keys"] == got["shape_keys"]
     assert np.allclose(np.linalg.norm(got["displacement"], axis=1), np.linalg.norm(D, axis=1), atol=1e-4)
     # a capture played on it: the skin, its own target and its units as they were, the head turned above them
     k = 30
