@@ -299,9 +299,17 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
         pivot = pivot_of(centre, R, w_eye) * scale
         q = _quaternions(head_rotations(cap.rotations["head"], R))
         nodes = doc["nodes"]
+        # the turn is in the result's frame: inside the node that stands a head of another up axis upright
+        roots = scene["nodes"]
+        holder = nodes[roots[0]] if len(roots) == 1 and nodes[roots[0]].get("extras", {}).get("facexfer") == "upright" \
+            else None
+        inner = holder["children"] if holder is not None else roots
         nodes.append({"name": "facexfer_head", "translation": pivot.tolist(), "children": [len(nodes) + 1]})
-        nodes.append({"name": "facexfer_head_pivot", "translation": (-pivot).tolist(), "children": scene["nodes"]})
-        scene["nodes"] = [len(nodes) - 2]
+        nodes.append({"name": "facexfer_head_pivot", "translation": (-pivot).tolist(), "children": inner})
+        if holder is not None:
+            holder["children"] = [len(nodes) - 2]
+        else:
+            scene["nodes"] = [len(nodes) - 2]
         samplers.append({"input": times, "output": buf.accessor(q.astype(np.float32), "VEC4"),
                          "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": len(nodes) - 2, "path": "rotation"}})

@@ -262,7 +262,8 @@ def _image(material):
 
 
 def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scale: float = 1.0,
-              sparse: float | None = None, extras: dict | None = None, notes: list | None = None) -> bytes:
+              sparse: float | None = None, extras: dict | None = None, notes: list | None = None,
+              upright=None) -> bytes:
     """The .glb file contents (:func:`write_glb` writes them without holding them in memory).
 
     Parameters
@@ -286,13 +287,33 @@ def glb_bytes(V, F, targets: dict, name: str = "facexfer", appearance=None, scal
         JSON written as ``asset.extras``.
     notes : list, optional
         Appended with what could not be carried (a texture that cannot be embedded).
+    upright : (3, 3) array_like, optional
+        A rotation that takes ``V``'s axes to glTF's (Y up, the face towards +Z), as a parent node of the
+        mesh's: a head of another up axis is shown upright, its vertices as given.
     """
-    doc, buf = _glb_document(V, F, targets, name, appearance, scale, sparse, extras, notes)
+    doc, buf = _glb_document(V, F, targets, name, appearance, scale, sparse, extras, notes, upright=upright)
     return _pack_glb(doc, b"".join(buf.blobs))
 
 
+def _quaternion(M) -> list:
+    """glTF's (x, y, z, w) unit quaternion of a rotation matrix M (3, 3) (Shepperd's method)."""
+    M = np.asarray(M, dtype=np.float64)
+    t = np.trace(M)
+    if t > 0:
+        r = np.sqrt(1.0 + t) * 2
+        q = [(M[2, 1] - M[1, 2]) / r, (M[0, 2] - M[2, 0]) / r, (M[1, 0] - M[0, 1]) / r, 0.25 * r]
+    else:
+        i = int(np.argmax(np.diag(M)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        r = np.sqrt(1.0 + M[i, i] - M[j, j] - M[k, k]) * 2
+        q = [0.0] * 4
+        q[i], q[j], q[k], q[3] = 0.25 * r, (M[j, i] + M[i, j]) / r, (M[k, i] + M[i, k]) / r, (M[k, j] - M[j, k]) / r
+    q = np.asarray(q) / np.linalg.norm(q)
+    return [float(x) for x in q]
+
+
 def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sparse=None, extras=None, notes=None,
-                  sink=None):
+                  sink=None, upright=None):
     """The glTF document of :func:`glb_bytes` and its buffer (its bytes in ``blobs``, or written to ``sink``)."""
     V, F = _check(V, F, targets)
     notes = [] if notes is None else notes
@@ -372,7 +393,13 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
     asset = {"version": "2.0", "generator": "facexfer"}
     if extras:
         asset["extras"] = extras
-    doc = {"asset": asset, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": name}],
+    nodes, roots = [{"mesh": 0, "name": name}], [0]
+    if upright is not None:  # a parent that stands a head of another up axis upright in glTF's (+Y); the
+        # vertices and morph targets stay in the file's axes, as every other output has them
+        nodes.append({"name": f"{name} upright", "rotation": _quaternion(upright), "children": [0],
+                      "extras": {"facexfer": "upright"}})
+        roots = [1]
+    doc = {"asset": asset, "scene": 0, "scenes": [{"nodes": roots}], "nodes": nodes,
            "meshes": [mesh], "accessors": buf.accessors, "bufferViews": buf.views,
            "buffers": [{"byteLength": buf.offset}]}
     if doc_materials:

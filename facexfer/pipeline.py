@@ -224,12 +224,12 @@ class TransferResult:
                              f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
                              f"large; its own units are kept, since its nodes and skin are in them")
         else:
-            said = _up_note(self.landmarks.alignment.R)
+            upright, said = _upright(self.landmarks.alignment.R)
             if said:
                 notes.append(said)
             write_glb(out / "expressions.glb", V, self.target.F, shapes, name=_object_name(self.target),
                       appearance=self.target.appearance, scale=scale, sparse=tolerance, extras={"facexfer": extras},
-                      notes=notes)
+                      notes=notes, upright=upright)
         return own
 
     def _write_generic(self, out: Path, fmt: str, renamed, extras: dict, scale, sparse, notes, prog):
@@ -444,18 +444,30 @@ def precompute(generic: GenericModel) -> bool:
     return set(generic.cache) != before
 
 
-def _up_note(R) -> str | None:
-    """What to say when the face's up (the found alignment ``R`` turns the generic's +Y there) is along one of
-    the file's axes other than +Y, glTF's up: Blender's STL and PLY are Z-up, and the .glb, written in the
-    file's axes, then lies on its back in every glTF viewer."""
-    up = np.asarray(R, dtype=np.float64) @ [0.0, 1.0, 0.0]
-    k = int(np.argmax(np.abs(up)))
-    if abs(up[k]) < 0.8 or (k == 1 and up[1] > 0):
-        return None
+def _upright(R) -> tuple:
+    """(rotation or None, what to say) for a head whose up (the found alignment ``R`` turns the generic's +Y
+    there) is along one of its file's axes other than +Y, glTF's up: Blender's STL and PLY are Z-up, and a
+    .glb in the file's axes lies on its back in every glTF viewer. Where the face's forward is along an axis
+    too, the rotation taking (its left, up, forward) to glTF's (+X, +Y, +Z) stands it upright as a parent
+    node; else it is only said."""
+    R = np.asarray(R, dtype=np.float64)
+
+    def snapped(v):
+        k = int(np.argmax(np.abs(v)))
+        return (np.eye(3)[k] * np.sign(v[k]), k) if abs(v[k]) >= 0.8 else (None, k)
+
+    up, k = snapped(R @ [0.0, 1.0, 0.0])
+    if up is None or up[1] > 0:
+        return None, None
     axis = f"{'+' if up[k] > 0 else '-'}{'XYZ'[k]}"
-    return (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's axes, so "
-            f"glTF viewers and importers show the head {'upside down' if k == 1 else 'lying down'}; export the "
-            f"head Y-up (Blender: Up +Y) for an upright .glb")
+    view, _ = snapped(R @ [0.0, 0.0, 1.0])
+    if view is None or abs(view @ up) > 0:
+        return None, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's axes, "
+                      f"so glTF viewers and importers show the head {'upside down' if k == 1 else 'lying down'}; "
+                      f"export the head Y-up (Blender: Up +Y) for an upright .glb")
+    M = np.stack([np.cross(up, view), up, view])  # rows: the file's axes of the face's left, up, forward
+    return M, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb stands it upright with a "
+               f"parent node (its vertices and morph targets in the file's axes, as the other outputs)")
 
 
 def _object_name(mesh: Mesh) -> str:

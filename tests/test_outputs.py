@@ -546,25 +546,60 @@ def test_a_vrm_1_avatar_gains_custom_expressions_bound_to_its_mesh_node(tmp_path
     assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
 
 
-def test_a_head_whose_up_is_not_the_files_y_is_said_to_lie_down_in_the_glb(ict_generic, tmp_path):
-    """glTF is Y-up and the .glb keeps the file's axes: a Z-up head (Blender's STL and PLY) is said to lie down
-    in glTF viewers; a Y-up one, and one tilted off every axis, say nothing."""
+def test_a_head_whose_up_is_not_the_files_y_stands_upright_in_the_glb(ict_generic, tmp_path):
+    """glTF is Y-up with the face towards +Z: a Z-up head (Blender's STL and PLY) gets a parent node that stands
+    it so, its vertices and morph targets as in the file; a Y-up one, and one tilted off every axis, none; one
+    whose forward is off every axis is said to lie down. A capture's head turn goes inside that node."""
     import warnings
 
-    from facexfer.pipeline import _up_note
+    from facexfer.animation import read_animation
+    from facexfer.pipeline import _upright
 
-    turn = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # +Y to +Z: the generic as a Z-up file has it
-    assert "the file's +Z" in _up_note(turn) and "lying down" in _up_note(turn)
-    assert "the file's -Y" in _up_note(np.diag([1.0, -1, -1])) and "upside down" in _up_note(np.diag([1.0, -1, -1]))
-    c, s = np.cos(np.radians(45)), np.sin(np.radians(45))
-    assert _up_note(np.eye(3)) is None and _up_note(np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])) is None
+    turn = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # +Y to +Z, +Z to -Y: the generic as a Z-up file has it
+    M, said = _upright(turn)
+    assert np.allclose(M @ turn, np.eye(3)) and "stands it upright" in said
+    M, said = _upright(np.diag([1.0, -1, -1]))  # upside down
+    assert np.allclose(M, np.diag([1.0, -1, -1])) and "the file's -Y" in said
+    c, s_ = np.cos(np.radians(45)), np.sin(np.radians(45))
+    assert _upright(np.eye(3)) == (None, None)
+    assert _upright(np.array([[1.0, 0, 0], [0, c, -s_], [0, s_, c]])) == (None, None)  # tilted: the user's pose
+    M, said = _upright(turn @ np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]]))  # Z-up, looking off every axis
+    assert M is None and "lying down" in said
     g = ict_generic
     zup = facexfer.Mesh(g.neutral.V @ turn.T, g.neutral.F)
     r = facexfer.transfer(g, zup, expressions=["jawOpen"], landmarks=g.landmark_positions() @ turn.T)
-    with warnings.catch_warnings(record=True) as said:
+    with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
-        r.save(tmp_path / "zup", format="glb")
-    assert any("the face's up is the file's +Z" in str(w.message) for w in said)
+        out = r.save(tmp_path / "zup", format="glb")
+    assert any("the face's up is the file's +Z" in str(w.message) for w in seen)
+    got = read_glb(out / "expressions.glb")
+    doc = got["json"]
+    root = doc["nodes"][doc["scenes"][0]["nodes"][0]]
+    q = np.array(root["rotation"])  # x, y, z, w
+    x, y, z, w = q
+    Rq = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                   [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                   [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    assert root["children"] == [0] and np.allclose(Rq @ turn, np.eye(3), atol=1e-12)
+    scale = doc["asset"]["extras"]["facexfer"]["metres_per_unit"]
+    assert np.allclose(got["positions"], zup.V * scale, atol=1e-6)  # the vertices as the file has them
+    from tools import validate_glb
+
+    assert validate_glb(out / "expressions.glb")[0]["numErrors"] == 0
+    # a head turn: inside the upright node, so it turns about the face's own axes
+    take = tmp_path / "take.csv"
+    from tools import livelink_csv
+
+    rot = np.zeros((10, 9))
+    rot[:, 0] = np.linspace(0, 0.3, 10)
+    livelink_csv(take, np.zeros((10, 52)), rate=30, rotations=rot)
+    facexfer.animate(out, take, tmp_path / "turn.glb")
+    doc2 = read_glb(tmp_path / "turn.glb")["json"]
+    up_node = doc2["nodes"][doc2["scenes"][0]["nodes"][0]]
+    assert up_node["rotation"] == root["rotation"] and doc2["nodes"][up_node["children"][0]]["name"] == "facexfer_head"
+    assert read_animation(tmp_path / "turn.glb")["rotation"]
+    assert validate_glb(tmp_path / "turn.glb")[0]["numErrors"] == 0
+
 
 
 @pytest.mark.heavy
