@@ -242,6 +242,9 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
         if path.resolve() in ((src / "expressions.glb").resolve(), (src / "expressions.vrm").resolve()):
             raise FacexferError(f"{path}: is the result's own {path.name}, which the animation is made from; give "
                                 f"another path")
+    if isinstance(capture, Capture) and capture_fps is not None:
+        raise FacexferError("capture_fps is the rate a capture file's timecode counts in, for reading it; this "
+                            "capture is read already (read_capture(path, fps=...) gives its rate)")
     with prog.stage("reading the capture"):
         cap = capture if isinstance(capture, Capture) else read_capture(capture, fps=capture_fps)
         cap = cap.prepared(neutral_frame=neutral_frame, smooth=smooth, fps=fps, start=start, end=end)

@@ -208,7 +208,7 @@ def read_capture(path, fps: float | None = None) -> Capture:
     if not text.strip():
         raise CaptureError(f"{path}: is empty; expected a Live Link Face CSV or MediaPipe blendshapes")
     if text.lstrip()[:1] in "[{":
-        return _mediapipe_json(path, text)
+        return _timed(_mediapipe_json(path, text), fps)
     # blank lines are skipped; every row keeps its line number for the messages (the header's is 1 or more)
     numbered = [(i + 1, row) for i, row in enumerate(csv.reader(io.StringIO(text))) if any(c.strip() for c in row)]
     if not numbered:
@@ -219,7 +219,7 @@ def read_capture(path, fps: float | None = None) -> Capture:
     if header[:2] == ["Timecode", "BlendShapeCount"]:
         return _livelink(path, header, rows, fps)
     if header[:1] == ["timestamp_ms"]:
-        return _mediapipe_csv(path, header, rows)
+        return _timed(_mediapipe_csv(path, header, rows), fps)
     raise CaptureError(f"{path}: header starts {','.join(header[:3])!r}; expected a Live Link Face CSV "
                        f"('Timecode,BlendShapeCount,EyeBlinkLeft,...') or MediaPipe blendshapes ('timestamp_ms,"
                        f"_neutral,browDownLeft,...', or JSON)")
@@ -281,6 +281,14 @@ def _columns(path, header, first: int):
             unknown += [header[c] for c in cols if c is not None]
             del rot_cols[part]
     return shapes, rot_cols, unknown
+
+
+def _timed(cap: Capture, fps) -> Capture:
+    """A MediaPipe capture, whose timestamps give its times: a rate given for a timecode's count is said unused."""
+    if fps is not None:
+        cap.notes.append(f"fps {fps:g} not used: MediaPipe's timestamps give the frames' times (resample with the "
+                         f"animation's fps)")
+    return cap
 
 
 def _livelink(path, header, rows, fps) -> Capture:

@@ -299,6 +299,12 @@ def test_mediapipe_json_and_csv(saved, tmp_path):
         assert set(got.driven) == {"jawOpen", "eyeBlinkLeft", "eyeBlinkRight", "browInnerUp", "mouthSmileLeft"}
         assert len(got.missing) == 51 - 5 and "_neutral" not in got.missing + got.unknown
     assert any("without a face" in n for n in read_capture(tmp_path / "mp.json").notes)
+    # a rate for a timecode's count is not used on timestamps: said, and refused where the capture is read already
+    for path in (tmp_path / "mp.json", tmp_path / "mp.csv"):
+        cap = read_capture(path, fps=30)
+        assert cap.fps == pytest.approx(25) and any(n.startswith("fps 30 not used") for n in cap.notes)
+    with pytest.raises(facexfer.FacexferError, match="capture_fps is the rate a capture file's timecode counts in"):
+        animate(saved["arkit"], read_capture(tmp_path / "mp.json"), tmp_path / "x.glb", capture_fps=30)
 
 
 BAD = {
