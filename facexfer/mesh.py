@@ -11,7 +11,7 @@ import numpy as np
 from ._checks import is_count
 from .errors import MeshError
 
-__all__ = ["Mesh", "validate_mesh", "weld", "merge_identical", "fitting_surface", "edge_counts", "boundary_vertices", "face_normals", "vertex_normals",
+__all__ = ["Mesh", "validate_mesh", "weld", "merge_identical", "fitting_surface", "edge_counts", "repeated_corners", "boundary_vertices", "face_normals", "vertex_normals",
            "surface_noise", "smoothed_vertex_normals", "surface_problem", "main_part", "NOISY", "NOISY_RINGS"]
 
 #: :func:`surface_noise` above which a mesh counts as noisy (clean heads, scanned or remeshed, read
@@ -119,12 +119,23 @@ def boundary_vertices(F: np.ndarray, n: int, edges=None) -> np.ndarray:
     return mask
 
 
+def repeated_corners(F: np.ndarray, n: int) -> np.ndarray:
+    """(m,) bool: faces whose corners (in any order) an earlier face of F has; ``n`` vertices."""
+    S = np.sort(F, axis=1)
+    # one integer per corner set where it fits in 64 bits (much faster than unique rows)
+    _, first = (np.unique((S[:, 0] * n + S[:, 1]) * n + S[:, 2], return_index=True) if n < 2_000_000 else
+                np.unique(S, axis=0, return_index=True))
+    twice = np.ones(len(F), dtype=bool)
+    twice[first] = False
+    return twice
+
+
 def _check_manifold_edges(F: np.ndarray, source: str | None, hint: str = "") -> None:
     uniq, counts = edge_counts(F)
     bad = counts > 2
     if bad.any():
         e = uniq[np.argmax(bad)]
-        twice = len(F) - len(np.unique(np.sort(F, axis=1), axis=0))  # a face given again makes its edges so
+        twice = int(repeated_corners(F, int(F.max()) + 1).sum())  # a face given again makes its edges so
         raise _fail(source, f"{int(bad.sum())} non-manifold edges are shared by more than two faces"
                             + (f" ({twice} faces repeat another face's corners)" if twice else "")
                             + f"; first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces{hint}")
@@ -639,13 +650,8 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     V, F = welded.V, welded.F
     repeated, zero = _degenerate(V, F)
     zero &= ~repeated
-    S, n = np.sort(F, axis=1), len(V)
-    # one integer per corner set where it fits in 64 bits (much faster than unique rows)
-    _, first = (np.unique((S[:, 0] * n + S[:, 1]) * n + S[:, 2], return_index=True) if n < 2_000_000 else
-                np.unique(S, axis=0, return_index=True))
-    twice = np.ones(len(F), dtype=bool)
-    twice[first] = False
-    twice &= ~(repeated | zero)
+    n = len(V)
+    twice = repeated_corners(F, n) & ~(repeated | zero)
     keep = ~(repeated | zero | twice)
     for count, what in ((repeated.sum(), "repeat a vertex"), (zero.sum(), "have no area (collinear corners)"),
                         (twice.sum(), "repeat another face's corners (a duplicated face)")):

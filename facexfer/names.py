@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-__all__ = ["ARKIT", "SCHEMES", "rename", "arkit_name", "Shapes"]
+__all__ = ["ARKIT", "SCHEMES", "rename", "check_scheme", "arkit_name", "Shapes"]
 
 #: Apple's 52 ARKit blend shape locations, in the order Apple lists them.
 ARKIT = (
@@ -62,6 +62,14 @@ class Shapes(Mapping):
         return len(self.names)
 
 
+def check_scheme(scheme) -> None:
+    """FacexferError unless ``scheme`` is one of :data:`SCHEMES`."""
+    from .errors import FacexferError
+
+    if not isinstance(scheme, str) or scheme not in SCHEMES:
+        raise FacexferError(f"unknown expression naming {scheme!r}; expected one of {', '.join(SCHEMES)}")
+
+
 def rename(displacements, scheme: str = "ict", generic_names=None, lazy: bool = False) -> tuple[dict, dict]:
     """The shapes under ``scheme``'s names, and a manifest of what was done.
 
@@ -87,10 +95,7 @@ def rename(displacements, scheme: str = "ict", generic_names=None, lazy: bool = 
         summed); ``not_arkit``: the generic's shapes with no ARKit name (kept under their own);
         ``missing``: ARKit shapes the generic cannot make (empty for ``ict``).
     """
-    from .errors import FacexferError
-
-    if scheme not in SCHEMES:
-        raise FacexferError(f"unknown expression naming {scheme!r}; expected one of {', '.join(SCHEMES)}")
+    check_scheme(scheme)
     if scheme == "ict":
         plan = {k: [k] for k in displacements}
         shapes = Shapes(displacements, plan) if lazy else dict(displacements)

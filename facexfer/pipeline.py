@@ -465,7 +465,9 @@ def _upright(R) -> tuple:
         return None, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's axes, "
                       f"so glTF viewers and importers show the head {'upside down' if k == 1 else 'lying down'}; "
                       f"export the head Y-up (Blender: Up +Y) for an upright .glb")
-    M = np.stack([np.cross(up, view), up, view])  # rows: the file's axes of the face's left, up, forward
+    from .animation import head_axes
+
+    M = head_axes(view, up).T  # rows: the face's left, up and forward in the file's axes, as animate's head frame
     return M, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb stands it upright with a "
                f"parent node (its vertices and morph targets in the file's axes, as the other outputs)")
 
@@ -493,8 +495,8 @@ def check_save_options(format="obj", names="ict", unit="auto", topology="target"
     FacexferError
         An unknown format, expression naming, unit or topology, named.
     """
-    from .names import SCHEMES
-    from .units import UNITS
+    from .names import check_scheme
+    from .units import check_unit
 
     if not isinstance(format, str):
         raise FacexferError(f"format must be a string such as 'obj' or 'glb'; got {type(format).__name__}")
@@ -502,10 +504,8 @@ def check_save_options(format="obj", names="ict", unit="auto", topology="target"
     if fmt != "glb" and f".{fmt}" not in MESH_FORMATS:
         raise FacexferError(f"unknown output format {format!r}; expected glb or one of "
                             f"{', '.join(s.lstrip('.') for s in MESH_FORMATS)}")
-    if not isinstance(names, str) or names not in SCHEMES:
-        raise FacexferError(f"unknown expression naming {names!r}; expected one of {', '.join(SCHEMES)}")
-    if unit != "auto" and (not isinstance(unit, str) or unit not in UNITS):
-        raise FacexferError(f"unknown unit {unit!r}; expected auto or one of {', '.join(UNITS)}")
+    check_scheme(names)
+    check_unit(unit)
     if not isinstance(topology, str) or topology not in TOPOLOGIES:
         raise FacexferError(f"unknown topology {topology!r}; expected one of {', '.join(TOPOLOGIES)} (whose "
                             f"vertices and faces the outputs have)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["UNITS", "EYE_WIDTH_M", "resolve_unit"]
+__all__ = ["UNITS", "EYE_WIDTH_M", "resolve_unit", "check_unit"]
 
 #: Metres per unit of each unit a head is commonly modelled or scanned in.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
@@ -18,6 +18,14 @@ EYE_WIDTH_M = 0.029
 UNIT_TOLERANCE = 2.0
 
 
+def check_unit(unit) -> None:
+    """FacexferError unless ``unit`` is ``"auto"`` or one of :data:`UNITS`."""
+    from .errors import FacexferError
+
+    if unit != "auto" and (not isinstance(unit, str) or unit not in UNITS):
+        raise FacexferError(f"unknown unit {unit!r}; expected auto or one of {', '.join(UNITS)}")
+
+
 def resolve_unit(unit: str, w_eye: float) -> tuple[str | None, float, str]:
     """The unit, the metres per unit, and a sentence saying how it was chosen.
 
@@ -29,10 +37,7 @@ def resolve_unit(unit: str, w_eye: float) -> tuple[str | None, float, str]:
     w_eye : float
         The fitted eye width, in the mesh's units.
     """
-    from .errors import FacexferError
-
-    if unit != "auto" and unit not in UNITS:
-        raise FacexferError(f"unknown unit {unit!r}; expected auto or one of {', '.join(UNITS)}")
+    check_unit(unit)
     if unit != "auto":
         return unit, UNITS[unit], f"{unit}, as given"
     best = min(UNITS, key=lambda u: abs(math.log(w_eye * UNITS[u] / EYE_WIDTH_M)))
