@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._checks import counted
 from ._files import check_not_inside, check_output_file, check_output_folder
 from .errors import FacexferError
 
@@ -120,8 +121,8 @@ def _transfer(args) -> int:
     manifest = json.loads((out / "names.json").read_text())
     named = "" if args.names == "ict" else (f" as {len(manifest['names'])} {args.names} shapes"
                                             + (f" (none for {', '.join(manifest['missing'])})" if manifest["missing"] else ""))
-    print(f"wrote {_count(len(result.expressions), 'expression')}{named} for {args.target} "
-          f"({_count(result.target.n_vertices, 'vertex', 'vertices')}) to {out} in {time.perf_counter() - start:.1f} s"
+    print(f"wrote {counted(len(result.expressions), 'expression')}{named} for {args.target} "
+          f"({counted(result.target.n_vertices, 'vertex', 'vertices')}) to {out} in {time.perf_counter() - start:.1f} s"
           + (f"; tolerated: {'; '.join(result.tolerated)}" if result.tolerated else "")
           + (f"; warning: {lm.reason}" if lm.low_confidence else "")
           + (f"; the target is closed near {', '.join(result.missing_openings)}, where the generic has openings"
@@ -157,17 +158,12 @@ def _report(args) -> int:
     return 0
 
 
-def _count(n: int, one: str, many: str | None = None) -> str:
-    """``1 expression``, ``2 expressions``."""
-    return f"{n} {one if n == 1 else (many or one + 's')}"
-
-
 def _export(args) -> int:
     from .export import export_fbx
 
     got = export_fbx(args.result, args.fbx)
-    print(f"wrote {args.fbx}: {_count(got['meshes'], 'mesh', 'meshes')} with "
-          f"{_count(max(len(got['shape_keys']) - 1, 0), 'blend shape')} "
+    print(f"wrote {args.fbx}: {counted(got['meshes'], 'mesh', 'meshes')} with "
+          f"{counted(max(len(got['shape_keys']) - 1, 0), 'blend shape')} "
           f"(Blender's FBX exporter)")
     return 0
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._checks import is_count
+from ._checks import counted, is_count
 from .errors import MeshError
 
 __all__ = ["Mesh", "validate_mesh", "weld", "merge_identical", "fitting_surface", "edge_counts", "repeated_corners", "boundary_vertices", "face_normals", "vertex_normals",
@@ -92,11 +92,11 @@ def _check_degenerate(V: np.ndarray, F: np.ndarray, source: str | None, hint: st
     repeated, zero = _degenerate(V, F)
     if repeated.any():
         f = int(np.argmax(repeated))
-        raise _fail(source, f"{int(repeated.sum())} degenerate faces repeat a vertex; "
+        raise _fail(source, f"{counted(int(repeated.sum()), 'degenerate face repeats', 'degenerate faces repeat')} a vertex; "
                             f"first at face {f}: {F[f].tolist()}{hint}")
     if zero.any():
         f = int(np.argmax(zero))
-        raise _fail(source, f"{int(zero.sum())} degenerate faces have zero area (collinear or coincident "
+        raise _fail(source, f"{counted(int(zero.sum()), 'degenerate face has', 'degenerate faces have')} zero area (collinear or coincident "
                             f"corners); first at face {f}: {F[f].tolist()}{hint}")
 
 
@@ -136,8 +136,8 @@ def _check_manifold_edges(F: np.ndarray, source: str | None, hint: str = "") -> 
     if bad.any():
         e = uniq[np.argmax(bad)]
         twice = int(repeated_corners(F, int(F.max()) + 1).sum())  # a face given again makes its edges so
-        raise _fail(source, f"{int(bad.sum())} non-manifold edges are shared by more than two faces"
-                            + (f" ({twice} faces repeat another face's corners)" if twice else "")
+        raise _fail(source, f"{counted(int(bad.sum()), 'non-manifold edge is', 'non-manifold edges are')} shared by more than two faces"
+                            + (f" ({counted(twice, 'face repeats', 'faces repeat')} another face's corners)" if twice else "")
                             + f"; first: edge ({int(e[0])}, {int(e[1])}) in {int(counts[bad][0])} faces{hint}")
 
 
@@ -402,7 +402,7 @@ def validate_mesh(V, F, source: str | None = None, defects: str = "refuse", _hin
     finite = np.isfinite(V).all(axis=1)
     if not finite.all():
         v = int(np.argmin(finite))
-        raise _fail(source, f"V has {int((~finite).sum())} vertices with NaN or inf coordinates; "
+        raise _fail(source, f"V has {counted(int((~finite).sum()), 'vertex', 'vertices')} with NaN or inf coordinates; "
                             f"first at vertex {v}: {V[v].tolist()}")
     _check_indices(V, F, source)
     if defects == "refuse":
@@ -491,7 +491,7 @@ class Mesh:
         if V.shape != self.V.shape:
             raise MeshError(f"with_vertices: V must have shape {self.V.shape} like the mesh; got {V.shape}")
         if not np.isfinite(V).all():
-            raise MeshError(f"with_vertices: V has {int((~np.isfinite(V).all(axis=1)).sum())} vertices with NaN "
+            raise MeshError(f"with_vertices: V has {counted(int((~np.isfinite(V).all(axis=1)).sum()), 'vertex', 'vertices')} with NaN "
                             f"or inf coordinates")
         V = V.copy()
         V.flags.writeable = False
@@ -645,7 +645,7 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     welded, index = weld(mesh)
     tolerated = []
     if index is not None:
-        tolerated.append(f"{mesh.n_vertices - welded.n_vertices} vertices repeat another's position (split at UV "
+        tolerated.append(f"{counted(mesh.n_vertices - welded.n_vertices, 'vertex repeats', 'vertices repeat')} another's position (split at UV "
                          f"seams, or an unwelded export): fitted as one, each copy moves with it")
     V, F = welded.V, welded.F
     repeated, zero = _degenerate(V, F)
@@ -653,10 +653,12 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     n = len(V)
     twice = repeated_corners(F, n) & ~(repeated | zero)
     keep = ~(repeated | zero | twice)
-    for count, what in ((repeated.sum(), "repeat a vertex"), (zero.sum(), "have no area (collinear corners)"),
-                        (twice.sum(), "repeat another face's corners (a duplicated face)")):
+    for count, one, many, what in ((repeated.sum(), "repeats", "repeat", "a vertex"),
+                                   (zero.sum(), "has", "have", "no area (collinear corners)"),
+                                   (twice.sum(), "repeats", "repeat", "another face's corners (a duplicated face)")):
         if count:
-            tolerated.append(f"{int(count)} faces {what}: left out of the fit, kept in the outputs")
+            tolerated.append(f"{counted(int(count), 'face ' + one, 'faces ' + many)} {what}: left out of the fit, "
+                             f"kept in the outputs")
     if not keep.any():
         return welded, index, tolerated  # nothing to fit: the stages refuse it with their reason
     F = np.ascontiguousarray(F[keep])
@@ -676,16 +678,16 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
         oriented = np.where(turn[:, None], oriented[:, ::-1], oriented)
         against = ~_same_winding(oriented, F)
     if against.any():
-        tolerated.append(f"{int(against.sum())} faces are wound against their neighbours: fitted turned, kept "
+        tolerated.append(f"{counted(int(against.sum()), 'face is', 'faces are')} wound against their neighbours: fitted turned, kept "
                          f"as they are in the outputs")
         F = np.ascontiguousarray(oriented)
     counts = edge_counts(F)[1]
     if (counts > 2).any():
-        tolerated.append(f"{int((counts > 2).sum())} non-manifold edges (shared by more than two faces): fitted "
+        tolerated.append(f"{counted(int((counts > 2).sum()), 'non-manifold edge')} (shared by more than two faces): fitted "
                          f"as they are")
     unused = int((np.bincount(F.ravel(), minlength=len(V)) == 0).sum())  # unreferenced, or in faces left out
     if unused:
-        tolerated.append(f"{unused} vertices are in no face that is fitted: they move with the surface nearest them")
+        tolerated.append(f"{counted(unused, 'vertex is', 'vertices are')} in no face that is fitted: each moves with the surface nearest it")
     if keep.all() and not against.any():
         return welded, index, tolerated
     return Mesh(V, F, tolerant=True), index, tolerated

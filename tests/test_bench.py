@@ -231,7 +231,7 @@ def test_messy_variants_keep_the_head_first_and_carry_each_defect(ict_generic):
             assert np.array_equal(V[:n], head.V), defect  # the head's own vertices first, in their order
         m = Mesh(V, F, tolerant=True)
         said = " ".join(fitting_surface(m)[2])
-        expected = {"a face repeating": "repeat a vertex", "7 faces without area": "7 faces have no area",
+        expected = {"a face repeating": "1 face repeats a vertex", "7 faces without area": "7 faces have no area",
                     "300 duplicated": "300 faces repeat", "30 faces wound": "30 faces are wound",
                     "5 non-manifold": "5 non-manifold edges", "a UV seam": "vertices repeat another's position"}
         for start, words in expected.items():

@@ -31,8 +31,8 @@ def _defects(V, F):
     lower[low] = lower[low][:, ::-1]
     fins = np.vstack([V, V[F[:5, 0]] + [0.0, 0.0, 0.7] + np.arange(5)[:, None] * 0.01])
     return {
-        "a face repeating a vertex": (V, np.vstack([F, [[0, 1, 1]]]), "1 faces repeat a vertex"),
-        "a face without area": (np.vstack([V, (V[0] + V[1]) / 2]), np.vstack([F, [[0, 1, n]]]), "1 faces have no area"),
+        "a face repeating a vertex": (V, np.vstack([F, [[0, 1, 1]]]), "1 face repeats a vertex"),
+        "a face without area": (np.vstack([V, (V[0] + V[1]) / 2]), np.vstack([F, [[0, 1, n]]]), "1 face has no area"),
         "300 duplicated faces": (V, np.vstack([F, F[rng.choice(len(F), 300, replace=False)]]),
                                  "300 faces repeat another face's corners"),
         "30 faces wound the other way": (V, flipped, "30 faces are wound against their neighbours"),
@@ -93,7 +93,7 @@ def test_a_scan_file_with_defects_through_the_command_line(ict_generic, clean, t
     assert main(["transfer", str(model), str(path), "-o", str(tmp_path / "out"), "--expressions", "jawOpen",
                  "--format", "ply"]) == 0
     said = capsys.readouterr()
-    assert "tolerated: 1 faces have no area" in said.out and "1 faces have no area" in said.err
+    assert "tolerated: 1 face has no area" in said.out and "1 face has no area" in said.err
     back = facexfer.read_mesh(tmp_path / "out" / "jawOpen.ply")
     assert np.array_equal(back.F, Fd) and back.n_vertices == len(Vd)  # every face, the degenerate one too
 
@@ -102,5 +102,5 @@ def test_a_generic_must_be_clean(ict_generic, tmp_path):
     g = ict_generic
     path = tmp_path / "neutral.ply"
     facexfer.write_mesh(facexfer.Mesh(g.neutral.V, np.vstack([g.neutral.F, [[0, 1, 1]]]), tolerant=True), path)
-    with pytest.raises(facexfer.MeshError, match=r"neutral\.ply: 1 degenerate faces repeat a vertex"):
+    with pytest.raises(facexfer.MeshError, match=r"neutral\.ply: 1 degenerate face repeats a vertex"):
         facexfer.build_generic(path, {"jawOpen": g.expressions["jawOpen"]}, {})

@@ -64,14 +64,14 @@ def test_bounding_box_diagonal():
     (np.zeros((0, 3)), TRI_F, r"mesh has no vertices"),
     (TRI_V, np.zeros((0, 3), dtype=int), r"mesh has no faces"),
     (np.array([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]]), TRI_F,
-     r"V has 1 vertices with NaN or inf coordinates; first at vertex 1"),
+     r"V has 1 vertex with NaN or inf coordinates; first at vertex 1"),
     (np.array([[0, 0, 0], [1, 0, 0], [0, np.inf, 0]]), TRI_F, r"NaN or inf coordinates; first at vertex 2"),
     (TRI_V, np.array([[0, -1, 2]]), r"F has negative vertex indices; first at face 0: \[0, -1, 2\]"),
     (TRI_V, np.array([[0, 1, 3]]), r"F refers to vertex 3 but the mesh has only 3 vertices"),
     (TRI_V, np.array([[0, 1, 2**64 - 1]], dtype=np.uint64),  # not reported as the -1 it would wrap to
      r"F refers to vertex 18446744073709551615, beyond any mesh's vertices .* first at face 0"),
-    (TRI_V, np.array([[0, 1, 1]]), r"1 degenerate faces repeat a vertex; first at face 0: \[0, 1, 1\]"),
-    (np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), TRI_F, r"1 degenerate faces have zero area"),
+    (TRI_V, np.array([[0, 1, 1]]), r"1 degenerate face repeats a vertex; first at face 0: \[0, 1, 1\]"),
+    (np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), TRI_F, r"1 degenerate face has zero area"),
 ])
 def test_validator_messages(V, F, message):
     with pytest.raises(MeshError, match=message):
@@ -82,15 +82,15 @@ def test_non_manifold_edge_named():
     # three triangles share the edge (0, 1)
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
     F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
-    with pytest.raises(MeshError, match=r"1 non-manifold edges .* first: edge \(0, 1\) in 3 faces$"):
+    with pytest.raises(MeshError, match=r"1 non-manifold edge .* first: edge \(0, 1\) in 3 faces$"):
         validate_mesh(V, F)
     # a face given twice (its corners in another order): said, and a Mesh says what takes it
     twice = np.vstack([F[:2], F[1, ::-1]])
-    with pytest.raises(MeshError, match=r"1 non-manifold edges are shared by more than two faces \(1 faces repeat "
+    with pytest.raises(MeshError, match=r"1 non-manifold edge is shared by more than two faces \(1 face repeats "
                                         r"another face's corners\); first: .*; Mesh\(V, F, tolerant=True\) takes them"):
         Mesh(V, twice)
     assert Mesh(V, twice, tolerant=True).n_faces == 3
-    with pytest.raises(MeshError, match=r"degenerate faces repeat a vertex; first at face 0: \[0, 1, 1\]; "
+    with pytest.raises(MeshError, match=r"degenerate face repeats a vertex; first at face 0: \[0, 1, 1\]; "
                                         r"Mesh\(V, F, tolerant=True\) takes them"):
         Mesh(V, np.array([[0, 1, 1], [0, 1, 2]]))
 
@@ -101,7 +101,7 @@ def test_source_prefixes_message():
 
 
 def test_mesh_constructor_validates():
-    with pytest.raises(MeshError, match="repeat a vertex"):
+    with pytest.raises(MeshError, match="repeats? a vertex"):
         Mesh(TRI_V, [[0, 0, 1]])
 
 

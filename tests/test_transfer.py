@@ -243,9 +243,9 @@ def test_transfer_rejects_bad_input(ict_generic, call, message):
     (lambda g: (g.neutral.V, g.neutral.F, g.neutral.V[:-1]),
      r"fitted_V: must have the generic's shape \(11248, 3\) .*; got shape \(11247, 3\)"),
     (lambda g: (g.neutral.V, g.neutral.F, np.where(np.arange(11248)[:, None] == 7, np.nan, g.neutral.V)),
-     r"fitted_V \(the fitted neutral, with the generic's triangles\): V has 1 vertices with NaN"),
+     r"fitted_V \(the fitted neutral, with the generic's triangles\): V has 1 vertex with NaN"),
     (lambda g: (g.neutral.V, g.neutral.F, collapsed(g)),
-     r"fitted_V \(the fitted neutral.*\): 1 degenerate faces have zero area.*first at face 0"),
+     r"fitted_V \(the fitted neutral.*\): 1 degenerate face has zero area.*first at face 0"),
     (lambda g: (g.neutral.V, g.neutral.F, g.neutral.V, np.array([3, 11248])), r"anchors: must be vertex indices in "
                                                                              r"0\.\.11247"),
     (lambda g: (g.neutral.V, g.neutral.F, g.neutral.V, np.array([0.5])), r"anchors: must be vertex indices"),
