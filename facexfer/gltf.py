@@ -88,7 +88,8 @@ def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, spar
     if N is not None:
         keep |= np.linalg.norm(N, axis=1) > SPARSE_NORMAL
     rows = np.flatnonzero(keep)
-    shared = (buf.view(rows.astype(np.uint32).tobytes()), len(rows))  # one index list for both
+    # one index list for both; none for a target that does not move here (a bufferView may not be empty)
+    shared = (buf.view(rows.astype(np.uint32).tobytes()) if len(rows) else None, len(rows))
     t = {"POSITION": buf.sparse_accessor(shared, D[rows].astype(np.float32), count, True)}
     if N is not None:
         t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
@@ -163,13 +164,14 @@ class _Buffer:
     def sparse_accessor(self, rows, values: np.ndarray, count: int, minmax=False) -> int:
         """A VEC3 float accessor of ``count`` rows, zero but at ``rows`` ((k,) increasing, or the bufferView
         of such indices already written, and k), which hold ``values``."""
-        view, k = rows if isinstance(rows, tuple) else (self.view(rows.astype(np.uint32).tobytes()), len(rows))
+        view, k = rows if isinstance(rows, tuple) else \
+            (self.view(rows.astype(np.uint32).tobytes()) if len(rows) else None, len(rows))
         acc = {"componentType": _FLOAT, "count": int(count), "type": "VEC3"}
         if k:
             acc["sparse"] = {"count": int(k), "indices": {"bufferView": view, "componentType": _UINT},
                              "values": {"bufferView": self.view(np.ascontiguousarray(values).tobytes())}}
         if minmax:
-            full = values if len(rows) == count else np.vstack([values, np.zeros((1, 3), np.float32)])
+            full = values if k == count else np.vstack([values, np.zeros((1, 3), np.float32)])
             acc["min"], acc["max"] = _bounds(full)
         self.accessors.append(acc)
         return len(self.accessors) - 1

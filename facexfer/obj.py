@@ -263,15 +263,19 @@ def material_files(appearance, images: dict | None = None) -> dict:
     material's image at a path of its own (material name -> relative path; by default ``textures/NAME``)."""
     if appearance is None or not appearance.materials or appearance.face_material is None:
         return {}
-    files, lines = {}, []
-    for name, m in zip(_material_names(appearance), appearance.materials):
+    files, lines, stems = {}, [], []
+    for i, (name, m) in enumerate(zip(_material_names(appearance), appearance.materials)):
+        # the image's file name from the material's: no folder of its own, nothing above the outputs' folder
+        stem = re.sub(r'[\\/:*?"<>|\x00-\x1f]', "_", name).lstrip(".") or f"material{i}"
+        stem = stem if stem not in stems else f"{stem}_{i}"
+        stems.append(stem)
         lines += [f"newmtl {name}", "Kd " + " ".join(f"{c:.6g}" for c in m.color[:3])]
         image = m.image
         if image is None and m.texture is not None and m.texture.is_file():
             image = m.texture.read_bytes()
         if image is not None:
             suffix = ".jpg" if image.startswith(b"\xff\xd8\xff") else Path(m.texture).suffix if m.texture else ".png"
-            rel = (images or {}).get(m.name) or f"textures/{name}{suffix or '.png'}"
+            rel = (images or {}).get(m.name) or f"textures/{stem}{suffix or '.png'}"
             files[rel] = image
             lines.append(f"map_Kd {rel}")
         lines.append("")
@@ -420,9 +424,45 @@ def _fan(faces: list, column: int) -> np.ndarray:
     return np.array(tri, dtype=np.int64).reshape(-1, 3)
 
 
-def _read_mtl(path: Path) -> dict:
-    """Materials of an MTL file: name -> Material (image paths resolved against its folder)."""
-    out, name, color, texture = {}, None, (1.0, 1.0, 1.0), None
+#: MTL statements that name a file besides ``map_Kd``, the base colour's image: copied with it, not read.
+_OTHER_MAPS = ("map_ka", "map_ks", "map_ns", "map_d", "map_bump", "bump", "disp", "decal", "refl", "norm", "map_pr",
+               "map_pm", "map_ps", "map_ke")
+#: MTL map options that take a word, not numbers.
+_WORD_OPTIONS = ("-imfchan", "-type", "-blendu", "-blendv", "-clamp", "-cc")
+
+
+def _map_file(rest: str, folder: Path) -> Path:
+    """The file a map statement names, against ``folder``. The name follows the options and may hold spaces,
+    as Blender writes it (``map_Kd my skin.png``); of the line's readings, the longest that names a file wins,
+    else the one after the options. A Windows path's backslashes are read as separators too."""
+    tokens = rest.split()
+    for name in (" ".join(tokens[i:]) for i in range(len(tokens))):
+        for candidate in dict.fromkeys((name, name.replace("\\", "/"))):
+            if (folder / candidate).is_file():
+                return (folder / candidate).resolve()
+    i = 0
+    while i < len(tokens) - 1 and tokens[i].startswith("-"):
+        word = tokens[i].lower() in _WORD_OPTIONS
+        i += 1
+        while i < len(tokens) - 1 and (word or _is_number(tokens[i])):
+            i += 1
+            if word:
+                break
+    return (folder / " ".join(tokens[i:]).replace("\\", "/")).resolve()
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_mtl(path: Path) -> tuple[dict, list]:
+    """Materials of an MTL file, name -> Material (image paths resolved against its folder), and the other
+    files it names (bump, normal, specular maps...: absolute paths), to copy with it."""
+    out, others, name, color, texture = {}, [], None, (1.0, 1.0, 1.0), None
 
     def close():
         if name is not None:
@@ -442,10 +482,18 @@ def _read_mtl(path: Path) -> dict:
             except ValueError:
                 pass
         elif key == "map_Kd" and rest:
-            image = rest.split()[-1]  # options (-s, -o ...) come before the file name
-            texture = (path.parent / image).resolve()
+            texture = _map_file(rest, path.parent)
+        elif key.lower() in _OTHER_MAPS and rest:
+            others.append(_map_file(rest, path.parent))
     close()
-    return out
+    return out, others
+
+
+def _mtl_libraries(rest: str, folder: Path) -> list:
+    """The files an ``mtllib`` line names: the whole rest of the line where that is a file (Blender writes
+    ``mtllib my head.mtl``), else each of its words (the format's list of libraries)."""
+    rest = rest.split("#", 1)[0].strip()
+    return [rest] if rest and (folder / rest).is_file() else rest.split()
 
 
 def read_appearance(text: str, folder: Path | None) -> Appearance | None:
@@ -467,8 +515,8 @@ def read_appearance(text: str, folder: Path | None) -> Appearance | None:
             has_extra |= len(parts) > 4
         elif head.startswith("usemtl"):
             uses.append((len(faces), ln.split(None, 1)[1].strip() if len(ln.split()) > 1 else ""))
-        elif head.startswith("mtllib"):
-            libs.extend(ln.split()[1:])
+        elif head.startswith("mtllib") and head[6:7] in (" ", "\t"):
+            libs.append(ln[7:])
     if not (vt or vn or has_extra or libs):
         return None
     uv = _floats(vt, 2) if vt else None
@@ -484,14 +532,19 @@ def read_appearance(text: str, folder: Path | None) -> Appearance | None:
             col = np.array(colors, dtype=np.float64)
         except ValueError:
             col = None
-    materials, face_material, files = (), None, []
+    materials, face_material, files, notes, others = (), None, [], [], []
     if libs and folder is not None:
         found = {}
-        for lib in libs:
+        for lib in (name for line in libs for name in _mtl_libraries(line, folder)):
             p = (folder / lib)
             if p.is_file():
                 files.append((p.resolve(), Path(lib)))
-                found.update(_read_mtl(p))
+                got, more = _read_mtl(p)
+                found.update(got)
+                others += [(f, p.name) for f in more]
+            else:
+                notes.append(f"the material library {lib} that the OBJ names is not in {folder}: the outputs have no "
+                             f"materials from it")
         order, index = [], {}
         per_face = np.full(len(faces), -1, dtype=np.int64)
         for i, (start, name) in enumerate(uses):
@@ -503,12 +556,15 @@ def read_appearance(text: str, folder: Path | None) -> Appearance | None:
         counts = np.array([max(len(f) - 2, 0) for f in faces], dtype=np.int64)
         face_material = np.repeat(per_face, counts)
         materials = tuple(order)
-        for m in materials:
-            if m.texture is not None and m.texture.is_file():
-                try:
-                    rel = Path(os.path.relpath(m.texture, folder))
-                except ValueError:  # another drive
-                    continue
-                files.append((m.texture, rel))
+        for image, lib in [(m.texture, None) for m in materials if m.texture is not None] + others:
+            if not image.is_file():
+                if lib is not None:  # a missing base-colour image is said where the glTF is written
+                    notes.append(f"{lib} names {image.name}, which is not in {image.parent}: not copied")
+                continue
+            try:
+                files.append((image, Path(os.path.relpath(image, folder))))
+            except ValueError:  # another drive
+                continue
     return Appearance(uv=uv, normals=normals, corner_uv=corner_uv, corner_normal=corner_normal, colors=col,
-                         materials=materials, face_material=face_material, files=tuple(dict.fromkeys(files)))
+                      materials=materials, face_material=face_material, files=tuple(dict.fromkeys(files)),
+                      notes=tuple(notes))

@@ -98,6 +98,36 @@ def test_appearance_by_corner_with_relative_indices_and_materials(tmp_path):
     assert read_appearance("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", tmp_path) is None
 
 
+
+QUAD = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+
+
+def test_names_with_spaces_as_blender_writes_them_and_every_map_the_mtl_names(tmp_path):
+    for name in ("my skin.png", "normal map.png", "spec.png"):
+        (tmp_path / name).write_bytes(b"\x89PNG\r\n\x1a\n")
+    # Blender: `mtllib my head.mtl` for my head.obj, `map_Kd my skin.png`; options before a name with spaces
+    (tmp_path / "my head.mtl").write_text("newmtl skin\nmap_Kd -o 0 0 my skin.png\nmap_Bump -bm 1.0 normal map.png\n"
+                                          "map_Ks spec.png\nnorm gone.png\n")
+    a = read_appearance("mtllib my head.mtl\n" + QUAD + "usemtl skin\nf 1/1 2/2 3/3 4/4\n", tmp_path)
+    assert [m.name for m in a.materials] == ["skin"] and a.materials[0].texture == tmp_path / "my skin.png"
+    assert [str(rel) for _, rel in a.files] == ["my head.mtl", "my skin.png", "normal map.png", "spec.png"]
+    assert a.notes == ("my head.mtl names gone.png, which is not in " + str(tmp_path) + ": not copied",)
+    # a Windows path's backslashes, and two libraries on one line (the format's list)
+    (tmp_path / "tex").mkdir()
+    (tmp_path / "tex" / "eye.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    (tmp_path / "a.mtl").write_text("newmtl eye\nmap_Kd tex\\eye.png\n")
+    (tmp_path / "b.mtl").write_text("newmtl lash\nKd 0 0 0\n")
+    a = read_appearance("mtllib a.mtl b.mtl\n" + QUAD + "usemtl eye\nf 1/1 2/2 3/3\nusemtl lash\nf 1/1 3/3 4/4\n",
+                        tmp_path)
+    assert [m.name for m in a.materials] == ["eye", "lash"] and a.materials[0].texture == tmp_path / "tex" / "eye.png"
+    assert a.notes == ()
+
+
+def test_a_material_library_that_is_not_there_is_said(tmp_path):
+    a = read_appearance("mtllib nothere.mtl\n" + QUAD + "usemtl skin\nf 1/1 2/2 3/3 4/4\n", tmp_path)
+    assert a.materials == () and len(a.notes) == 1
+    assert a.notes[0].startswith(f"the material library nothere.mtl that the OBJ names is not in {tmp_path}")
+
 def test_a_textured_obj_is_read_with_its_appearance_and_written_back_as_it_was(tmp_path):
     path = tmp_path / "t.obj"
     text = "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 1 1 0 0 0 1\nv 0 1 0 1 1 1\nvt 0 0\nvt 1 1\nf 1/1 2/2 3/2 4/1\n"
@@ -141,3 +171,9 @@ def test_materials_of_a_mesh_not_read_from_an_obj_are_written_with_usemtl_runs_a
     assert files["materials.mtl"].decode().splitlines() == ["newmtl skin_tone", "Kd 0.5 0.25 1",
                                                             "map_Kd textures/skin_tone.png", "", "newmtl eye",
                                                             "Kd 1 1 1"]
+    # a glTF's material names are anything: the images' files stay in textures/, one each
+    hostile = Appearance(uv=a.uv, corner_uv=F.copy(), face_material=np.array([0, 1, 2, 2]),
+                         materials=tuple(Material(n, image=png) for n in ("Body/Skin", "../../../up", "..")))
+    paths = [p for p in material_files(hostile) if p != "materials.mtl"]
+    assert paths == ["textures/Body_Skin.png", "textures/_.._.._up.png", "textures/material2.png"]
+

@@ -169,6 +169,21 @@ def test_sparse_targets_are_smaller_and_within_their_tolerance(saved, textured_r
         assert err <= tol * (1 + 1e-4), name
 
 
+
+def test_a_sparse_target_that_does_not_move_has_no_empty_buffer_view(tmp_path):
+    """A primitive that a shape leaves still (a second material's in eyeLookUp): its sparse target has no indices,
+    and glTF forbids an empty bufferView (the validator's VALUE_NOT_IN_RANGE)."""
+    from facexfer.gltf import write_glb
+
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    up = np.zeros_like(V)
+    up[3, 2] = 0.25
+    path = write_glb(tmp_path / "still.glb", V, F, {"still": np.zeros_like(V), "up": up}, sparse=1e-6)
+    doc = read_glb(path)
+    assert np.array_equal(doc["targets"]["still"], np.zeros((4, 3))) and np.allclose(doc["targets"]["up"], up)
+    assert all(view["byteLength"] > 0 for view in doc["json"]["bufferViews"])
+    assert_valid_glb(path)
 @pytest.mark.parametrize("sparse", [False, True])
 def test_the_glb_is_the_same_made_on_one_thread_or_several(textured_result, tmp_path, monkeypatch, sparse):
     import facexfer.gltf as gltf
