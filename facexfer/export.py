@@ -19,9 +19,10 @@ from .errors import FacexferError
 __all__ = ["export_fbx"]
 
 _SCRIPT = r"""
-import json, os, sys
+import json, os, shutil, sys, tempfile
 import bpy
-source, target = sys.argv[1], sys.argv[2]
+source, target, name = sys.argv[1], sys.argv[2], sys.argv[3]
+work = tempfile.mkdtemp(prefix=".facexfer-fbx.", dir=os.path.dirname(target))
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_scene.gltf(filepath=source)
 # the importer draws a skin's bones with a mesh of its own (an icosphere): not the head's, not exported
@@ -29,12 +30,30 @@ shapes = {b.custom_shape for o in bpy.context.scene.objects if o.type == "ARMATU
           if b.custom_shape is not None}
 for o in shapes:
     bpy.data.objects.remove(o, do_unlink=True)
+# the glTF's images are packed without a file name; FBX's exporter tells its textures apart by their files
+# (one file name for all: every material showed the first image), so each is given a file of its own
+used = set()
+for image in bpy.data.images:
+    if image.packed_file is not None and not image.filepath:
+        ext = ".jpg" if image.file_format == "JPEG" else ".png"
+        stem = bpy.path.clean_name(image.name) or "image"
+        file = stem + ext
+        while file in used:
+            file = f"{stem}_{len(used)}{ext}"
+        used.add(file)
+        with open(os.path.join(work, file), "wb") as f:
+            f.write(image.packed_file.data)
+        image.filepath = os.path.join(work, file)
 meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
 keys = [k.name for o in meshes if o.data.shape_keys for k in o.data.shape_keys.key_blocks]
 # FBX's shape keys as blend shapes; the mesh in its glTF frame, scaled as the importing engine expects
-bpy.ops.export_scene.fbx(filepath=target, use_selection=False, object_types={"MESH", "ARMATURE", "EMPTY"},
+# written under the FBX's own name: the exporter names the textures' folder after it
+written = os.path.join(work, name)
+bpy.ops.export_scene.fbx(filepath=written, use_selection=False, object_types={"MESH", "ARMATURE", "EMPTY"},
                          use_mesh_modifiers=False, bake_anim=False, path_mode="COPY", embed_textures=True,
                          add_leaf_bones=False)
+os.replace(written, target)
+shutil.rmtree(work, ignore_errors=True)
 print("FACEXFER-JSON " + json.dumps({"meshes": len(meshes), "shape_keys": keys}), flush=True)
 os._exit(0)  # bpy 4.2 can crash tearing itself down at exit, after the work is done
 """
@@ -87,7 +106,7 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
                             "installed: pip install 'facexfer[blender]' (bpy, Python 3.11)")
     with atomic_path(path) as tmp:  # its name ends in .fbx too
         try:
-            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp)], capture_output=True,
+            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp), path.name], capture_output=True,
                                   text=True, timeout=timeout)
         except subprocess.TimeoutExpired:
             raise FacexferError(f"{path}: Blender did not finish the FBX within {timeout:.0f} s") from None

@@ -340,6 +340,50 @@ def test_fbx_through_blender_keeps_the_blend_shapes(saved, tmp_path):
     assert 0.9 < s < 1.1 and np.abs(a - s * b).max() < 1e-4 * np.abs(a).max() + 1e-7
 
 
+_FBX_IMAGES = r"""
+import json, os, sys
+import bpy
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.import_scene.fbx(filepath=sys.argv[1])
+out = {}
+for m in bpy.data.materials:
+    images = [n.image for n in (m.node_tree.nodes if m.node_tree else []) if n.type == "TEX_IMAGE" and n.image]
+    out[m.name] = [list(i.pixels[:3]) for i in images]
+print("FACEXFER-JSON " + json.dumps(out), flush=True)
+os._exit(0)
+"""
+
+
+@pytest.mark.heavy
+def test_fbx_of_a_head_with_two_textures_keeps_each(tmp_path):
+    """glTF's images come into Blender packed, without file names; the FBX exporter had embedded one of them
+    and given every material that one."""
+    import subprocess
+    import sys
+
+    from facexfer.appearance import Appearance, Material
+    from facexfer.bake import _png
+    from facexfer.export import export_fbx
+    from facexfer.gltf import write_glb
+    from tools import bpy_available, require
+
+    require(bpy_available(), "Blender as a Python module (pip install bpy)")
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
+    F = np.array([[0, 1, 2], [1, 3, 2]])
+    solid = {name: _png(np.full((8, 8, 3), rgb, dtype=np.uint8)) for name, rgb in (("red", (255, 0, 0)),
+                                                                                  ("blue", (0, 0, 255)))}
+    look = Appearance(uv=V[:, :2].copy(), corner_uv=F.copy(), face_material=np.array([0, 1]),
+                      materials=tuple(Material(name, image=png) for name, png in solid.items()))
+    glb = write_glb(tmp_path / "two.glb", V, F, {"up": np.tile([0.0, 0, 0.1], (4, 1))}, appearance=look)
+    export_fbx(glb, tmp_path / "two.fbx")
+    done = subprocess.run([sys.executable, "-c", _FBX_IMAGES, str(tmp_path / "two.fbx")], capture_output=True,
+                          text=True, timeout=600)
+    line = next(ln for ln in done.stdout.splitlines() if ln.startswith("FACEXFER-JSON "))
+    got = json.loads(line[len("FACEXFER-JSON "):])
+    assert np.allclose(got["red"], [[1, 0, 0]]) and np.allclose(got["blue"], [[0, 0, 1]]), got
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["two.fbx", "two.glb"]  # nothing of Blender's left
+
+
 def test_export_says_what_it_needs(tmp_path, monkeypatch):
     import facexfer.export as export
     from facexfer import FacexferError
