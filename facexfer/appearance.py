@@ -19,12 +19,14 @@ __all__ = ["Appearance", "Material"]
 @dataclass(frozen=True)
 class Material:
     """A material: its name, base colour (linear RGB, each 0 to 1) and base-colour texture image: a file
-    (an absolute path) or, as a glTF embeds it, the image file's bytes (``image``); None if it has none."""
+    (an absolute path) or, as a glTF embeds it, the image file's bytes (``image``); None if it has none.
+    ``double_sided``: drawn from both sides (a glTF material's ``doubleSided``)."""
 
     name: str
     color: tuple = (1.0, 1.0, 1.0)
     texture: Path | None = None
     image: bytes | None = field(default=None, repr=False)
+    double_sided: bool = False
 
 
 @dataclass(frozen=True, eq=False)

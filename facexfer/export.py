@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from ._files import as_path, atomic_path, check_output_file
@@ -19,10 +20,9 @@ from .errors import FacexferError
 __all__ = ["export_fbx"]
 
 _SCRIPT = r"""
-import json, os, shutil, sys, tempfile
+import json, os, sys
 import bpy
-source, target, name = sys.argv[1], sys.argv[2], sys.argv[3]
-work = tempfile.mkdtemp(prefix=".facexfer-fbx.", dir=os.path.dirname(target))
+source, target, name, work = sys.argv[1:5]
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_scene.gltf(filepath=source)
 # the importer draws a skin's bones with a mesh of its own (an icosphere): not the head's, not exported
@@ -53,7 +53,6 @@ bpy.ops.export_scene.fbx(filepath=written, use_selection=False, object_types={"M
                          use_mesh_modifiers=False, bake_anim=False, path_mode="COPY", embed_textures=True,
                          add_leaf_bones=False)
 os.replace(written, target)
-shutil.rmtree(work, ignore_errors=True)
 print("FACEXFER-JSON " + json.dumps({"meshes": len(meshes), "shape_keys": keys}), flush=True)
 os._exit(0)  # bpy 4.2 can crash tearing itself down at exit, after the work is done
 """
@@ -104,10 +103,13 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
     if _bpy_missing():
         raise FacexferError("FBX is written by Blender's exporter, and Blender as a Python module is not "
                             "installed: pip install 'facexfer[blender]' (bpy, Python 3.11)")
-    with atomic_path(path) as tmp:  # its name ends in .fbx too
+    with atomic_path(path) as tmp, tempfile.TemporaryDirectory(prefix=f".{path.name}.", suffix=".tmp",
+                                                                dir=path.parent) as work:
+        # Blender writes there, under the FBX's own name (its exporter names the textures' folder after it), with
+        # the glTF's images as files
         try:
-            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp), path.name], capture_output=True,
-                                  text=True, timeout=timeout)
+            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp), path.name, work],
+                                  capture_output=True, text=True, timeout=timeout)
         except subprocess.TimeoutExpired:
             raise FacexferError(f"{path}: Blender did not finish the FBX within {timeout:.0f} s") from None
         line = next((ln for ln in done.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)

@@ -24,6 +24,7 @@ import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 
@@ -376,7 +377,8 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
                                    **({"name": Path(mat.texture).stem} if mat.texture is not None else {})})
                     textures.append({"source": len(images) - 1, "sampler": 0})
                     pbr["baseColorTexture"] = {"index": len(textures) - 1}
-            doc_materials.append({"name": mat.name, "pbrMetallicRoughness": pbr})
+            doc_materials.append({"name": mat.name, "pbrMetallicRoughness": pbr,
+                                  **({"doubleSided": True} if mat.double_sided else {})})
     names = list(targets)
     primitives = []
     for k, rows in groups:
@@ -623,8 +625,13 @@ def read_gltf_mesh(path):
         materials=tuple(materials), face_material=np.concatenate(face_mat),
         notes=())
     template = GltfTemplate.of(doc, binary, pieces, len(V))
-    if template is None:
-        appearance = replace(appearance, notes=tuple(_not_carried(doc, path)))
+    notes = _not_carried(doc, path) if template is None else []
+    if _texture_transforms(doc):
+        notes.append(f"{path.name}: its textures are placed by a texture transform (KHR_texture_transform), which "
+                     + ("facexfer's glTF does not carry either" if template is None else "expressions.glb keeps")
+                     + ": the OBJ and PLY outputs and a baked texture place them by the raw texture coordinates")
+    if notes:
+        appearance = replace(appearance, notes=tuple(notes))
     return Mesh(V, F, appearance=appearance, template=template, tolerant=True)
 
 
@@ -646,7 +653,8 @@ def _material(material, name, Material):
         buf = io.BytesIO()
         image.save(buf, format="PNG")
         data = buf.getvalue()
-    return Material(getattr(material, "name", None) or name, color, None, data)
+    return Material(getattr(material, "name", None) or name, color, None, data,
+                    double_sided=bool(getattr(material, "doubleSided", False)))
 
 
 def _container_problem(data: bytes) -> str | None:
@@ -685,6 +693,7 @@ def _gltf_json(data: bytes) -> tuple[dict, bytes | None]:
 
 
 def _not_carried(doc: dict, path: Path) -> list:
+    """What of a .gltf (written anew, not kept whole) facexfer's glTF leaves out, one sentence each."""
     skins = len(doc.get("skins", []))
     targets = sum(len(p.get("targets", [])) for m in doc.get("meshes", []) for p in m.get("primitives", []))
     notes = []
@@ -692,7 +701,33 @@ def _not_carried(doc: dict, path: Path) -> list:
         notes.append(f"{path.name}: its {skins} skin(s) (the rig) are not carried into facexfer's glTF")
     if targets:
         notes.append(f"{path.name}: its own {targets} morph target(s) are not carried into facexfer's glTF")
+    materials = [m for m in doc.get("materials", []) if isinstance(m, dict)]
+    maps = sorted({key[:-len("Texture")] for m in materials for key in m
+                   if key in ("normalTexture", "occlusionTexture", "emissiveTexture")} |
+                  {"metallic-roughness" for m in materials if "metallicRoughnessTexture" in m.get("pbrMetallicRoughness", {})})
+    if maps:
+        notes.append(f"{path.name}: its materials' {', '.join(maps)} maps are not carried into facexfer's glTF (each "
+                     f"material's base colour and its texture are)")
+    images = doc.get("images", [])
+    for m in materials:
+        index = m.get("pbrMetallicRoughness", {}).get("baseColorTexture", {}).get("index")
+        try:
+            uri = images[doc["textures"][index]["source"]].get("uri")
+        except (KeyError, IndexError, TypeError):
+            continue
+        if isinstance(uri, str) and not uri.startswith("data:") and not (path.parent / unquote(uri)).is_file():
+            notes.append(f"{path.name}: the image {uri} of its material {m.get('name', '')!r} is not in "
+                         f"{path.parent}: that material has no texture in the outputs")
     return notes
+
+
+def _texture_transforms(doc: dict) -> bool:
+    """Whether any texture of the document is placed by KHR_texture_transform."""
+    def has(x):
+        if isinstance(x, dict):
+            return "KHR_texture_transform" in x.get("extensions", {}) or any(has(v) for v in x.values())
+        return isinstance(x, list) and any(has(v) for v in x)
+    return has(doc.get("materials", []))
 
 
 @dataclass(frozen=True, eq=False)

@@ -648,3 +648,54 @@ def test_write_meshes_makes_a_mesh_when_its_file_is_written(grid, tmp_path):
     with pytest.raises(TypeError, match=r"write_mesh expects a facexfer\.Mesh; got int"):
         write_meshes([(grid, tmp_path / "e.obj"), (3, tmp_path / "f.obj")])
     assert not (tmp_path / "e.obj").exists()  # refused before any file is written
+
+
+def _gltf_quad(folder, material: dict, images: list):
+    """A .gltf of one quad with texture coordinates, its buffer a file beside it, ``material`` its one material."""
+    import base64
+    import json
+
+    P = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=np.float32)
+    T = P[:, :2].copy()
+    idx = np.array([0, 1, 2, 0, 2, 3], dtype=np.uint32)
+    blob = P.tobytes() + T.tobytes() + idx.tobytes()
+    (folder / "quad.bin").write_bytes(blob)
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+           "buffers": [{"uri": "quad.bin", "byteLength": len(blob)}],
+           "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 48}, {"buffer": 0, "byteOffset": 48,
+                           "byteLength": 32}, {"buffer": 0, "byteOffset": 80, "byteLength": 24}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3", "min": [0, 0, 0],
+                          "max": [1, 1, 0]}, {"bufferView": 1, "componentType": 5126, "count": 4, "type": "VEC2"},
+                         {"bufferView": 2, "componentType": 5125, "count": 6, "type": "SCALAR"}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "TEXCOORD_0": 1}, "indices": 2, "material": 0}]}],
+           "materials": [material], "textures": [{"source": i} for i in range(len(images))],
+           "images": [{"uri": uri} for uri in images]}
+    if not images:
+        del doc["textures"], doc["images"]
+    png = base64.b64decode("iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAIAAACQd1PeAAAADElEQVR4nGP4z8AAAAMBAQDJ/pLvAAAAAElFTkSuQmCC")
+    for uri in images[1:]:
+        (folder / uri).write_bytes(png)  # the first image is the one left out
+    path = folder / "quad.gltf"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_what_a_gltf_written_anew_leaves_out_is_said(tmp_path):
+    """A .gltf is written anew: its normal maps and texture transforms are not carried, and a base-colour image that
+    is not beside it leaves its material untextured; each is said. doubleSided is carried."""
+    material = {"name": "skin", "doubleSided": True, "normalTexture": {"index": 1},
+                "pbrMetallicRoughness": {"baseColorTexture": {"index": 0, "extensions": {"KHR_texture_transform": {
+                    "scale": [2, 2]}}}}}
+    m = read_mesh(_gltf_quad(tmp_path, material, ["gone.png", "normal.png"]))
+    notes = m.appearance.notes
+    assert any("the image gone.png of its material 'skin' is not in" in n for n in notes), notes
+    assert any("its materials' normal maps are not carried" in n for n in notes), notes
+    assert any("texture transform (KHR_texture_transform), which facexfer's glTF does not carry either" in n
+               for n in notes), notes
+    assert m.appearance.materials[0].double_sided
+    from facexfer.gltf import read_glb, write_glb
+
+    out = write_glb(tmp_path / "quad.glb", m.V, m.F, {}, appearance=m.appearance)
+    assert read_glb(out)["json"]["materials"][0]["doubleSided"] is True
+    plain = read_mesh(_gltf_quad(tmp_path, {"name": "plain"}, []))
+    assert plain.appearance.notes == () and not plain.appearance.materials[0].double_sided
