@@ -283,7 +283,10 @@ class DeformationTransfer:
     fitted_V : (n, 3) array
         The fitted neutral: the generic deformed onto the individual, in the target's frame.
     anchors : (a,) int array, optional
-        Vertices held at their fitted positions (default: the least-moving vertex).
+        Vertices held at their fitted positions. Without any, the solution's translation is chosen per
+        expression: the tenth of the vertices that the generic's expression moves least move on average as they
+        do on the generic (from :meth:`transfer` and :meth:`transfer_positions`; :meth:`transfer_gradients`,
+        which has no positions, holds vertex 0).
     backend : str
         Solver backend (see :class:`facexfer.CholeskySolver`).
     w_eye : float, optional
@@ -304,7 +307,9 @@ class DeformationTransfer:
         n, m = len(self.generic_V), len(self.F)
         self.frame = fit_similarity(self.generic_V, fitted_V)
         self.rest = self.frame.inverse().apply(fitted_V)  # the fitted neutral in the generic's frame
-        anchors = np.array([0]) if anchors is None or len(anchors) == 0 else np.unique(anchors)
+        # without anchors the system still needs one fixed vertex; the translation is then set per expression
+        self._placed = anchors is None or len(anchors) == 0
+        anchors = np.array([0]) if self._placed else np.unique(anchors)
         self.anchors = anchors
         self._source_inv = self._H = None
         frames = triangle_frames(self.rest, self.F)
@@ -381,7 +386,7 @@ class DeformationTransfer:
             A = source_operator if source_operator is not None else \
                 _gradient_operator(self.F, triangle_frames(self.generic_V, self.F), len(self.generic_V))
             self._H = (self._reduce @ (self._gradient_rows() @ A)).tocsr()  # the reduced system's rows
-        return self._finish(self._H @ positions, contacts)
+        return self._finish(self._H @ positions, contacts, positions if self._placed else None)
 
     def transfer_gradients(self, gradients, contacts=None) -> list[np.ndarray]:
         """Like :meth:`transfer`, from the source deformation gradients (list of (m, 3, 3), see
@@ -447,11 +452,12 @@ class DeformationTransfer:
             self._G = (self._A_free.T @ sp.diags(self._w)).tocsr()
         return self._G
 
-    def _finish(self, rhs, contacts=None) -> list[np.ndarray]:
+    def _finish(self, rhs, contacts=None, positions=None) -> list[np.ndarray]:
         """Solve the reduced system for the free vertices of every expression and place them.
 
         ``rhs``: the reduced right-hand side (free vertices, 3k), the anchors' part not yet taken. The
-        fourth vertices are never needed: the contacts' correction eliminates them too.
+        fourth vertices are never needed: the contacts' correction eliminates them too. ``positions``: the
+        generic's expressions ((n + m, 3k)), to place each solution without anchors (see the class).
         """
         n, nv = len(self.generic_V), self._nv
         k = rhs.shape[1] // 3
@@ -466,6 +472,11 @@ class DeformationTransfer:
             x = np.empty((n, 3))
             x[vertices] = solution[:, 3 * j:3 * j + 3]
             x[self.anchors] = self.rest[self.anchors]
+            if positions is not None:  # its translation: where the generic barely moves, as the generic moves
+                d = positions[:n, 3 * j:3 * j + 3] - self.generic_V
+                motion = np.einsum("ij,ij->i", d, d)
+                still = motion <= np.partition(motion, (n - 1) // 10)[(n - 1) // 10]
+                x += (d[still] - (x[still] - self.rest[still])).mean(axis=0)
             if contacts[j] is not None:
                 x = self.keep_contacts(x, *contacts[j])
             out.append(self.frame.apply(x))

@@ -35,6 +35,26 @@ def test_ict_generic_onto_itself_reproduces_every_expression(ict_generic):
         assert rel < 1e-6, name
 
 
+def test_without_anchors_each_expression_is_placed_as_the_generic_moves(ict_generic):
+    """A generic none of whose vertices is still in every expression (an export's noise, a face-only crop): the
+    transfer onto itself still gives its expressions, not each shifted by the motion of the one vertex held."""
+    g = ict_generic
+    names = ["mouthPucker", "jawOpen", "mouthLeft", "eyeBlink_L"]
+    rng = np.random.default_rng(4)
+    noisy = [g.expressions[n] + 2e-5 * g.w_eye * rng.standard_normal(g.neutral.V.shape) for n in names]
+    assert len(static_vertices(g.neutral.V, noisy, 1e-6 * g.w_eye)) == 0
+    dt = DeformationTransfer(g.neutral.V, g.neutral.F, g.neutral.V)
+    for name, X, Y in zip(names, noisy, dt.transfer(noisy)):
+        assert np.abs(Y - X).max() < 2e-3 * g.w_eye, name  # vertex 0 (the upper lip) held: 0.09-0.33 w_eye
+    # onto another shape and pose: the same, moved by the similarity (the placement is the generic's frame's)
+    sim = Similarity(7.3, rotation_matrix([0.3, -1.0, 0.2], np.radians(44.0)), np.array([12.0, -300.0, 5.0]))
+    fitted = g.neutral.V + 0.05 * np.sin(g.neutral.V)
+    a = DeformationTransfer(g.neutral.V, g.neutral.F, fitted).transfer(noisy)
+    b = DeformationTransfer(g.neutral.V, g.neutral.F, sim.apply(fitted)).transfer(noisy)
+    for Ya, Yb in zip(a, b):
+        assert np.abs(Yb - sim.apply(Ya)).max() < 1e-8 * sim.s * np.abs(fitted).max()
+
+
 def test_similarity_of_the_target_moves_the_result_the_same_way(ict_generic):
     g = ict_generic
     names = ["jawOpen", "eyeBlink_L", "mouthSmile_R"]
