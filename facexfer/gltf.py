@@ -73,6 +73,11 @@ def _unpack_glb(data: bytes) -> tuple[dict, bytes | None, int]:
     return doc, (data[28 + jlen:28 + jlen + blen] if btype == 0x004E4942 else None), jtype
 
 
+#: A mesh whose centre is farther from the origin than this many times its size is written about its centre
+#: (its node translated there): float32 holds 7 digits, and 100 sizes off leaves steps of a millionth of it.
+FAR_FROM_ORIGIN = 100.0
+
+
 def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, sparse: float | None,
                       moved: np.ndarray | None = None) -> dict:
     """A morph target's accessors: positions ``D`` and normal changes ``N`` ((count, 3) each, ``N`` None
@@ -333,7 +338,12 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
         normals[own] = appearance.normals[n_rows[own]]
     normals = _unit(normals)
     buf = _Buffer(sink=sink)
-    attributes = {"POSITION": buf.accessor((V[src] * scale).astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    # float32 positions of a head far from the origin (a georeferenced scan) would be steps of centimetres:
+    # they are written about its centre, the centre a translation of its node
+    offset = (lo + hi) / 2 if np.abs(lo + hi).max() / 2 > FAR_FROM_ORIGIN * np.linalg.norm(hi - lo) else None
+    P = V[src] if offset is None else V[src] - offset
+    attributes = {"POSITION": buf.accessor((P * scale).astype(np.float32), "VEC3", _ARRAY_BUFFER, True),
                   "NORMAL": buf.accessor(normals.astype(np.float32), "VEC3", _ARRAY_BUFFER)}
     if uv_rows is not None and (uv_rows >= 0).any():
         uv = np.where(uv_rows[:, None] >= 0, appearance.uv[np.maximum(uv_rows, 0)], 0.0)
@@ -397,7 +407,8 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
     asset = {"version": "2.0", "generator": "facexfer"}
     if extras:
         asset["extras"] = extras
-    nodes, roots = [{"mesh": 0, "name": name}], [0]
+    nodes, roots = [{"mesh": 0, "name": name,
+                     **({"translation": (offset * scale).tolist()} if offset is not None else {})}], [0]
     if upright is not None:  # a parent that stands a head of another up axis upright in glTF's (+Y); the
         # vertices and morph targets stay in the file's axes, as every other output has them
         nodes.append({"name": f"{name} upright", "rotation": _quaternion(upright), "children": [0],
@@ -472,8 +483,9 @@ def read_glb(path) -> dict:
     Returns
     -------
     dict
-        ``positions`` (k, 3) float32 (the first primitive's), ``indices`` (m, 3) (every primitive's, in
-        order), ``targets`` {name: (k, 3) float32 displacement}, ``target_normals`` {name: (k, 3)} (where
+        ``positions`` (k, 3) float32 (the first primitive's, in its node's frame), ``translation`` (3,) float64
+        (that node's: facexfer's for a head far from the origin, see :data:`FAR_FROM_ORIGIN`), ``indices`` (m, 3)
+        (every primitive's, in order), ``targets`` {name: (k, 3) float32 displacement}, ``target_normals`` {name: (k, 3)} (where
         the file has them), ``normals`` and ``texcoords`` (or None), ``images`` (list of bytes), ``json``.
     """
     try:
@@ -524,7 +536,8 @@ def _parse_glb(data: bytes, path) -> dict:
     attrs = prims[0]["attributes"]
     names = mesh.get("extras", {}).get("targetNames", [])
     targets = prims[0].get("targets", [])
-    return {"positions": accessor(attrs["POSITION"]),
+    node = next((nd for nd in doc.get("nodes", []) if nd.get("mesh") == 0), {})
+    return {"positions": accessor(attrs["POSITION"]), "translation": np.array(node.get("translation", [0.0] * 3)),
             "indices": np.concatenate([accessor(p["indices"]).reshape(-1, 3) for p in prims]),
             "targets": {n: accessor(t["POSITION"]) for n, t in zip(names, targets)},
             "target_normals": {n: accessor(t["NORMAL"]) for n, t in zip(names, targets) if "NORMAL" in t},

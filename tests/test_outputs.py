@@ -170,6 +170,25 @@ def test_sparse_targets_are_smaller_and_within_their_tolerance(saved, textured_r
 
 
 
+def test_a_head_far_from_the_origin_keeps_its_shape_in_the_glb(tmp_path):
+    """A georeferenced scan (metres, 4200 km from the origin): float32 positions there are steps of 0.25 m, so
+    they are written about the head's centre, which its node's translation puts back."""
+    from facexfer.gltf import write_glb
+
+    rng = np.random.default_rng(0)
+    V = 0.1 * rng.random((50, 3))
+    F = np.array([[i, i + 1, i + 2] for i in range(48)])
+    far = V + [5.0e5, 4.2e6, 120.0]
+    up = np.zeros_like(V)
+    up[:, 1] = 0.01
+    doc = read_glb(write_glb(tmp_path / "far.glb", far, F, {"up": up}))
+    assert np.abs(doc["positions"] + doc["translation"] - far).max() < 1e-7 and np.allclose(doc["targets"]["up"], up)
+    assert np.abs(doc["positions"]).max() < 0.1
+    near = read_glb(write_glb(tmp_path / "near.glb", V + 1.0, F, {}))  # a head on a body, a metre up: as it is
+    assert "translation" not in near["json"]["nodes"][0] and np.allclose(near["positions"], V + 1.0)
+    assert_valid_glb(tmp_path / "far.glb")
+
+
 def test_a_sparse_target_that_does_not_move_has_no_empty_buffer_view(tmp_path):
     """A primitive that a shape leaves still (a second material's in eyeLookUp): its sparse target has no indices,
     and glTF forbids an empty bufferView (the validator's VALUE_NOT_IN_RANGE)."""
