@@ -53,7 +53,7 @@ from ._checks import is_count, is_positive
 from .errors import MeshError
 from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, barycentric, closest_on_segments, closest_on_triangles,
-                       closest_points, fit_similarity, interpolate, onto_vertex_planes)
+                       closest_points, fit_similarity, interpolate, onto_vertex_planes, sample_points)
 from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, face_normals, vertex_normals
 from .solver import CholeskySolver, supernodal_pays
 
@@ -454,7 +454,7 @@ class _TargetIndex:
         return v, onto_vertex_planes(P, self.V, self.vertex_normals, v)
 
     def boundary_segments(self):
-        """The target's boundary edges: (start points, end points, start normals, k-d tree of midpoints),
+        """The target's boundary edges: (start points, end points, normals, k-d tree of midpoints),
         or None for a closed target."""
         if self._segments is None:
             from scipy.spatial import cKDTree
@@ -462,7 +462,9 @@ class _TargetIndex:
             edges, counts = self.edges
             E = edges[counts == 1]
             A, B = self.V[E[:, 0]], self.V[E[:, 1]]
-            self._segments = (A, B, self.vertex_normals[E[:, 0]], cKDTree(0.5 * (A + B))) if len(E) else ()
+            # an edge's normal from both its ends: one end's would depend on which the vertex order lists first
+            N = _unit(self.vertex_normals[E[:, 0]] + self.vertex_normals[E[:, 1]])
+            self._segments = (A, B, N, cKDTree(0.5 * (A + B))) if len(E) else ()
         return self._segments or None
 
     @property
@@ -709,9 +711,7 @@ class DeformableModel:
         if self._back is None:
             t = self.index
             idx = np.flatnonzero(~t.boundary)
-            if len(idx) > self.max_back_samples:
-                idx = idx[np.random.default_rng(0).choice(len(idx), self.max_back_samples, replace=False)]
-                idx.sort()
+            idx = idx[sample_points(t.V[idx], self.max_back_samples)]
             area = t.area[idx] * (np.sum(t.area[~t.boundary]) / np.sum(t.area[idx])) / self.w_eye ** 2
             self._back = (idx, area)
         return self._back

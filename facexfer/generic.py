@@ -415,6 +415,7 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     elif not isinstance(neutral, Mesh):
         raise ModelDataError(f"neutral must be a facexfer.Mesh or the path of a mesh file; got "
                              f"{type(neutral).__name__}")
+    _check_surface(neutral, neutral_source)
     found = _expression_sources(expressions, neutral_path)
     exprs = {name: _expression_positions(name, src, neutral, neutral_source) for name, src in found}
     names, faces, bary = _place_landmarks(landmarks, neutral)
@@ -558,5 +559,38 @@ def _place_landmarks(landmarks, neutral: Mesh) -> tuple[list, np.ndarray, np.nda
                                  f"(at most {LANDMARK_SNAP} expected: a landmark is a point on the face; is it in the "
                                  f"neutral's frame and unit?)" + (f"; {len(far)} landmarks are that far" if len(far) > 1
                                                                   else ""))
+    placed = _on_surface(neutral.V, neutral.F, np.asarray(faces), np.asarray(bary))
+    from scipy.spatial import cKDTree
+
+    same = sorted(cKDTree(placed).query_pairs(1e-6 * w))
+    if same:  # a landmark given twice (a copied index): its patch and its partner's would be one
+        i, j = same[0]
+        raise ModelDataError(f"{source}: landmarks {names[i]!r} and {names[j]!r} are at the same place on the neutral"
+                             + (f" ({len(same)} pairs are)" if len(same) > 1 else "") + "; each landmark is a point of "
+                             "its own")
     return names, np.array(faces, dtype=np.int64), np.array(bary, dtype=np.float64)
+
+
+def _check_surface(neutral: Mesh, source: str) -> None:
+    """A generic's neutral must be one clean surface: what a scan may carry (split vertices, faces wound the
+    other way, separate parts) the generic's own correspondence cannot, since its vertices are the
+    expressions' correspondence and every part of it is fitted as skin."""
+    from .mesh import fitting_surface
+
+    said = [t.split(":")[0] for t in fitting_surface(neutral)[2]]  # what a scan's fit would tolerate
+    used = np.zeros(neutral.n_vertices, dtype=bool)
+    used[neutral.F.ravel()] = True
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    E = neutral.edges()[0]
+    parts = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])),
+                                               shape=(neutral.n_vertices,) * 2), directed=False)[1][used]
+    count = len(np.unique(parts))
+    if count > 1:
+        said.append(f"it is {count} separate parts (eyeballs, teeth, lashes?)")
+    if said:
+        raise ModelDataError(f"{source}: a generic's neutral must be one clean surface, its skin: {'; '.join(said)}. "
+                             f"Weld it and keep the skin alone (Blender: Merge by Distance, Recalculate Outside, "
+                             f"Separate by Loose Parts); facexfer ict build does this for the ICT model")
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from .mesh import Mesh
 
-__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "closest_points", "closest_on_segments",
+__all__ = ["Similarity", "fit_similarity", "rotation_matrix", "sample_points", "closest_points", "closest_on_segments",
            "closest_on_triangles", "barycentric", "interpolate", "SurfacePoints"]
 
 
@@ -89,6 +89,18 @@ def fit_similarity(src, dst, weights=None, scale: bool = True) -> Similarity:
     R = U @ D @ Vt
     s = float(np.trace(np.diag(S) @ D) / (w @ (A * A).sum(axis=1))) if scale else 1.0
     return Similarity(s, R, mu_d - s * (R @ mu_s))
+
+
+def sample_points(P, count: int, seed: int = 0) -> np.ndarray:
+    """Indices (increasing) of at most ``count`` of the points ``P`` (k, 3), drawn at random (``seed``) from the
+    points in the order of their coordinates: the same points whatever order a file lists them in (an STL
+    export reorders a mesh's vertices)."""
+    P = np.asarray(P)
+    n = len(P)
+    if n <= count:
+        return np.arange(n)
+    ordered = np.lexsort((P[:, 2], P[:, 1], P[:, 0]))
+    return np.sort(ordered[np.random.default_rng(seed).choice(n, count, replace=False)])
 
 
 def barycentric(P, mesh: Mesh, faces) -> np.ndarray:

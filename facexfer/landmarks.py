@@ -35,7 +35,7 @@ from ._checks import is_count, is_positive
 from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, release_landmarks
 from .errors import FacexferError
 from .generic import EYE_CORNERS, GenericModel
-from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix
+from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix, sample_points
 from .mesh import Mesh, _LastMeshMemo
 
 __all__ = ["Landmarks", "prealign", "mirror_residual", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
@@ -140,7 +140,7 @@ class _Surface:
 
         A k-d query from far off (a bad hypothesis) visits many nodes; a small tree keeps it cheap.
         """
-        idx = _subsample(len(self.V), count, 3)
+        idx = sample_points(self.V, count, 3)
         return _Surface(self.mesh, (self.V[idx], self.vn[idx], self.boundary[idx]))
 
     def closest(self, P, bound: float = np.inf):
@@ -169,6 +169,8 @@ _surface = _LastMeshMemo(_Surface)  # both landmark passes use one k-d tree of t
 
 
 def _subsample(n: int, count: int, seed: int = 0) -> np.ndarray:
+    """At most ``count`` of ``n`` indices at random, by index: for the generic's own points, whose order is its
+    own (the target's are drawn by :func:`facexfer.geometry.sample_points`)."""
     idx = np.arange(n)
     if n > count:
         idx = np.sort(np.random.default_rng(seed).choice(n, count, replace=False))
@@ -362,7 +364,7 @@ def mirror_residual(generic: GenericModel, alignment: Similarity, target) -> flo
     near = np.flatnonzero(np.linalg.norm(tgt.V - centre, axis=1) < MIRROR_RADIUS * w)
     if len(near) == 0:
         return np.inf
-    Q = tgt.V[near[_subsample(len(near), MIRROR_POINTS, 4)]]
+    Q = tgt.V[near[sample_points(tgt.V[near], MIRROR_POINTS, 4)]]
     mirrored = Q - 2.0 * ((Q - centre) @ across)[:, None] * across
     d = np.minimum(tgt.closest(mirrored, w)[0], w)
     d = np.sort(d)[:max(1, int(MIRROR_TRIM * len(d)))]
@@ -384,7 +386,7 @@ def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface,
 
     def stage(hypotheses, keep, points, tree, iterations, trim, tau):
         g_s, t_s = (gen, tgt) if tree is None else (gen.coarse(tree), tgt.coarse(tree))
-        g_idx, t_idx = _subsample(len(g_s.V), points), _subsample(len(t_s.V), points, 1)
+        g_idx, t_idx = _subsample(len(g_s.V), points), sample_points(t_s.V, points, 1)
         return sorted(_icp_similarities(g_s, g_idx, t_s, t_idx, hypotheses, iterations, trim, tau * w),
                       key=lambda e: e[0])[:keep]
 

@@ -158,6 +158,8 @@ def test_every_error_names_its_input(tmp_path):
     ({**BASE, "chin": [1, 2]}, r"landmark 'chin' is \[1, 2\]; expected"),
     ({**BASE, "chin": True}, r"landmark 'chin' is True; expected"),
     ({**dict(zip(EYES, (0, 0, 3, 3))), "top": 27}, r"the eye corners coincide"),
+    ({**dict(zip(EYES, (0, 2, 2, 5))), "top": 27}, r"landmarks 'eye_inner_r' and 'eye_inner_l' are at the same place"),
+    ({**BASE, "nose_tip": 27}, r"landmarks 'top' and 'nose_tip' are at the same place on the neutral; each"),
     ([0, 2, 3, 5], r"expected an object of landmark name -> vertex index or \[x, y, z\]; got list"),
     ({}, r"expected an object .*; got dict \(empty\)"),
 ])
@@ -167,6 +169,21 @@ def test_landmark_errors(tmp_path, landmarks, message):
     path.write_text(json.dumps(landmarks))
     with pytest.raises(ModelDataError, match=r"lm.json: " + message):
         build_generic(mesh, {"up": mesh.V}, path)
+
+
+def test_a_neutral_that_is_not_one_clean_surface_is_refused():
+    """Split (unwelded) vertices, faces wound against their neighbours, separate parts: a scan's fit takes them,
+    but a generic's vertices are its correspondence and every part of it would be fitted as skin."""
+    mesh = flat_grid()
+    V, F = mesh.V, mesh.F
+    cases = {"1 vertex repeats another's position": (np.vstack([V, V[7]]), np.where(F == 7, 30, F)),
+             "3 faces are wound against their neighbours": (V, np.vstack([F[:-3], F[-3:, ::-1]])),
+             "it is 2 separate parts": (np.vstack([V, V[:3] + [0, 0, 5.0]]), np.vstack([F, [[30, 31, 32]]]))}
+    for said, (V2, F2) in cases.items():
+        with pytest.raises(ModelDataError, match=r"the neutral mesh: a generic's neutral must be one clean surface, "
+                                                 r"its skin: .*" + said + r".*Merge by Distance"):
+            build_generic(Mesh(V2, F2, tolerant=True), {"up": V2}, BASE)
+    assert build_generic(mesh, {"up": V}, BASE).neutral.n_vertices == 30
 
 
 def test_landmarks_on_one_line_are_refused():
