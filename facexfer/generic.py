@@ -433,7 +433,7 @@ def _mesh_stem(path: Path) -> str | None:
     if name.lower().endswith(".gz"):
         name = name[:-3]
     suffix = Path(name).suffix.lower()
-    return name[: -len(suffix)] if suffix in MESH_FORMATS and len(name) > len(suffix) else None
+    return name[: -len(suffix)] if suffix in (*MESH_FORMATS, ".glb", ".gltf") and len(name) > len(suffix) else None
 
 
 def _expression_sources(expressions, neutral_path: Path | None) -> list:
@@ -443,29 +443,34 @@ def _expression_sources(expressions, neutral_path: Path | None) -> list:
         pairs = list(expressions.items())
     elif isinstance(expressions, (str, os.PathLike)) and Path(expressions).is_dir():
         folder = Path(expressions)
+        # hidden files are not expressions: macOS's ._jawOpen.obj beside jawOpen.obj, an editor's .swap
         pairs = sorted((_mesh_stem(p), p) for p in folder.iterdir()
-                       if p.is_file() and _mesh_stem(p) and p.resolve() != skip)
+                       if p.is_file() and not p.name.startswith(".") and _mesh_stem(p) and p.resolve() != skip)
         if not pairs:
-            raise ModelDataError(f"{folder}: no expression meshes in it (expected .obj, .ply, .stl or .off files, "
-                                 f"optionally .gz, one per expression and named for it)")
-    elif isinstance(expressions, (str, os.PathLike)):
-        raise ModelDataError(f"{expressions}: no such folder (expressions: a folder of mesh files, a list of "
-                             f"them, or a dict of name -> mesh)")
-    elif expressions is None or isinstance(expressions, np.ndarray) or not hasattr(expressions, "__iter__"):
+            raise ModelDataError(f"{folder}: no expression meshes in it (expected .obj, .ply, .stl, .off, .glb or "
+                                 f".gltf files, .obj to .off optionally .gz, one per expression and named for it)")
+    elif isinstance(expressions, (str, os.PathLike)) and not Path(expressions).is_file():
+        raise ModelDataError(f"{expressions}: no such folder or file (expressions: a folder of mesh files, a list "
+                             f"of them, or a dict of name -> mesh)")
+    elif expressions is None or isinstance(expressions, np.ndarray) or not (
+            hasattr(expressions, "__iter__") or isinstance(expressions, os.PathLike)):
         raise ModelDataError(f"expressions must be a folder of mesh files, a list of them, or a dict of name -> "
                              f"mesh, path or (n, 3) array; got {type(expressions).__name__}")
     else:
         pairs = []
-        for p in expressions:
+        for p in [expressions] if isinstance(expressions, (str, os.PathLike)) else expressions:  # one file alone
             if isinstance(p, (str, os.PathLike)) and skip is not None and Path(p).resolve() == skip:
                 continue  # the neutral's own file, as a shell pattern over its folder gives it: not an expression
             if not isinstance(p, (str, os.PathLike)):
                 raise ModelDataError(f"a list of expressions must hold mesh file paths (named for their files); got "
                                      f"{type(p).__name__} (for arrays, give a dict of name -> array)")
             stem = _mesh_stem(Path(p))
+            if not Path(p).is_file():
+                raise ModelDataError(f"{p}: no such {'file' if stem else 'folder or file'} (expressions: a folder of "
+                                     f"mesh files, a list of them, or a dict of name -> mesh)")
             if stem is None:
-                raise ModelDataError(f"{p}: not a mesh file name (expected .obj, .ply, .stl or .off, optionally "
-                                     f".gz); the expression is named for its file")
+                raise ModelDataError(f"{p}: not a mesh file name (expected .obj, .ply, .stl, .off, .glb or .gltf); "
+                                     f"the expression is named for its file")
             pairs.append((stem, Path(p)))
         if not pairs:
             raise ModelDataError("no expressions given (a folder of mesh files, a list of them, or a dict)")

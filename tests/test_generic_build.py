@@ -144,6 +144,16 @@ def test_every_error_names_its_input(tmp_path):
         build_generic(neutral, tmp_path / "missing", lm)
     with pytest.raises(ModelDataError, match=r"notes.txt: not a mesh file name"):
         build_generic(neutral, [empty / "notes.txt"], lm)
+    with pytest.raises(ModelDataError, match=r"nosuchdir: no such folder or file"):  # as the command passes it
+        build_generic(neutral, [tmp_path / "nosuchdir"], lm)
+    with pytest.raises(ModelDataError, match=r"gone.obj: no such file"):
+        build_generic(neutral, [tmp_path / "gone.obj"], lm)
+    # hidden files are not expressions (macOS's ._up.obj beside up.obj); one file alone is a list of one
+    (folder / "up.ply").unlink()
+    (folder / "._up.obj").write_bytes(b"\x00\x05\x16\x07")
+    (folder / ".draft.obj").write_text((folder / "up.obj").read_text())
+    assert build_generic(neutral, folder, lm).expression_names == ["up"]
+    assert build_generic(neutral, folder / "up.obj", lm).expression_names == ["up"]
     with pytest.raises(ModelDataError, match=r"no expressions given"):
         build_generic(neutral, [], lm)
     with pytest.raises(ModelDataError, match=r"neutral must be a facexfer.Mesh or the path"):
