@@ -289,11 +289,25 @@ def _download(url: str, part: Path, size: int, timeout: float) -> None:
     try:
         with urllib.request.urlopen(request, timeout=timeout) as response:
             resumed = response.status == 206
-            with open(part, "ab" if resumed else "wb") as out:
+            _check_answer(url, response, size, have if resumed else 0)
+            try:  # the file here: a failure to write it is not the network's, and running again would not help
+                out = open(part, "ab" if resumed else "wb")
+            except OSError as exc:
+                raise DownloadError(f"{part}: cannot be written ({exc.strerror or exc})") from None
+            with out:
                 for block in iter(lambda: response.read(1 << 20), b""):
-                    out.write(block)
+                    try:
+                        out.write(block)
+                    except OSError as exc:
+                        raise DownloadError(f"{part}: cannot be written ({exc.strerror or exc})") from None
     except urllib.error.HTTPError as exc:
+        if exc.code == 416:  # the range asked for is past the server's file: the part is not of this file
+            part.unlink(missing_ok=True)
+            raise DownloadError(f"{url}: server answered HTTP 416 to resuming at byte {have}; the partial file "
+                                f"is deleted, run again to download it whole") from None
         raise DownloadError(f"{url}: server answered HTTP {exc.code} {exc.reason}") from None
+    except DownloadError:
+        raise
     except (urllib.error.URLError, http.client.HTTPException, OSError) as exc:
         reason = getattr(exc, "reason", None) or exc
         raise DownloadError(f"{url}: download failed ({reason}); run again to resume") from None
@@ -301,6 +315,15 @@ def _download(url: str, part: Path, size: int, timeout: float) -> None:
     if got < size:  # the server closed the connection early
         raise DownloadError(f"{url}: download failed (connection closed after {got} of {size} bytes); "
                             f"run again to resume")
+
+
+def _check_answer(url: str, response, size: int, start: int) -> None:
+    """Refuse an answer that is not the file from byte ``start`` (a login or error page served with 200)."""
+    length = response.headers.get("Content-Length")
+    if length is not None and length.isdigit() and int(length) != size - start:
+        kind = response.headers.get("Content-Type", "of no stated type")
+        raise DownloadError(f"{url}: the server answered with {int(length)} bytes ({kind}) where {size - start} "
+                            f"bytes of the file were expected; not the file: check --base-url (or the proxy)")
 
 
 def fetch(dest: str | os.PathLike | None = None, *, identities: bool = True, base_url: str | None = None,
@@ -341,7 +364,10 @@ def fetch(dest: str | os.PathLike | None = None, *, identities: bool = True, bas
         target = dest / rel
         if target.is_file() and target.stat().st_size == size and _sha256(target) == digest:
             continue
-        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DownloadError(f"{target.parent}: cannot be made to download into ({exc.strerror or exc})") from None
         part = target.with_name(target.name + ".part")
         prog.say(f"fetch {i}/{len(files)} {rel} ({size / 1e6:.1f} MB)")
         _download(base_url + rel, part, size, timeout)

@@ -24,7 +24,7 @@ class Repo(http.server.ThreadingHTTPServer):
         super().__init__(("127.0.0.1", 0), Handler)
         self.root = root
         self.requests = []  # (path, Range header or None)
-        self.corrupt, self.missing, self.cut = set(), set(), set()
+        self.corrupt, self.missing, self.cut, self.page, self.unsatisfiable = set(), set(), set(), set(), set()
 
     @property
     def url(self):
@@ -52,6 +52,17 @@ class Handler(http.server.BaseHTTPRequestHandler):
             return
         if rel in repo.corrupt:
             data = data[:-1] + bytes([data[-1] ^ 0xFF])
+        if rel in repo.page:  # a proxy's or a host's page, served with 200 in place of the file
+            page = b"<html><body>Sign in to continue</body></html>"
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.send_header("Content-Length", str(len(page)))
+            self.end_headers()
+            self.wfile.write(page)
+            return
+        if rel in repo.unsatisfiable and self.headers.get("Range"):
+            self.send_error(416, "Range Not Satisfiable")
+            return
         start = 0
         match = re.fullmatch(r"bytes=(\d+)-", self.headers.get("Range") or "")
         if match:
@@ -186,3 +197,43 @@ def test_cli_fetch_with_identities(fetched, repo, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "fetch 57/76 FaceXModel/identity000.obj" in err or "FaceXModel/identity000.obj" in err
     assert ict.locate(dest, identities=True) == dest / "FaceXModel"
+
+
+def test_a_page_in_place_of_the_file_is_refused_and_not_kept(fetched, repo, tmp_path):
+    """A host's sign-in page served with 200: said to be something else, and not kept as a part to resume
+    (the next run would have resumed after its bytes, and failed the checksum)."""
+    dest = linked_copy(fetched[0], tmp_path / "ict")
+    rel = "FaceXModel/jawOpen.obj"
+    (dest / rel).unlink()
+    repo.page.add(rel)
+    try:
+        with pytest.raises(DownloadError, match=r"jawOpen\.obj: the server answered with 45 bytes \(text/html\) "
+                                                r"where \d+ bytes of the file were expected; not the file: check "
+                                                r"--base-url"):
+            ict.fetch(dest, identities=False, base_url=repo.url)
+    finally:
+        repo.page.discard(rel)
+    assert not (dest / (rel + ".part")).exists()
+    ict.fetch(dest, identities=False, base_url=repo.url)  # the next run gets it whole
+    assert (dest / rel).read_bytes() == (fetched[0] / rel).read_bytes()
+
+
+def test_a_part_the_server_cannot_resume_is_deleted(fetched, repo, tmp_path):
+    dest = linked_copy(fetched[0], tmp_path / "ict")
+    rel = "FaceXModel/jawOpen.obj"
+    (dest / rel).unlink()
+    (dest / (rel + ".part")).write_bytes(b"x" * 100)
+    repo.unsatisfiable.add(rel)
+    try:
+        with pytest.raises(DownloadError, match=r"HTTP 416 to resuming at byte 100; the partial file is deleted"):
+            ict.fetch(dest, identities=False, base_url=repo.url)
+    finally:
+        repo.unsatisfiable.discard(rel)
+    assert not (dest / (rel + ".part")).exists()
+
+
+def test_a_place_that_cannot_be_written_is_said(fetched, repo, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(DownloadError, match=r"afile/sub/FaceXModel: cannot be made to download into"):
+        ict.fetch(tmp_path / "afile" / "sub", identities=False, base_url=repo.url)
+    assert main(["ict", "fetch", "-o", str(tmp_path / "afile" / "sub"), "--base-url", repo.url]) == 1
