@@ -314,9 +314,10 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
             T, err = T_middle, err_middle
     if err > MAX_RESIDUAL:
         T_small, err_small = _prealign(generic, target, tgt, gen, PREALIGN_SMALL_SCALES)
-        # taken only if it makes the target look like a face: on a strong identity (strong-1, 0.21) a shrunken
-        # generic scored lower (0.20) two eye widths from the face
-        if err_small <= MAX_RESIDUAL:
+        # taken if it makes the target look like a face, or, as the middle scale, if it puts the midplane
+        # through the face better: on a strong identity (strong-1, 0.21) a shrunken generic scored lower (0.20)
+        # two eye widths from the face, where the midplane lies off it
+        if err_small <= MAX_RESIDUAL or mirror_residual(generic, T_small, tgt) < mirror_residual(generic, T, tgt):
             T, err = T_small, err_small
     if err > MAX_RESIDUAL:
         # a target turned by more than 45 degrees (exported Z-up, lying down, upside down): the same search

@@ -355,3 +355,24 @@ def test_a_fit_stretched_unevenly_is_flagged_low_confidence_and_an_ordinary_one_
     assert not r.landmarks.low_confidence and r.landmarks.reason == ""
     assert "low confidence" not in capsys.readouterr().err
     assert quality.assess(r)["values"]["uneven_stretch"] < 0.5 * MAX_UNEVEN_STRETCH
+
+
+def test_the_result_does_not_depend_on_the_order_of_the_vertices(source):
+    """Vertex order is the correspondence, not information about the face: the same head listed in another order
+    (an STL export reorders it) gives the same landmarks and expressions (the samples of the landmark stage, and
+    an open boundary's edge normals, had depended on it: a w_eye 4.8% apart)."""
+    ind = synth.make_individual(synth.Spec("order", seed=5003, sigma=0.7, remesh="retriangulate", vertices=6000,
+                                           unit="cm"), source)
+    m = ind.target
+    assert m.boundary_mask().any()  # the eyes and mouth open: the openings' pairs take part
+    p = np.random.default_rng(3).permutation(m.n_vertices)
+    inverse = np.empty_like(p)
+    inverse[p] = np.arange(len(p))
+    names = ["jawOpen", "eyeBlink_L"]
+    a = facexfer.transfer(source.generic, m, expressions=names)
+    b = facexfer.transfer(source.generic, Mesh(m.V[p], inverse[m.F]), expressions=names)
+    # the same to rounding (sums in another order), against 0.03-0.13 w_eye apart before
+    assert np.abs(a.landmarks.positions - b.landmarks.positions).max() < 1e-4 * a.fit.w_eye
+    assert abs(a.fit.w_eye - b.fit.w_eye) < 1e-4 * a.fit.w_eye
+    for name in names:
+        assert np.abs(a.expressions[name][p] - b.expressions[name]).max() < 1e-4 * a.fit.w_eye, name
