@@ -379,7 +379,8 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     Parameters
     ----------
     neutral : Mesh or path
-        The neutral face (any mesh file :func:`facexfer.read_mesh` reads).
+        The neutral face (any mesh file :func:`facexfer.read_mesh` reads). Its texture coordinates, where every
+        corner has one, are the model's (``--topology generic`` outputs carry them).
     expressions : folder, list of paths, or dict of str -> Mesh, path or (n, 3) array
         The expressions: the neutral's mesh moved, the same vertices in the same order (vertex order
         is the correspondence). A folder gives every mesh file in it, each named for its file
@@ -423,8 +424,11 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
         raise ModelDataError(f"metadata must be a dict; got {type(metadata).__name__}")
     info = {"source": "facexfer.build_generic", "neutral": neutral_source}
     info.update(metadata or {})
+    look = neutral.appearance  # the neutral's texture coordinates: the generic-topology outputs carry them
+    uv = (look.uv, np.maximum(look.corner_uv, 0)) if look is not None and look.uv is not None and \
+        look.corner_uv is not None and (look.corner_uv >= 0).all() else None
     return GenericModel(neutral=neutral, expressions=exprs, landmark_names=names, landmark_faces=faces,
-                        landmark_bary=bary, metadata=info)
+                        landmark_bary=bary, metadata=info, uv=uv)
 
 
 def _mesh_stem(path: Path) -> str | None:

@@ -239,3 +239,16 @@ def test_arguments_of_the_wrong_kind_are_named():
         build_generic(mesh, {"up": mesh.V}, BASE, metadata=[1])
     with pytest.raises(ModelDataError, match=r"metadata must be JSON-serialisable \(it is saved with the model\)"):
         build_generic(mesh, {"up": mesh.V}, BASE, metadata={"when": object()})
+
+
+def test_the_neutrals_texture_coordinates_are_the_models(tmp_path):
+    mesh = flat_grid()
+    uv = mesh.V[:, :2] / mesh.V[:, :2].max()
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.V] + [f"vt {u:.6f} {v:.6f}" for u, v in uv]
+    lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in mesh.F]
+    (tmp_path / "neutral.obj").write_text("\n".join(lines) + "\n")
+    model = build_generic(tmp_path / "neutral.obj", {"up": mesh.V}, BASE)
+    assert np.allclose(model.uv[0], uv, atol=1e-6) and np.array_equal(model.uv[1], mesh.F)
+    model.save(tmp_path / "g.npz")
+    assert np.array_equal(GenericModel.load(tmp_path / "g.npz").uv[1], mesh.F)
+    assert build_generic(mesh, {"up": mesh.V}, BASE).uv is None  # none given, none made up
