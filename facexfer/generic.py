@@ -258,6 +258,38 @@ class GenericModel:
         """Mean eye width (outer to inner corner) of the neutral: facexfer's unit of length."""
         return self.eye_width(self.landmark_positions())
 
+    @property
+    def axes(self) -> np.ndarray:
+        """The face's left, up and forward in the model's coordinates, (3, 3) by column (a rotation).
+
+        Left runs from the right eye's corners to the left's; forward is the surface's mean normal within two
+        eye widths of the point between the inner corners (brow, nose and cheeks: 0.2 degrees off the ICT
+        model's +Z, against 13 within half an eye width, where the nose's bridge tilts), made square to left; up
+        completes them. Where each lies within 25 degrees of a coordinate axis they are those axes (the ICT
+        model's: +X, +Y, +Z), so a model built Y-up is read exactly so, and one built Z-up is read Z-up.
+        """
+        if "axes" not in self.cache:
+            P = self.landmark_positions()
+            at = {n: P[k] for k, n in enumerate(self.landmark_names)}
+            (r_out, r_in), (l_in, l_out) = ((at[a], at[b]) for a, b in EYE_CORNERS)
+            left = l_in + l_out - r_in - r_out
+            left /= np.linalg.norm(left)
+            V = self.neutral.V
+            near = np.linalg.norm(V - (r_in + l_in) / 2, axis=1) < 2.0 * self.w_eye
+            forward = self.neutral.vertex_normals()[near].sum(axis=0) if near.any() else np.zeros(3)
+            forward -= (forward @ left) * left
+            if not np.linalg.norm(forward) > 0:  # no surface there to say: the coordinates' +Z
+                forward = np.array([0.0, 0.0, 1.0]) - left[2] * left
+            forward /= np.linalg.norm(forward)
+            M = np.column_stack([left, np.cross(forward, left), forward])
+            snapped = np.zeros((3, 3))
+            for j in range(3):
+                k = int(np.argmax(np.abs(M[:, j])))
+                snapped[k, j] = np.sign(M[k, j])
+            close = np.all(np.abs(M).max(axis=0) >= np.cos(np.radians(25.0))) and np.linalg.det(snapped) > 0.5
+            self.cache["axes"] = snapped if close else M
+        return np.asarray(self.cache["axes"], dtype=np.float64)
+
     # -- persistence -----------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         """Write the model to one uncompressed, versioned ``.npz`` (atomically)."""

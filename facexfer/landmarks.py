@@ -510,14 +510,15 @@ def _rigid_fits(X, C, w):
     return R, t
 
 
-def _register_patch(P, N, target: _Surface, view: Similarity, shift: float, iterations: int, tau: float):
+def _register_patch(P, N, target: _Surface, view: Similarity, shift: float, iterations: int, tau: float,
+                    axes=np.eye(3)):
     """Algorithm 1 for one landmark: rigid ICP of patch points P (normals N) from 9 starts.
 
     The 9 starts (no shift, and shifts of ``shift`` along the view plane's axes) run together, one
     k-d query per iteration for all of them. Returns (error, transform) of the start with the lowest
     final error, and the error of not moving.
     """
-    right, up = view.R[:, 0], view.R[:, 1]  # the generic's x and y axes, in the target frame
+    right, up = view.R @ axes[:, 0], view.R @ axes[:, 1]  # the face's left and up, in the target frame
     t = np.array([(dx * right + dy * up) * shift for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
     R = np.repeat(np.eye(3)[None], len(t), axis=0)
     active = np.ones(len(t), dtype=bool)
@@ -618,7 +619,8 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     for k, idx in enumerate(patches(generic, radius)):
         idx = idx[_subsample(len(idx), PATCH_POINTS, k)]  # a rigid fit needs few points; queries cost
         if patch_icp:
-            err, T, err_still = _register_patch(FV[idx], FN[idx], tgt, alignment, 0.5 * radius * w, iterations, tau)
+            err, T, err_still = _register_patch(FV[idx], FN[idx], tgt, alignment, 0.5 * radius * w, iterations, tau,
+                                                generic.axes)
             if err <= accept * err_still:
                 positions[k] = T.apply(lm_fitted[k])
             errors[k] = min(err, err_still) / w

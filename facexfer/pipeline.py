@@ -185,8 +185,8 @@ class TransferResult:
             R = self.landmarks.alignment.R
             info = {"landmarks": self.landmarks.as_dict(), "landmarks_first_pass": self.landmarks_first_pass.as_dict(),
                     "timings": self.timings, "expressions": list(self.expressions), "w_eye": self.fit.w_eye,
-                    "w_eye_generic": self.generic.w_eye, "view": (R @ [0.0, 0.0, 1.0]).tolist(),
-                    "up": (R @ [0.0, 1.0, 0.0]).tolist(), "unit": unit_name, "topology": topology,
+                    "w_eye_generic": self.generic.w_eye, "view": (R @ self.generic.axes[:, 2]).tolist(),
+                    "up": (R @ self.generic.axes[:, 1]).tolist(), "unit": unit_name, "topology": topology,
                     **({"texture": baked} if baked else {})}
             (tmp / "landmarks.json").write_text(json.dumps(info, indent=1))
             self._save_arrays(tmp / "result.npz", complete)
@@ -224,7 +224,7 @@ class TransferResult:
                              f"units) though glTF's unit is the metre: importers show it {1 / scale:g} times too "
                              f"large; its own units are kept, since its nodes and skin are in them")
         else:
-            upright, said = _upright(self.landmarks.alignment.R)
+            upright, said = _upright(self.landmarks.alignment.R, self.generic.axes)
             if said:
                 notes.append(said)
             write_glb(out / "expressions.glb", V, self.target.F, shapes, name=_object_name(self.target),
@@ -444,13 +444,13 @@ def precompute(generic: GenericModel) -> bool:
     return set(generic.cache) != before
 
 
-def _upright(R) -> tuple:
-    """(rotation or None, what to say) for a head whose up (the found alignment ``R`` turns the generic's +Y
-    there) is along one of its file's axes other than +Y, glTF's up: Blender's STL and PLY are Z-up, and a
-    .glb in the file's axes lies on its back in every glTF viewer. Where the face's forward is along an axis
-    too, the rotation taking (its left, up, forward) to glTF's (+X, +Y, +Z) stands it upright as a parent
-    node; else it is only said."""
-    R = np.asarray(R, dtype=np.float64)
+def _upright(R, axes=np.eye(3)) -> tuple:
+    """(rotation or None, what to say) for a head whose up (the found alignment ``R`` turns the generic's up,
+    the middle column of its ``axes``, there) is along one of its file's axes other than +Y, glTF's up:
+    Blender's STL and PLY are Z-up, and a .glb in the file's axes lies on its back in every glTF viewer. Where
+    the face's forward is along an axis too, the rotation taking (its left, up, forward) to glTF's (+X, +Y, +Z)
+    stands it upright as a parent node; else it is only said."""
+    R = np.asarray(R, dtype=np.float64) @ np.asarray(axes, dtype=np.float64)  # the face's left, up, forward
 
     def snapped(v):
         k = int(np.argmax(np.abs(v)))
@@ -589,7 +589,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         # parts that are not skin (eyeballs, teeth, debris, a body or a stand apart from the head) are left out of
         # the fit; the landmarks found again on the skin alone, from the same alignment
         placed = fit_similarity(generic.landmark_positions(), first.positions).apply(generic.neutral.V)
-        parts = separate_parts(target, first.faces, first.positions, first.alignment.R @ [0.0, 1.0, 0.0],
+        parts = separate_parts(target, first.faces, first.positions, first.alignment.R @ generic.axes[:, 1],
                                generic.eye_width(first.positions), generic.landmark_names, generic_points=placed)
         skin = target if parts is None else parts.skin
         if parts is not None:

@@ -59,7 +59,7 @@ def render_result(result, folder, expressions=DEFAULT_EXPRESSIONS, backend: str 
     ps = init_headless(backend)
     R = result.landmarks.alignment.R
     centre = result.landmarks.positions.mean(axis=0)
-    view, up = R @ np.array([0.0, 0.0, 1.0]), R @ np.array([0.0, 1.0, 0.0])
+    view, up = R @ result.generic.axes[:, 2], R @ result.generic.axes[:, 1]
     distance = 11.0 * result.fit.w_eye
     names = ["neutral"] + [n for n in expressions if n in result.expressions]
     folder = Path(folder)

@@ -252,3 +252,26 @@ def test_the_neutrals_texture_coordinates_are_the_models(tmp_path):
     model.save(tmp_path / "g.npz")
     assert np.array_equal(GenericModel.load(tmp_path / "g.npz").uv[1], mesh.F)
     assert build_generic(mesh, {"up": mesh.V}, BASE).uv is None  # none given, none made up
+
+
+def test_a_generic_built_z_up_is_read_z_up(ict_generic):
+    """The face's left, up and forward come from the model (eye corners, the surface's normal between the eyes),
+    not from its coordinates' +Y and +Z: a generic exported Z-up reports a Y-up head as Y-up, and its own
+    Z-up neutral gets the glTF node that stands it upright."""
+    from facexfer.geometry import rotation_matrix
+    from facexfer.pipeline import _upright
+
+    g = ict_generic
+    assert np.array_equal(g.axes, np.eye(3))
+    Q = rotation_matrix([1.0, 0.0, 0.0], np.radians(90.0))  # +Y to +Z, as Blender's Z-up export
+    turned = GenericModel(neutral=Mesh(g.neutral.V @ Q.T, g.neutral.F), expressions={},
+                          landmark_names=g.landmark_names, landmark_faces=g.landmark_faces,
+                          landmark_bary=g.landmark_bary)
+    assert np.allclose(turned.axes, Q, atol=1e-12)
+    assert _upright(Q.T, turned.axes) == (None, None)  # fitted onto a Y-up head: nothing to stand up
+    node, said = _upright(np.eye(3), turned.axes)  # onto its own Z-up neutral
+    assert np.allclose(node, Q.T) and "the face's up is the file's +Z" in said
+    tilted = rotation_matrix([0.2, 1.0, 0.3], np.radians(40.0))  # off every axis: the model's own frame
+    off = GenericModel(neutral=Mesh(g.neutral.V @ tilted.T, g.neutral.F), expressions={},
+                       landmark_names=g.landmark_names, landmark_faces=g.landmark_faces, landmark_bary=g.landmark_bary)
+    assert np.degrees(np.arccos(np.clip((np.trace(off.axes.T @ tilted) - 1) / 2, -1, 1))) < 2.0
