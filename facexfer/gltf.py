@@ -369,7 +369,7 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
 
     morphs = [_target_accessors(buf, D, dn, len(src), sparse, moved)
               for D, dn, moved in _in_order(morph, list(targets), _threads())]
-    doc_materials, images, textures = [], [], []
+    doc_materials, images, textures, embedded = [], [], [], {}
     groups = [(None, np.arange(len(tris)))]
     if appearance is not None and appearance.materials and appearance.face_material is not None:
         fm = appearance.face_material
@@ -381,11 +381,14 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
                 image, why = _image(mat)
                 if image is None:
                     notes.append(why)
+                elif image[0] in embedded:  # one atlas of several materials: embedded once
+                    pbr["baseColorTexture"] = {"index": embedded[image[0]]}
                 else:
                     images.append({"bufferView": buf.view(image[0]), "mimeType": image[1],
                                    # the file's name, which importers name the image by (Blender: not Image_0)
                                    **({"name": Path(mat.texture).stem} if mat.texture is not None else {})})
                     textures.append({"source": len(images) - 1, "sampler": 0})
+                    embedded[image[0]] = len(textures) - 1
                     pbr["baseColorTexture"] = {"index": len(textures) - 1}
             doc_materials.append({"name": mat.name, "pbrMetallicRoughness": pbr,
                                   **({"doubleSided": True} if mat.double_sided else {})})
@@ -589,6 +592,7 @@ def read_gltf_mesh(path):
     except Exception as exc:  # trimesh's loaders raise many types; all mean "not a glTF it can read"
         raise MeshFileError(f"{path}: could not be read as glTF ({type(exc).__name__}: {exc})") from None
     Vs, Fs, uvs, normals, colours, materials, face_mat = [], [], [], [], [], [], []
+    originals = _original_images(doc, binary, path)
     offset = 0
     # the file's own normals, where every primitive has them (trimesh computes them where it has none)
     has_normals = all("NORMAL" in p.get("attributes", {}) for m in doc.get("meshes", []) for p in m.get("primitives", []))
@@ -622,7 +626,7 @@ def read_gltf_mesh(path):
         colours.append(np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
                        if getattr(visual, "kind", None) == "vertex" else np.full((n, 3), np.nan))
         face_mat.append(np.full(len(g.faces), len(materials)))
-        materials.append(_material(getattr(visual, "material", None), name, Material))
+        materials.append(_material(getattr(visual, "material", None), name, Material, originals))
         offset += n
     if not Vs:
         raise MeshFileError(f"{path}: holds no triangle meshes")
@@ -648,8 +652,32 @@ def read_gltf_mesh(path):
     return Mesh(V, F, appearance=appearance, template=template, tolerant=True)
 
 
-def _material(material, name, Material):
-    """A facexfer Material of a trimesh material (PBR or simple): its base colour and texture image bytes."""
+def _original_images(doc: dict, binary: bytes | None, path: Path) -> dict:
+    """The base-colour image of each material the document names, as the file holds it (a JPEG stays a
+    JPEG: trimesh gives it decoded), by material name: from the .glb's binary chunk or a file beside a
+    .gltf; a material whose image is elsewhere is left out."""
+    out = {}
+    images, textures, views = doc.get("images", []), doc.get("textures", []), doc.get("bufferViews", [])
+    for m in doc.get("materials", []):
+        try:
+            image = images[textures[m["pbrMetallicRoughness"]["baseColorTexture"]["index"]]["source"]]
+            if "bufferView" in image and binary is not None and views[image["bufferView"]].get("buffer", 0) == 0:
+                view = views[image["bufferView"]]
+                data = binary[view.get("byteOffset", 0):view.get("byteOffset", 0) + view["byteLength"]]
+            elif isinstance(image.get("uri"), str) and not image["uri"].startswith("data:"):
+                data = (path.parent / unquote(image["uri"])).read_bytes()
+            else:
+                continue
+        except (KeyError, IndexError, TypeError, OSError):
+            continue
+        if isinstance(m.get("name"), str) and data.startswith((b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")):
+            out.setdefault(m["name"], data)
+    return out
+
+
+def _material(material, name, Material, originals=None):
+    """A facexfer Material of a trimesh material (PBR or simple): its base colour and texture image bytes
+    (``originals``: by material name, the file's own, kept rather than trimesh's decoded image re-encoded)."""
     import io
 
     if material is None:
@@ -662,7 +690,10 @@ def _material(material, name, Material):
     if image is None:
         image = getattr(material, "image", None)
     data = None
-    if image is not None:
+    own = (originals or {}).get(getattr(material, "name", None))
+    if image is not None and own is not None:
+        data = own
+    elif image is not None:
         buf = io.BytesIO()
         image.save(buf, format="PNG")
         data = buf.getvalue()

@@ -1,3 +1,4 @@
+import dataclasses
 import gzip
 
 import numpy as np
@@ -699,3 +700,33 @@ def test_what_a_gltf_written_anew_leaves_out_is_said(tmp_path):
     assert read_glb(out)["json"]["materials"][0]["doubleSided"] is True
     plain = read_mesh(_gltf_quad(tmp_path, {"name": "plain"}, []))
     assert plain.appearance.notes == () and not plain.appearance.materials[0].double_sided
+
+
+def test_a_gltfs_jpeg_is_kept_as_it_is_and_a_shared_image_embedded_once(tmp_path):
+    """trimesh gives a glTF's images decoded: re-encoded as PNG a JPEG grew ten times. And one atlas used by two
+    materials was embedded twice."""
+    import io as _io
+
+    from PIL import Image
+
+    from facexfer.appearance import Material
+    from facexfer.gltf import read_glb, write_glb
+
+    buf = _io.BytesIO()
+    Image.fromarray((np.random.default_rng(0).random((32, 32, 3)) * 255).astype(np.uint8)).save(buf, format="JPEG")
+    jpeg = buf.getvalue()
+    material = {"name": "skin", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}
+    path = _gltf_quad(tmp_path, material, ["unused.png", "skin.jpg"])
+    import json
+
+    doc = json.loads(path.read_text())
+    doc["textures"] = [{"source": 1}]
+    path.write_text(json.dumps(doc))
+    (tmp_path / "skin.jpg").write_bytes(jpeg)
+    m = read_mesh(path)
+    assert m.appearance.materials[0].image == jpeg
+    look = dataclasses.replace(m.appearance, materials=(m.appearance.materials[0], Material("eye", image=jpeg)),
+                               face_material=np.array([0, 1]))
+    out = read_glb(write_glb(tmp_path / "two.glb", m.V, m.F, {}, appearance=look))
+    assert out["images"] == [jpeg] and out["json"]["images"][0]["mimeType"] == "image/jpeg"
+    assert [mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] for mat in out["json"]["materials"]] == [0, 0]
