@@ -616,17 +616,16 @@ def _check_surface(neutral: Mesh, source: str) -> None:
     """A generic's neutral must be one clean surface: what a scan may carry (split vertices, faces wound the
     other way, separate parts) the generic's own correspondence cannot, since its vertices are the
     expressions' correspondence and every part of it is fitted as skin."""
-    from .mesh import fitting_surface
-
-    said = [t.split(":")[0] for t in fitting_surface(neutral)[2]]  # what a scan's fit would tolerate
-    used = np.zeros(neutral.n_vertices, dtype=bool)
-    used[neutral.F.ravel()] = True
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
 
-    E = neutral.edges()[0]
-    parts = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])),
-                                               shape=(neutral.n_vertices,) * 2), directed=False)[1][used]
+    from .mesh import fitting_surface
+
+    said = [t.split(":")[0] for t in fitting_surface(neutral)[2]]  # what a scan's fit would tolerate
+    E, n = neutral.edges()[0], neutral.n_vertices
+    label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)),
+                                 directed=False)[1]
+    parts = label[np.unique(neutral.F)]  # the parts of the faces' vertices (an unused vertex is said above)
     count = len(np.unique(parts))
     if count > 1:
         said.append(f"it is {count} separate parts (eyeballs, teeth, lashes?)")
