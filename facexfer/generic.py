@@ -24,6 +24,9 @@ _MARKER = "facexfer_generic_model"
 
 #: The landmarks that define the eye width ``w_eye``: (outer, inner) per eye.
 EYE_CORNERS = (("eye_outer_r", "eye_inner_r"), ("eye_inner_l", "eye_outer_l"))
+#: An expression may move a vertex at most this many w_eye from the neutral (the ICT model's most: 1.56, jawOpen);
+#: beyond, it is taken to be in another unit or frame (an export in mm beside a neutral in cm moves every vertex).
+MAX_EXPRESSION_MOTION = 5.0
 #: A landmark given as a point must lie within this many w_eye of the neutral's surface (it is snapped onto it).
 LANDMARK_SNAP = 0.05
 #: The landmarks' spread across their main line, over their spread along it, must be at least this: landmarks on
@@ -452,6 +455,15 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     found = _expression_sources(expressions, neutral_path)
     exprs = {name: _expression_positions(name, src, neutral, neutral_source) for name, src in found}
     names, faces, bary = _place_landmarks(landmarks, neutral)
+    w = _eye_width(_on_surface(neutral.V, neutral.F, faces, bary), names.index)
+    for name, X in exprs.items():  # an expression in another unit or frame than the neutral: not a face's motion
+        X = np.asarray(X, dtype=np.float64)
+        if X.shape == neutral.V.shape and np.isfinite(X).all():
+            most = float(np.linalg.norm(X - neutral.V, axis=1).max()) / w
+            if most > MAX_EXPRESSION_MOTION:
+                raise ModelDataError(f"expression {name!r} moves a vertex {most:.3g} w_eye from the neutral (at most "
+                                     f"{MAX_EXPRESSION_MOTION:g} expected; the ICT model's most is 1.56, in jawOpen): "
+                                     f"is it in another unit or frame than the neutral?")
     if metadata is not None and not isinstance(metadata, dict):
         raise ModelDataError(f"metadata must be a dict; got {type(metadata).__name__}")
     info = {"source": "facexfer.build_generic", "neutral": neutral_source}

@@ -285,7 +285,10 @@ def _download(url: str, part: Path, size: int, timeout: float) -> None:
     if have >= size:  # a complete (or overlong) part: start over rather than trust it
         part.unlink()
         have = 0
-    request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+    try:
+        request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+    except ValueError as exc:  # not a URL urllib can parse (http://[::1 without its bracket)
+        raise DownloadError(f"{url}: not a URL that can be fetched ({exc}); check --base-url") from None
     try:
         with urllib.request.urlopen(request, timeout=timeout) as response:
             resumed = response.status == 206

@@ -237,3 +237,8 @@ def test_a_place_that_cannot_be_written_is_said(fetched, repo, tmp_path):
     with pytest.raises(DownloadError, match=r"afile/sub/FaceXModel: cannot be made to download into"):
         ict.fetch(tmp_path / "afile" / "sub", identities=False, base_url=repo.url)
     assert main(["ict", "fetch", "-o", str(tmp_path / "afile" / "sub"), "--base-url", repo.url]) == 1
+
+
+def test_a_base_url_that_is_not_a_url_is_said(tmp_path):
+    with pytest.raises(DownloadError, match=r"not a URL that can be fetched .*; check --base-url"):
+        ict.fetch(tmp_path, identities=False, base_url="http://[::1")

@@ -196,6 +196,14 @@ def test_a_neutral_that_is_not_one_clean_surface_is_refused():
     assert build_generic(mesh, {"up": V}, BASE).neutral.n_vertices == 30
 
 
+def test_an_expression_in_another_unit_is_refused():
+    mesh = flat_grid()
+    with pytest.raises(ModelDataError, match=r"expression 'mm' moves a vertex [\d.]+ w_eye from the neutral .* another "
+                                             r"unit or frame"):
+        build_generic(mesh, {"ok": mesh.V + [0, 0, 1.0], "mm": mesh.V * 10.0}, BASE)
+    assert build_generic(mesh, {"ok": mesh.V + [0, 0, 1.0]}, BASE).expression_names == ["ok"]  # 2.5 w_eye
+
+
 def test_landmarks_on_one_line_are_refused():
     # the eye corners alone cannot fix the face's rotation about the line through them
     mesh = flat_grid()
