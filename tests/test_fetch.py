@@ -106,6 +106,22 @@ def linked_copy(src, dst):
     return dst
 
 
+def fetch_with_fault(fetched, repo, tmp_path, rel, fault, match, part=None):
+    """Fetch into a copy of the complete download without ``rel`` (and with ``part`` as its partial file), the
+    server doing ``fault`` (the name of one of its sets) to it; the error must match. Returns the copy."""
+    dest = linked_copy(fetched[0], tmp_path / "ict")
+    (dest / rel).unlink()
+    if part is not None:
+        (dest / (rel + ".part")).write_bytes(part)
+    getattr(repo, fault).add(rel)
+    try:
+        with pytest.raises(DownloadError, match=match):
+            ict.fetch(dest, identities=False, base_url=repo.url)
+    finally:
+        getattr(repo, fault).discard(rel)
+    return dest
+
+
 NO_IDENTITIES = [rel for rel in FILES if not rel.split("/")[-1].startswith("identity")]
 
 
@@ -159,29 +175,14 @@ def test_interrupted_download_keeps_part_and_resumes(fetched, repo, tmp_path):
 
 
 def test_checksum_mismatch_is_named_and_deleted(fetched, repo, tmp_path):
-    dest = linked_copy(fetched[0], tmp_path / "ict")
     rel = "FaceXModel/eyeBlink_L.obj"
-    (dest / rel).unlink()
-    repo.corrupt.add(rel)
-    try:
-        with pytest.raises(DownloadError, match=r"eyeBlink_L\.obj: downloaded \d+ bytes that do not match the "
-                                                r"pinned checksum"):
-            ict.fetch(dest, identities=False, base_url=repo.url)
-    finally:
-        repo.corrupt.discard(rel)
+    dest = fetch_with_fault(fetched, repo, tmp_path, rel, "corrupt",
+                            r"eyeBlink_L\.obj: downloaded \d+ bytes that do not match the pinned checksum")
     assert not (dest / rel).exists() and not (dest / (rel + ".part")).exists()
 
 
 def test_http_error_is_named(fetched, repo, tmp_path):
-    dest = linked_copy(fetched[0], tmp_path / "ict")
-    rel = "LICENSE"
-    (dest / rel).unlink()
-    repo.missing.add(rel)
-    try:
-        with pytest.raises(DownloadError, match=r"LICENSE: server answered HTTP 404"):
-            ict.fetch(dest, identities=False, base_url=repo.url)
-    finally:
-        repo.missing.discard(rel)
+    fetch_with_fault(fetched, repo, tmp_path, "LICENSE", "missing", r"LICENSE: server answered HTTP 404")
 
 
 def test_unreachable_server(tmp_path):
@@ -202,33 +203,19 @@ def test_cli_fetch_with_identities(fetched, repo, tmp_path, capsys):
 def test_a_page_in_place_of_the_file_is_refused_and_not_kept(fetched, repo, tmp_path):
     """A host's sign-in page served with 200: said to be something else, and not kept as a part to resume
     (the next run would have resumed after its bytes, and failed the checksum)."""
-    dest = linked_copy(fetched[0], tmp_path / "ict")
     rel = "FaceXModel/jawOpen.obj"
-    (dest / rel).unlink()
-    repo.page.add(rel)
-    try:
-        with pytest.raises(DownloadError, match=r"jawOpen\.obj: the server answered with 45 bytes \(text/html\) "
-                                                r"where \d+ bytes of the file were expected; not the file: check "
-                                                r"--base-url"):
-            ict.fetch(dest, identities=False, base_url=repo.url)
-    finally:
-        repo.page.discard(rel)
+    dest = fetch_with_fault(fetched, repo, tmp_path, rel, "page",
+                            r"jawOpen\.obj: the server answered with 45 bytes \(text/html\) where \d+ bytes of the "
+                            r"file were expected; not the file: check --base-url")
     assert not (dest / (rel + ".part")).exists()
     ict.fetch(dest, identities=False, base_url=repo.url)  # the next run gets it whole
     assert (dest / rel).read_bytes() == (fetched[0] / rel).read_bytes()
 
 
 def test_a_part_the_server_cannot_resume_is_deleted(fetched, repo, tmp_path):
-    dest = linked_copy(fetched[0], tmp_path / "ict")
     rel = "FaceXModel/jawOpen.obj"
-    (dest / rel).unlink()
-    (dest / (rel + ".part")).write_bytes(b"x" * 100)
-    repo.unsatisfiable.add(rel)
-    try:
-        with pytest.raises(DownloadError, match=r"HTTP 416 to resuming at byte 100; the partial file is deleted"):
-            ict.fetch(dest, identities=False, base_url=repo.url)
-    finally:
-        repo.unsatisfiable.discard(rel)
+    dest = fetch_with_fault(fetched, repo, tmp_path, rel, "unsatisfiable",
+                            r"HTTP 416 to resuming at byte 100; the partial file is deleted", part=b"x" * 100)
     assert not (dest / (rel + ".part")).exists()
 
 
