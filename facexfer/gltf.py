@@ -385,8 +385,9 @@ def _glb_document(V, F, targets, name="facexfer", appearance=None, scale=1.0, sp
                     pbr["baseColorTexture"] = {"index": embedded[image[0]]}
                 else:
                     images.append({"bufferView": buf.view(image[0]), "mimeType": image[1],
-                                   # the file's name, which importers name the image by (Blender: not Image_0)
-                                   **({"name": Path(mat.texture).stem} if mat.texture is not None else {})})
+                                   # the file's name, which importers name the image by (Blender: not
+                                   # Image_0); an embedded one's, its material's
+                                   "name": Path(mat.texture).stem if mat.texture is not None else mat.name})
                     textures.append({"source": len(images) - 1, "sampler": 0})
                     embedded[image[0]] = len(textures) - 1
                     pbr["baseColorTexture"] = {"index": len(textures) - 1}

@@ -333,7 +333,12 @@ class TransferResult:
                 (folder / rel).parent.mkdir(parents=True, exist_ok=True)
                 (folder / rel).write_bytes(data)
             return []
-        return copy_beside(look.files, folder) if look.files and fmt in ("obj", "ply") else []
+        if fmt == "ply":  # a PLY names one image (MeshLab's TextureFile), not an MTL: that image alone
+            from .io import _ply_texture
+
+            named = _ply_texture(self.target)
+            return copy_beside([f for f in look.files if Path(f[1]).as_posix() == named], folder) if named else []
+        return copy_beside(look.files, folder) if look.files and fmt == "obj" else []
 
     def _save_arrays(self, path: Path, complete=None) -> None:
         import zipfile

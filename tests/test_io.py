@@ -729,4 +729,5 @@ def test_a_gltfs_jpeg_is_kept_as_it_is_and_a_shared_image_embedded_once(tmp_path
                                face_material=np.array([0, 1]))
     out = read_glb(write_glb(tmp_path / "two.glb", m.V, m.F, {}, appearance=look))
     assert out["images"] == [jpeg] and out["json"]["images"][0]["mimeType"] == "image/jpeg"
+    assert out["json"]["images"][0]["name"] == "skin"  # an embedded image named by its material (not Image_0)
     assert [mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] for mat in out["json"]["materials"]] == [0, 0]

@@ -90,6 +90,7 @@ def test_what_a_ply_or_stl_output_cannot_hold_of_the_head_is_said(textured_resul
     # its texture named as MeshLab names one, and beside the PLY: read back, the PLY is textured
     assert b"\ncomment TextureFile textures/skin.png\n" in (out / "jawOpen.ply").read_bytes()[:400]
     assert facexfer.read_mesh(out / "jawOpen.ply").appearance.texture == (out / "textures" / "skin.png").resolve()
+    assert not (out / "head.mtl").exists()  # the PLY names its image, not the OBJ's material library
     jaw = meshio.read(out / "jawOpen.ply").point_data  # the turned normals, one per vertex
     want = r.target.with_vertices(r.expressions["jawOpen"]).appearance.normals
     assert np.abs(np.column_stack([jaw[k] for k in ("nx", "ny", "nz")]) - want).max() < 1e-6
