@@ -455,15 +455,6 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     found = _expression_sources(expressions, neutral_path)
     exprs = {name: _expression_positions(name, src, neutral, neutral_source) for name, src in found}
     names, faces, bary = _place_landmarks(landmarks, neutral)
-    w = _eye_width(_on_surface(neutral.V, neutral.F, faces, bary), names.index)
-    for name, X in exprs.items():  # an expression in another unit or frame than the neutral: not a face's motion
-        X = np.asarray(X, dtype=np.float64)
-        if X.shape == neutral.V.shape and np.isfinite(X).all():
-            most = float(np.linalg.norm(X - neutral.V, axis=1).max()) / w
-            if most > MAX_EXPRESSION_MOTION:
-                raise ModelDataError(f"expression {name!r} moves a vertex {most:.3g} w_eye from the neutral (at most "
-                                     f"{MAX_EXPRESSION_MOTION:g} expected; the ICT model's most is 1.56, in jawOpen): "
-                                     f"is it in another unit or frame than the neutral?")
     if metadata is not None and not isinstance(metadata, dict):
         raise ModelDataError(f"metadata must be a dict; got {type(metadata).__name__}")
     info = {"source": "facexfer.build_generic", "neutral": neutral_source}
@@ -471,8 +462,16 @@ def build_generic(neutral, expressions, landmarks, metadata=None) -> GenericMode
     look = neutral.appearance  # the neutral's texture coordinates: the generic-topology outputs carry them
     uv = (look.uv, np.maximum(look.corner_uv, 0)) if look is not None and look.uv is not None and \
         look.corner_uv is not None and (look.corner_uv >= 0).all() else None
-    return GenericModel(neutral=neutral, expressions=exprs, landmark_names=names, landmark_faces=faces,
-                        landmark_bary=bary, metadata=info, uv=uv)
+    model = GenericModel(neutral=neutral, expressions=exprs, landmark_names=names, landmark_faces=faces,
+                         landmark_bary=bary, metadata=info, uv=uv)
+    w = model.w_eye
+    for name, X in model.expressions.items():  # in another unit or frame than the neutral: not a face's motion
+        most = float(np.linalg.norm(X - neutral.V, axis=1).max()) / w
+        if most > MAX_EXPRESSION_MOTION:
+            raise ModelDataError(f"expression {name!r} moves a vertex {most:.3g} w_eye from the neutral (at most "
+                                 f"{MAX_EXPRESSION_MOTION:g} expected; the ICT model's most is 1.56, in jawOpen): "
+                                 f"is it in another unit or frame than the neutral?")
+    return model
 
 
 def _mesh_stem(path: Path) -> str | None:
@@ -600,7 +599,8 @@ def _place_landmarks(landmarks, neutral: Mesh) -> tuple[list, np.ndarray, np.nda
         hit = closest_points(np.array([points[i] for i in idx]), neutral)
         for j, i in enumerate(idx):
             faces[i], bary[i] = int(hit.faces[j]), hit.bary[j]
-    w = _eye_width(_on_surface(neutral.V, neutral.F, np.asarray(faces), np.asarray(bary)), names.index)
+    placed = _on_surface(neutral.V, neutral.F, np.asarray(faces), np.asarray(bary))
+    w = _eye_width(placed, names.index)
     if not w > 0:
         raise ModelDataError(f"{source}: the eye corners coincide ({', '.join(a + ' and ' + b for a, b in EYE_CORNERS)}"
                              f"): they define w_eye, facexfer's unit of length")
@@ -612,7 +612,6 @@ def _place_landmarks(landmarks, neutral: Mesh) -> tuple[list, np.ndarray, np.nda
                                  f"(at most {LANDMARK_SNAP} expected: a landmark is a point on the face; is it in the "
                                  f"neutral's frame and unit?)" + (f"; {len(far)} landmarks are that far" if len(far) > 1
                                                                   else ""))
-    placed = _on_surface(neutral.V, neutral.F, np.asarray(faces), np.asarray(bary))
     from scipy.spatial import cKDTree
 
     same = sorted(cKDTree(placed).query_pairs(1e-6 * w))
@@ -628,17 +627,11 @@ def _check_surface(neutral: Mesh, source: str) -> None:
     """A generic's neutral must be one clean surface: what a scan may carry (split vertices, faces wound the
     other way, separate parts) the generic's own correspondence cannot, since its vertices are the
     expressions' correspondence and every part of it is fitted as skin."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    from .mesh import fitting_surface
+    from .mesh import connected_parts, fitting_surface
 
     said = [t.split(":")[0] for t in fitting_surface(neutral)[2]]  # what a scan's fit would tolerate
-    E, n = neutral.edges()[0], neutral.n_vertices
-    label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)),
-                                 directed=False)[1]
-    parts = label[np.unique(neutral.F)]  # the parts of the faces' vertices (an unused vertex is said above)
-    count = len(np.unique(parts))
+    # the parts of the faces' vertices (an unused vertex is said above)
+    count = len(np.unique(connected_parts(neutral.edges()[0], neutral.n_vertices)[1][np.unique(neutral.F)]))
     if count > 1:
         said.append(f"it is {count} separate parts (eyeballs, teeth, lashes?)")
     if said:

@@ -94,8 +94,7 @@ def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, spar
     if N is not None:
         keep |= np.linalg.norm(N, axis=1) > SPARSE_NORMAL
     rows = np.flatnonzero(keep)
-    # one index list for both; none for a target that does not move here (a bufferView may not be empty)
-    shared = (buf.view(rows.astype(np.uint32).tobytes()) if len(rows) else None, len(rows))
+    shared = buf.indices(rows)  # one index list for both
     t = {"POSITION": buf.sparse_accessor(shared, D[rows].astype(np.float32), count, True)}
     if N is not None:
         t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
@@ -167,11 +166,15 @@ class _Buffer:
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
+    def indices(self, rows) -> tuple:
+        """(bufferView, k) of the increasing uint32 row indices ``rows`` (k,) of a sparse accessor, for one or
+        several accessors to share; no view where k is 0 (a bufferView may not be empty)."""
+        return (self.view(rows.astype(np.uint32).tobytes()) if len(rows) else None, len(rows))
+
     def sparse_accessor(self, rows, values: np.ndarray, count: int, minmax=False) -> int:
-        """A VEC3 float accessor of ``count`` rows, zero but at ``rows`` ((k,) increasing, or the bufferView
-        of such indices already written, and k), which hold ``values``."""
-        view, k = rows if isinstance(rows, tuple) else \
-            (self.view(rows.astype(np.uint32).tobytes()) if len(rows) else None, len(rows))
+        """A VEC3 float accessor of ``count`` rows, zero but at ``rows`` ((k,) increasing, or :meth:`indices`
+        of them already written), which hold ``values``."""
+        view, k = rows if isinstance(rows, tuple) else self.indices(rows)
         acc = {"componentType": _FLOAT, "count": int(count), "type": "VEC3"}
         if k:
             acc["sparse"] = {"count": int(k), "indices": {"bufferView": view, "componentType": _UINT},
@@ -653,15 +656,26 @@ def read_gltf_mesh(path):
     return Mesh(V, F, appearance=appearance, template=template, tolerant=True)
 
 
+def _base_color_image(doc: dict, material) -> dict | None:
+    """The image entry (``images[i]``) a material's base-colour texture shows; None where it has none."""
+    try:
+        image = doc["images"][doc["textures"][material["pbrMetallicRoughness"]["baseColorTexture"]["index"]]["source"]]
+    except (KeyError, IndexError, TypeError):
+        return None
+    return image if isinstance(image, dict) else None
+
+
 def _original_images(doc: dict, binary: bytes | None, path: Path) -> dict:
     """The base-colour image of each material the document names, as the file holds it (a JPEG stays a
     JPEG: trimesh gives it decoded), by material name: from the .glb's binary chunk or a file beside a
     .gltf; a material whose image is elsewhere is left out."""
     out = {}
-    images, textures, views = doc.get("images", []), doc.get("textures", []), doc.get("bufferViews", [])
+    views = doc.get("bufferViews", [])
     for m in doc.get("materials", []):
+        image = _base_color_image(doc, m)
+        if image is None:
+            continue
         try:
-            image = images[textures[m["pbrMetallicRoughness"]["baseColorTexture"]["index"]]["source"]]
             if "bufferView" in image and binary is not None and views[image["bufferView"]].get("buffer", 0) == 0:
                 view = views[image["bufferView"]]
                 data = binary[view.get("byteOffset", 0):view.get("byteOffset", 0) + view["byteLength"]]
@@ -753,13 +767,8 @@ def _not_carried(doc: dict, path: Path) -> list:
     if maps:
         notes.append(f"{path.name}: its materials' {', '.join(maps)} maps are not carried into facexfer's glTF (each "
                      f"material's base colour and its texture are)")
-    images = doc.get("images", [])
     for m in materials:
-        index = m.get("pbrMetallicRoughness", {}).get("baseColorTexture", {}).get("index")
-        try:
-            uri = images[doc["textures"][index]["source"]].get("uri")
-        except (KeyError, IndexError, TypeError):
-            continue
+        uri = (_base_color_image(doc, m) or {}).get("uri")
         if isinstance(uri, str) and not uri.startswith("data:") and not (path.parent / unquote(uri)).is_file():
             notes.append(f"{path.name}: the image {uri} of its material {m.get('name', '')!r} is not in "
                          f"{path.parent}: that material has no texture in the outputs")

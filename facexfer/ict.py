@@ -293,16 +293,16 @@ def _download(url: str, part: Path, size: int, timeout: float) -> None:
         with urllib.request.urlopen(request, timeout=timeout) as response:
             resumed = response.status == 206
             _check_answer(url, response, size, have if resumed else 0)
-            try:  # the file here: a failure to write it is not the network's, and running again would not help
+            try:
                 out = open(part, "ab" if resumed else "wb")
             except OSError as exc:
-                raise DownloadError(f"{part}: cannot be written ({exc.strerror or exc})") from None
+                raise _unwritable(part, exc) from None
             with out:
                 for block in iter(lambda: response.read(1 << 20), b""):
                     try:
                         out.write(block)
                     except OSError as exc:
-                        raise DownloadError(f"{part}: cannot be written ({exc.strerror or exc})") from None
+                        raise _unwritable(part, exc) from None
     except urllib.error.HTTPError as exc:
         if exc.code == 416:  # the range asked for is past the server's file: the part is not of this file
             part.unlink(missing_ok=True)
@@ -318,6 +318,12 @@ def _download(url: str, part: Path, size: int, timeout: float) -> None:
     if got < size:  # the server closed the connection early
         raise DownloadError(f"{url}: download failed (connection closed after {got} of {size} bytes); "
                             f"run again to resume")
+
+
+def _unwritable(part: Path, exc: OSError) -> DownloadError:
+    """The file being downloaded cannot be written here: not the network's failure, so running again would not
+    help (a full disk, no permission)."""
+    return DownloadError(f"{part}: cannot be written ({exc.strerror or exc})")
 
 
 def _check_answer(url: str, response, size: int, start: int) -> None:

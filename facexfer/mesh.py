@@ -248,6 +248,15 @@ def surface_problem(V, F) -> str | None:
     return _surface_problem(V, F, counts, main_part(V, F, E))
 
 
+def connected_parts(E: np.ndarray, n: int) -> tuple[int, np.ndarray]:
+    """(count, label (n,)) of the connected parts of ``n`` vertices joined by edges ``E`` (e, 2); a vertex in no
+    edge is a part of its own."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    return connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n)), directed=False)
+
+
 def main_part(V, F, edges=None) -> np.ndarray:
     """Mask (n,) of the vertices that make a scene's face: its largest connected part (by area) and the
     parts near it (eyes, teeth, a torso: within that part's bounding-box diagonal of its box), not a
@@ -264,15 +273,11 @@ def main_part(V, F, edges=None) -> np.ndarray:
     -------
     (n,) ndarray of bool
     """
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
     V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
     E = edge_counts(F)[0] if edges is None else edges
     used = np.zeros(len(V), dtype=bool)
     used[F.ravel()] = True
-    count, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V),) * 2),
-                                        directed=False)
+    count, label = connected_parts(E, len(V))
     if count == 1 or not len(F):
         return used
     area = np.bincount(label[F[:, 0]], weights=np.linalg.norm(face_normals(V, F, normalize=False), axis=1),

@@ -440,14 +440,14 @@ def _map_file(rest: str, folder: Path) -> Path:
         for candidate in dict.fromkeys((name, name.replace("\\", "/"))):
             if (folder / candidate).is_file():
                 return (folder / candidate).resolve()
-    i = 0
-    while i < len(tokens) - 1 and tokens[i].startswith("-"):
-        word = tokens[i].lower() in _WORD_OPTIONS
+    i, last = 0, len(tokens) - 1  # the name is at least the last word
+    while i < last and tokens[i].startswith("-"):  # an option, then its value: one word, or numbers
         i += 1
-        while i < len(tokens) - 1 and (word or _is_number(tokens[i])):
-            i += 1
-            if word:
-                break
+        if tokens[i - 1].lower() in _WORD_OPTIONS:
+            i += i < last
+        else:
+            while i < last and _is_number(tokens[i]):
+                i += 1
     return (folder / " ".join(tokens[i:]).replace("\\", "/")).resolve()
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mesh import Mesh, face_normals
+from .mesh import Mesh, connected_parts, face_normals
 
 __all__ = ["Part", "Parts", "separate_parts", "jaw_region", "jaw_motion", "moves_jaw", "PART_SHARE"]
 
@@ -159,13 +159,9 @@ def separate_parts(surface: Mesh, landmark_faces, landmarks, up, w_eye: float, l
         landmark that lies mostly away from them is the scene (:data:`AWAY`); without them every large part
         is skin.
     """
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
     V, F = surface.V, surface.F
     E, counts = surface.edges()
-    n_parts, label = connected_components(sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(len(V),) * 2),
-                                          directed=False)
+    n_parts, label = connected_parts(E, len(V))
     if n_parts == 1:
         return None
     face_label = label[F[:, 0]]
