@@ -9,6 +9,7 @@ cannot take the caller down.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -67,6 +68,13 @@ def _bpy_missing() -> bool:
         return True
 
 
+def _blender_env(work: str) -> dict:
+    """The environment for Blender's process: its session folder (blender_XXXXXX) in ``work``. Blender
+    removes that folder only as it shuts down, which the script skips, so in the system's temporary folder
+    every export left one behind."""
+    return dict(os.environ, TMPDIR=work, TEMP=work, TMP=work)
+
+
 def export_fbx(result, path, timeout: float = 600.0) -> dict:
     """Write a result's expressions as an FBX with one blend shape per expression, through Blender.
 
@@ -109,7 +117,7 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
         # the glTF's images as files
         try:
             done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp), path.name, work],
-                                  capture_output=True, text=True, timeout=timeout)
+                                  capture_output=True, text=True, timeout=timeout, env=_blender_env(work))
         except subprocess.TimeoutExpired:
             raise FacexferError(f"{path}: Blender did not finish the FBX within {timeout:.0f} s") from None
         line = next((ln for ln in done.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)

@@ -375,17 +375,14 @@ os._exit(0)
 
 
 @pytest.mark.heavy
-def test_fbx_of_a_head_with_two_textures_keeps_each(tmp_path):
+def test_fbx_of_a_head_with_two_textures_keeps_each(tmp_path, monkeypatch):
     """glTF's images come into Blender packed, without file names; the FBX exporter had embedded one of them
     and given every material that one."""
-    import subprocess
-    import sys
-
     from facexfer.appearance import Appearance, Material
     from facexfer.bake import _png
     from facexfer.export import export_fbx
     from facexfer.gltf import write_glb
-    from tools import bpy_available, require
+    from tools import bpy_available, require, run_blender
 
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]])
@@ -395,13 +392,16 @@ def test_fbx_of_a_head_with_two_textures_keeps_each(tmp_path):
     look = Appearance(uv=V[:, :2].copy(), corner_uv=F.copy(), face_material=np.array([0, 1]),
                       materials=tuple(Material(name, image=png) for name, png in solid.items()))
     glb = write_glb(tmp_path / "two.glb", V, F, {"up": np.tile([0.0, 0, 0.1], (4, 1))}, appearance=look)
+    system = tmp_path / "system-tmp"  # the system's temporary folder, as Blender's process sees it
+    system.mkdir()
+    monkeypatch.setenv("TMPDIR", str(system))
     export_fbx(glb, tmp_path / "two.fbx")
-    done = subprocess.run([sys.executable, "-c", _FBX_IMAGES, str(tmp_path / "two.fbx")], capture_output=True,
-                          text=True, timeout=600)
+    assert list(system.iterdir()) == []  # Blender's session folder went with the export's own
+    done = run_blender(_FBX_IMAGES, tmp_path / "two.fbx")
     line = next(ln for ln in done.stdout.splitlines() if ln.startswith("FACEXFER-JSON "))
     got = json.loads(line[len("FACEXFER-JSON "):])
     assert np.allclose(got["red"], [[1, 0, 0]]) and np.allclose(got["blue"], [[0, 0, 1]]), got
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["two.fbx", "two.glb"]  # nothing of Blender's left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["system-tmp", "two.fbx", "two.glb"]  # nothing else
 
 
 def test_export_says_what_it_needs(tmp_path, monkeypatch):

@@ -155,14 +155,21 @@ os._exit(0)  # bpy 4.2 can crash tearing itself down at exit
 """
 
 
+def run_blender(script: str, *args) -> subprocess.CompletedProcess:
+    """Run a ``bpy`` script in a fresh process, its Blender session folder in a temporary folder of its own
+    (the scripts end with ``os._exit``, and Blender removes that folder only as it shuts down)."""
+    with tempfile.TemporaryDirectory() as work:
+        return subprocess.run([sys.executable, "-c", script, *map(str, args)], capture_output=True, text=True,
+                              timeout=600, env=dict(os.environ, TMPDIR=work, TEMP=work, TMP=work))
+
+
 def blender_import(glb: Path, key: str | None = None) -> dict:
     """Import ``glb`` (or an ``.fbx``) with Blender's own importer (``bpy``, in a fresh process): its mesh
     objects, shape keys, UV layers, materials and images, the displacement of shape key ``key`` from the
     basis (Blender's coordinates: Z up), and every action's F-curves with their keyframes (``actions``) at the
     scene's frame rate (``fps``)."""
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
-    out = subprocess.run([sys.executable, "-c", _BLENDER_SCRIPT, str(glb), key or ""], capture_output=True,
-                         text=True, timeout=600)
+    out = run_blender(_BLENDER_SCRIPT, glb, key or "")
     line = next((ln for ln in out.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)
     assert line is not None, f"Blender did not import {glb}: {out.stderr[-2000:]}"
     return json.loads(line[len("FACEXFER-JSON "):])
@@ -216,8 +223,7 @@ def blender_obj_normals(obj: Path) -> dict:
     """Import an OBJ with Blender's own importer (in its own axes) and return how Blender lights it: whether it
     took the file's normals as custom normals (``custom``), and each face corner's vertex and normal."""
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
-    out = subprocess.run([sys.executable, "-c", _BLENDER_OBJ_NORMALS, str(obj)], capture_output=True, text=True,
-                         timeout=600)
+    out = run_blender(_BLENDER_OBJ_NORMALS, obj)
     line = next((ln for ln in out.stdout.splitlines() if ln.startswith("FACEXFER-JSON ")), None)
     assert line is not None, f"Blender did not import {obj}: {out.stderr[-2000:]}"
     got = json.loads(line[len("FACEXFER-JSON "):])
@@ -228,8 +234,7 @@ def blender_obj_to_glb(obj: Path, glb: Path, rigged: bool = False) -> Path:
     """Export an OBJ (with its MTL and texture) as a .glb with Blender, as a game artist would; ``rigged``:
     skinned to a two-bone armature, with a morph target of its own."""
     require(bpy_available(), "Blender as a Python module (pip install bpy)")
-    out = subprocess.run([sys.executable, "-c", _BLENDER_EXPORT, str(obj), str(glb), "rigged" if rigged else "plain"],
-                         capture_output=True, text=True, timeout=600)
+    out = run_blender(_BLENDER_EXPORT, obj, glb, "rigged" if rigged else "plain")
     assert "FACEXFER-DONE" in out.stdout and glb.is_file(), out.stderr[-2000:]
     return glb
 
