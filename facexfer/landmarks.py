@@ -237,12 +237,15 @@ def _trimmed_rows(d, ok, trim):
     return order, np.take_along_axis(ok, order, axis=1)
 
 
+#: The axes of the rotation hypotheses: the coordinate axes and the cube's diagonals, both ways.
+_AXES = [np.eye(3)[i] * s for i in range(3) for s in (1, -1)] + [
+    np.array([a, b, c]) / np.sqrt(3) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
+
+
 def _rotations(turn: np.ndarray | None = None) -> list[np.ndarray]:
     """Rotation hypotheses: identity and 40 degrees about 14 axes (covers 45 degrees anywhere), each
     after ``turn`` if given."""
-    axes = [np.eye(3)[i] * s for i in range(3) for s in (1, -1)]
-    axes += [np.array([a, b, c]) / np.sqrt(3) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
-    local = [np.eye(3)] + [rotation_matrix(ax, np.radians(40.0)) for ax in axes]
+    local = [np.eye(3)] + [rotation_matrix(ax, np.radians(40.0)) for ax in _AXES]
     return local if turn is None else [R @ turn for R in local]
 
 
@@ -286,6 +289,14 @@ PREALIGN_MIDDLE_SCALES = (0.8,)
 _PREALIGN_STAGES = [(12, 150, 1000, 3, 0.6, 2.0), (1, 250, 3000, 10, 0.7, 1.0), (1, 1000, None, 15, 0.7, 0.5)]
 #: A target turned by more than 45 degrees: how many of the quarter turns' searches reach the last stage.
 PREALIGN_TURNS_KEPT = 3
+#: A pose turned more than this (degrees) from the target's axes was reached by ICP from a hypothesis up to
+#: 45 degrees away, and such a long way stops short: on the NIOSH heads turned at random (81-176 degrees) the
+#: poses ended up to 0.28 w_eye off, at residuals of 0.07-0.135 against 0.06 unturned. The search is run again
+#: around it (:data:`POLISH_TURN_DEG`), which ends them within 0.011 w_eye. Done always, it moved the poses of
+#: the benchmark's individuals both ways (6 better, 6 worse by more than 0.01 w_eye), so it is kept to these.
+POLISH_BEYOND_DEG = 45.0
+#: The re-search's hypotheses: the pose, and the pose turned by this many degrees about 14 axes through the face.
+POLISH_TURN_DEG = 20.0
 
 
 def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = None,
@@ -326,7 +337,27 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
         T_turn, err_turn = _prealign(generic, target, tgt, gen, PREALIGN_SCALES, _quarter_turns())
         if err_turn <= MAX_RESIDUAL:
             T, err = T_turn, err_turn
+    if _turned_by(T.R) > POLISH_BEYOND_DEG:
+        T_near, err_near = _polish(generic, T, tgt, gen)
+        if err_near < err:
+            T, err = T_near, err_near
     return T, err
+
+
+def _turned_by(R: np.ndarray) -> float:
+    """The angle of a rotation, in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _polish(generic: GenericModel, T: Similarity, tgt: "_Surface", gen: "_Surface") -> tuple[Similarity, float]:
+    """The pre-alignment's later stages again, from ``T`` and ``T`` turned about the face's centre."""
+    centre = T.apply(generic.landmark_positions().mean(axis=0))
+    turns = [rotation_matrix(ax, np.radians(POLISH_TURN_DEG)) for ax in _AXES]
+    hypotheses = [T] + [Similarity(T.s, Q @ T.R, Q @ (T.t - centre) + centre) for Q in turns]
+    scored = [(0.0, H) for H in hypotheses]
+    for params in _PREALIGN_STAGES[1:]:
+        scored = _stage(gen, tgt, [H for _, H in scored], generic.w_eye, *params)
+    return _face_pose(generic, gen, tgt, *scored[0])
 
 
 #: The mirror residual: target points within this many eye widths of the face's midpoint, at most this many of
@@ -384,27 +415,33 @@ def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface,
     groups = [[Similarity(base * k, R, t_centre - base * k * (R @ anchor))
                for R in _rotations(turn) for k in scales for anchor in (g_centre, face_centre)] for turn in turns]
     w = generic.w_eye
-
-    def stage(hypotheses, keep, points, tree, iterations, trim, tau):
-        g_s, t_s = (gen, tgt) if tree is None else (gen.coarse(tree), tgt.coarse(tree))
-        g_idx, t_idx = _subsample(len(g_s.V), points), sample_points(t_s.V, points, 1)
-        return sorted(_icp_similarities(g_s, g_idx, t_s, t_idx, hypotheses, iterations, trim, tau * w),
-                      key=lambda e: e[0])[:keep]
-
     # successive halving: every hypothesis briefly on small samples and small trees, the best few longer
     # on larger ones (a k-d query from a bad hypothesis, far from the surface, is what costs); with several
     # turns, each turn's group is halved on its own, and the best turns' survivors meet in the last stage
     *early, last = _PREALIGN_STAGES
     scored = [[(0.0, T) for T in group] for group in groups]
     for params in early:
-        scored = [stage([T for _, T in group], *params) for group in scored]
+        scored = [_stage(gen, tgt, [T for _, T in group], w, *params) for group in scored]
     scored.sort(key=lambda group: group[0][0])
-    scored = stage([T for group in scored[:PREALIGN_TURNS_KEPT] for _, T in group], *last)
-    best = scored[0]
-    # last, the face alone decides: the back of the head says little about where the features are
-    face = np.flatnonzero(np.linalg.norm(gV - face_centre, axis=1) < 3.0 * w)
+    scored = _stage(gen, tgt, [T for group in scored[:PREALIGN_TURNS_KEPT] for _, T in group], w, *last)
+    return _face_pose(generic, gen, tgt, *scored[0])
+
+
+def _stage(gen: "_Surface", tgt: "_Surface", hypotheses, w: float, keep, points, tree, iterations, trim, tau):
+    """One stage of the successive halving (:data:`_PREALIGN_STAGES`): its best ``keep`` (error, similarity)."""
+    g_s, t_s = (gen, tgt) if tree is None else (gen.coarse(tree), tgt.coarse(tree))
+    g_idx, t_idx = _subsample(len(g_s.V), points), sample_points(t_s.V, points, 1)
+    return sorted(_icp_similarities(g_s, g_idx, t_s, t_idx, hypotheses, iterations, trim, tau * w),
+                  key=lambda e: e[0])[:keep]
+
+
+def _face_pose(generic: GenericModel, gen: "_Surface", tgt: "_Surface", err: float, T: Similarity):
+    """Last, the face alone decides (the back of the head says little about where the features are): the pose
+    and its residual in w_eye, the worse of the search's and the face's."""
+    w = generic.w_eye
+    gV = generic.neutral.V
+    face = np.flatnonzero(np.linalg.norm(gV - generic.landmark_positions().mean(axis=0), axis=1) < 3.0 * w)
     face = face[_subsample(len(face), 2000, 2)]
-    T, err = best[1], best[0]
     T_face, err_face = _icp_face(gen, face, tgt, T, FACE_ICP_ITERATIONS, 0.8, 0.3 * w)
     return T_face, max(err, err_face) / w if np.isfinite(err_face) else err / w
 

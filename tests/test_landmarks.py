@@ -258,6 +258,22 @@ def test_a_target_turned_beyond_45_degrees_is_found(source, axis, degrees):
     assert np.median(e) < 0.08 and not L.low_confidence, (np.median(e), L.reason)
 
 
+@pytest.mark.parametrize("axis, degrees", [((0.3, -0.8, 0.5), 163.0), ((-0.6, 0.2, 0.77), 117.0)])
+def test_a_target_turned_at_random_gets_the_pose_of_the_unturned_one(source, axis, degrees):
+    from facexfer.landmarks import prealign
+
+    # ICP from the nearest hypothesis (up to 45 degrees away) stopped short of such poses (on the NIOSH heads,
+    # up to 0.28 w_eye off); the search is run again around the pose it reached
+    ind = synth.make_individual(synth.Spec("turn", seed=101, sigma=0.7, remesh="retriangulate", vertices=8000),
+                                source)
+    g = source.generic
+    R = rotation_matrix(np.array(axis) / np.linalg.norm(axis), np.radians(degrees))
+    T0, _ = prealign(g, ind.target)
+    T, _ = prealign(g, Mesh(ind.target.V @ R.T, ind.target.F))
+    e = metrics.landmark_errors(T.apply(g.landmark_positions()), T0.apply(g.landmark_positions()) @ R.T, ind.w_eye)
+    assert e.max() < 0.015, e.max()  # the old search: 0.035 and 0.025
+
+
 def test_mirror_residual_reads_where_the_midplane_cuts_the_face(ict_generic):
     from facexfer.landmarks import mirror_residual
 
