@@ -322,7 +322,10 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
         if eye in cap.rotations:
             unused.append(f"{eye.replace('_', ' ')} rotation not used: the result has no eyeballs")
     anim_name = name or Path(cap.source).stem
-    doc.setdefault("animations", []).append({"name": anim_name, "samplers": samplers, "channels": channels})
+    rate = cap.fps if fps is None else float(fps)
+    # the frame rate, for a tool that bakes it (facexfer export: the FBX's frames); the times may be uneven
+    doc.setdefault("animations", []).append({"name": anim_name, "samplers": samplers, "channels": channels,
+                                             "extras": {"facexfer": {"fps": rate}}})
     if doc.get("buffers"):
         doc["buffers"][0]["byteLength"] = buf.offset  # the BIN chunk's buffer; its other keys kept
     else:
@@ -331,7 +334,7 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
     with prog.stage(f"writing {path.name} ({k} frames)"), atomic_path(path) as tmp:
         tmp.write_bytes(_pack_glb(doc, blob))
     missing = [a for a in cap.names if a not in used]
-    report = Animation(path, k, cap.duration, cap.fps if fps is None else float(fps), driven, missing,
+    report = Animation(path, k, cap.duration, rate, driven, missing,
                        [n for n in dict.fromkeys(shapes) if n not in driven], list(cap.unknown), unused,
                        sum(clamped.values()), cap.dropped, bool(turned), list(cap.notes))
     return report

@@ -163,8 +163,9 @@ def _export(args) -> int:
 
     got = export_fbx(args.result, args.fbx)
     print(f"wrote {args.fbx}: {counted(got['meshes'], 'mesh', 'meshes')} with "
-          f"{counted(max(len(got['shape_keys']) - 1, 0), 'blend shape')} "
-          f"(Blender's FBX exporter)")
+          f"{counted(max(len(got['shape_keys']) - 1, 0), 'blend shape')}"
+          + (f" and its animation ({counted(got['frames'], 'frame')} at {got['fps']:.4g} fps)" if got["frames"] else "")
+          + " (Blender's FBX exporter)")
     return 0
 
 

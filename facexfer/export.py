@@ -15,6 +15,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from ._files import as_path, atomic_path, check_output_file
 from .errors import FacexferError
 
@@ -23,8 +25,13 @@ __all__ = ["export_fbx"]
 _SCRIPT = r"""
 import json, os, sys
 import bpy
-source, target, name, work = sys.argv[1:5]
+source, target, name, work, fps = sys.argv[1:6]
 bpy.ops.wm.read_factory_settings(use_empty=True)
+fps = float(fps)
+if fps > 0:  # the importer puts the glTF's keyframe seconds on the scene's frames: the performance's own rate
+    scene = bpy.context.scene
+    scene.render.fps = max(1, round(fps))
+    scene.render.fps_base = scene.render.fps / fps
 bpy.ops.import_scene.gltf(filepath=source)
 # the importer draws a skin's bones with a mesh of its own (an icosphere): not the head's, not exported
 shapes = {b.custom_shape for o in bpy.context.scene.objects if o.type == "ARMATURE" for b in o.pose.bones
@@ -50,11 +57,18 @@ keys = [k.name for o in meshes if o.data.shape_keys for k in o.data.shape_keys.k
 # FBX's shape keys as blend shapes; the mesh in its glTF frame, scaled as the importing engine expects
 # written under the FBX's own name: the exporter names the textures' folder after it
 written = os.path.join(work, name)
+frames = None
+if fps > 0:  # an animation (facexfer animate): baked at every frame of its rate, every key kept
+    ends = [a.frame_range for a in bpy.data.actions]
+    first, last = min(e[0] for e in ends), max(e[1] for e in ends)
+    bpy.context.scene.frame_start, bpy.context.scene.frame_end = int(round(first)), int(round(last))
+    frames = int(round(last)) - int(round(first)) + 1
 bpy.ops.export_scene.fbx(filepath=written, use_selection=False, object_types={"MESH", "ARMATURE", "EMPTY"},
-                         use_mesh_modifiers=False, bake_anim=False, path_mode="COPY", embed_textures=True,
-                         add_leaf_bones=False)
+                         use_mesh_modifiers=False, bake_anim=fps > 0, bake_anim_use_all_actions=False,
+                         bake_anim_use_nla_strips=False, bake_anim_step=1.0, bake_anim_simplify_factor=0.0,
+                         path_mode="COPY", embed_textures=True, add_leaf_bones=False)
 os.replace(written, target)
-print("FACEXFER-JSON " + json.dumps({"meshes": len(meshes), "shape_keys": keys}), flush=True)
+print("FACEXFER-JSON " + json.dumps({"meshes": len(meshes), "shape_keys": keys, "frames": frames}), flush=True)
 os._exit(0)  # bpy 4.2 can crash tearing itself down at exit, after the work is done
 """
 
@@ -82,7 +96,8 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
     ----------
     result : str or path-like
         A folder written by :meth:`facexfer.TransferResult.save` (its ``expressions.glb`` is read), or a
-        ``.glb``.
+        ``.glb``; one that :func:`facexfer.animate` wrote has its performance (the blend shapes' weights, the
+        head's turn) baked into the FBX at every frame of its own rate.
     path : str or path-like
         The ``.fbx`` to write (atomically); textures are embedded.
     timeout : float
@@ -92,7 +107,7 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
     -------
     dict
         ``meshes`` (how many mesh objects) and ``shape_keys`` (their names, the basis first) as Blender saw
-        them.
+        them; ``frames`` and ``fps``, the animation baked (None without one).
 
     Raises
     ------
@@ -111,12 +126,14 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
     if _bpy_missing():
         raise FacexferError("FBX is written by Blender's exporter, and Blender as a Python module is not "
                             "installed: pip install 'facexfer[blender]' (bpy, Python 3.11)")
+    fps = _animation_rate(glb)
     with atomic_path(path) as tmp, tempfile.TemporaryDirectory(prefix=f".{path.name}.", suffix=".tmp",
                                                                 dir=path.parent) as work:
         # Blender writes there, under the FBX's own name (its exporter names the textures' folder after it), with
         # the glTF's images as files
         try:
-            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp), path.name, work],
+            done = subprocess.run([sys.executable, "-c", _SCRIPT, str(glb.resolve()), str(tmp), path.name, work,
+                                   repr(fps or 0.0)],
                                   capture_output=True, text=True, timeout=timeout, env=_blender_env(work))
         except subprocess.TimeoutExpired:
             raise FacexferError(f"{path}: Blender did not finish the FBX within {timeout:.0f} s") from None
@@ -124,4 +141,27 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
         if done.returncode != 0 or line is None or tmp.stat().st_size == 0:
             said = (done.stderr.strip().splitlines() or ["no message"])[-1]
             raise FacexferError(f"{path}: Blender could not write the FBX from {glb} ({said})")
-    return json.loads(line[len("FACEXFER-JSON "):])
+    got = json.loads(line[len("FACEXFER-JSON "):])
+    got["fps"] = fps
+    return got
+
+
+def _animation_rate(glb: Path) -> float | None:
+    """The frame rate of a ``.glb``'s first animation (as ``facexfer animate`` says it, else from its keys' median
+    spacing), or None."""
+    from .animation import read_animation
+    from .gltf import _parse_glb
+
+    try:
+        doc = _parse_glb(glb.read_bytes(), glb)["json"]
+    except (OSError, FacexferError):
+        return None  # not readable here: Blender's importer says what is wrong with it
+    if not doc.get("animations"):
+        return None
+    said = doc["animations"][0].get("extras", {}).get("facexfer", {}).get("fps")
+    if isinstance(said, (int, float)) and said > 0:
+        return float(said)
+    times = read_animation(glb)["times"]
+    if times is None or len(times) < 2:
+        return None
+    return float(1.0 / np.median(np.diff(times)))

@@ -404,6 +404,33 @@ def test_fbx_of_a_head_with_two_textures_keeps_each(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["system-tmp", "two.fbx", "two.glb"]  # nothing else
 
 
+@pytest.mark.heavy
+def test_fbx_of_an_animation_carries_the_performance(saved, tmp_path):
+    # Unity and Unreal take a performance as an FBX's animation: the exporter had been told not to bake any
+    from facexfer.animation import read_animation
+    from facexfer.export import export_fbx
+
+    rng = np.random.default_rng(3)
+    W = rng.uniform(0, 1, (12, 52))
+    rotations = np.zeros((12, 9))
+    rotations[:, 0] = np.linspace(0.0, 0.4, 12)  # the head turns
+    facexfer.animate(saved, livelink_csv(tmp_path / "take.csv", W, rate=30, rotations=rotations), tmp_path / "take.glb",
+                     capture_fps=30)
+    got = export_fbx(tmp_path / "take.glb", tmp_path / "take.fbx")
+    assert got["frames"] == 12 and got["fps"] == 30
+    fbx = blender_import(tmp_path / "take.fbx")
+    assert fbx["fps"] == pytest.approx(30)
+    keys = next(curves for name, curves in fbx["actions"].items() if name.startswith("Key"))
+    want = read_animation(tmp_path / "take.glb")
+    weights = next(iter(want["weights"].values()))
+    for shape in ("jawOpen", "eyeBlinkLeft", "mouthSmileRight"):  # the saved result has ARKit names
+        k = np.array(keys[f'key_blocks["{shape}"].value[0]'])
+        assert len(k) == 12 and np.abs(k[:, 1] - weights[shape]).max() < 1e-4, shape
+    head = next(curves for name, curves in fbx["actions"].items() if name.startswith("facexfer_head|"))
+    turned = [np.ptp(np.array(c)[:, 1]) for path, c in head.items() if path.startswith("rotation")]
+    assert max(turned) == pytest.approx(0.4, abs=0.01)  # the yaw, about one axis
+
+
 def test_export_says_what_it_needs(tmp_path, monkeypatch):
     import facexfer.export as export
     from facexfer import FacexferError
