@@ -658,11 +658,29 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             corr = Correspondence(corr.faces[copies], corr.bary[copies], corr.covered[copies], corr.distance[copies])
     if parts is not None:  # the landmarks' faces in the fitting surface's numbering, as without parts
         first, final = (replace(lm, faces=parts.skin_faces[lm.faces]) for lm in (first, final))
+    first, final = (_on_given_faces(lm, target, given, copies) for lm in (first, final))
     return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing,
                           tolerated=tolerated, parts=[] if parts is None else parts.as_given(copies).parts,
                           uneven_stretch=spread)
+
+
+def _on_given_faces(lm: Landmarks, surface: Mesh, given: Mesh, index) -> Landmarks:
+    """Landmarks on the fitting surface's faces, put on the faces of the mesh as given (the result's target):
+    the surface leaves out faces without area or repeated, and turns faces wound against their neighbours, so
+    its numbering and corner order can differ from the file's."""
+    corners = given.F if index is None else index[given.F]  # the given faces on the welded vertices
+    if corners.shape == surface.F.shape and np.array_equal(corners, surface.F):
+        return lm
+    faces, bary = np.empty_like(lm.faces), np.empty_like(lm.barycentric)
+    for k, (f, b) in enumerate(zip(lm.faces, lm.barycentric)):
+        own = surface.F[f]
+        candidates = np.flatnonzero((corners == own[0]).any(axis=1))
+        same = candidates[(np.sort(corners[candidates], axis=1) == np.sort(own)).all(axis=1)][0]
+        faces[k] = same
+        bary[k] = b[[int(np.flatnonzero(own == v)[0]) for v in corners[same]]]  # in the given face's corner order
+    return replace(lm, faces=faces, barycentric=bary)
 
 
 def _judge_fit(spread: float, found: Landmarks) -> Landmarks:

@@ -33,6 +33,8 @@ def _defects(V, F):
     return {
         "a face repeating a vertex": (V, np.vstack([F, [[0, 1, 1]]]), "1 face repeats a vertex"),
         "a face without area": (np.vstack([V, (V[0] + V[1]) / 2]), np.vstack([F, [[0, 1, n]]]), "1 face has no area"),
+        "a face without area, listed first": (np.vstack([V, (V[0] + V[1]) / 2]), np.vstack([[[0, 1, n]], F]),
+                                              "1 face has no area"),
         "300 duplicated faces": (V, np.vstack([F, F[rng.choice(len(F), 300, replace=False)]]),
                                  "300 faces repeat another face's corners"),
         "30 faces wound the other way": (V, flipped, "30 faces are wound against their neighbours"),
@@ -43,7 +45,8 @@ def _defects(V, F):
     }
 
 
-CASES = ["a face repeating a vertex", "a face without area", "300 duplicated faces", "30 faces wound the other way",
+CASES = ["a face repeating a vertex", "a face without area", "a face without area, listed first", "300 duplicated faces",
+         "30 faces wound the other way",
          "the lower 40% wound the other way", "5 non-manifold edges", "20 unreferenced vertices"]
 
 
@@ -59,6 +62,9 @@ def test_a_defect_is_fitted_around_and_named(ict_generic, clean, case):
     r = facexfer.transfer(ict_generic, given, expressions=NAMES)
     assert r.target is given and np.array_equal(given.V, before[0]) and np.array_equal(given.F, before[1])
     assert any(said in t for t in r.tolerated), r.tolerated
+    for lm in (r.landmarks, r.landmarks_first_pass):  # on the faces of the mesh as given, in its corners' order
+        on = np.einsum("kj,kji->ki", lm.barycentric, given.V[given.F[lm.faces]])
+        assert np.abs(on - lm.positions).max() < 1e-9 * np.abs(V).max(), case
     for n in NAMES:  # the clean head's motion, at the clean head's vertices
         D, D0 = r.expressions[n][:len(V)] - V, ref.expressions[n] - V
         assert r.expressions[n].shape == Vd.shape and np.isfinite(r.expressions[n]).all()
