@@ -317,10 +317,11 @@ def animate(result, capture, path, neutral_frame: int | None = None, smooth: int
                          "interpolation": "LINEAR"})
         channels.append({"sampler": len(samplers) - 1, "target": {"node": len(nodes) - 2, "path": "rotation"}})
     elif "head" in cap.rotations and not head:
-        unused.append("head rotation not used (head=False)")
-    for eye in ("left_eye", "right_eye"):
-        if eye in cap.rotations:
-            unused.append(f"{eye.replace('_', ' ')} rotation not used: the result has no eyeballs")
+        unused.append("head rotation not used, as asked (--no-head, head=False)")
+    eyes = [eye.replace("_", " ") for eye in ("left_eye", "right_eye") if eye in cap.rotations]
+    if eyes:  # the eyes turn by the eyeLook shapes, which the capture drives too; not by a second, separate turn
+        unused.append(f"{' and '.join(eyes)} rotation{'s' if len(eyes) > 1 else ''} not used: the eyes turn with "
+                      f"the capture's eyeLook shapes")
     anim_name = name or Path(cap.source).stem
     rate = cap.fps if fps is None else float(fps)
     # the frame rate, for a tool that bakes it (facexfer export: the FBX's frames); the times may be uneven

@@ -35,6 +35,8 @@ __all__ = ["Capture", "CaptureError", "read_capture", "ROTATIONS", "LIVELINK_RAT
 #: Live Link Face's rotation columns: the head's, and each eye's (yaw, pitch, roll).
 ROTATIONS = {"head": ("HeadYaw", "HeadPitch", "HeadRoll"), "left_eye": ("LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll"),
              "right_eye": ("RightEyeYaw", "RightEyePitch", "RightEyeRoll")}
+#: The highest rate an animation is resampled at.
+MAX_FPS = 1000.0
 #: The frame rates a Live Link Face timecode may count in, smallest first.
 LIVELINK_RATES = (24, 25, 30, 48, 50, 60, 120)
 _TIMECODE = re.compile(r"^(\d+):(\d\d):(\d\d)[:;](\d+)(?:\.(\d+))?$")
@@ -114,6 +116,7 @@ class Capture:
             Seconds from the first frame; the result starts at 0 at ``start``.
         """
         times, W = self.times.copy(), self.weights.copy()
+        dropped = self.dropped
         rot = {k: v.copy() for k, v in self.rotations.items()}
         notes = list(self.notes)
         if neutral_frame is not None:
@@ -148,8 +151,8 @@ class Capture:
                                if end is not None else f"{self.source}: start {t0:g} s is not within the capture's "
                                f"0-{self.duration:g} s")
         if fps is not None:
-            if fps <= 0:
-                raise CaptureError(f"fps must be a positive number; got {fps!r}")
+            if not 0 < fps <= MAX_FPS:  # above, the keyframes of a long take fill the memory
+                raise CaptureError(f"fps must be a positive number of at most {MAX_FPS:g}; got {fps!r}")
             grid = np.arange(t0, t1 + 0.5 / fps, 1.0 / fps)
             grid = grid[grid < t1 - 1e-9]
             grid = np.append(grid, t1)  # the last frame kept, not lost to the grid
@@ -158,13 +161,17 @@ class Capture:
             rot = {k: np.column_stack([np.interp(grid, times, v[:, j]) for j in range(3)]) for k, v in rot.items()}
             times = grid
             notes.append(f"resampled at {fps:g} fps")
+        if (start is not None or end is not None) and self.kind == "livelink" and self.fps > 0:
+            # the frames missing within the cut, not the whole take's (its timecodes' gaps)
+            inside = self.times[(self.times >= t0 - 1e-9) & (self.times <= t1 + 1e-9)]
+            dropped = int(np.sum(np.maximum(np.round(np.diff(inside) * self.fps) - 1, 0)))
         keep = (times >= t0 - 1e-9) & (times <= t1 + 1e-9)
         if not keep.any():
             raise CaptureError(f"{self.source}: no frame between {t0:g} and {t1:g} s")
         if start is not None or end is not None:
             notes.append(f"cut to {t0:g}-{t1:g} s")
         return replace(self, times=times[keep] - t0, weights=W[keep], rotations={k: v[keep] for k, v in rot.items()},
-                       fps=float(fps) if fps is not None else self.fps, notes=notes)
+                       fps=float(fps) if fps is not None else self.fps, dropped=dropped, notes=notes)
 
 
 def _relative(angles: np.ndarray, rest: np.ndarray) -> np.ndarray:
@@ -239,31 +246,35 @@ class _Rows(list):
         self.line = lines
 
 
-def _table(path, header, rows, first: int) -> np.ndarray:
-    """The numeric cells of ``rows`` from column ``first`` on, or the line and column that are not numbers."""
+def _table(path, header, rows, columns) -> np.ndarray:
+    """The numeric cells of ``rows`` in ``columns`` (those used: a column that is not used may hold text, such
+    as a take's notes, or nothing), or the line and column that are not numbers."""
     if not rows:
         raise CaptureError(f"{path}: has a header and no frames")
-    out = np.empty((len(rows), len(header) - first))
+    out = np.empty((len(rows), len(columns)))
     for r, row in enumerate(rows):
         line = rows.line[r]
         if len(row) != len(header):
             raise CaptureError(f"{path}: line {line} has {len(row)} cells, the header {len(header)}")
-        for c in range(first, len(header)):
+        for j, c in enumerate(columns):
             try:
-                out[r, c - first] = float(row[c])
+                out[r, j] = float(row[c])
             except ValueError:
-                out[r, c - first] = np.nan
-            if not np.isfinite(out[r, c - first]):
+                out[r, j] = np.nan
+            if not np.isfinite(out[r, j]):
                 raise CaptureError(f"{path}: line {line}, column {header[c]!r}: {row[c]!r} is not a finite number")
     return out
 
 
 def _columns(path, header, first: int):
-    """(ARKit names and their columns, complete rotations and their columns, unknown names) of a header; a
-    column named twice (under any spelling) is refused, since either could be the one meant."""
-    shapes, rot_cols, unknown, seen = {}, {}, [], {}
+    """(ARKit names and their columns, complete rotations and their columns, unknown names, notes) of a header;
+    a column named twice (under any spelling) is refused, since either could be the one meant; a column with
+    no name (a trailing comma) is no column."""
+    shapes, rot_cols, unknown, seen, notes = {}, {}, [], {}, []
     rotation_of = {n: (part, i) for part, cols in ROTATIONS.items() for i, n in enumerate(cols)}
     for c, name in enumerate(header[first:], start=first):
+        if not name:
+            continue
         key = _arkit(name) or name
         if key in seen:
             raise CaptureError(f"{path}: columns {seen[key] + 1} and {c + 1} are both {key!r} "
@@ -277,10 +288,12 @@ def _columns(path, header, first: int):
         elif name != "_neutral":
             unknown.append(name)
     for part, cols in list(rot_cols.items()):
-        if None in cols:  # a rotation without all three angles cannot be made: named, not used
-            unknown += [header[c] for c in cols if c is not None]
+        if None in cols:  # a rotation without all three angles cannot be made: said, not used
+            lacking = [n for n, c in zip(ROTATIONS[part], cols) if c is None]
+            notes.append(f"{part.replace('_', ' ')} rotation not used: no {' or '.join(lacking)} column (it has "
+                         f"{', '.join(header[c] for c in cols if c is not None)})")
             del rot_cols[part]
-    return shapes, rot_cols, unknown
+    return shapes, rot_cols, unknown, notes
 
 
 def _timed(cap: Capture, fps) -> Capture:
@@ -292,16 +305,23 @@ def _timed(cap: Capture, fps) -> Capture:
 
 
 def _livelink(path, header, rows, fps) -> Capture:
-    shapes, rot_cols, unknown = _columns(path, header, 2)
-    table = _table(path, header, rows, 1)  # BlendShapeCount too: a number in every row
-    frames, notes = [], []
+    shapes, rot_cols, unknown, notes = _columns(path, header, 2)
+    used = [1, *shapes.values(), *(c for cols in rot_cols.values() for c in cols)]  # BlendShapeCount: a number
+    table = _table(path, header, rows, used)
+    at = {c: j for j, c in enumerate(used)}
+    frames, days = [], 0
     for r, row in enumerate(rows):
         m = _TIMECODE.match(row[0].strip())
         if m is None:
             raise CaptureError(f"{path}: line {rows.line[r]}, column 'Timecode': {row[0]!r} is not a timecode "
                                f"HH:MM:SS:FF or HH:MM:SS:FF.fff")
         h, mi, s, ff = (int(g) for g in m.groups()[:4])
-        frames.append((h * 3600 + mi * 60 + s, ff, float("0." + m.group(5)) if m.group(5) else 0.0))
+        sec = h * 3600 + mi * 60 + s
+        if frames and sec + days < frames[-1][0] - 12 * 3600:  # a time-of-day timecode past midnight
+            days += 24 * 3600
+            if days == 24 * 3600:
+                notes.append(f"its time-of-day timecode passes midnight at line {rows.line[r]}")
+        frames.append((sec + days, ff, float("0." + m.group(5)) if m.group(5) else 0.0))
     drop = any(";" in row[0] for row in rows)
     biggest = max(f[1] for f in frames)
     if fps is None:
@@ -344,17 +364,17 @@ def _livelink(path, header, rows, fps) -> Capture:
                      f"{rows.line[repeated[0]]})")
     t = t[keep]
     dropped = int(np.sum(np.maximum(np.round(np.diff(t) * rate) - 1, 0)))
-    weights = table[keep][:, [c - 1 for c in shapes.values()]]
-    rotations = {part: table[keep][:, [c - 1 for c in cols]] for part, cols in rot_cols.items()}
+    weights = table[keep][:, [at[c] for c in shapes.values()]]
+    rotations = {part: table[keep][:, [at[c] for c in cols]] for part, cols in rot_cols.items()}
     return Capture(str(path), "livelink", t - t[0], list(shapes), weights, rotations, float(rate), dropped, unknown,
                    notes)
 
 
 def _mediapipe_csv(path, header, rows) -> Capture:
-    shapes, rot_cols, unknown = _columns(path, header, 1)
+    shapes, rot_cols, unknown, notes = _columns(path, header, 1)
     unknown += [n for part, cols in rot_cols.items() for n in ROTATIONS[part]]  # MediaPipe has no such columns
-    table = _table(path, header, rows, 0)
-    return _mediapipe(path, table[:, 0], list(shapes), table[:, list(shapes.values())], unknown, [],
+    table = _table(path, header, rows, [0, *shapes.values()])
+    return _mediapipe(path, table[:, 0], list(shapes), table[:, 1:], unknown, notes,
                       where=lambda r: f"line {rows.line[r]}, column 'timestamp_ms'")
 
 

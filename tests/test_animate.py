@@ -50,7 +50,7 @@ def test_livelink_weights_come_back_as_keyframes_at_every_frame(saved, tmp_path)
     assert got.frames == 75 and got.fps == 60 and got.driven["browInnerUp_R"] == "browInnerUp"
     assert "tongueOut" in got.missing and "mouthSmileRight" in got.missing and got.not_driven == []
     assert got.unknown == ["MyOwnShape"]
-    assert any("eye rotation not used" in u for u in got.unused)
+    assert "left eye and right eye rotations not used: the eyes turn with the capture's eyeLook shapes" in got.unused
     assert "MyOwnShape" in got.summary() and "tongueOut" in got.summary()
     assert_valid_glb(tmp_path / "anim.glb")
 
@@ -128,7 +128,30 @@ def test_columns_named_twice_and_incomplete_rotations(tmp_path):
         read_capture(tmp_path / "twice.json")
     (tmp_path / "yaw.csv").write_text("Timecode,BlendShapeCount,JawOpen,HeadYaw\n00:00:00:00.000,61,0.1,0.3\n")
     cap = read_capture(tmp_path / "yaw.csv", fps=30)
-    assert cap.rotations == {} and cap.unknown == ["HeadYaw"]  # a yaw without pitch and roll: named, not used
+    assert cap.rotations == {} and cap.unknown == []  # a yaw without pitch and roll: said, not used
+    assert "head rotation not used: no HeadPitch or HeadRoll column (it has HeadYaw)" in cap.notes
+
+
+def test_columns_a_take_does_not_use_may_hold_anything(tmp_path):
+    # a notes column, a trailing comma on every line (an empty-named column), an empty cell where nothing is read
+    rows = ["Timecode,BlendShapeCount,JawOpen,Notes,HeadX,", "00:00:00:00.000,61,0.1,hello,,",
+            "00:00:00:01.000,61,0.2,take 2,0.5,"]
+    (tmp_path / "notes.csv").write_text("\n".join(rows) + "\n")
+    cap = read_capture(tmp_path / "notes.csv", fps=30)
+    assert np.allclose(cap.weight("jawOpen"), [0.1, 0.2]) and cap.unknown == ["Notes", "HeadX"]
+    # what is read must still be a number
+    (tmp_path / "blank.csv").write_text("\n".join(rows).replace("61,0.2", "61,") + "\n")
+    with pytest.raises(CaptureError, match="line 3, column 'JawOpen': '' is not a finite number"):
+        read_capture(tmp_path / "blank.csv", fps=30)
+
+
+def test_a_time_of_day_timecode_passes_midnight(tmp_path):
+    rows = ["Timecode,BlendShapeCount,JawOpen"] + [f"23:59:59:{f:02d}.000,61,0.1" for f in (28, 29)] + [
+        f"00:00:00:{f:02d}.000,61,0.2" for f in (0, 1)]
+    (tmp_path / "night.csv").write_text("\n".join(rows) + "\n")
+    cap = read_capture(tmp_path / "night.csv", fps=30)
+    assert np.allclose(cap.times, np.arange(4) / 30) and cap.dropped == 0
+    assert any("passes midnight at line 4" in n for n in cap.notes)
 
 
 def test_rest_frame_rotations_are_relative_rotations(tmp_path):
@@ -181,6 +204,9 @@ def test_dropped_frames_are_bridged_not_invented(saved, tmp_path):
     back = read_animation(tmp_path / "anim.glb")
     assert np.allclose(back["times"], np.array(frames) / 30, atol=1e-6)
     assert got.dropped == 3 and "3 dropped frames" in got.summary()
+    # cut to after the gap, none is missing from what plays
+    after = animate(saved["ict"], tmp_path / "take.csv", tmp_path / "after.glb", capture_fps=30, start=7 / 30)
+    assert after.frames == 3 and after.dropped == 0
     # what was done to the capture is in the command's line too: a rate guessed from a take under a second
     short = animate(saved["ict"], livelink_csv(tmp_path / "short.csv", W, frames=frames), tmp_path / "short.glb")
     assert short.notes and all(note in short.summary() for note in short.notes)
@@ -230,6 +256,8 @@ def test_resampling_and_time_range(tmp_path):
         cap.prepared(start=2.0)
     with pytest.raises(CaptureError, match="time range 0.5-0.25 s"):
         cap.prepared(start=0.5, end=0.25)
+    with pytest.raises(CaptureError, match="fps must be a positive number of at most 1000; got 10000000.0"):
+        cap.prepared(fps=1e7)  # its keyframes would fill the memory
 
 
 def test_head_rotation_hand_cases():
@@ -273,7 +301,7 @@ def test_head_rotation_in_the_file_is_the_playback_pose(saved, tmp_path):
     assert_valid_glb(tmp_path / "anim.glb")
     still = animate(saved["ict"], tmp_path / "take.csv", tmp_path / "still.glb", head=False)
     assert read_animation(tmp_path / "still.glb")["rotation"] == {} and not still.head
-    assert "head rotation not used (head=False)" in still.unused
+    assert "head rotation not used, as asked (--no-head, head=False)" in still.unused
 
 
 def test_mediapipe_json_and_csv(saved, tmp_path):
