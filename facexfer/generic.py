@@ -91,7 +91,7 @@ def _as_expressions(expressions, n: int) -> dict[str, np.ndarray]:
             raise ModelDataError(f"expression names {folded[name.lower()]!r} and {name!r} differ only in case: their "
                                  f"output files would be one on a case-insensitive file system")
         folded[name.lower()] = name
-        X = np.asarray(X, dtype=np.float64)
+        X = np.array(X, dtype=np.float64)  # a copy: frozen below, and the caller's array stays theirs
         if X.shape != (n, 3):
             raise ModelDataError(f"expression {name!r} must have shape ({n}, 3) like the neutral; got {X.shape}")
         if not np.isfinite(X).all():
@@ -156,8 +156,10 @@ class GenericModel:
         k = len(self.landmark_names)
         if len(set(self.landmark_names)) != k:
             raise ModelDataError(f"landmark names must be unique; got {self.landmark_names}")
-        self.landmark_faces = np.asarray(self.landmark_faces, dtype=np.int64).reshape(-1)
-        self.landmark_bary = np.asarray(self.landmark_bary, dtype=np.float64)
+        # copies, frozen: the model's landmarks do not change when the caller's arrays do
+        self.landmark_faces = np.array(self.landmark_faces, dtype=np.int64).reshape(-1)
+        self.landmark_bary = np.array(self.landmark_bary, dtype=np.float64)
+        self.landmark_faces.flags.writeable = self.landmark_bary.flags.writeable = False
         if self.landmark_faces.shape != (k,) or self.landmark_bary.shape != (k, 3):
             raise ModelDataError(f"{k} landmark names need landmark_faces of shape ({k},) and landmark_bary "
                                  f"of shape ({k}, 3); got {self.landmark_faces.shape} and {self.landmark_bary.shape}")

@@ -463,8 +463,10 @@ class Mesh:
     def __post_init__(self):
         V, F = validate_mesh(self.V, self.F, defects="allow" if self.tolerant else "refuse",
                              _hint="; Mesh(V, F, tolerant=True) takes them (as facexfer.read_mesh takes a scan's)")
-        V = V.copy() if V is self.V else V
-        F = F.copy() if F is self.F else F
+        # a copy unless validation made one: an array it returned as given, or a view of the caller's (of an
+        # ndarray subclass, as trimesh's vertices are) would change with the caller's
+        V = V.copy() if V is self.V or not V.flags.owndata else V
+        F = F.copy() if F is self.F or not F.flags.owndata else F
         V.flags.writeable = False
         F.flags.writeable = False
         object.__setattr__(self, "V", V)

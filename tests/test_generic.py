@@ -40,6 +40,20 @@ def test_landmarks_and_w_eye_hand_computed():
     assert np.allclose(g.landmark_positions(2 * V), 2 * P)
 
 
+def test_the_callers_arrays_stay_theirs():
+    # the model copies what it is given: it does not freeze the caller's arrays, nor change when they do
+    V, _ = grid_mesh(6, 5)
+    smile = V + [0, 0, 0.1]
+    faces = np.array(small_model().landmark_faces)
+    g = small_model(expressions={"smile": smile}, landmark_faces=faces)
+    before, kept = g.landmark_positions().copy(), smile.copy()
+    smile[0] += 1.0
+    faces[-1] = 0
+    assert not np.shares_memory(g.expressions["smile"], smile) and np.array_equal(g.expressions["smile"], kept)
+    assert np.array_equal(g.landmark_positions(), before)
+    assert not g.expressions["smile"].flags.writeable and not g.landmark_faces.flags.writeable
+
+
 def test_defaults():
     g = small_model()
     assert np.array_equal(g.source_index, np.arange(g.neutral.n_vertices))

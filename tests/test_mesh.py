@@ -28,6 +28,18 @@ def test_arrays_are_frozen_and_input_left_writable():
         m.V[0, 0] = 1.0
 
 
+def test_a_view_of_the_callers_array_is_copied_too():
+    # trimesh's vertices are an ndarray subclass: np.asarray of one is a view, which changed with it
+    class Tracked(np.ndarray):
+        pass
+
+    V, F = TRI_V.copy().view(Tracked), TRI_F.copy().view(Tracked)
+    m = Mesh(V, F)
+    V -= 1.0
+    F[0] = [2, 1, 0]
+    assert np.array_equal(m.V, TRI_V) and np.array_equal(m.F, TRI_F)
+
+
 def test_fortran_order_input_becomes_c_order():
     m = Mesh(np.asfortranarray(TRI_V), np.asfortranarray(TRI_F))
     assert m.V.flags.c_contiguous and np.array_equal(m.V, TRI_V)
