@@ -163,6 +163,7 @@ class CholeskySolver:
         self.n = A.shape[0]
         self._pattern = (A.indptr.copy(), A.indices.copy())
         self._factor = None
+        self._refused = None  # why the last refactor failed: the factor is then of no matrix the caller has
         if self.backend == "cholmod":
             self._factor = _cholmod().analyze(A, mode=mode, ordering_method=ordering)
         self._factorize(A)
@@ -212,11 +213,27 @@ class CholeskySolver:
         if A.shape[0] != self.n or not (np.array_equal(A.indptr, indptr) and np.array_equal(A.indices, indices)):
             raise SolverError("refactor needs a matrix with the same sparsity pattern as the one analysed; "
                               "build a new CholeskySolver for a new pattern")
-        self._factorize(A)
+        # CHOLMOD refactors in place: a refused matrix leaves its factor behind, so solve refuses until a refactor
+        # succeeds (SuperLU's would keep the old one; the two backends behave alike)
+        self._refused = None
+        try:
+            self._factorize(A)
+        except NotPositiveDefiniteError as exc:
+            self._refused = str(exc)
+            raise
         return self
 
     def solve(self, b) -> np.ndarray:
-        """Solve ``A x = b`` for ``b`` of shape (n,) or (n, k); returns the same shape."""
+        """Solve ``A x = b`` for ``b`` of shape (n,) or (n, k); returns the same shape.
+
+        Raises
+        ------
+        SolverError
+            ``b`` is not real, finite and of shape (n,) or (n, k), or the last :meth:`refactor` failed.
+        """
+        if self._refused is not None:
+            raise SolverError(f"the last refactor was refused ({self._refused}); refactor with a positive definite "
+                              f"matrix before solving")
         if np.iscomplexobj(b):
             raise SolverError("right-hand side must be real; got complex entries")
         try:

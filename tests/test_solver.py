@@ -85,6 +85,10 @@ def test_cholmod_modes_solve_refactor_and_refuse_alike(mode):
     indefinite = (A - 2.0 * A.diagonal().max() * sp.identity(300)).tocsc()
     with pytest.raises(NotPositiveDefiniteError, match=r"matrix \(300x300\) is not positive definite"):
         s.refactor(indefinite)
+    # CHOLMOD refactored in place: it would now solve the refused matrix; it refuses until a refactor succeeds
+    with pytest.raises(SolverError, match="the last refactor was refused .*; refactor with a positive definite"):
+        s.solve(B)
+    assert np.allclose(s.refactor(A2).solve(B), np.linalg.solve(A2.toarray(), B), rtol=0, atol=1e-10)
     with pytest.raises(SolverError, match="mode must be 'simplicial', 'supernodal' or 'auto'; got 'dense'"):
         CholeskySolver(A, mode="dense")
 
