@@ -274,6 +274,9 @@ class FitResult:
     steps: list = field(default_factory=list)
     w_eye: float = 1.0
 
+    def __repr__(self) -> str:  # not every step's positions
+        return f"FitResult({self.mesh!r}, {len(self.steps)} steps, w_eye={self.w_eye:.6g})"
+
 
 @dataclass(frozen=True)
 class Openings:

@@ -112,7 +112,13 @@ class Landmarks:
     refit: FitResult | None = None
     extra: dict = field(default_factory=dict)
 
+    def __repr__(self) -> str:  # what they are, not every array (a notebook shows a result's repr)
+        return (f"Landmarks({len(self.names)} landmarks, residual={self.residual:.3f} w_eye, "
+                f"low_confidence={self.low_confidence}{', reason=' + repr(self.reason) if self.reason else ''})")
+
     def as_dict(self) -> dict:
+        """The landmarks as JSON takes them (``landmarks.json``): names, positions, faces, barycentric
+        coordinates, errors, residual and the low-confidence flag with its reason."""
         return {"names": list(self.names), "positions": self.positions.tolist(), "faces": self.faces.tolist(),
                 "barycentric": self.barycentric.tolist(), "errors": self.errors.tolist(),
                 "residual": self.residual, "low_confidence": self.low_confidence, "reason": self.reason}

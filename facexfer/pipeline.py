@@ -103,6 +103,17 @@ class TransferResult:
     parts: list = field(default_factory=list)
     uneven_stretch: float | None = None
 
+    def __repr__(self) -> str:  # a notebook shows this: what the result is, not its arrays (24k characters)
+        from ._checks import counted
+
+        said = [counted(len(self.expressions), "expression"),
+                "landmarks " + ("low confidence" if self.landmarks.low_confidence else "confident")]
+        if self.tolerated:
+            said.append(f"{len(self.tolerated)} tolerated")
+        if self.missing_openings:
+            said.append(f"closed openings: {', '.join(self.missing_openings)}")
+        return f"TransferResult({self.target!r}, {', '.join(said)})"
+
     def save(self, folder: str | os.PathLike, format: str = "obj", progress=False, names: str = "ict",
              unit: str = "auto", sparse: bool = False, topology: str = "target") -> Path:
         """Write the individual's expressions to ``folder`` (replaced atomically as a whole: it must be new,

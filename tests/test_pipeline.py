@@ -32,6 +32,11 @@ def test_transfer_onto_the_generic_itself_gives_its_expressions(ict_generic):
     assert r.missing_openings == []  # it has every opening the generic has
     for name in g.expression_names:
         assert rel(r.expressions[name], g.expressions[name], g.neutral.V) < 1e-6, name
+    # what a notebook shows of it: what it is, not its arrays (the dataclass's own repr ran to 24k characters)
+    assert repr(r) == (f"TransferResult(Mesh(n_vertices={g.neutral.n_vertices}, n_faces={g.neutral.n_faces}), "
+                       f"{len(g.expression_names)} expressions, landmarks confident)")
+    assert repr(r.landmarks) == "Landmarks(20 landmarks, residual=0.000 w_eye, low_confidence=False)"
+    assert repr(r.fit).startswith("FitResult(Mesh(") and len(repr(r.fit)) < 100
 
 
 def test_kept_contacts_onto_the_generic_itself_change_nothing(ict_generic):
