@@ -740,7 +740,7 @@ GIVEN_SNAP = 0.25
 GIVEN_ARRANGEMENT = 0.5
 
 
-def _check_expression_names(names, known) -> None:
+def _check_expression_names(names, known, owner: str = "the generic") -> None:
     """Raise FacexferError naming each unknown expression with the known names closest to it (a case or
     spelling slip is the usual cause), and how many the generic has."""
     import difflib
@@ -774,8 +774,9 @@ def _check_expression_names(names, known) -> None:
                  difflib.get_close_matches(n, known, n=3, cutoff=0.6))
         said.append(f"{n!r}" + (f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""))
     shown = ", ".join(known[:6]) + (", ..." if len(known) > 6 else "")
-    raise FacexferError(f"unknown expression{'s' if len(unknown) > 1 else ''} {', '.join(said)}; the generic has "
-                        f"{len(known)}: {shown} (GenericModel.expression_names lists them all)")
+    where = " (GenericModel.expression_names lists them all)" if owner == "the generic" else ""
+    raise FacexferError(f"unknown expression{'s' if len(unknown) > 1 else ''} {', '.join(said)}; {owner} has "
+                        f"{len(known)}: {shown}{where}")
 
 
 def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:

@@ -50,18 +50,44 @@ def _camera(ps, centre, view, up, distance):
     ps.look_at_dir(tuple(centre + view * distance), tuple(centre), tuple(up))
 
 
-def render_result(result, folder, expressions=DEFAULT_EXPRESSIONS, backend: str = "openGL3_egl") -> list[Path]:
+def chosen_expressions(expressions, known, default) -> list:
+    """The expressions to picture: ``default``'s that are among ``known`` when ``expressions`` is None, else
+    the name or names given, each of which must be known (a slip is refused, with the names closest to it)."""
+    from .pipeline import _check_expression_names, _name_list
+
+    if expressions is None:
+        return [n for n in default if n in known]
+    names = [expressions] if isinstance(expressions, str) else _name_list(expressions)
+    _check_expression_names(names, list(known), owner="the result")
+    return list(dict.fromkeys(names))
+
+
+def render_result(result, folder, expressions=None, backend: str = "openGL3_egl") -> list[Path]:
     """PNG pictures of the individual: neutral, then each expression, seen from the front.
 
-    Returns the paths written (the folder is replaced atomically).
+    Parameters
+    ----------
+    result : TransferResult
+    folder : str or path-like
+        Replaced atomically by the pictures.
+    expressions : str or list of str, optional
+        The expressions to picture (each one of the result's); default :data:`DEFAULT_EXPRESSIONS`, those the
+        result has.
+    backend : str
+        Polyscope's backend.
+
+    Returns
+    -------
+    list of Path
+        The pictures written.
     """
     check_output_folder(folder)  # refused before polyscope starts, not after
+    names = ["neutral"] + chosen_expressions(expressions, result.expressions, DEFAULT_EXPRESSIONS)
     ps = init_headless(backend)
     R = result.landmarks.alignment.R
     centre = result.landmarks.positions.mean(axis=0)
     view, up = R @ result.generic.axes[:, 2], R @ result.generic.axes[:, 1]
     distance = 11.0 * result.fit.w_eye
-    names = ["neutral"] + [n for n in expressions if n in result.expressions]
     folder = Path(folder)
     written = []
     with atomic_folder(folder) as tmp:

@@ -353,14 +353,23 @@ def _from_result(result) -> ResultView:
         return load(Path(tmp) / "r")
 
 
-def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "eyeBlink_L", "mouthSmile_L")) -> list:
-    """Write every view of a saved result as a PNG into ``out`` (replaced atomically); returns the paths."""
+#: The expressions :func:`render` pictures by default (those of them the result has).
+RENDERED = ("jawOpen", "eyeBlink_L", "mouthSmile_L")
+
+
+def render(folder, out, backend: str = "openGL3_egl", expressions=None) -> list:
+    """Write every view of a saved result as a PNG into ``out`` (replaced atomically); returns the paths.
+
+    ``expressions``: a name or names among the result's (as it was saved: ICT, ARKit or Live Link names),
+    default :data:`RENDERED`, those the result has.
+    """
     from ._files import atomic_folder, check_not_inside, check_output_folder
-    from .render import init_headless
+    from .render import chosen_expressions, init_headless
 
     check_not_inside(out, folder)
     check_output_folder(out)  # refused before the result is read and polyscope starts
     rv = load(folder)
+    expressions = chosen_expressions(expressions, rv.names, RENDERED)
     ps = init_headless(backend)
     out = Path(out)
     written = []
@@ -403,7 +412,7 @@ def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "e
         only("target", "generic")
         s["target"].remove_all_quantities()  # plain skin for the expressions
         s["generic"].remove_all_quantities()
-        for name in [n for n in expressions if n in rv.names]:
+        for name in expressions:
             w = np.array([1.0 if n == name else 0.0 for n in rv.names])
             ind, gen = rv.mix(w)
             s["target"].update_vertex_positions(ind)
@@ -411,7 +420,7 @@ def render(folder, out, backend: str = "openGL3_egl", expressions=("jawOpen", "e
             shot(f"expression_{name}", centre - 0.5 * shift, distance=18.0)
         if rv.complete_V is not None:  # the complete head of a generic-topology result, in every expression
             only("complete", "complete_interior")
-            for name in ["neutral"] + [n for n in expressions if n in rv.names]:
+            for name in ["neutral"] + expressions:
                 _move_complete(s, rv.mix_complete(np.array([1.0 if n == name else 0.0 for n in rv.names])) + shift)
                 shot(f"complete_head_{name}", centre + shift)
             s["complete"].set_transparency(0.35)  # the parts inside, seen through the skin

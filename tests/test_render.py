@@ -26,6 +26,12 @@ def test_render_shows_the_face_and_its_expression(ict_generic, tmp_path):
         assert 0.05 < 1 - background.mean() < 0.9  # a mesh fills part of the picture, not all, not none
     changed = np.abs(images[0] - images[1]).max(axis=2) > 0.1
     assert changed.mean() > 0.002  # the open mouth shows
+    # one name alone is that expression, not its letters; a name the result does not have is refused, not skipped
+    assert [p.name for p in render_result(r, tmp_path / "one", expressions="jawOpen")] == ["neutral.png", "jawOpen.png"]
+    with pytest.raises(facexfer.FacexferError, match="unknown expression 'jawopen' \\(did you mean 'jawOpen'\\?\\); the "
+                                                     "result has 2: jawOpen, eyeBlink_L$"):
+        render_result(r, tmp_path / "typo", expressions=["jawopen"])
+    assert not (tmp_path / "typo").exists()
 
 
 def test_pictures_leave_no_window_layout_file_in_the_working_folder(tmp_path):

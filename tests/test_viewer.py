@@ -97,6 +97,8 @@ def test_render_writes_views_that_show_what_they_claim(saved, tmp_path):
     board = images["chessboard_target"]
     assert np.abs(board - images["target_landmarks_both_passes"]).max() > 0.2
     assert np.abs(images["expression_jawOpen"] - images["expression_eyeBlink_L"]).max(axis=2).mean() > 0.001
+    with pytest.raises(facexfer.FacexferError, match="unknown expression 'JawOpen' \\(did you mean 'jawOpen'"):
+        viewer.render(folder, tmp_path / "typo", expressions=["JawOpen"])  # was: no expression pictured, no word
 
 
 def test_window_controls_headless(saved):
