@@ -28,18 +28,40 @@ def no_layout_file() -> None:
     gui.GetIO().IniFilename = ""
 
 
+#: Polyscope's backends.
+BACKENDS = ("openGL3_egl", "openGL_mock", "openGL3_glfw", "auto")
+
+
 def init_headless(backend: str = "openGL3_egl"):
-    """Start polyscope once per process without a window (``openGL_mock`` for logic-only tests)."""
+    """Start polyscope once per process without a window (``openGL_mock`` for logic-only tests), or use it
+    as it runs already (started by the caller) if with this backend.
+
+    Raises
+    ------
+    FacexferError
+        ``backend`` is not one of :data:`BACKENDS`, or polyscope runs already with another (it starts once
+        per process).
+    """
     global _started
     import polyscope as ps
 
-    if not _started:
+    from .errors import FacexferError
+
+    if backend not in BACKENDS:
+        raise FacexferError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
+    if ps.is_initialized():
+        running = ps.get_render_engine_backend_name()
+        if backend != "auto" and running != backend:
+            raise FacexferError(f"polyscope runs already in this process with {running}, and starts once per "
+                                f"process: render with backend={running!r}, or in a new process for {backend}")
+    else:
         ps.set_allow_headless_backends(True)
         ps.set_program_name("facexfer")
         ps.set_verbosity(0)
         ps.set_use_prefs_file(False)
         ps.init(backend)
         no_layout_file()
+    if not _started:
         ps.set_ground_plane_mode("none")
         ps.set_window_size(900, 900)
         _started = True

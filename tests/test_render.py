@@ -54,3 +54,24 @@ def test_a_refused_picture_folder_is_refused_before_polyscope_starts(tmp_path, m
     monkeypatch.setattr(render, "init_headless", lambda *a: pytest.fail("polyscope started"))
     with pytest.raises(OutputError, match="holds files facexfer did not write"):
         render.render_result(None, tmp_path / "pics")
+
+
+def test_polyscope_started_by_the_caller_is_used_or_said(tmp_path):
+    pytest.importorskip("polyscope")
+    import subprocess
+    import sys
+
+    from facexfer.render import init_headless
+
+    with pytest.raises(facexfer.FacexferError, match="backend must be one of openGL3_egl, .*; got 'nope'"):
+        init_headless("nope")
+    # polyscope starts once per process: a caller's own start (here the mock) is used, and another backend is
+    # refused by name, where it was polyscope's "re-initializing with different backend is not supported"
+    code = ("import polyscope as ps; ps.set_allow_headless_backends(True); ps.init('openGL_mock'); "
+            "from facexfer import FacexferError; from facexfer.render import init_headless\n"
+            "assert init_headless('openGL_mock') is ps\n"
+            "try:\n    init_headless()\nexcept FacexferError as e:\n    print('SAID', e)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "SAID polyscope runs already in this process with openGL_mock, and starts once per process: render " \
+           "with backend='openGL_mock', or in a new process for openGL3_egl" in done.stdout
