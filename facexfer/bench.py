@@ -1100,7 +1100,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                       ", ".join(r["missing_openings"]) if "missing_openings" in r else "",
                       _pct(r["landmarks_vs_whole"]) if "landmarks_vs_whole" in r else "",
                       sec(r, "landmarks (first pass)"), sec(r, "fit"), sec(r, "landmarks (refinement pass)"),
-                      sec(r, "deformation transfer (53 expressions)"), sec(r, "pipeline")] for r in results["scans"]]))
+                      sec(r, "deformation transfer"), sec(r, "pipeline")] for r in results["scans"]]))
 
     if results.get("messy"):
         out.append(messy_table(results["messy"]))
@@ -1109,7 +1109,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
     for row, recs in rows.items():
         sec = lambda key: _num(_mean([r["seconds"].get(key) for r in recs]), "{:.2f}")
         body.append([row, sec("synth"), sec("landmarks (first pass)"), sec("fit_true_landmarks"),
-                     sec("deformation transfer (53 expressions)"), sec("pipeline"),
+                     sec("deformation transfer"), sec("pipeline"),
                      _num(_mean([r["seconds"]["oracle_transfer"] for r in recs]), "{:.3f}"),
                      _num(_mean([r["memory_mb"]["oracle_transfer"] for r in recs]), "{:.0f}"),
                      _num(_mean([r["seconds"]["naive_transfer"] for r in recs]), "{:.3f}"),
@@ -1126,7 +1126,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                      "transfer", "interpolation", "whole pipeline"],
                     [[str(s["n_vertices"]), sec(s, "landmarks (first pass)"), sec(s, "fit"),
                       sec(s, "landmarks (refinement pass)"),
-                      sec(s, "deformation transfer (53 expressions)"), sec(s, "interpolation"), sec(s, "pipeline")]
+                      sec(s, "deformation transfer"), sec(s, "interpolation"), sec(s, "pipeline")]
                      for s in results["scaling"]]))
         proc = [s for s in results["scaling"] if "process" in s]
         if proc:
@@ -1427,7 +1427,7 @@ def write_plot(results, path: Path) -> bool:
     n = [s["n_vertices"] for s in results["scaling"]]
     fig, ax = plt.subplots(figsize=(6, 4))
     stages = ["landmarks (first pass)", "fit", "landmarks (refinement pass)",
-              "deformation transfer (53 expressions)", "interpolation", "pipeline"]
+              "deformation transfer", "interpolation", "pipeline"]
     stages = [k for k in stages if all(k in s["seconds"] for s in results["scaling"])]
     for stage in stages:
         ax.loglog(n, [s["seconds"].get(stage) for s in results["scaling"]], "o-", label=stage)

@@ -20,6 +20,7 @@ import numpy as np
 from ._files import as_path, atomic_folder
 from .deform import (MAX_UNEVEN_STRETCH, Correspondence, FitResult, correspond, fit, missing_openings,
                      release_landmarks, uneven_stretch)
+from ._checks import counted
 from .errors import FacexferError, MeshError
 from .generic import GenericModel, check_expression_name
 from .geometry import fit_similarity
@@ -104,8 +105,6 @@ class TransferResult:
     uneven_stretch: float | None = None
 
     def __repr__(self) -> str:  # a notebook shows this: what the result is, not its arrays (24k characters)
-        from ._checks import counted
-
         said = [counted(len(self.expressions), "expression"),
                 "landmarks " + ("low confidence" if self.landmarks.low_confidence else "confident")]
         if self.tolerated:
@@ -645,7 +644,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                  f"surface across, and those that close {'it' if one else 'them'} further (eyeBlink on a shut eye, "
                  f"mouthClose and the lip rolls on closed lips) fold it where the lids or lips would pass")
     # 3. deformation transfer onto the fitted generic, all expressions in one solve
-    with prog.stage(f"deformation transfer ({len(names)} expressions)"):
+    with prog.stage(f"deformation transfer ({counted(len(names), 'expression')})", key="deformation transfer"):
         dt = DeformationTransfer(generic.neutral.V, generic.neutral.F, fitted.mesh.V, anchors=generic_anchors(generic),
                                  w_eye=generic.w_eye)
         moved = transfer_generic_expressions(dt, generic, names, contacts=contacts)

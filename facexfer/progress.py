@@ -37,14 +37,26 @@ class Progress:
             print(f"[facexfer] {message}", file=self.stream or sys.stderr, flush=True)
 
     @contextlib.contextmanager
-    def stage(self, name: str):
+    def stage(self, name: str, key: str | None = None):
+        """Time a stage: said as ``name``, timed under ``key`` (default ``name``; a key that does not change
+        with the request, such as how many expressions, so that timings of several runs line up)."""
         start = time.perf_counter()
         yield
         elapsed = time.perf_counter() - start
-        self.timings[name] = self.timings.get(name, 0.0) + elapsed
+        key = name if key is None else key
+        self.timings[key] = self.timings.get(key, 0.0) + elapsed
         self.say(f"{name}: {elapsed:.2f} s")
 
 
 def as_progress(progress) -> Progress:
-    """Accept ``bool`` or a :class:`Progress` wherever the API takes ``progress``."""
-    return progress if isinstance(progress, Progress) else Progress(bool(progress))
+    """Accept ``bool`` (or None: quiet) or a :class:`Progress` wherever the API takes ``progress``; anything else
+    is refused (``progress="no"`` would read as true)."""
+    import numpy as np
+
+    from .errors import FacexferError
+
+    if isinstance(progress, Progress):
+        return progress
+    if progress is None or isinstance(progress, (bool, np.bool_)):
+        return Progress(bool(progress))
+    raise FacexferError(f"progress must be True, False or a facexfer.progress.Progress; got {progress!r}")

@@ -76,7 +76,8 @@ def test_detected_pipeline_on_the_generic_is_close(ict_generic):
     assert np.median(e) < 0.03 and not r.landmarks.low_confidence
     assert rel(r.expressions["jawOpen"], g.expressions["jawOpen"], g.neutral.V) < 0.1
     assert set(r.timings) >= {"landmarks (first pass)", "fit", "landmarks (refinement pass)",
-                              "deformation transfer (1 expressions)", "interpolation"}
+                              "deformation transfer", "interpolation"}  # the same keys whatever was asked
+    assert "deformation transfer (1 expressions)" not in r.timings
     # the final model is the refinement pass's continued fit, and the final landmarks lie on it
     assert r.deformed is r.landmarks.refit.mesh and r.landmarks_first_pass.refit is None
     assert np.abs(g.landmark_positions(r.deformed.V) - r.landmarks.positions).max() < 0.01 * g.w_eye

@@ -3,6 +3,9 @@
 import subprocess
 import sys
 
+import pytest
+
+from facexfer import FacexferError
 from facexfer.progress import as_progress
 
 
@@ -15,6 +18,12 @@ def test_quiet_by_default_and_timed_either_way(capsys):
     with loud.stage("b"):
         pass
     assert capsys.readouterr().err.startswith("[facexfer] b: ") and as_progress(loud) is loud
+    # said as one thing, timed under a key that does not change with the request
+    with loud.stage("transfer (3 expressions)", key="transfer"):
+        pass
+    assert capsys.readouterr().err.startswith("[facexfer] transfer (3 expressions): ") and "transfer" in loud.timings
+    with pytest.raises(FacexferError, match="progress must be True, False or a facexfer.progress.Progress; got 'no'"):
+        as_progress("no")  # a string would read as true
 
 
 def test_lines_keep_their_place_among_stdout_when_both_go_to_one_pipe():
