@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ._checks import counted
 from .deform import Correspondence
 
 __all__ = ["coverage_weights", "interpolate_displacements"]
@@ -73,11 +74,20 @@ def interpolate_displacements(displacements: dict, F, correspondence: Correspond
     if wrong:
         raise ValueError(f"displacements must all have the shape of {names[0]!r}, ({n}, 3); {wrong[0]!r} has shape "
                          f"{fields[wrong[0]].shape}")
+    bad = [k for k in names if not np.isfinite(fields[k]).all()]
+    if bad:
+        raise ValueError(f"displacements must be finite; {bad[0]!r} has NaN or inf entries")
     F = np.asarray(F)
-    if F.ndim != 2 or F.shape[1] != 3 or (len(F) and (F.min() < 0 or F.max() >= n)) or \
-            (len(c.faces) and (c.faces.min() < 0 or c.faces.max() >= len(F))):
-        raise ValueError(f"F must be the fitted generic's (m, 3) triangles on its {n} vertices, and the "
-                         f"correspondence's faces must index them; got F of shape {F.shape}")
+    if F.ndim != 2 or F.shape[1] != 3 or not np.issubdtype(F.dtype, np.integer):
+        raise ValueError(f"F must be the fitted generic's (m, 3) triangles, of integers; got shape {F.shape}, "
+                         f"{F.dtype}")
+    if len(F) and F.max() >= n:  # the fields' length and F's vertices disagree: say both, not blame F alone
+        raise ValueError(f"F indexes {int(F.max()) + 1} vertices, the displacements have {n} rows (one per fitted "
+                         f"generic vertex expected)")
+    if (len(F) and F.min() < 0) or (len(c.faces) and (c.faces.min() < 0 or c.faces.max() >= len(F))):
+        raise ValueError(f"F must be the fitted generic's triangles that the correspondence's faces index "
+                         f"({int(c.faces.max()) + 1 if len(c.faces) else 0} needed, no negative index); got "
+                         f"{counted(len(F), 'triangle')}")
     # one sparse (n_target, n) map, weights folded in, applied to every field at once
     W = sp.csr_matrix(((c.bary * w[:, None]).ravel(), (np.repeat(np.arange(len(c.faces)), 3),
                                                        F[c.faces].ravel())), shape=(len(c.faces), n))

@@ -103,7 +103,16 @@ def test_interpolation_checks_its_inputs():
          r"displacements must all have the shape of 'up', \(12, 3\); 'down' has shape \(11, 3\)"),
         (lambda: interpolate_displacements({"up": V[:, :2]}, F, c), ValueError,
          r"displacements must be \(n, 3\) arrays on the fitted generic's vertices; 'up' has shape \(12, 2\)"),
-        (lambda: interpolate_displacements(D, F + 100, c), ValueError, r"F must be the fitted generic's"),
+        (lambda: interpolate_displacements(D, F + 100, c), ValueError,
+         r"F indexes 112 vertices, the displacements have 12 rows \(one per fitted generic vertex expected\)"),
+        (lambda: interpolate_displacements({"up": V[:5]}, F, c), ValueError, r"F indexes 12 vertices, the "
+         r"displacements have 5 rows"),  # the fields' fault as much as F's: both said
+        (lambda: interpolate_displacements(D, F.astype(float), c), ValueError, r"F must be .* of integers; got "
+         r"shape \(12, 3\), float64"),
+        (lambda: interpolate_displacements(D, F[:1], c), ValueError, r"that the correspondence's faces index \(2 "
+         r"needed, no negative index\); got 1 triangle$"),
+        (lambda: interpolate_displacements({"up": np.full_like(V, np.nan)}, F, c), ValueError,
+         r"displacements must be finite; 'up' has NaN or inf entries"),
     ]:
         with pytest.raises(error, match=message):
             call()
