@@ -76,9 +76,11 @@ class BatchReport:
     interrupted: bool = False
 
     def count(self, status: str) -> int:
+        """How many heads have ``status`` (done, rejected, refused, failed)."""
         return sum(r["status"] == status for r in self.records)
 
     def summary(self) -> str:
+        """One line: how many heads, how many of each status, and how many were skipped as done before."""
         parts = [f"{self.count(s)} {s}" for s in ("done", "rejected", "refused", "failed") if self.count(s)]
         skipped = sum(bool(r.get("skipped")) for r in self.records)
         return (f"{len(self.records)} heads: {', '.join(parts)}"

@@ -1508,7 +1508,8 @@ def build_parser(parser=None) -> argparse.ArgumentParser:
                         help="only the real heads with each defect injected (issue #22), merged into an existing "
                              "--json's figures")
     parser.add_argument("--scans", type=Path, default=None,
-                        help="a folder of real heads (default: shared/data/scans beside the checkout, if there)")
+                        help="a folder of real heads (default: $FACEXFER_SCANS_DIR, else shared/data/scans beside the "
+                             "working folder or the checkout, if there)")
     return parser
 
 

@@ -86,6 +86,7 @@ class Capture:
 
     @property
     def duration(self) -> float:
+        """Seconds from the first frame to the last."""
         return float(self.times[-1]) if len(self.times) else 0.0
 
     def __repr__(self) -> str:  # a take's arrays are thousands of numbers: what it is, not all of them

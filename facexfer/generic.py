@@ -210,6 +210,7 @@ class GenericModel:
     # -- landmarks -------------------------------------------------------
     @property
     def expression_names(self) -> list[str]:
+        """The expressions' names, in the model's order."""
         return list(self.expressions)
 
     def source_rows(self) -> dict:
@@ -223,6 +224,7 @@ class GenericModel:
         return _on_surface(V, self.neutral.F, self.landmark_faces, self.landmark_bary)
 
     def landmark_index(self, name: str) -> int:
+        """The position of landmark ``name`` in :attr:`landmark_names` (a KeyError names the known ones)."""
         try:
             return self.landmark_names.index(name)
         except ValueError:

@@ -483,10 +483,12 @@ class Mesh:
 
     @property
     def n_vertices(self) -> int:
+        """How many vertices (rows of ``V``)."""
         return int(self.V.shape[0])
 
     @property
     def n_faces(self) -> int:
+        """How many triangles (rows of ``F``)."""
         return int(self.F.shape[0])
 
     def with_vertices(self, V) -> "Mesh":

@@ -108,6 +108,7 @@ class Spec:
                              f"caricature {self.caricature!r}")
 
     def with_(self, **changes) -> "Spec":
+        """This spec with the fields ``changes`` names changed (a new Spec)."""
         return replace(self, **changes)
 
 
