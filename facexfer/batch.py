@@ -119,7 +119,7 @@ def collect(inputs, skip=None) -> list[Head]:
         An input that does not exist or is of no known kind, a manifest without paths, two heads given
         one name in a manifest, or no heads at all.
     """
-    from ._files import as_path
+    from ._files import MARKER, as_path
 
     if isinstance(inputs, (str, os.PathLike)):  # one path, not its characters
         inputs = [inputs]
@@ -128,9 +128,12 @@ def collect(inputs, skip=None) -> list[Head]:
     for item in inputs:
         p = as_path(item, "a batch input")
         if p.is_dir():
+            # a folder facexfer wrote (a result, an earlier batch's head) holds outputs, not heads
+            written = {m.parent.resolve() for m in p.rglob(MARKER)}
             found = sorted(q for q in p.rglob("*") if q.is_file() and _mesh_suffix(q)
                            and not any(part.startswith(".") for part in q.relative_to(p).parts)
-                           and not (skip is not None and skip in q.resolve().parents))
+                           and not (skip is not None and skip in q.resolve().parents)
+                           and not written.intersection(q.resolve().parents))
             heads += [Head(_stem(q), q) for q in found]
         elif p.is_file() and p.suffix.lower() in (".csv", ".json") and not _mesh_suffix(p):
             heads += _manifest(p)
@@ -144,7 +147,19 @@ def collect(inputs, skip=None) -> list[Head]:
     if not heads:
         raise FacexferError(f"no heads found in {', '.join(map(str, inputs))} (mesh files: OBJ, PLY, STL, OFF, glTF, "
                             f"optionally .gz)")
-    return _unique(heads)
+    return _unique(_once(heads))
+
+
+def _once(heads: list) -> list:
+    """Each file once: a file given again (twice on the command line, or in a folder given as well) as the same
+    head, with the same options, is one head (it would write one folder twice)."""
+    seen, out = set(), []
+    for h in heads:
+        key = (h.path.resolve(), h.name, json.dumps(h.expressions), json.dumps(h.landmarks, default=str))
+        if key not in seen:
+            seen.add(key)
+            out.append(h)
+    return out
 
 
 #: Names in OUT that are the batch's own, not a head's.
@@ -166,12 +181,16 @@ def _unique(heads: list) -> list:
         paths = {h.path.resolve() for h in group}
         if len(paths) < len(group) and any(h.name != _stem(h.path) for h in group):
             raise FacexferError(f"two heads are named {name!r}; give each its own name")
-        depth = 1
-        while depth < 20:
-            names = ["__".join(h.path.resolve().parts[-1 - depth:-1] + (name,)) for h in group]
+        # the folders above each file, the closest first, as far up as tells them apart (never the root: the
+        # name is a folder in OUT)
+        folders = [h.path.resolve().parent.parts[1:] for h in group]
+        for depth in range(1, max(len(f) for f in folders) + 1):
+            names = ["__".join(f[max(0, len(f) - depth):] + (name,)) for f in folders]
             if len(set(names)) == len(names):
                 break
-            depth += 1
+        else:
+            raise FacexferError(f"heads named {name!r} cannot be told apart by their folders "
+                                f"({', '.join(str(h.path) for h in group)}); name them in a manifest")
         for h, n in zip(group, names):
             h.name = n
     return heads
@@ -574,6 +593,9 @@ def _dask(tasks, scheduler: str, workers: int, on_record) -> None:
                 client = Client(scheduler, timeout=10)
             except (OSError, TimeoutError) as exc:
                 raise FacexferError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({exc})") from None
+            except ValueError as exc:  # not an address Dask reads ('bogus': no port)
+                raise FacexferError(f"--scheduler {scheduler}: not a scheduler address ({exc}); expected "
+                                    f"tcp://HOST:PORT, or local") from None
     try:
         futures = {client.submit(run_head, *t, key=f"facexfer-{t[0].name}-{t[4][:12]}", pure=False): t for t in tasks}
         for fut in as_completed(futures):
@@ -698,7 +720,12 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     _check_out(out)
     from .generic import GenericModel
 
-    GenericModel.load(generic_path)  # refused here, by name, rather than by every worker
+    model = GenericModel.load(generic_path)  # refused here, by name, rather than by every worker
+    if expressions is not None:  # a slip in the batch's option is said once, not as every head refused
+        from .pipeline import _check_expression_names, _name_list
+
+        _check_expression_names([expressions] if isinstance(expressions, str) else _name_list(expressions),
+                                model.expression_names)
     heads = collect(inputs, skip=out)
     for h in heads:
         if out == h.path.resolve() or out in h.path.resolve().parents:

@@ -76,6 +76,15 @@ def test_collect_folders_files_and_manifests(heads, tmp_path):
     # one path, not a list: that path (not its characters); a folder skipped (a batch's OUT inside an input)
     assert [h.name for h in collect(str(tmp_path / "y"))] == [h.name for h in collect(tmp_path / "y")] == ["head"]
     assert sorted(h.name for h in collect(tmp_path, skip=tmp_path / "x")) == ["head"]
+    # a file given twice, or in a folder given as well, is one head (its name had been made from the folders up
+    # to the root, '/__tmp__...', and its folder written there, outside OUT)
+    assert [h.name for h in collect([tmp_path / "y" / "head.ply", tmp_path / "y" / "head.ply"])] == ["head"]
+    assert [h.name for h in collect([tmp_path / "y", tmp_path / "y" / "head.ply"])] == ["head"]
+    # a folder facexfer wrote holds outputs, not heads: a result inside an input folder is not collected
+    (tmp_path / "y" / "result").mkdir()
+    (tmp_path / "y" / "result" / ".facexfer-output").write_text("")
+    (tmp_path / "y" / "result" / "jawOpen.ply").write_bytes((heads / "a.ply").read_bytes())
+    assert [h.name for h in collect(tmp_path / "y")] == ["head"]
 
 
 @pytest.mark.parametrize("case, message", [
@@ -244,6 +253,12 @@ def test_a_batch_checks_its_options_and_its_output_folder_before_any_head(generi
     with pytest.raises(facexfer.FacexferError, match="cannot reach a Dask scheduler"):
         pytest.importorskip("distributed")
         run_batch(generic_file, [heads / "a.ply"], tmp_path / "out", scheduler="tcp://127.0.0.1:1")
+    with pytest.raises(facexfer.FacexferError, match="--scheduler bogus: not a scheduler address .*; expected "
+                                                     "tcp://HOST:PORT, or local"):
+        run_batch(generic_file, [heads / "a.ply"], tmp_path / "out", scheduler="bogus")  # was Dask's ValueError
+    # a slip in the batch's expressions is said once, not as every head refused
+    with pytest.raises(facexfer.FacexferError, match=r"unknown expression 'jawopen' \(did you mean 'jawOpen'\?\)"):
+        run_batch(generic_file, [heads / "a.ply"], tmp_path / "out", workers=0, expressions=["jawopen"])
     assert ran == [] and not (tmp_path / "out").exists()
 
 
