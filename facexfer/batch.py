@@ -861,6 +861,10 @@ def read_report(out) -> list:
                             f"`facexfer batch` into it") from None
     if not isinstance(records, list):
         raise FacexferError(f"{out}/report.json: not a batch report (expected a list of heads)")
+    bad = next((i for i, r in enumerate(records) if not isinstance(r, dict) or not {"name", "status"} <= set(r)), None)
+    if bad is not None:  # an edited or foreign file: said, not a KeyError from the table
+        raise FacexferError(f"{out}/report.json: head {bad + 1} is not a batch record (expected an object with its "
+                            f"name and status)")
     return records
 
 
@@ -885,6 +889,16 @@ def summary_table(records: list) -> str:
 SHEET_EXPRESSIONS = ("neutral", "jawOpen", "eyeBlink_L")
 
 
+def sheet_path(out, path=None) -> Path:
+    """Where a batch's contact sheet goes (default ``OUT/contact_sheet.png``), refused unless a ``.png`` file."""
+    from ._files import as_path
+
+    path = Path(out) / "contact_sheet.png" if path is None else as_path(path, "the contact sheet")
+    if path.suffix.lower() != ".png" or path.is_dir():  # it is written as a PNG: a .jpg would hold PNG bytes
+        raise FacexferError(f"{path}: the contact sheet is a PNG file; give a path ending in .png")
+    return path
+
+
 def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl", limit: int | None = None) -> Path:
     """One PNG for looking over a batch: a row per head, its neutral, ``jawOpen`` and ``eyeBlink_L`` from
     the front, captioned with its name and status (a head without a result: its cells grey, its message).
@@ -903,10 +917,10 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
     except ImportError:
         raise FacexferError("the contact sheet is composed with Pillow: pip install pillow") from None
     out = as_path(out, "the batch folder")
+    path = sheet_path(out, path)
     records = read_report(out)[:limit]
     if not records:
         raise FacexferError(f"{out}: the batch has no heads")
-    path = out / "contact_sheet.png" if path is None else as_path(path, "the contact sheet")
     caption = 34
     sheet = Image.new("RGB", (size * len(SHEET_EXPRESSIONS), (size + caption) * len(records)), "white")
     draw = ImageDraw.Draw(sheet)

@@ -149,8 +149,10 @@ def _batch(args) -> int:
 
 
 def _report(args) -> int:
-    from .batch import contact_sheet, read_report, summary_table
+    from .batch import contact_sheet, read_report, sheet_path, summary_table
 
+    if not args.no_sheet:
+        sheet_path(args.batch, args.sheet)  # refused before the table, not after it
     print(summary_table(read_report(args.batch)))
     if not args.no_sheet:
         sheet = contact_sheet(args.batch, args.sheet)
@@ -447,6 +449,11 @@ def main(argv=None) -> int:
         return args.func(args)
     except FacexferError as exc:
         print(f"facexfer: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # what the machine refused (a full disk, a file-size limit, a dying drive): one line
+        where = exc.filename or getattr(args, "output", None) or getattr(args, "fbx", None)
+        print(f"facexfer: error: {where}: {exc.strerror or exc} (nothing was left half written)" if where else
+              f"facexfer: error: {exc.strerror or exc} (nothing was left half written)", file=sys.stderr)
         return 1
     except _Terminated:
         print("facexfer: terminated", file=sys.stderr)

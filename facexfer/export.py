@@ -150,12 +150,13 @@ def _animation_rate(glb: Path) -> float | None:
     """The frame rate of a ``.glb``'s first animation (as ``facexfer animate`` says it, else from its keys' median
     spacing), or None."""
     from .animation import read_animation
-    from .gltf import _parse_glb
+    from .gltf import glb_document
 
     try:
-        doc = _parse_glb(glb.read_bytes(), glb)["json"]
-    except (OSError, FacexferError):
-        return None  # not readable here: Blender's importer says what is wrong with it
+        data = glb.read_bytes()
+    except OSError as exc:
+        raise FacexferError(f"{glb}: cannot be read ({exc.strerror or exc})") from None
+    doc = glb_document(data, glb)  # a file that is not a glTF binary is refused here, by name
     if not doc.get("animations"):
         return None
     said = doc["animations"][0].get("extras", {}).get("facexfer", {}).get("fps")

@@ -508,10 +508,27 @@ def read_glb(path) -> dict:
                             f"({type(exc).__name__}: {exc})") from None
 
 
-def _parse_glb(data: bytes, path) -> dict:
+def _check_glb(data: bytes, path) -> None:
+    """A glTF 2.0 binary's header, or a MeshFileError naming the file."""
+    if len(data) < 20:  # not even a header and a chunk's: struct's own error said nothing of the file
+        raise MeshFileError(f"{path}: not a glTF 2.0 binary ({len(data)} bytes; a .glb's header and first chunk "
+                            f"take 20)")
     magic, version, length = struct.unpack_from("<III", data, 0)
     if magic != 0x46546C67 or version != 2 or length != len(data):
         raise MeshFileError(f"{path}: not a glTF 2.0 binary (magic {magic:#x}, version {version}, length {length})")
+
+
+def glb_document(data: bytes, path) -> dict:
+    """The JSON document of a glTF 2.0 binary, or a MeshFileError naming the file."""
+    _check_glb(data, path)
+    try:
+        return _unpack_glb(data)[0]
+    except (struct.error, ValueError) as exc:
+        raise MeshFileError(f"{path}: a glTF binary whose JSON chunk cannot be read ({exc})") from None
+
+
+def _parse_glb(data: bytes, path) -> dict:
+    _check_glb(data, path)
     doc, binary, jtype = _unpack_glb(data)
     if jtype != 0x4E4F534A or binary is None:
         raise MeshFileError(f"{path}: chunks are not JSON then BIN")

@@ -129,6 +129,8 @@ def _check_exists(path: Path) -> None:
         raise MeshFileError(f"{path}: no such file")
     if path.is_dir():
         raise MeshFileError(f"{path}: is a folder, not a mesh file")
+    if not path.is_file():  # a pipe would be read to its end, then opened again by meshio and wait for ever
+        raise MeshFileError(f"{path}: is not a regular file (a pipe or a device); save the mesh to a file")
 
 
 def _read_raw(path: Path) -> bytes:

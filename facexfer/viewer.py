@@ -82,7 +82,8 @@ def load(folder) -> ResultView:
             a = {k: z[k] for k in z.files}
         info = json.loads(js.read_text())
         return _view(a, info)
-    except (OSError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as exc:
+    except (OSError, EOFError, ValueError, KeyError, IndexError, TypeError, zipfile.BadZipFile) as exc:
+        # EOFError: an empty result.npz (numpy reads no header)
         raise FacexferError(f"{folder}: a damaged facexfer result folder ({type(exc).__name__}: {exc}); write it "
                             f"again with `facexfer transfer`") from None
 
@@ -331,11 +332,16 @@ def show(result, backend: str | None = None, capture=None,
     rv = load(result) if not hasattr(result, "save") else _from_result(result)
     play = playback(rv, capture, **prepare) if capture is not None else None
     ps.set_use_prefs_file(False)  # no .polyscope.ini (window position) in the working folder either
-    if backend:
-        ps.set_allow_headless_backends(True)
-        ps.init(backend)
-    else:
-        ps.init()
+    try:
+        if backend:
+            ps.set_allow_headless_backends(True)
+            ps.init(backend)
+        else:
+            ps.init()
+    except RuntimeError as exc:  # no display (an ssh session, a container): polyscope's first words, and the way out
+        said = str(exc).replace("[polyscope]", "").replace("[EXCEPTION]", "").strip().split(".")[0]
+        raise FacexferError(f"the viewer opens a window, and none could be opened ({said}); without a display, "
+                            f"`facexfer render RESULT -o PICTURES` writes its views as PNGs") from None
     no_layout_file()
     ps.set_ground_plane_mode("none")
     window = _Window(ps, rv, play)

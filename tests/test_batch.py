@@ -333,6 +333,13 @@ def test_batch_refuses_what_it_cannot_do(generic_file, heads, tmp_path, monkeypa
         run_batch(generic_file, [heads], tmp_path / "out", min_quality=2)
     with pytest.raises(facexfer.FacexferError, match="not a facexfer batch folder"):
         read_report(tmp_path / "busy")
+    (tmp_path / "edited").mkdir()
+    (tmp_path / "edited" / "report.json").write_text('[{"name": "a"}]')  # a record without its status
+    with pytest.raises(facexfer.FacexferError, match=r"report.json: head 1 is not a batch record"):
+        read_report(tmp_path / "edited")
+    for sheet in ("sheet.jpg", "."):  # a PNG is written: not into a .jpg, not as a folder
+        with pytest.raises(facexfer.FacexferError, match="the contact sheet is a PNG file"):
+            batch.contact_sheet(tmp_path / "edited", tmp_path / sheet)
     import builtins
 
     real_import = builtins.__import__

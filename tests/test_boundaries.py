@@ -146,6 +146,9 @@ def test_a_damaged_result_folder_is_named(tmp_path):
     np.savez(tmp_path / "result.npz", target_V=np.zeros((3, 3)))
     with pytest.raises(FacexferError, match=r"a damaged facexfer result folder \(KeyError"):
         load(tmp_path)
+    (tmp_path / "result.npz").write_bytes(b"")  # emptied (a disk that filled): numpy's EOFError was let through
+    with pytest.raises(FacexferError, match=r"a damaged facexfer result folder \(EOFError"):
+        load(tmp_path)
 
 
 def test_a_path_of_the_wrong_kind_is_named(tmp_path):

@@ -192,6 +192,26 @@ def test_sigterm_while_writing_leaves_nothing_half_written(ict_generic, tmp_path
     assert signal.getsignal(signal.SIGTERM) is before  # handed back
 
 
+def test_a_full_disk_is_said_in_one_line_and_leaves_nothing(ict_generic, tmp_path):
+    import resource
+    import subprocess
+    import sys
+
+    from facexfer import write_mesh
+
+    model = ict_generic.save(tmp_path / "generic.npz")
+    target = write_mesh(ict_generic.neutral, tmp_path / "me.ply")
+    # a file-size limit (as `ulimit -f` sets; a full disk fails the same write): the result's files outgrow it
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))  # noqa: E731
+    done = subprocess.run([sys.executable, "-m", "facexfer", "transfer", str(model), str(target), "-o",
+                           str(tmp_path / "out"), "--expressions", "jawOpen", "--format", "glb"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=600, preexec_fn=limit)
+    last = done.stderr.strip().splitlines()[-1]
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert last == f"facexfer: error: {tmp_path / 'out'}: File too large (nothing was left half written)", last
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["generic.npz", "me.ply"]
+
+
 def test_a_host_programs_sigterm_handler_is_left_alone(ict_generic, tmp_path, monkeypatch):
     import signal
 

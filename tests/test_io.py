@@ -99,6 +99,21 @@ def test_folder_is_not_a_file(tmp_path):
         read_mesh(tmp_path / "d.obj")
 
 
+def test_a_pipe_is_refused_not_waited_on(tmp_path):
+    import os
+    import threading
+
+    fifo = tmp_path / "head.stl"
+    os.mkfifo(fifo)
+    # a writer that fills the pipe once, as `cat head.stl > pipe` does: it was read, then opened again and waited on
+    writer = threading.Thread(target=lambda: fifo.write_bytes(b"solid x\nendsolid x\n"), daemon=True)
+    writer.start()
+    with pytest.raises(MeshFileError, match=r"head\.stl: is not a regular file \(a pipe or a device\)"):
+        read_mesh(fifo)
+    with open(fifo, "rb") as f:  # let the writer finish
+        f.read()
+
+
 def test_unreadable_file(tmp_path, monkeypatch):
     path = tmp_path / "locked.obj"
     path.write_text("v 0 0 0\n")

@@ -445,7 +445,16 @@ def test_export_says_what_it_needs(tmp_path, monkeypatch):
     with pytest.raises(FacexferError, match=r"pip install 'facexfer\[blender\]'"):
         export.export_fbx(tmp_path / "r", tmp_path / "a.fbx")
     monkeypatch.undo()
-    if not export._bpy_missing():  # Blender refuses a broken glTF: said, and nothing written
+    if not export._bpy_missing():
+        # a file that is not a glTF binary, refused by name (it was struct's 'unpack_from requires a buffer')
+        with pytest.raises(FacexferError, match=r"expressions.glb: not a glTF 2.0 binary \(4 bytes"):
+            export.export_fbx(tmp_path / "r", tmp_path / "a.fbx")
+        # Blender refuses a glTF it cannot import: said, and nothing written
+        doc = b'{"asset":{"version":"2.0"},"meshes":[{"primitives":[{"attributes":{"POSITION":7}}]}],' \
+              b'"nodes":[{"mesh":0}],"scenes":[{"nodes":[0]}]}  '
+        (tmp_path / "r" / "expressions.glb").write_bytes(
+            b"glTF" + (2).to_bytes(4, "little") + (20 + len(doc)).to_bytes(4, "little")
+            + len(doc).to_bytes(4, "little") + b"JSON" + doc)
         with pytest.raises(FacexferError, match=r"a.fbx: Blender could not write the FBX"):
             export.export_fbx(tmp_path / "r", tmp_path / "a.fbx")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]

@@ -147,3 +147,18 @@ def test_the_interactive_viewer_leaves_no_window_layout_file(saved, tmp_path):
             f"viewer.show({str(folder)!r}, backend='openGL_mock')")
     subprocess.run([sys.executable, "-c", code], cwd=tmp_path, check=True, timeout=300, capture_output=True)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_viewer_without_a_display_says_so(saved, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    # an ssh session, a container: no window can open; it was polyscope's RuntimeError, as a traceback
+    _, folder = saved
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    done = subprocess.run([sys.executable, "-m", "facexfer", "view", str(folder)], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    assert "facexfer: error: the viewer opens a window, and none could be opened (" in done.stderr
+    assert "`facexfer render RESULT -o PICTURES` writes its views as PNGs" in done.stderr
