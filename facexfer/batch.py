@@ -32,6 +32,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ._checks import counted
 from .errors import FacexferError
 
 __all__ = ["Head", "BatchReport", "collect", "run_batch", "REPORT_FIELDS", "STATE"]
@@ -41,8 +42,11 @@ STATE = ".facexfer-batch"
 #: Columns of report.csv, in order (report.json has the same and the checks' values in full).
 REPORT_FIELDS = ("name", "input", "status", "skipped", "message", "quality", "failed_checks", "attempts", "seconds",
                  "landmarks_low_confidence", "landmarks_reason", "uneven_stretch", "fit_residual", "covered",
-                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output_notes",
-                 "output", "worker", "peak_memory_mb")
+                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "landmarks_check", "fit_check",
+                 "covered_check", "unfolded_check", "tolerated", "output_notes", "output", "worker", "peak_memory_mb")
+#: The checks whose name is one of their values' (covered) or says little alone: their column is NAME_check.
+_CHECK_COLUMNS = {"landmarks": "landmarks_check", "fit": "fit_check", "covered": "covered_check",
+                  "unfolded": "unfolded_check"}
 _ENV_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
@@ -76,14 +80,14 @@ class BatchReport:
     interrupted: bool = False
 
     def count(self, status: str) -> int:
-        """How many heads have ``status`` (done, rejected, refused, failed)."""
+        """How many heads have ``status`` (done, rejected, refused, failed, not run: a stopped batch's)."""
         return sum(r["status"] == status for r in self.records)
 
     def summary(self) -> str:
         """One line: how many heads, how many of each status, and how many were skipped as done before."""
-        parts = [f"{self.count(s)} {s}" for s in ("done", "rejected", "refused", "failed") if self.count(s)]
+        parts = [f"{self.count(s)} {s}" for s in ("done", "rejected", "refused", "failed", "not run") if self.count(s)]
         skipped = sum(bool(r.get("skipped")) for r in self.records)
-        return (f"{len(self.records)} heads: {', '.join(parts)}"
+        return (f"{counted(len(self.records), 'head')}: {', '.join(parts)}"
                 + (f"; {skipped} skipped (done before, with the same input, options and generic)" if skipped else "")
                 + (" (interrupted)" if self.interrupted else ""))
 
@@ -784,7 +788,12 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         # a head stopped, or whose worker died, leaves nothing (a done head's own worker cleared its claim)
         _clean_in_flight(out, [t[0].name for t in tasks if records.get(t[0].name, {}).get("status")
                                not in ("done", "rejected")])
-        report.records = [records[h.name] for h in heads if h.name in records]
+        # stopped: every head the run did not finish is in the report too, as not run, so that a script reading it
+        # sees the batch was cut short (and a second run does them)
+        report.records = [records[h.name] if h.name in records else
+                          {"name": h.name, "input": str(h.path), "status": "not run", "skipped": False,
+                           "message": "the batch was stopped before this head finished"}
+                          for h in heads if h.name in records or report.interrupted]
         if not ran and created and not report.records:  # failed before any head (a scheduler not there): no trace
             import shutil
 
@@ -831,7 +840,8 @@ def _row(rec: dict) -> dict:
                 "fit_residual": values.get("fit_residual", ""), "covered": values.get("covered", ""),
                 "flipped": values.get("flipped", ""),
                 **{k: ("" if checks.get(k) is None else checks[k]) for k in ("eyes_close_L", "eyes_close_R",
-                                                                             "jaw_opens", "lips_meet")}})
+                                                                             "jaw_opens", "lips_meet")},
+                **{col: ("" if checks.get(k) is None else checks[k]) for k, col in _CHECK_COLUMNS.items()}})
     return row
 
 
@@ -883,7 +893,7 @@ def summary_table(records: list) -> str:
     counts = {}
     for r in records:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
-    return "\n".join(lines + ["", ", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {len(records)} heads"])
+    return "\n".join(lines + ["", ", ".join(f"{v} {k}" for k, v in counts.items()) + f" of {counted(len(records), 'head')}"])
 
 
 SHEET_EXPRESSIONS = ("neutral", "jawOpen", "eyeBlink_L")

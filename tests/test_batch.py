@@ -435,8 +435,10 @@ def test_ctrl_c_keeps_finished_heads_and_leaves_no_partial_folder(generic_file, 
     assert proc.returncode == 130, err[-2000:]
     finished = [r for r in read_report(out) if r["status"] == "done"]
     assert finished and all((out / r["name"] / "expressions.glb").is_file() for r in finished)
-    names = {r["name"] for r in read_report(out)}
-    assert all(not (out / n).exists() for n in ("a", "b", "c") if n not in names)
+    # every head is in the report: those the stopped run did not finish as not run (a script sees it was cut short)
+    status = {r["name"]: r["status"] for r in read_report(out)}
+    assert sorted(status) == ["a", "b", "broken", "c"] and "not run" in status.values()
+    assert all(not (out / n).exists() for n, s in status.items() if s == "not run")
     _no_half_files(out)
 
 
