@@ -777,8 +777,9 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         else:
             _local(tasks, workers, generic_path, on_record)
         ran = True
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         report.interrupted = ran = True
+        stopped = exc  # Ctrl-C, or the command line's SIGTERM (a KeyboardInterrupt of its own): raised again as it was
     finally:
         for t in tasks:  # a head its worker finished as the run was stopped: its record and folder are written
             rec = None if t[0].name in records else _read_record(out, t[0].name)
@@ -801,7 +802,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         else:
             _write_reports(out, report.records)
     if report.interrupted:
-        raise KeyboardInterrupt
+        raise stopped
     return report
 
 

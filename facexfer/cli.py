@@ -119,7 +119,7 @@ def _transfer(args) -> int:
                       sparse=args.sparse, topology=args.topology)
     lm = result.landmarks
     manifest = json.loads((out / "names.json").read_text())
-    named = "" if args.names == "ict" else (f" as {len(manifest['names'])} {args.names} shapes"
+    named = "" if args.names == "ict" else (f" as {counted(len(manifest['names']), args.names + ' shape')}"
                                             + (f" (none for {', '.join(manifest['missing'])})" if manifest["missing"] else ""))
     print(f"wrote {counted(len(result.expressions), 'expression')}{named} for {args.target} "
           f"({counted(result.target.n_vertices, 'vertex', 'vertices')}) to {out} in {time.perf_counter() - start:.1f} s"
@@ -176,7 +176,9 @@ _CAPTURE_OPTIONS = ("neutral_frame", "smooth", "fps", "start", "end", "capture_f
 
 def _prepare(args) -> dict:
     """The capture options shared by animate, view and render, as :meth:`Capture.prepared` takes them."""
-    return {"neutral_frame": args.neutral_frame, "smooth": args.smooth_window if args.smooth else None,
+    # a window given is a smoothing asked for (it was ignored without --smooth)
+    return {"neutral_frame": args.neutral_frame,
+            "smooth": args.smooth_window if args.smooth or args.smooth_window != 5 else None,
             "fps": args.fps, "start": args.start, "end": args.end}
 
 
@@ -244,7 +246,7 @@ def _capture_options(p, required: bool) -> None:
                    help="subtract frame K's weights and rotations (a capture that does not start at rest)")
     p.add_argument("--smooth", action="store_true", help="smooth the weights and rotations (Savitzky-Golay)")
     p.add_argument("--smooth-window", type=int, default=5, metavar="N",
-                   help="frames the smoothing filter spans (odd, at least 3; default 5)")
+                   help="frames the smoothing filter spans (odd, at least 3; default 5; given, it smooths)")
     p.add_argument("--fps", type=float, default=None, help="resample at this rate (default: the capture's frames)")
     p.add_argument("--start", type=float, default=None, help="seconds from the capture's first frame")
     p.add_argument("--end", type=float, default=None, help="seconds from the capture's first frame")
@@ -364,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="output folder: new, empty or an earlier facexfer output (replaced atomically)")
     tr.add_argument("--expressions", default=None, help="comma-separated names (default: all)")
     tr.add_argument("--format", default="obj", choices=["obj", "ply", "stl", "off", "glb"],
-                    help="per-expression mesh files (glb: only the glTF with morph targets)")
+                    help="per-expression mesh files (default obj; glb: only the glTF with morph targets)")
     tr.add_argument("--names", default="ict", choices=["ict", "arkit", "livelink"],
                     help="expression names: the generic's (ict), Apple's ARKit camelCase (eyeBlinkLeft) or Live Link "
                          "Face's PascalCase (EyeBlinkLeft); names.json in the output maps them")

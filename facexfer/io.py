@@ -243,8 +243,12 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
         # files common exporters write that meshio does not read: a maintained reader of the format reads them
         m, other = _other_reader(data, fmt) if fmt in ("stl", "ply", "off") else (None, None)
         if m is None:
-            raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}") from None
-    blocks = _surface_blocks(m.cells, str(path))
+            raise MeshFileError(f"{path}: could not be read as {fmt.upper()}: {detail or 'malformed'}"
+                                f"{_looks_like(data, fmt)}") from None
+    try:
+        blocks = _surface_blocks(m.cells, str(path))
+    except MeshFileError as exc:
+        raise MeshFileError(f"{exc}{_looks_like(data, fmt)}") from None
     # a quad (0,1,2,3): (0,1,2), (0,2,3). Degenerate faces and non-manifold edges are read (scans carry them;
     # the pipeline fits around them), and refused where a mesh must be clean (a generic's)
     V, F = validate_mesh(m.points, fan_triangles(blocks), source=str(path), defects="allow")
@@ -254,6 +258,19 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
                             if fmt == "ply" else (None, _noted(other.get("notes"))))
     return Mesh(V, F, polygons=tuple(blocks) if any(P.shape[1] != 3 for P in blocks) else None,
                 appearance=appearance, template=template, tolerant=True)
+
+
+def _looks_like(data: bytes, fmt: str) -> str:
+    """``; its bytes look like ...`` where a file that its extension's reader cannot read is plainly of another
+    format (an STL saved as .obj), else ``""``."""
+    head = data[:4096].lstrip()
+    kind = ("glb" if data[:4] == b"glTF" else "ply" if head[:3] == b"ply" else
+            "off" if head[:3] in (b"OFF", b"COF", b"NOF") else "stl" if head[:5].lower() == b"solid" else
+            "stl" if len(data) >= 84 and 84 + 50 * int.from_bytes(data[80:84], "little") == len(data) else
+            "obj" if re.search(rb"^v[ \t]", head, re.MULTILINE) else None)
+    if kind is None or kind == fmt:
+        return ""
+    return f"; its bytes look like {'a glTF binary' if kind == 'glb' else kind.upper()}: is its extension wrong?"
 
 
 #: An OBJ's lines that say it has more than positions and faces.

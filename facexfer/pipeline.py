@@ -590,8 +590,8 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     problem = target.surface_problem()
     if problem:  # before the stages meet it (their message could not say which file)
         raise MeshError(f"{'target' if isinstance(source, Mesh) else source}: {problem}")
-    names = (generic.expression_names if expressions is None else
-             [expressions] if isinstance(expressions, str) else _name_list(expressions))
+    names = (generic.expression_names if expressions is None else  # each once: a name given twice is one solve
+             [expressions] if isinstance(expressions, str) else list(dict.fromkeys(_name_list(expressions))))
     _check_expression_names(names, generic.expression_names)
     for note in tolerated:  # said once each: the fit sees a surface other than the file's faces
         prog.say(note)

@@ -187,6 +187,20 @@ def test_in_process_a_head_that_raises_inside_the_fit(generic_file, heads, tmp_p
     _no_half_files(out)
 
 
+def test_a_batch_stopped_by_sigterm_says_terminated_as_transfer_does(generic_file, heads, tmp_path, monkeypatch):
+    # the command line's SIGTERM is a KeyboardInterrupt of its own: the batch raised a plain one again, and said
+    # 'interrupted', exit 130, where transfer says 'terminated', exit 143
+    from facexfer import cli
+
+    def terminated(*a):
+        raise cli._Terminated
+
+    monkeypatch.setattr(batch, "run_head", terminated)
+    with pytest.raises(cli._Terminated):
+        run_batch(generic_file, [heads / "a.ply"], tmp_path / "out", workers=0)
+    assert [r["status"] for r in read_report(tmp_path / "out")] == ["not run"]
+
+
 def _height(generic):
     return generic.neutral.V[:, 1].max() - generic.neutral.V[:, 1].min()
 

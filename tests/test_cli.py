@@ -319,3 +319,12 @@ def test_version(capsys):
     with pytest.raises(SystemExit) as exit_:
         main(["--version"])
     assert exit_.value.code == 0 and capsys.readouterr().out == f"facexfer {facexfer.__version__}\n"
+
+
+def test_a_smoothing_window_given_is_a_smoothing_asked_for():
+    from facexfer.cli import _prepare, build_parser
+
+    # --smooth-window 7 without --smooth was ignored without a word
+    parse = lambda *extra: build_parser().parse_args(["animate", "r", "take.csv", "-o", "a.glb", *extra])  # noqa: E731
+    assert _prepare(parse())["smooth"] is None
+    assert _prepare(parse("--smooth"))["smooth"] == 5 and _prepare(parse("--smooth-window", "7"))["smooth"] == 7

@@ -99,6 +99,19 @@ def test_folder_is_not_a_file(tmp_path):
         read_mesh(tmp_path / "d.obj")
 
 
+def test_a_file_of_another_format_than_its_extension_says_so(tmp_path, grid):
+    from facexfer import write_mesh
+
+    # an STL saved as .obj was 'holds no surface faces (cell types found: none)', nothing more
+    (tmp_path / "head.obj").write_bytes(write_mesh(grid, tmp_path / "head.stl").read_bytes())
+    with pytest.raises(MeshFileError, match=r"head\.obj: holds no surface faces .*; its bytes look like STL: is its "
+                                            r"extension wrong\?"):
+        read_mesh(tmp_path / "head.obj")
+    (tmp_path / "head.ply").write_bytes(write_mesh(grid, tmp_path / "h.obj").read_bytes())
+    with pytest.raises(MeshFileError, match=r"its bytes look like OBJ: is its extension wrong\?"):
+        read_mesh(tmp_path / "head.ply")
+
+
 def test_a_pipe_is_refused_not_waited_on(tmp_path):
     import os
     import threading

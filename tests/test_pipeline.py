@@ -78,6 +78,8 @@ def test_detected_pipeline_on_the_generic_is_close(ict_generic):
     assert set(r.timings) >= {"landmarks (first pass)", "fit", "landmarks (refinement pass)",
                               "deformation transfer", "interpolation"}  # the same keys whatever was asked
     assert "deformation transfer (1 expressions)" not in r.timings
+    twice = facexfer.transfer(g, g.neutral, expressions=["jawOpen", "jawOpen"], landmarks=g.landmark_positions())
+    assert list(twice.expressions) == ["jawOpen"]  # a name given twice is one expression, solved once
     # the final model is the refinement pass's continued fit, and the final landmarks lie on it
     assert r.deformed is r.landmarks.refit.mesh and r.landmarks_first_pass.refit is None
     assert np.abs(g.landmark_positions(r.deformed.V) - r.landmarks.positions).max() < 0.01 * g.w_eye
