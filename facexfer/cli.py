@@ -9,6 +9,7 @@ from pathlib import Path
 from ._checks import counted
 from ._files import check_not_inside, check_output_file, check_output_folder
 from .errors import FacexferError
+from .progress import Progress
 
 
 def _ict_build(args) -> int:
@@ -46,7 +47,6 @@ def _generic_build(args) -> int:
 def _precompute(model) -> None:
     """Store what every transfer needs of the model in it, so no target pays for it."""
     from .pipeline import precompute
-    from .progress import Progress
 
     with Progress(True).stage("precomputing (landmark patches, coarse generic)"):
         precompute(model)
@@ -163,7 +163,8 @@ def _report(args) -> int:
 def _export(args) -> int:
     from .export import export_fbx
 
-    got = export_fbx(args.result, args.fbx)
+    with Progress(True).stage("writing the FBX (Blender)"):
+        got = export_fbx(args.result, args.fbx)
     print(f"wrote {args.fbx}: {counted(got['meshes'], 'mesh', 'meshes')} with "
           f"{counted(max(len(got['shape_keys']) - 1, 0), 'blend shape')}"
           + (f" and its animation ({counted(got['frames'], 'frame')} at {got['fps']:.4g} fps)" if got["frames"] else "")
@@ -226,11 +227,13 @@ def _render(args) -> int:
         if args.output.suffix.lower() in (".png", ".mp4", ".jpg", ".jpeg"):
             raise FacexferError(f"-o {args.output}: without --capture, render writes the viewer's views, a picture "
                                 f"each, into a folder; give a folder (or --capture CAPTURE for one {args.output.suffix})")
-        paths = render(args.result, args.output)
-        print(f"wrote {len(paths)} pictures to {args.output}")
+        with Progress(True).stage("rendering the views"):
+            paths = render(args.result, args.output)
+        print(f"wrote {counted(len(paths), 'picture')} to {args.output}")
         return 0
-    render_capture(args.result, _capture(args), args.output, frames=args.frames, head=not args.no_head,
-                   **_prepare(args))
+    with Progress(True).stage(f"rendering {args.capture} played on the result"):
+        render_capture(args.result, _capture(args), args.output, frames=args.frames, head=not args.no_head,
+                       **_prepare(args))
     print(f"wrote {args.output}: {args.capture} played on {args.result}")
     return 0
 

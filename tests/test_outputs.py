@@ -344,10 +344,11 @@ def test_blender_lights_an_expressions_obj_with_its_own_turned_normals(saved, te
 
 
 @pytest.mark.heavy
-def test_fbx_through_blender_keeps_the_blend_shapes(saved, tmp_path):
+def test_fbx_through_blender_keeps_the_blend_shapes(saved, tmp_path, capsys):
     from facexfer.cli import main
 
     assert main(["export", str(saved), "--fbx", str(tmp_path / "head.fbx")]) == 0
+    assert "[facexfer] writing the FBX (Blender): " in capsys.readouterr().err  # a line per stage, as every command
     glb, fbx = blender_import(saved / "expressions.glb", key="jawOpen"), blender_import(tmp_path / "head.fbx",
                                                                                           key="jawOpen")
     assert fbx["shape_keys"] == glb["shape_keys"] and fbx["uv_layers"] and fbx["materials"] == ["skin"]

@@ -101,6 +101,15 @@ def test_render_writes_views_that_show_what_they_claim(saved, tmp_path):
         viewer.render(folder, tmp_path / "typo", expressions=["JawOpen"])  # was: no expression pictured, no word
 
 
+def test_the_render_command_says_its_stage(saved, tmp_path, capsys):
+    from facexfer.cli import main
+
+    _, folder = saved
+    assert main(["render", str(folder), "-o", str(tmp_path / "views")]) == 0
+    said = capsys.readouterr()
+    assert "[facexfer] rendering the views: " in said.err and f"pictures to {tmp_path / 'views'}" in said.out
+
+
 def test_window_controls_headless(saved):
     # what the sliders and the reset button do, and real frames of the window's callback (imgui, headless)
     from facexfer.render import init_headless
