@@ -23,15 +23,17 @@ from .errors import FacexferError
 __all__ = ["export_fbx"]
 
 _SCRIPT = r"""
-import json, os, sys
+import json, math, os, sys
 import bpy
 source, target, name, work, fps = sys.argv[1:6]
 bpy.ops.wm.read_factory_settings(use_empty=True)
 fps = float(fps)
-if fps > 0:  # the importer puts the glTF's keyframe seconds on the scene's frames: the performance's own rate
+if fps > 0:
+    # the importer puts the glTF's keyframe seconds on the scene's frames (at fps * fps_base, the exporter reads
+    # them back at fps / fps_base): a whole rate and fps_base 1 keep every key at its time; a rate such as
+    # 29.97 is baked at the nearest whole one
     scene = bpy.context.scene
-    scene.render.fps = max(1, round(fps))
-    scene.render.fps_base = scene.render.fps / fps
+    scene.render.fps, scene.render.fps_base = max(1, round(fps)), 1.0
 bpy.ops.import_scene.gltf(filepath=source)
 # the importer draws a skin's bones with a mesh of its own (an icosphere): not the head's, not exported
 shapes = {b.custom_shape for o in bpy.context.scene.objects if o.type == "ARMATURE" for b in o.pose.bones
@@ -58,11 +60,13 @@ keys = [k.name for o in meshes if o.data.shape_keys for k in o.data.shape_keys.k
 # written under the FBX's own name: the exporter names the textures' folder after it
 written = os.path.join(work, name)
 frames = None
-if fps > 0:  # an animation (facexfer animate): baked at every frame of its rate, every key kept
-    ends = [a.frame_range for a in bpy.data.actions]
-    first, last = min(e[0] for e in ends), max(e[1] for e in ends)
-    bpy.context.scene.frame_start, bpy.context.scene.frame_end = int(round(first)), int(round(last))
-    frames = int(round(last)) - int(round(first)) + 1
+ends = [a.frame_range for a in bpy.data.actions]
+if fps > 0 and ends:  # an animation (facexfer animate): baked at every frame of the scene's rate
+    # from the frame at or before the first key to the one at or after the last: the whole take is baked
+    first, last = math.floor(min(e[0] for e in ends) + 1e-6), math.ceil(max(e[1] for e in ends) - 1e-6)
+    bpy.context.scene.frame_start, bpy.context.scene.frame_end = first, last
+    frames = last - first + 1
+fps = fps if ends else 0.0
 bpy.ops.export_scene.fbx(filepath=written, use_selection=False, object_types={"MESH", "ARMATURE", "EMPTY"},
                          use_mesh_modifiers=False, bake_anim=fps > 0, bake_anim_use_all_actions=False,
                          bake_anim_use_nla_strips=False, bake_anim_step=1.0, bake_anim_simplify_factor=0.0,
@@ -107,7 +111,8 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
     -------
     dict
         ``meshes`` (how many mesh objects) and ``shape_keys`` (their names, the basis first) as Blender saw
-        them; ``frames`` and ``fps``, the animation baked (None without one).
+        them; ``frames`` and ``fps``, the animation baked (None without one) at the nearest whole frame rate to
+        the take's (29.97 is baked at 30, each key at its own time).
 
     Raises
     ------
@@ -142,7 +147,7 @@ def export_fbx(result, path, timeout: float = 600.0) -> dict:
             said = (done.stderr.strip().splitlines() or ["no message"])[-1]
             raise FacexferError(f"{path}: Blender could not write the FBX from {glb} ({said})")
     got = json.loads(line[len("FACEXFER-JSON "):])
-    got["fps"] = fps
+    got["fps"] = max(1, round(fps)) if fps and got["frames"] else None  # the whole rate it is baked at
     return got
 
 
@@ -157,12 +162,16 @@ def _animation_rate(glb: Path) -> float | None:
     except OSError as exc:
         raise FacexferError(f"{glb}: cannot be read ({exc.strerror or exc})") from None
     doc = glb_document(data, glb)  # a file that is not a glTF binary is refused here, by name
-    if not doc.get("animations"):
+    animations = doc.get("animations") or []
+    if not animations:
         return None
-    said = doc["animations"][0].get("extras", {}).get("facexfer", {}).get("fps")
+    # facexfer animate's (the last it added, after an avatar's own), else the first
+    ours = [k for k, a in enumerate(animations) if "facexfer" in (a.get("extras") or {})]
+    index = ours[-1] if ours else 0
+    said = (animations[index].get("extras") or {}).get("facexfer", {}).get("fps")
     if isinstance(said, (int, float)) and said > 0:
         return float(said)
-    times = read_animation(glb)["times"]
+    times = read_animation(glb, index)["times"]
     if times is None or len(times) < 2:
         return None
     return float(1.0 / np.median(np.diff(times)))

@@ -415,21 +415,24 @@ def test_fbx_of_an_animation_carries_the_performance(saved, tmp_path):
     W = rng.uniform(0, 1, (12, 52))
     rotations = np.zeros((12, 9))
     rotations[:, 0] = np.linspace(0.0, 0.4, 12)  # the head turns
+    # resampled at 12.5 fps, not a whole rate: Blender's glTF importer and FBX exporter count fps_base the
+    # opposite ways, so the take must be baked at a whole rate (12) for every frame to keep its time
     facexfer.animate(saved, livelink_csv(tmp_path / "take.csv", W, rate=30, rotations=rotations), tmp_path / "take.glb",
-                     capture_fps=30)
+                     capture_fps=30, fps=12.5)
     got = export_fbx(tmp_path / "take.glb", tmp_path / "take.fbx")
-    assert got["frames"] == 12 and got["fps"] == 30
+    assert got["fps"] == 12 and got["frames"] == 6  # 11/30 s at 12 fps: frames 0..5, the last past the end
     fbx = blender_import(tmp_path / "take.fbx")
-    assert fbx["fps"] == pytest.approx(30)
+    assert fbx["fps"] == pytest.approx(12)
     keys = next(curves for name, curves in fbx["actions"].items() if name.startswith("Key"))
     want = read_animation(tmp_path / "take.glb")
     weights = next(iter(want["weights"].values()))
     for shape in ("jawOpen", "eyeBlinkLeft", "mouthSmileRight"):  # the saved result has ARKit names
         k = np.array(keys[f'key_blocks["{shape}"].value[0]'])
-        assert len(k) == 12 and np.abs(k[:, 1] - weights[shape]).max() < 1e-4, shape
+        t = (k[:, 0] - k[0, 0]) / 12  # each baked frame at its time: the glTF's weight there, between its keys
+        assert len(k) == 6 and np.abs(k[:, 1] - np.interp(t, want["times"], weights[shape])).max() < 1e-4, shape
     head = next(curves for name, curves in fbx["actions"].items() if name.startswith("facexfer_head|"))
     turned = [np.ptp(np.array(c)[:, 1]) for path, c in head.items() if path.startswith("rotation")]
-    assert max(turned) == pytest.approx(0.4, abs=0.01)  # the yaw, about one axis
+    assert max(turned) == pytest.approx(0.4, abs=0.01)  # the yaw, about one axis, to the take's end
 
 
 def test_export_says_what_it_needs(tmp_path, monkeypatch):
