@@ -42,8 +42,8 @@ STATE = ".facexfer-batch"
 #: Columns of report.csv, in order (report.json has the same and the checks' values in full).
 REPORT_FIELDS = ("name", "input", "status", "skipped", "message", "quality", "failed_checks", "attempts", "seconds",
                  "landmarks_low_confidence", "landmarks_reason", "uneven_stretch", "fit_residual", "covered",
-                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "landmarks_check", "fit_check",
-                 "covered_check", "unfolded_check", "tolerated", "output_notes", "output", "worker", "peak_memory_mb")
+                 "eyes_close_L", "eyes_close_R", "jaw_opens", "lips_meet", "flipped", "tolerated", "output_notes",
+                 "output", "worker", "peak_memory_mb", "landmarks_check", "fit_check", "covered_check", "unfolded_check")
 #: The checks whose name is one of their values' (covered) or says little alone: their column is NAME_check.
 _CHECK_COLUMNS = {"landmarks": "landmarks_check", "fit": "fit_check", "covered": "covered_check",
                   "unfolded": "unfolded_check"}
@@ -192,7 +192,9 @@ def _unique(heads: list) -> list:
             names = ["__".join(f[max(0, len(f) - depth):] + (name,)) for f in folders]
             if len(set(names)) == len(names):
                 break
-        else:
+        else:  # one folder, one stem: head.obj and head.ply, told apart by their format
+            names = [f"{name}_{h.path.name[len(_stem(h.path)):].lstrip('.').replace('.', '_').lower()}" for h in group]
+        if len(set(names)) < len(names):
             raise FacexferError(f"heads named {name!r} cannot be told apart by their folders "
                                 f"({', '.join(str(h.path) for h in group)}); name them in a manifest")
         for h, n in zip(group, names):
@@ -730,6 +732,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
 
         _check_expression_names([expressions] if isinstance(expressions, str) else _name_list(expressions),
                                 model.expression_names)
+    del model  # the workers load their own (in this process too, with workers=0)
     heads = collect(inputs, skip=out)
     for h in heads:
         if out == h.path.resolve() or out in h.path.resolve().parents:

@@ -899,6 +899,12 @@ def _rows(results):
     return rows
 
 
+def _stage_key(seconds: dict, key: str) -> str:
+    """``key`` in a record's seconds, or the key an earlier facexfer timed that stage under (a stored run's
+    'deformation transfer (53 expressions)', before the key stopped naming the count)."""
+    return key if key in seconds else next((k for k in seconds if k.startswith(key + " (")), key)
+
+
 def _pct(x):
     return "—" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{100 * x:.1f}%"
 
@@ -1089,7 +1095,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                     ["check"] + [label for label, _ in FUNCTIONAL_SOURCES], bar))
 
     if results.get("scans"):
-        sec = lambda r, key: _num(r["seconds"].get(key), "{:.2f}")
+        sec = lambda r, key: _num(r["seconds"].get(_stage_key(r["seconds"], key)), "{:.2f}")
         out.append(("Real heads (no ground truth): the pipeline as users get it, seconds the median of 3 runs",
                     ["scan", "vertices", "alignment residual", "low confidence", "fit residual (narrow face)",
                      "scan to fit (covered)", "flipped triangles", "scan vertices covered",
@@ -1107,7 +1113,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
 
     body = []
     for row, recs in rows.items():
-        sec = lambda key: _num(_mean([r["seconds"].get(key) for r in recs]), "{:.2f}")
+        sec = lambda key: _num(_mean([r["seconds"].get(_stage_key(r["seconds"], key)) for r in recs]), "{:.2f}")
         body.append([row, sec("synth"), sec("landmarks (first pass)"), sec("fit_true_landmarks"),
                      sec("deformation transfer"), sec("pipeline"),
                      _num(_mean([r["seconds"]["oracle_transfer"] for r in recs]), "{:.3f}"),
@@ -1120,7 +1126,7 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                  "whole pipeline", "oracle transfer", "oracle MB", "naive transfer", "naive MB"], body))
 
     if results["scaling"]:
-        sec = lambda s, key: _num(s["seconds"].get(key), "{:.2f}")
+        sec = lambda s, key: _num(s["seconds"].get(_stage_key(s["seconds"], key)), "{:.2f}")
         out.append(("Scaling: one individual at five sizes (seconds, median of repeats)",
                     ["vertices", "landmarks (first pass)", "fit", "landmarks (refinement pass, with the refit)",
                      "transfer", "interpolation", "whole pipeline"],
@@ -1428,9 +1434,9 @@ def write_plot(results, path: Path) -> bool:
     fig, ax = plt.subplots(figsize=(6, 4))
     stages = ["landmarks (first pass)", "fit", "landmarks (refinement pass)",
               "deformation transfer", "interpolation", "pipeline"]
-    stages = [k for k in stages if all(k in s["seconds"] for s in results["scaling"])]
+    stages = [k for k in stages if all(_stage_key(s["seconds"], k) in s["seconds"] for s in results["scaling"])]
     for stage in stages:
-        ax.loglog(n, [s["seconds"].get(stage) for s in results["scaling"]], "o-", label=stage)
+        ax.loglog(n, [s["seconds"][_stage_key(s["seconds"], stage)] for s in results["scaling"]], "o-", label=stage)
     ax.set_xlabel("target vertices")
     ax.set_ylabel("seconds")
     ax.set_title("facexfer: seconds per stage against target size")

@@ -318,10 +318,11 @@ def _livelink(path, header, rows, fps) -> Capture:
                                f"HH:MM:SS:FF or HH:MM:SS:FF.fff")
         h, mi, s, ff = (int(g) for g in m.groups()[:4])
         sec = h * 3600 + mi * 60 + s
-        if frames and sec + days < frames[-1][0] - 12 * 3600:  # a time-of-day timecode past midnight
+        # a time-of-day timecode past midnight: from the last minute of a day to the first of the next (any other
+        # step back, a row out of place, is refused below)
+        if frames and (frames[-1][0] - days) >= 24 * 3600 - 60 and sec < 60:
             days += 24 * 3600
-            if days == 24 * 3600:
-                notes.append(f"its time-of-day timecode passes midnight at line {rows.line[r]}")
+            notes.append(f"its time-of-day timecode passes midnight at line {rows.line[r]}")
         frames.append((sec + days, ff, float("0." + m.group(5)) if m.group(5) else 0.0))
     drop = any(";" in row[0] for row in rows)
     biggest = max(f[1] for f in frames)
@@ -372,10 +373,11 @@ def _livelink(path, header, rows, fps) -> Capture:
 
 
 def _mediapipe_csv(path, header, rows) -> Capture:
-    shapes, rot_cols, unknown, notes = _columns(path, header, 1)
-    unknown += [n for part, cols in rot_cols.items() for n in ROTATIONS[part]]  # MediaPipe has no such columns
+    shapes, _, unknown, _ = _columns(path, header, 1)
+    rotation_names = {n for cols in ROTATIONS.values() for n in cols}
+    unknown += [n for n in header[1:] if n in rotation_names]  # MediaPipe's has none: a column so named is unknown
     table = _table(path, header, rows, [0, *shapes.values()])
-    return _mediapipe(path, table[:, 0], list(shapes), table[:, 1:], unknown, notes,
+    return _mediapipe(path, table[:, 0], list(shapes), table[:, 1:], unknown, [],
                       where=lambda r: f"line {rows.line[r]}, column 'timestamp_ms'")
 
 

@@ -178,15 +178,16 @@ _CAPTURE_OPTIONS = ("neutral_frame", "smooth", "fps", "start", "end", "capture_f
 def _prepare(args) -> dict:
     """The capture options shared by animate, view and render, as :meth:`Capture.prepared` takes them."""
     # a window given is a smoothing asked for (it was ignored without --smooth)
+    window = 5 if args.smooth_window is None else args.smooth_window
     return {"neutral_frame": args.neutral_frame,
-            "smooth": args.smooth_window if args.smooth or args.smooth_window != 5 else None,
+            "smooth": window if args.smooth or args.smooth_window is not None else None,
             "fps": args.fps, "start": args.start, "end": args.end}
 
 
 def _no_capture_options(args) -> None:
     """Capture options given without --capture would be ignored: refused instead."""
     given = [o for o in _CAPTURE_OPTIONS if getattr(args, o) not in (None, False)]
-    if args.smooth_window != 5:
+    if args.smooth_window is not None:
         given.append("smooth_window")
     if given:
         raise FacexferError(f"--{given[0].replace('_', '-')} is an option of a capture; give --capture CAPTURE")
@@ -248,7 +249,7 @@ def _capture_options(p, required: bool) -> None:
     p.add_argument("--neutral-frame", type=int, default=None, metavar="K",
                    help="subtract frame K's weights and rotations (a capture that does not start at rest)")
     p.add_argument("--smooth", action="store_true", help="smooth the weights and rotations (Savitzky-Golay)")
-    p.add_argument("--smooth-window", type=int, default=5, metavar="N",
+    p.add_argument("--smooth-window", type=int, default=None, metavar="N",
                    help="frames the smoothing filter spans (odd, at least 3; default 5; given, it smooths)")
     p.add_argument("--fps", type=float, default=None, help="resample at this rate (default: the capture's frames)")
     p.add_argument("--start", type=float, default=None, help="seconds from the capture's first frame")
@@ -455,10 +456,15 @@ def main(argv=None) -> int:
     except FacexferError as exc:
         print(f"facexfer: error: {exc}", file=sys.stderr)
         return 1
-    except OSError as exc:  # what the machine refused (a full disk, a file-size limit, a dying drive): one line
+    except OSError as exc:
+        import errno
+
+        # what the machine refused (a full disk, a quota, a file-size limit, a read-only or dying drive): one line
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO):
+            raise
         where = exc.filename or getattr(args, "output", None) or getattr(args, "fbx", None)
-        print(f"facexfer: error: {where}: {exc.strerror or exc} (nothing was left half written)" if where else
-              f"facexfer: error: {exc.strerror or exc} (nothing was left half written)", file=sys.stderr)
+        print(f"facexfer: error: {where}: {exc.strerror}" if where else f"facexfer: error: {exc.strerror}",
+              file=sys.stderr)
         return 1
     except _Terminated:
         print("facexfer: terminated", file=sys.stderr)

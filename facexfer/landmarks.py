@@ -303,6 +303,9 @@ PREALIGN_TURNS_KEPT = 3
 POLISH_BEYOND_DEG = 45.0
 #: The re-search's hypotheses: the pose, and the pose turned by this many degrees about 14 axes through the face.
 POLISH_TURN_DEG = 20.0
+#: ... taken if its mirror residual (:func:`mirror_residual`) is at most this much (w_eye) above the pose's: the
+#: turned NIOSH heads' went from 0.003-0.05 to 0.001-0.003; 0.005 is its noise between two right poses.
+POLISH_MIRROR = 0.005
 
 
 def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = None,
@@ -319,8 +322,11 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
     mirror-symmetric (:func:`mirror_residual`); then the
     scales of a small face mask (:data:`PREALIGN_SMALL_SCALES`) are tried too, and kept if their residual
     is within it; if still above, the search runs again around each of the 23 quarter turns of the axes
-    (a head exported Z-up, lying down, facing away: about 3 s more), kept on the same condition. The
-    first guess's size and centre are the target's main part's (:meth:`Mesh.main_part`).
+    (a head exported Z-up, lying down, facing away: about 3 s more), kept on the same condition. A pose
+    turned more than :data:`POLISH_BEYOND_DEG` from the target's axes is searched again around itself
+    (:data:`POLISH_TURN_DEG`), kept if its residual is lower and its face as mirror-symmetric
+    (:data:`POLISH_MIRROR`). The first guess's size and centre are the target's main part's
+    (:meth:`Mesh.main_part`).
     """
     tgt = _target or _Surface(target)
     gen = _generic or _Surface(generic.neutral)
@@ -345,7 +351,9 @@ def prealign(generic: GenericModel, target: Mesh, _target: _Surface | None = Non
             T, err = T_turn, err_turn
     if _turned_by(T.R) > POLISH_BEYOND_DEG:
         T_near, err_near = _polish(generic, T, tgt, gen)
-        if err_near < err:
+        # a lower residual alone can be a wrong pose (a turn of strong-2 two eye widths off): its face must be
+        # as symmetric about the generic's midplane (a pose the middle or small scales took by symmetry stays)
+        if err_near < err and mirror_residual(generic, T_near, tgt) <= mirror_residual(generic, T, tgt) + POLISH_MIRROR:
             T, err = T_near, err_near
     return T, err
 

@@ -668,7 +668,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             corr = Correspondence(corr.faces[copies], corr.bary[copies], corr.covered[copies], corr.distance[copies])
     if parts is not None:  # the landmarks' faces in the fitting surface's numbering, as without parts
         first, final = (replace(lm, faces=parts.skin_faces[lm.faces]) for lm in (first, final))
-    first, final = (_on_given_faces(lm, target, given, copies) for lm in (first, final))
+    first, final = _on_given_faces((first, final), target, given, copies)
     return TransferResult(target=given, landmarks=final, landmarks_first_pass=first, deformed=fitted.mesh,
                           fit=fitted, correspondence=corr, expressions=exprs, timings=dict(prog.timings),
                           generic_expressions=displacements, generic=generic, missing_openings=missing,
@@ -676,21 +676,27 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
                           uneven_stretch=spread)
 
 
-def _on_given_faces(lm: Landmarks, surface: Mesh, given: Mesh, index) -> Landmarks:
-    """Landmarks on the fitting surface's faces, put on the faces of the mesh as given (the result's target):
-    the surface leaves out faces without area or repeated, and turns faces wound against their neighbours, so
-    its numbering and corner order can differ from the file's."""
+def _on_given_faces(found, surface: Mesh, given: Mesh, index) -> tuple:
+    """Landmarks (each of ``found``) on the fitting surface's faces, put on the faces of the mesh as given (the
+    result's target): the surface leaves out faces without area or repeated, and turns faces wound against their
+    neighbours, so its numbering and corner order can differ from the file's."""
     corners = given.F if index is None else index[given.F]  # the given faces on the welded vertices
     if corners.shape == surface.F.shape and np.array_equal(corners, surface.F):
-        return lm
-    faces, bary = np.empty_like(lm.faces), np.empty_like(lm.barycentric)
-    for k, (f, b) in enumerate(zip(lm.faces, lm.barycentric)):
-        own = surface.F[f]
-        candidates = np.flatnonzero((corners == own[0]).any(axis=1))
-        same = candidates[(np.sort(corners[candidates], axis=1) == np.sort(own)).all(axis=1)][0]
-        faces[k] = same
-        bary[k] = b[[int(np.flatnonzero(own == v)[0]) for v in corners[same]]]  # in the given face's corner order
-    return replace(lm, faces=faces, barycentric=bary)
+        return tuple(found)
+    # the faces with every corner among the landmarks' faces' corners: a few, found in one pass over the mesh
+    wanted = np.unique(np.concatenate([surface.F[lm.faces] for lm in found]))
+    candidates = np.flatnonzero(np.isin(corners, wanted).all(axis=1))
+    keys = np.sort(corners[candidates], axis=1)
+    out = []
+    for lm in found:
+        faces, bary = np.empty_like(lm.faces), np.empty_like(lm.barycentric)
+        for k, (f, b) in enumerate(zip(lm.faces, lm.barycentric)):
+            own = surface.F[f]
+            same = int(candidates[np.flatnonzero((keys == np.sort(own)).all(axis=1))[0]])  # the first: the one kept
+            faces[k] = same
+            bary[k] = b[[int(np.flatnonzero(own == v)[0]) for v in corners[same]]]  # in the given face's order
+        out.append(replace(lm, faces=faces, barycentric=bary))
+    return tuple(out)
 
 
 def _judge_fit(spread: float, found: Landmarks) -> Landmarks:
@@ -741,7 +747,7 @@ GIVEN_ARRANGEMENT = 0.5
 
 def _check_expression_names(names, known, owner: str = "the generic") -> None:
     """Raise FacexferError naming each unknown expression with the known names closest to it (a case or
-    spelling slip is the usual cause), and how many the generic has."""
+    spelling slip is the usual cause), and how many ``owner`` (the generic, or a result) has."""
     import difflib
     import re
 
@@ -760,9 +766,9 @@ def _check_expression_names(names, known, owner: str = "the generic") -> None:
     for n in unknown:
         if n.lower() in theirs and n.lower() not in by_case:
             mine = theirs[n.lower()]
-            said.append(f"{n!r} (an ARKit or Live Link name: the generic's is {' with '.join(map(repr, mine))}; "
-                        f"expressions are chosen by the generic's names, and --names arkit or livelink writes "
-                        f"them with the other names)")
+            said.append(f"{n!r} (an ARKit or Live Link name: {owner}'s is {' with '.join(map(repr, mine))}"
+                        + ("; expressions are chosen by the generic's names, and --names arkit or livelink writes "
+                           "them with the other names)" if owner == "the generic" else ")"))
             continue
         parts = [p for p in re.split(r"[\s,;]+", n) if p]
         if len(parts) > 1 and all(p in known for p in parts):  # several names in one string

@@ -218,8 +218,8 @@ class CholeskySolver:
         self._refused = None
         try:
             self._factorize(A)
-        except NotPositiveDefiniteError as exc:
-            self._refused = str(exc)
+        except BaseException as exc:  # refused, or stopped halfway (CHOLMOD's own error, Ctrl-C): no usable factor
+            self._refused = str(exc) or type(exc).__name__
             raise
         return self
 

@@ -333,7 +333,9 @@ def show(result, backend: str | None = None, capture=None,
     play = playback(rv, capture, **prepare) if capture is not None else None
     ps.set_use_prefs_file(False)  # no .polyscope.ini (window position) in the working folder either
     try:
-        if backend:
+        if ps.is_initialized():  # started already in this process (a notebook's pictures): its window is used
+            pass
+        elif backend:
             ps.set_allow_headless_backends(True)
             ps.init(backend)
         else:

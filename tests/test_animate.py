@@ -152,6 +152,12 @@ def test_a_time_of_day_timecode_passes_midnight(tmp_path):
     cap = read_capture(tmp_path / "night.csv", fps=30)
     assert np.allclose(cap.times, np.arange(4) / 30) and cap.dropped == 0
     assert any("passes midnight at line 4" in n for n in cap.notes)
+    # any other step back is a row out of place, refused (not read as a day later: hours of dropped frames)
+    rows[3] = "00:00:00:00.000,61,0.2"
+    rows[1:3] = ["11:00:00:00.000,61,0.1", "11:00:00:01.000,61,0.1"]
+    (tmp_path / "back.csv").write_text("\n".join(rows) + "\n")
+    with pytest.raises(CaptureError, match=r"line 4, column 'Timecode': '00:00:00:00.000' is before the frame before it"):
+        read_capture(tmp_path / "back.csv", fps=30)
 
 
 def test_rest_frame_rotations_are_relative_rotations(tmp_path):

@@ -80,6 +80,11 @@ def test_collect_folders_files_and_manifests(heads, tmp_path):
     # to the root, '/__tmp__...', and its folder written there, outside OUT)
     assert [h.name for h in collect([tmp_path / "y" / "head.ply", tmp_path / "y" / "head.ply"])] == ["head"]
     assert [h.name for h in collect([tmp_path / "y", tmp_path / "y" / "head.ply"])] == ["head"]
+    # one folder, one stem, two formats: told apart by the format
+    (tmp_path / "z").mkdir()
+    for name in ("head.ply", "head.obj.gz"):
+        (tmp_path / "z" / name).write_bytes(b"")
+    assert sorted(h.name for h in collect(tmp_path / "z")) == ["head_obj_gz", "head_ply"]
     # a folder facexfer wrote holds outputs, not heads: a result inside an input folder is not collected
     (tmp_path / "y" / "result").mkdir()
     (tmp_path / "y" / "result" / ".facexfer-output").write_text("")

@@ -123,6 +123,10 @@ def test_report_rewrites_the_page_from_json(tmp_path):
     path.write_text(json.dumps(results))
     assert bench.main(["report", str(path), "--doc", str(tmp_path / "b.md")]) == 0
     assert "Run on 2026-01-01" in (tmp_path / "b.md").read_text()
+    # a stored run timed the transfer under the key of the time (it named the count): its column is still shown
+    assert bench._stage_key({"deformation transfer (53 expressions)": 0.9}, "deformation transfer") == \
+        "deformation transfer (53 expressions)"
+    assert bench._stage_key({"deformation transfer": 0.4}, "deformation transfer") == "deformation transfer"
 
 
 def test_the_functional_bar_counts_each_eye_and_jaw_within_the_band():

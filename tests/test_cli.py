@@ -208,7 +208,7 @@ def test_a_full_disk_is_said_in_one_line_and_leaves_nothing(ict_generic, tmp_pat
                           capture_output=True, text=True, timeout=600, preexec_fn=limit)
     last = done.stderr.strip().splitlines()[-1]
     assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr[-2000:]
-    assert last == f"facexfer: error: {tmp_path / 'out'}: File too large (nothing was left half written)", last
+    assert last == f"facexfer: error: {tmp_path / 'out'}: File too large", last
     assert sorted(p.name for p in tmp_path.iterdir()) == ["generic.npz", "me.ply"]
 
 
@@ -328,3 +328,4 @@ def test_a_smoothing_window_given_is_a_smoothing_asked_for():
     parse = lambda *extra: build_parser().parse_args(["animate", "r", "take.csv", "-o", "a.glb", *extra])  # noqa: E731
     assert _prepare(parse())["smooth"] is None
     assert _prepare(parse("--smooth"))["smooth"] == 5 and _prepare(parse("--smooth-window", "7"))["smooth"] == 7
+    assert _prepare(parse("--smooth-window", "5"))["smooth"] == 5  # the default's value, given, smooths too

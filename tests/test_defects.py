@@ -71,6 +71,18 @@ def test_a_defect_is_fitted_around_and_named(ict_generic, clean, case):
         assert np.linalg.norm(D - D0) <= 0.03 * np.linalg.norm(D0), (case, n)
 
 
+def test_landmarks_on_an_unwelded_mesh_with_a_face_left_out(ict_generic, clean):
+    # every face with its own corners (welded for the fit) and a face that repeats a vertex, first: the landmarks'
+    # faces and barycentric coordinates are the given mesh's
+    V, F, _ = clean
+    Vs, Fs = V[F].reshape(-1, 3), np.arange(3 * len(F)).reshape(-1, 3)
+    given = facexfer.Mesh(Vs, np.vstack([[[0, 0, 1]], Fs]), tolerant=True)
+    r = facexfer.transfer(ict_generic, given, expressions=["jawOpen"])
+    for lm in (r.landmarks, r.landmarks_first_pass):
+        on = np.einsum("kj,kji->ki", lm.barycentric, given.V[given.F[lm.faces]])
+        assert np.abs(on - lm.positions).max() < 1e-9 * np.abs(V).max() and (lm.faces > 0).all()
+
+
 def test_a_clean_mesh_is_fitted_as_it_is(clean):
     V, F, _ = clean
     m = facexfer.Mesh(V, F)
