@@ -43,7 +43,8 @@ def test_glb_reader_names_the_file_it_cannot_read(tmp_path):
     with pytest.raises(MeshFileError, match=r"missing.glb: cannot be read"):
         read_glb(tmp_path / "missing.glb")
     (tmp_path / "empty.glb").write_bytes(b"")
-    with pytest.raises(MeshFileError, match=r"empty.glb: not a readable glTF binary .*requires a buffer of at least 12 bytes"):
+    with pytest.raises(MeshFileError, match=r"empty.glb: not a glTF 2.0 binary \(0 bytes; a .glb's header and first "
+                                            r"chunk take 20\)"):
         read_glb(tmp_path / "empty.glb")
     V, F = grid_mesh(4, 3)
     write_glb(tmp_path / "c.glb", V, F, {"up": V})
