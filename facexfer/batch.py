@@ -730,8 +730,7 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     if expressions is not None:  # a slip in the batch's option is said once, not as every head refused
         from .pipeline import _check_expression_names, _name_list
 
-        _check_expression_names([expressions] if isinstance(expressions, str) else _name_list(expressions),
-                                model.expression_names)
+        _check_expression_names(_name_list(expressions), model.expression_names)
     del model  # the workers load their own (in this process too, with workers=0)
     heads = collect(inputs, skip=out)
     for h in heads:

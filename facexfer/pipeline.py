@@ -591,7 +591,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     if problem:  # before the stages meet it (their message could not say which file)
         raise MeshError(f"{'target' if isinstance(source, Mesh) else source}: {problem}")
     names = (generic.expression_names if expressions is None else  # each once: a name given twice is one solve
-             [expressions] if isinstance(expressions, str) else list(dict.fromkeys(_name_list(expressions))))
+             list(dict.fromkeys(_name_list(expressions))))
     _check_expression_names(names, generic.expression_names)
     for note in tolerated:  # said once each: the fit sees a surface other than the file's faces
         prog.say(note)
@@ -725,7 +725,9 @@ def _first_landmarks(generic, target, landmarks, source) -> Landmarks:
 
 
 def _name_list(expressions) -> list:
-    """``expressions`` as a list of names, or a FacexferError saying what it got."""
+    """``expressions`` (a name, or names) as a list of names, or a FacexferError saying what it got."""
+    if isinstance(expressions, str):  # one name, not its letters
+        return [expressions]
     try:
         names = list(expressions)
     except TypeError:

@@ -79,7 +79,7 @@ def chosen_expressions(expressions, known, default) -> list:
 
     if expressions is None:
         return [n for n in default if n in known]
-    names = [expressions] if isinstance(expressions, str) else _name_list(expressions)
+    names = _name_list(expressions)
     _check_expression_names(names, list(known), owner="the result")
     return list(dict.fromkeys(names))
 

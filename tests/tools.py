@@ -158,9 +158,11 @@ os._exit(0)  # bpy 4.2 can crash tearing itself down at exit
 def run_blender(script: str, *args) -> subprocess.CompletedProcess:
     """Run a ``bpy`` script in a fresh process, its Blender session folder in a temporary folder of its own
     (the scripts end with ``os._exit``, and Blender removes that folder only as it shuts down)."""
+    from facexfer.export import _blender_env
+
     with tempfile.TemporaryDirectory() as work:
         return subprocess.run([sys.executable, "-c", script, *map(str, args)], capture_output=True, text=True,
-                              timeout=600, env=dict(os.environ, TMPDIR=work, TEMP=work, TMP=work))
+                              timeout=600, env=_blender_env(work))
 
 
 def blender_import(glb: Path, key: str | None = None) -> dict:
