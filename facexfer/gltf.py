@@ -571,6 +571,197 @@ def _parse_glb(data: bytes, path) -> dict:
             "json": doc}
 
 
+#: The largest value of each integer component type (byte, unsigned byte, short, unsigned short): a
+#: ``normalized`` accessor's integers are that fraction of 1 (KHR_mesh_quantization stores positions so).
+_INT_MAX = {5120: 127, 5121: 255, 5122: 32767, 5123: 65535}
+#: Compressions of a glTF's meshes that its reader must decode (trimesh decodes Draco with DracoPy installed).
+_COMPRESSIONS = {"KHR_draco_mesh_compression": "Draco", "EXT_meshopt_compression": "meshopt"}
+
+
+def _compression_problem(doc: dict) -> str | None:
+    """Why the glTF's compressed meshes cannot be read here (None if they can): meshopt, which trimesh does
+    not decode, or Draco without DracoPy."""
+    used = set(doc.get("extensionsUsed") or []) | set(doc.get("extensionsRequired") or [])
+    how = ("decompress it first, e.g. with glTF Transform (npx @gltf-transform/cli copy IN.glb OUT.glb), or "
+           "export it again without compression")
+    if "EXT_meshopt_compression" in used:
+        return f"its buffers are meshopt-compressed (EXT_meshopt_compression), which facexfer's reader does not decode: {how}"
+    if "KHR_draco_mesh_compression" in used:
+        try:
+            import DracoPy  # noqa: F401  (trimesh decodes Draco with it)
+        except ImportError:
+            return (f"its meshes are Draco-compressed (KHR_draco_mesh_compression), decoded with DracoPy, which is "
+                    f"not installed: pip install DracoPy, or {how}")
+    return None
+
+
+def _node_matrix(node: dict) -> np.ndarray:
+    """A node's local transform (4x4): its ``matrix`` (column-major), or translation, rotation, scale."""
+    if "matrix" in node:
+        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    x, y, z, w = node.get("rotation", (0.0, 0.0, 0.0, 1.0))
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    M = np.eye(4)
+    M[:3, :3] = R * np.asarray(node.get("scale", (1.0, 1.0, 1.0)), dtype=np.float64)
+    M[:3, 3] = node.get("translation", (0.0, 0.0, 0.0))
+    return M
+
+
+def _world_matrices(doc: dict) -> dict:
+    """Each node's transform to the scene (4x4), through its parents."""
+    nodes = doc.get("nodes", [])
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
+    worlds = {}
+
+    def world(i, depth=0):
+        if i not in worlds:
+            p = parent.get(i)
+            local = _node_matrix(nodes[i])
+            worlds[i] = local if p is None or depth > len(nodes) else world(p, depth + 1) @ local
+        return worlds[i]
+
+    for i in range(len(nodes)):
+        world(i)
+    return worlds
+
+
+def _buffers(doc: dict, binary: bytes | None, path: Path) -> list:
+    """The bytes of each of the document's buffers (a .glb's own, a data URI, a file beside a .gltf), None where
+    one cannot be had."""
+    import base64
+
+    out = []
+    for b in doc.get("buffers", []):
+        uri = b.get("uri")
+        try:
+            if uri is None:
+                out.append(binary)
+            elif uri.startswith("data:"):
+                out.append(base64.b64decode(uri.split(",", 1)[1]))
+            else:
+                out.append((path.parent / unquote(uri)).read_bytes())
+        except (OSError, ValueError, IndexError):
+            out.append(None)
+    return out
+
+
+def _float_accessor(doc: dict, buffers: list, i: int) -> np.ndarray | None:
+    """A float accessor's values ((count, width) float64, its bufferView's stride honoured); None where the
+    accessor is not a float one with its bytes at hand."""
+    try:
+        acc = doc["accessors"][i]
+        if acc.get("componentType") != _FLOAT or "bufferView" not in acc or acc.get("sparse"):
+            return None
+        width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc["type"]]
+        view = doc["bufferViews"][acc["bufferView"]]
+        data = buffers[view.get("buffer", 0)]
+        start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+        stride = view.get("byteStride") or 4 * width
+        count = acc["count"]
+        rows = np.lib.stride_tricks.as_strided(
+            np.frombuffer(data, dtype=np.uint8, count=stride * (count - 1) + 4 * width, offset=start),
+            shape=(count, 4 * width), strides=(stride, 1))
+        return np.ascontiguousarray(rows).view("<f4").reshape(count, width).astype(np.float64)
+    except (KeyError, IndexError, TypeError, ValueError):
+        return None
+
+
+def _skin_matrix(doc: dict, buffers: list, skin: int, worlds: dict) -> np.ndarray | None:
+    """Where a skin draws its mesh in the file's default pose: each joint's world transform times its inverse
+    bind matrix, the one matrix they all give (4x4); None where they differ (the rig is posed) or cannot be
+    read. Usually the identity; a rig quantised by KHR_mesh_quantization has its scale there."""
+    try:
+        s = doc["skins"][skin]
+        joints = list(s["joints"])
+    except (KeyError, IndexError, TypeError):
+        return None
+    if "inverseBindMatrices" in s:
+        ibm = _float_accessor(doc, buffers, s["inverseBindMatrices"])
+        if ibm is None or len(ibm) < len(joints):
+            return None
+        ibm = ibm[:len(joints)].reshape(-1, 4, 4).transpose(0, 2, 1)  # column-major
+    else:
+        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
+    try:
+        Ms = np.array([worlds[j] @ b for j, b in zip(joints, ibm)])
+    except KeyError:
+        return None
+    if not len(Ms):
+        return None
+    size = np.abs(Ms[0]).max()
+    return Ms[0] if np.abs(Ms - Ms[0]).max() <= 1e-5 * max(size, 1e-12) else None
+
+
+def _geometry_primitives(doc: dict, scene) -> dict:
+    """trimesh's geometry name -> (mesh, primitive) of the document. trimesh keeps the document's order of
+    meshes and their primitives; the pairing is kept only where every geometry's vertex count is its
+    primitive's POSITION count (else {}: the callers then match by vertex count and bounds)."""
+    prims = [(mi, pi, p) for mi, m in enumerate(doc.get("meshes", []) or [])
+             for pi, p in enumerate(m.get("primitives", []) or []) if isinstance(p, dict)]
+    geoms = list(scene.geometry.items())
+    if len(prims) != len(geoms):
+        return {}
+    out = {}
+    for (name, g), (mi, pi, p) in zip(geoms, prims):
+        try:
+            count = doc["accessors"][p["attributes"]["POSITION"]]["count"]
+        except (KeyError, IndexError, TypeError):
+            return {}
+        if len(getattr(g, "vertices", ())) != count:
+            return {}
+        out[name] = (mi, pi)
+    return out
+
+
+def _bounds_match(doc: dict, local: np.ndarray, exclude=()) -> tuple | None:
+    """The first triangle primitive (mesh, primitive) not in ``exclude`` whose POSITION accessor has the
+    vertex count and bounds of ``local`` (the positions as trimesh read them), or None."""
+    for mi, m in enumerate(doc.get("meshes", [])):
+        for pi, p in enumerate(m.get("primitives", [])):
+            try:
+                acc = doc["accessors"][p["attributes"]["POSITION"]]
+            except (KeyError, IndexError, TypeError):
+                continue
+            if (p.get("mode", 4) == 4 and (mi, pi) not in exclude and acc["count"] == len(local) and "min" in acc
+                    and "max" in acc and np.allclose(local.min(axis=0), acc["min"], rtol=1e-6, atol=1e-7)
+                    and np.allclose(local.max(axis=0), acc["max"], rtol=1e-6, atol=1e-7)):
+                return mi, pi
+    return None
+
+
+def _dequantised(doc: dict, prim: dict, key: str, values: np.ndarray) -> np.ndarray:
+    """An attribute as trimesh read it (the file's integers, as floats) as glTF means it: a ``normalized``
+    integer accessor's values divided by its type's largest (signed ones at least -1); others unchanged."""
+    try:
+        acc = doc["accessors"][prim["attributes"][key]]
+    except (KeyError, IndexError, TypeError):
+        return values
+    top = _INT_MAX.get(acc.get("componentType"))
+    if not acc.get("normalized") or top is None:
+        return values
+    return np.maximum(values / top, -1.0)
+
+
+def _texcoords(doc: dict, prim: dict, uv: np.ndarray) -> np.ndarray:
+    """Texture coordinates as trimesh read them (v turned, 1 - v) as glTF means them: of a ``normalized`` integer
+    accessor, trimesh turned the integers in their own type (modulo its range), so they are turned back there,
+    divided by the type's largest, and turned again."""
+    try:
+        acc = doc["accessors"][prim["attributes"]["TEXCOORD_0"]]
+    except (KeyError, IndexError, TypeError):
+        return uv
+    comp = acc.get("componentType")
+    if not acc.get("normalized") or comp not in _INT_MAX:
+        return uv
+    bits = {5120: 8, 5121: 8, 5122: 16, 5123: 16}[comp]
+    low = -(1 << (bits - 1)) if comp in (5120, 5122) else 0
+    raw_v = np.mod(1.0 - uv[:, 1] - low, float(1 << bits)) + low
+    return np.column_stack([_dequantised(doc, prim, "TEXCOORD_0", uv[:, 0]),
+                            1.0 - _dequantised(doc, prim, "TEXCOORD_0", raw_v)])
+
+
 def read_gltf_mesh(path):
     """A glTF (``.glb``, or ``.gltf`` with its buffers) as a :class:`~facexfer.Mesh` with its appearance.
 
@@ -604,12 +795,19 @@ def read_gltf_mesh(path):
     if problem:  # said in glTF's terms, before trimesh says it in its own (an IndexError, a missing model.gltf)
         raise MeshFileError(f"{path}: could not be read as glTF: {problem}")
     try:
+        doc, binary = _gltf_json(data)
+    except (struct.error, ValueError) as exc:
+        raise MeshFileError(f"{path}: could not be read as glTF ({type(exc).__name__}: {exc})") from None
+    problem = _compression_problem(doc)
+    if problem:  # else trimesh fails inside (meshopt) or reads placeholder zeros (Draco without its decoder)
+        raise MeshFileError(f"{path}: {problem}")
+    try:
         import io
 
         # a .glb from the bytes read once (also kept to write it again); a .gltf by path, for its buffer files
         source = (io.BytesIO(data), "glb") if data[:4] == b"glTF" else (path, None)
         scene = trimesh.load(source[0], file_type=source[1], force="scene", process=False, maintain_order=True)
-        doc, binary = _gltf_json(data)
+        worlds = _world_matrices(doc)
     except Exception as exc:  # trimesh's loaders raise many types; all mean "not a glTF it can read"
         raise MeshFileError(f"{path}: could not be read as glTF ({type(exc).__name__}: {exc})") from None
     Vs, Fs, uvs, normals, colours, materials, face_mat = [], [], [], [], [], [], []
@@ -617,31 +815,51 @@ def read_gltf_mesh(path):
     offset = 0
     # the file's own normals, where every primitive has them (trimesh computes them where it has none)
     has_normals = all("NORMAL" in p.get("attributes", {}) for m in doc.get("meshes", []) for p in m.get("primitives", []))
-    pieces = []  # (vertex offset, count, the transform trimesh placed it by, its local vertices)
-    # a skinned mesh is drawn where its joints put it, and glTF ignores its node's transform (and its
-    # parents'): at rest, where its vertices are; the meshes only skinned nodes draw, by the names trimesh
-    # gives their geometry
+    pieces = []  # (vertex offset, count, the transform that placed it, its local vertices, (mesh, primitive))
     nodes, meshes = doc.get("nodes", []), doc.get("meshes", [])
-    drawn = {}
+    drawers = {}  # mesh index -> the nodes that draw it
     for nd in nodes:
         if isinstance(nd, dict) and isinstance(nd.get("mesh"), int) and 0 <= nd["mesh"] < len(meshes):
-            drawn.setdefault(meshes[nd["mesh"]].get("name"), set()).add("skin" in nd)
-    skinned = {m for m, kinds in drawn.items() if m is not None and kinds == {True}}
+            drawers.setdefault(nd["mesh"], []).append(nd)
+    # a skinned mesh is drawn where its joints put it, and glTF ignores its node's transform (and its parents'):
+    # in the file's default pose, by the joints' transforms and inverse bind matrices (where they agree; at rest
+    # where its vertices are, unless quantised), else where its vertices are
+    buffers = _buffers(doc, binary, path)
+    skinned = {}
+    for mi, nds in drawers.items():
+        if all("skin" in nd for nd in nds):
+            skins = {nd["skin"] for nd in nds}
+            M = _skin_matrix(doc, buffers, next(iter(skins)), worlds) if len(skins) == 1 else None
+            skinned[mi] = np.eye(4) if M is None else M
+    by_name = _geometry_primitives(doc, scene)
+    taken = {}  # (mesh, primitive) -> times matched by bounds (at most as often as nodes draw the mesh)
     for node in scene.graph.nodes_geometry:
         T, name = scene.graph[node]
         g = scene.geometry[name]
         if not hasattr(g, "faces") or len(g.faces) == 0:
             continue
-        if name in skinned:
-            T = np.eye(4)
-        V = trimesh.transform_points(np.asarray(g.vertices, dtype=np.float64), T)
+        raw = np.asarray(g.vertices, dtype=np.float64)
+        src = by_name.get(name)
+        if src is None:
+            full = {k for k, c in taken.items() if c >= len(drawers.get(k[0], ()))}
+            src = _bounds_match(doc, raw, full)
+            if src is not None:
+                taken[src] = taken.get(src, 0) + 1
+        prim = meshes[src[0]]["primitives"][src[1]] if src is not None else {}
+        local = _dequantised(doc, prim, "POSITION", raw)  # trimesh reads a quantised file's integers as they are
+        if src is not None and src[0] in skinned:
+            T = skinned[src[0]]
+        V = trimesh.transform_points(local, T)
         n = len(V)
-        pieces.append((offset, n, np.asarray(T, dtype=np.float64), np.asarray(g.vertices, dtype=np.float64)))
+        pieces.append((offset, n, np.asarray(T, dtype=np.float64), raw, src))
         Vs.append(V)
         Fs.append(np.asarray(g.faces, dtype=np.int64) + offset)
         visual = g.visual
         uv = getattr(visual, "uv", None)
-        uvs.append(np.asarray(uv, dtype=np.float64) if uv is not None and len(uv) == n else np.full((n, 2), np.nan))
+        if uv is not None and len(uv) == n:
+            uv = np.asarray(uv, dtype=np.float64)
+            uv = _texcoords(doc, prim, uv)
+        uvs.append(uv if uv is not None and len(uv) == n else np.full((n, 2), np.nan))
         R = np.asarray(T)[:3, :3]  # normals go by the inverse transpose: as rows, times the inverse
         normals.append(np.asarray(g.vertex_normals) @ np.linalg.inv(R) if has_normals else np.full((n, 3), np.nan))
         colours.append(np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
@@ -662,8 +880,13 @@ def read_gltf_mesh(path):
         colors=col if not np.isnan(col).any() else None,
         materials=tuple(materials), face_material=np.concatenate(face_mat),
         notes=())
-    template = GltfTemplate.of(doc, binary, pieces, len(V))
-    notes = _not_carried(doc, path) if template is None else []
+    template = GltfTemplate.of(doc, binary, pieces, len(V), name=path.name)
+    notes = []
+    if template is None:
+        if binary is not None:  # a .glb rebuilt: said why, then what it loses
+            notes.append(f"{path.name}: expressions.glb is facexfer's own glTF of the mesh, not this file with the "
+                         f"expressions added: {GltfTemplate.problem(doc, binary, pieces, len(V))}")
+        notes += _not_carried(doc, path)
     if _texture_transforms(doc):
         notes.append(f"{path.name}: its textures are placed by a texture transform (KHR_texture_transform), which "
                      + ("facexfer's glTF does not carry either" if template is None else "expressions.glb keeps")
@@ -771,7 +994,9 @@ def _gltf_json(data: bytes) -> tuple[dict, bytes | None]:
 def _not_carried(doc: dict, path: Path) -> list:
     """What of a .gltf (written anew, not kept whole) facexfer's glTF leaves out, one sentence each."""
     skins = len(doc.get("skins", []))
-    targets = sum(len(p.get("targets", [])) for m in doc.get("meshes", []) for p in m.get("primitives", []))
+    # a mesh's morph targets are its primitives' (each primitive has them all)
+    targets = sum(max((len(p.get("targets", [])) for p in m.get("primitives", [])), default=0)
+                  for m in doc.get("meshes", []))
     notes = []
     if skins:
         notes.append(f"{path.name}: its {skins} skin(s) (the rig) are not carried into facexfer's glTF")
@@ -807,14 +1032,17 @@ class GltfTemplate:
     its own morph targets, nodes, materials and extensions (a VRM avatar's) stay as they are.
 
     ``parts``: for each primitive the mesh's vertices came from, (vertex offset, count, mesh index,
-    primitive index, the 3x3 linear part of the transform that placed it). A primitive is found by its vertex
-    count and the bounds of its positions (glTF requires them), not by decoding it again.
+    primitive index, the 3x3 linear part of the transform that placed it). A primitive is known by trimesh's
+    order of the file's meshes and primitives, else by its vertex count and the bounds of its positions (glTF
+    requires them). A mesh that several nodes draw (an instanced eyeball) is a part per node: one set of morph
+    targets serves them all where they move alike (:class:`SharedMeshMoves` where not).
     """
 
     doc: dict = field(repr=False)
     binary: bytes = field(repr=False)
     parts: tuple
     n_vertices: int
+    name: str = ""  # the file's name, for what is said of it
 
     @property
     def is_vrm(self) -> bool:
@@ -822,28 +1050,25 @@ class GltfTemplate:
         return bool({"VRM", "VRMC_vrm"} & set(self.doc.get("extensions", {})))
 
     @classmethod
-    def of(cls, doc: dict, binary: bytes | None, pieces: list, n_vertices: int) -> "GltfTemplate | None":
-        """The template of a .glb (``binary``: its BIN chunk) whose vertices trimesh read as ``pieces``; None
-        for a .gltf (no ``binary``), a glb with more than its one binary buffer, or a piece no primitive
-        matches."""
-        if binary is None or len(doc.get("buffers", [])) != 1 or "uri" in doc["buffers"][0]:
+    def of(cls, doc: dict, binary: bytes | None, pieces: list, n_vertices: int, name: str = "") -> "GltfTemplate | None":
+        """The template of a .glb (``binary``: its BIN chunk) whose vertices trimesh read as ``pieces`` (offset,
+        count, transform, local vertices, (mesh, primitive) or None); None for a .gltf (no ``binary``), a glb with
+        more than its one binary buffer, or a piece whose primitive is not known (:meth:`problem`)."""
+        if cls.problem(doc, binary, pieces, n_vertices):
             return None
-        candidates = [(mi, pi, doc["accessors"][p["attributes"]["POSITION"]])
-                      for mi, m in enumerate(doc.get("meshes", [])) for pi, p in enumerate(m.get("primitives", []))
-                      if p.get("mode", 4) == 4 and "POSITION" in p.get("attributes", {})]
-        parts, used = [], set()
-        for offset, count, T, local in pieces:
-            found = [(mi, pi) for mi, pi, acc in candidates
-                     if acc["count"] == count and "min" in acc and "max" in acc and (mi, pi) not in used
-                     and np.allclose(local.min(axis=0), acc["min"], rtol=1e-6, atol=1e-7)
-                     and np.allclose(local.max(axis=0), acc["max"], rtol=1e-6, atol=1e-7)]
-            if not found:
-                return None
-            used.add(found[0])
-            parts.append((offset, count, *found[0], T[:3, :3]))
-        if sum(p[1] for p in parts) != n_vertices:
-            return None
-        return cls(doc=doc, binary=binary, parts=tuple(parts), n_vertices=n_vertices)
+        parts = tuple((offset, count, *src, T[:3, :3]) for offset, count, T, _, src in pieces)
+        return cls(doc=doc, binary=binary, parts=parts, n_vertices=n_vertices, name=name)
+
+    @staticmethod
+    def problem(doc: dict, binary: bytes | None, pieces: list, n_vertices: int) -> str | None:
+        """Why a glTF read as ``pieces`` cannot be written again with the expressions added (None if it can)."""
+        if binary is None:
+            return "a .gltf is written anew as a .glb"
+        if len(doc.get("buffers", [])) != 1 or "uri" in doc["buffers"][0]:
+            return "its data is in more than its one binary buffer"
+        if any(src is None for *_, src in pieces) or sum(p[1] for p in pieces) != n_vertices:
+            return "not every mesh the reader decoded could be found among its own primitives (a compressed file?)"
+        return None
 
     def glb(self, V, F, targets: dict, sparse: float | None = None) -> bytes:
         """The file with ``targets`` ({name: (n, 3) displacement of the mesh's vertices ``V``, triangles
@@ -857,8 +1082,11 @@ class GltfTemplate:
         normals_of = _normals_of(np.asarray(F), len(V))
         base = normals_of(np.asarray(V, dtype=np.float64))
         deltas = {k: (np.asarray(D, dtype=np.float64), normals_of(V + np.asarray(D)) - base) for k, D in targets.items()}
+        local = self._local_deltas(deltas)  # (mesh, primitive) -> {name: (D, N)} in its own frame
+        # a mesh none of whose vertices moves in any expression (an eyeball kept in place, a body) gains nothing
+        moving = {mi for (mi, _), by in local.items() if any(np.any(D) or np.any(N) for D, N in by.values())}
         index = {}  # mesh index -> {name: its target's index}: a name the mesh has already is replaced, in place
-        for mi in dict.fromkeys(p[2] for p in self.parts):
+        for mi in dict.fromkeys(p[2] for p in self.parts if p[2] in moving):
             mesh = doc["meshes"][mi]
             had = len(mesh["primitives"][0].get("targets", []))
             old = list((mesh.get("extras") or {}).get("targetNames") or [])[:had]
@@ -867,14 +1095,15 @@ class GltfTemplate:
             index[mi] = {n: final.index(n) for n in names}
             mesh.setdefault("extras", {})["targetNames"] = final
             mesh["weights"] = (list(mesh.get("weights") or []) + [0.0] * had)[:had] + [0.0] * (len(final) - had)
-        for offset, count, mi, pi, M in self.parts:
+        for (mi, pi), by in local.items():
+            if mi not in index:
+                continue
             prim = doc["meshes"][mi]["primitives"][pi]
-            inv = np.linalg.inv(M)
             own = prim.setdefault("targets", [])
+            count = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
             with_normals = "NORMAL" in prim["attributes"]
             for key in names:
-                D, N = deltas[key]
-                D, N = D[offset:offset + count] @ inv.T, N[offset:offset + count] @ M  # into its own frame
+                D, N = by[key]
                 t = _target_accessors(buf, D, N if with_normals else None, count, sparse)
                 k = index[mi][key]
                 if k < len(own):
@@ -895,6 +1124,30 @@ class GltfTemplate:
         binary = _pad(self.binary) + b"".join(buf.blobs)
         doc["buffers"][0]["byteLength"] = len(binary)
         return _pack_glb(doc, binary)
+
+    def _local_deltas(self, deltas: dict) -> dict:
+        """Each primitive's motion in its own frame, {(mesh, primitive): {name: (D, N)}}, from ``deltas`` ({name:
+        (displacement, normal change)} of the mesh's vertices); a primitive drawn by several nodes must move
+        alike under each (:class:`SharedMeshMoves` if not)."""
+        out = {}
+        for offset, count, mi, pi, M in self.parts:
+            inv = np.linalg.inv(M)
+            mine = {k: (D[offset:offset + count] @ inv.T, N[offset:offset + count] @ M) for k, (D, N) in deltas.items()}
+            if (mi, pi) not in out:
+                out[(mi, pi)] = mine
+                continue
+            for k, (D, _) in mine.items():
+                first = out[(mi, pi)][k][0]
+                if np.abs(D - first).max(initial=0.0) > 1e-6 * max(np.abs(first).max(initial=0.0), np.abs(D).max(initial=0.0)) + 1e-12:
+                    mesh = self.doc["meshes"][mi].get("name") or f"mesh {mi}"
+                    raise SharedMeshMoves(f"its mesh {mesh!r} is drawn by several nodes, which move differently in "
+                                          f"{k} (a glTF mesh has one set of morph targets for all that draw it)")
+        return out
+
+
+class SharedMeshMoves(MeshError):
+    """A mesh that several nodes of a glTF draw would need a different motion under each: its own file cannot
+    carry the expressions (the pipeline writes its own glTF then, and says why)."""
 
 
 def _vrm_expressions(doc: dict, index: dict, names: list) -> None:

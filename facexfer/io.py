@@ -32,8 +32,8 @@ __all__ = ["read_mesh", "write_mesh", "write_meshes", "not_carried", "MESH_FORMA
 
 #: File suffix -> meshio format name.
 MESH_FORMATS = {".obj": "obj", ".ply": "ply", ".stl": "stl", ".off": "off"}
-#: glTF files, read (not written) as meshes: by trimesh (:func:`facexfer.gltf.read_gltf_mesh`).
-GLTF_SUFFIXES = (".glb", ".gltf")
+#: glTF files, read (not written) as meshes: by trimesh (:func:`facexfer.gltf.read_gltf_mesh`); a VRM avatar is a .glb.
+GLTF_SUFFIXES = (".glb", ".gltf", ".vrm")
 #: Modelling tools' and interchange scene files facexfer does not read (an unknown-format error says what to export).
 _SCENE_FORMATS = (".fbx", ".blend", ".dae", ".usd", ".usda", ".usdc", ".usdz", ".ma", ".mb", ".max", ".c4d", ".3ds",
                   ".ztl", ".abc", ".x3d", ".vrml", ".wrl")
@@ -53,7 +53,7 @@ def _format_of(path: Path, writing: bool = False) -> tuple[str, bool]:
                             f"with the expressions as morph targets is TransferResult.save(folder, format='glb'), "
                             f"a mesh alone facexfer.gltf.write_glb(path, V, F, {{}})")
     if suffix not in MESH_FORMATS:
-        known = ", ".join(MESH_FORMATS) + " (each optionally .gz)" + ("" if writing else ", .glb, .gltf")
+        known = ", ".join(MESH_FORMATS) + " (each optionally .gz)" + ("" if writing else ", .glb, .gltf, .vrm")
         got = f"'{suffix}'" if suffix else "no suffix"
         scene = suffix in _SCENE_FORMATS and not writing  # a modelling tool's own file: what to export instead
         raise MeshFileError(f"{path}: unknown mesh format ({got}); expected one of {known}"

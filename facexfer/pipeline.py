@@ -215,7 +215,7 @@ class TransferResult:
 
     def _write_target(self, out: Path, fmt: str, shapes, extras: dict, unit_name, scale, sparse, notes):
         """The target-topology files in ``out``; returns the target's own glTF template, if it has one."""
-        from .gltf import GltfTemplate, write_glb
+        from .gltf import GltfTemplate, SharedMeshMoves, _not_carried, write_glb
 
         V = self.target.V
         if fmt != "glb":
@@ -226,7 +226,13 @@ class TransferResult:
         tolerance = SPARSE_TOLERANCE * self.fit.w_eye if sparse else None
         own = self.target.template if isinstance(self.target.template, GltfTemplate) else None
         if own is not None:  # the target's own glTF, its skin and morph targets kept, gains the expressions
-            data = own.glb(V, self.target.F, shapes, sparse=tolerance)
+            try:
+                data = own.glb(V, self.target.F, shapes, sparse=tolerance)
+            except SharedMeshMoves as exc:  # its file cannot carry them: facexfer's own glTF, and why
+                notes += [f"expressions.glb is facexfer's own glTF of the mesh, not {own.name or 'its file'} with the "
+                          f"expressions added: {exc}"] + _not_carried(own.doc, Path(own.name))
+                own = None
+        if own is not None:
             for name in ("expressions.glb",) + (("expressions.vrm",) if own.is_vrm else ()):
                 (out / name).write_bytes(data)
             if unit_name not in (None, "m"):  # glTF is in metres; this file is not, by its eye width

@@ -543,6 +543,27 @@ def test_what_a_gltf_has_that_is_not_kept_is_said(saved, textured_result, tmp_pa
         r.save(tmp_path / "quiet", format="glb")
 
 
+def test_a_glb_whose_mesh_two_nodes_draw_differently_is_written_anew_and_said_why(saved, textured_result, tmp_path):
+    """The head's mesh drawn twice (a second node beside it): the copy is a separate part and keeps its place while
+    the head moves, which one mesh's morph targets cannot say; facexfer's own glTF is written, and why is said."""
+    def twice(doc):
+        doc["nodes"].append({**doc["nodes"][0], "name": "copy", "translation": [0.5, 0.0, 0.0]})
+        doc["scenes"][0]["nodes"].append(len(doc["nodes"]) - 1)
+    (tmp_path / "twice.glb").write_bytes(_with_json(saved / "expressions.glb", twice))
+    head = facexfer.read_mesh(tmp_path / "twice.glb")
+    assert head.template is not None and head.n_vertices == 2 * len(read_glb(saved / "expressions.glb")["positions"])
+    r = facexfer.transfer(textured_result.generic, head, expressions=["jawOpen"],
+                          landmarks=textured_result.landmarks.positions * 0.001)
+    with pytest.warns(UserWarning, match=r"expressions\.glb is facexfer's own glTF of the mesh, not twice\.glb with "
+                                         r"the expressions added: its mesh .* is drawn by several nodes, which move "
+                                         r"differently in jawOpen"):
+        out = r.save(tmp_path / "out", format="glb")
+    written = read_glb(out / "expressions.glb")
+    assert len(written["json"]["nodes"]) == 1 and len(written["positions"]) == head.n_vertices
+    moved = np.linalg.norm(written["targets"]["jawOpen"], axis=1)
+    assert moved.max() > 0.01 and written["json"]["meshes"][0]["extras"]["targetNames"] == ["jawOpen"]
+
+
 def _with_json(glb: Path, edit) -> bytes:
     """The .glb with its JSON chunk edited by ``edit(doc)`` (a test's own file surgery)."""
     import struct

@@ -1,0 +1,237 @@
+"""glTF files as production tools write them: quantised (KHR_mesh_quantization), skinned under a transformed
+armature with several primitives, a mesh drawn by two nodes, compressed. Each file is built here, byte by byte,
+so that what the reader must make of it is known exactly."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from facexfer import read_mesh
+from facexfer.errors import MeshFileError
+from facexfer.gltf import SharedMeshMoves, read_glb
+
+pytest.importorskip("trimesh")
+
+
+def _sphere(n: int = 12, r: float = 1.0):
+    """A closed UV sphere: (V, F)."""
+    th, ph = np.meshgrid(np.linspace(0.3, np.pi - 0.3, n), np.linspace(0, 2 * np.pi, n, endpoint=False), indexing="ij")
+    V = np.column_stack([np.sin(th).ravel() * np.cos(ph).ravel(), np.cos(th).ravel(),
+                         np.sin(th).ravel() * np.sin(ph).ravel()]) * r
+    F = []
+    for i in range(n - 1):
+        for j in range(n):
+            a, b, c, d = i * n + j, i * n + (j + 1) % n, (i + 1) * n + j, (i + 1) * n + (j + 1) % n
+            F += [[a, c, b], [b, c, d]]
+    return V, np.array(F, dtype=np.int64)
+
+
+class _Glb:
+    """A glTF binary built by hand: accessors appended to one buffer, then meshes, nodes and skins."""
+
+    def __init__(self):
+        self.doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": []}], "nodes": [], "meshes": [],
+                    "accessors": [], "bufferViews": [], "buffers": [{"byteLength": 0}]}
+        self.blob = bytearray()
+
+    def accessor(self, arr, type_, normalized=False, bounds=False) -> int:
+        arr = np.ascontiguousarray(arr)
+        comp = {np.float32: 5126, np.uint32: 5125, np.int16: 5122, np.uint16: 5123, np.int8: 5120}[arr.dtype.type]
+        self.blob += b"\0" * (-len(self.blob) % 4)
+        self.doc["bufferViews"].append({"buffer": 0, "byteOffset": len(self.blob), "byteLength": arr.nbytes})
+        self.blob += arr.tobytes()
+        acc = {"bufferView": len(self.doc["bufferViews"]) - 1, "componentType": comp, "count": len(arr), "type": type_}
+        if normalized:
+            acc["normalized"] = True
+        if bounds:
+            acc["min"], acc["max"] = arr.min(axis=0).tolist(), arr.max(axis=0).tolist()
+        self.doc["accessors"].append(acc)
+        return len(self.doc["accessors"]) - 1
+
+    def primitive(self, P, F, normalized=False, **attributes) -> dict:
+        attrs = {"POSITION": self.accessor(P, "VEC3", normalized, bounds=True), **attributes}
+        return {"attributes": attrs, "indices": self.accessor(np.asarray(F, dtype=np.uint32).ravel(), "SCALAR")}
+
+    def mesh(self, name, *primitives) -> int:
+        self.doc["meshes"].append({"name": name, "primitives": list(primitives)})
+        return len(self.doc["meshes"]) - 1
+
+    def node(self, root=True, **node) -> int:
+        self.doc["nodes"].append(node)
+        i = len(self.doc["nodes"]) - 1
+        if root:
+            self.doc["scenes"][0]["nodes"].append(i)
+        return i
+
+    def bytes(self) -> bytes:
+        self.doc["buffers"][0]["byteLength"] = len(self.blob)
+        js = json.dumps(self.doc).encode()
+        js += b" " * (-len(js) % 4)
+        blob = bytes(self.blob) + b"\0" * (-len(self.blob) % 4)
+        return (struct.pack("<III", 0x46546C67, 2, 28 + len(js) + len(blob)) + struct.pack("<II", len(js), 0x4E4F534A)
+                + js + struct.pack("<II", len(blob), 0x004E4942) + blob)
+
+
+def _quantised(V):
+    """Positions as int16 normalised, with the node scale and offset that bring them back (as gltf-transform's
+    quantize writes them)."""
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
+    q = np.round((V - centre) / half * 32767).astype(np.int16)
+    return q, centre, half
+
+
+def _target(doc_bytes, mesh: int, prim: int, name: str):
+    """A morph target's positions (k, 3) in the primitive's own frame, read back from the file."""
+    from facexfer.gltf import _unpack_glb
+
+    doc, binary, _ = _unpack_glb(doc_bytes)
+    m = doc["meshes"][mesh]
+    k = m["extras"]["targetNames"].index(name)
+    acc = doc["accessors"][m["primitives"][prim]["targets"][k]["POSITION"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    return np.frombuffer(binary, dtype=np.float32, count=acc["count"] * 3,
+                         offset=view.get("byteOffset", 0) + acc.get("byteOffset", 0)).reshape(-1, 3)
+
+
+def test_a_quantised_glb_is_read_at_its_true_positions_and_its_expressions_written_in_its_own_frame(tmp_path):
+    V, F = _sphere()
+    V = V * 0.1 + [0.02, 1.6, 0.0]  # a head-sized sphere, standing on a floor, in metres
+    uv = np.column_stack([(V[:, 0] - V[:, 0].min()) / np.ptp(V[:, 0]), (V[:, 1] - V[:, 1].min()) / np.ptp(V[:, 1])])
+    g = _Glb()
+    q, centre, half = _quantised(V)
+    prim = g.primitive(q, F, normalized=True,
+                       TEXCOORD_0=g.accessor(np.round(uv * 65535).astype(np.uint16), "VEC2", normalized=True))
+    prim["material"] = 0
+    g.doc["materials"] = [{"name": "skin", "pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.6, 0.5, 1.0]}}]
+    g.node(mesh=g.mesh("head", prim), translation=centre.tolist(), scale=[half] * 3)
+    g.doc["extensionsUsed"] = g.doc["extensionsRequired"] = ["KHR_mesh_quantization"]
+    path = tmp_path / "quantised.glb"
+    path.write_bytes(g.bytes())
+    m = read_mesh(path)
+    # trimesh gives the integers; glTF means them divided by 32767: within the quantisation step of the truth
+    assert np.abs(m.V - V).max() < 2 * half / 32767
+    # (texture coordinates as OBJ has them, v up: glTF's v runs down the image)
+    assert np.abs(m.appearance.uv - np.column_stack([uv[:, 0], 1 - uv[:, 1]])).max() < 2 / 65535
+    # an expression written into the file: in the primitive's normalised frame, the node's scale undone
+    D = np.zeros_like(V)
+    D[:, 1] = 0.01 * (V[:, 1] > 1.6)
+    out = m.template.glb(m.V, m.F, {"up": D})
+    assert np.allclose(_target(out, 0, 0, "up") * half, D, atol=1e-7)
+    # on the old reading (raw integers as metres) the target was 32767 / half times too large
+    assert np.abs(_target(out, 0, 0, "up")).max() < 1.0
+
+
+def _skinned_two_primitives(tmp_path):
+    """A mesh of two primitives (face and scalp) skinned to one joint under an armature turned -90 degrees about X
+    and scaled 0.01 (how FBX rigs arrive); its vertices in centimetres."""
+    V, F = _sphere()
+    V = V * 10.0  # cm
+    half = len(F) // 2
+    used_a, used_b = np.unique(F[:half]), np.unique(F[half:])
+    g = _Glb()
+    prims = []
+    for used, faces in ((used_a, F[:half]), (used_b, F[half:])):
+        remap = np.full(len(V), -1)
+        remap[used] = np.arange(len(used))
+        prims.append(g.primitive(V[used].astype(np.float32), remap[faces],
+                                 JOINTS_0=g.accessor(np.zeros((len(used), 4), dtype=np.uint16), "VEC4"),
+                                 WEIGHTS_0=g.accessor(np.tile(np.float32([1, 0, 0, 0]), (len(used), 1)), "VEC4")))
+    A = np.diag([0.01, 0.01, 0.01, 1.0])
+    A[:3, :3] = 0.01 * np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]])
+    joint_world = A @ np.array([[1, 0, 0, 0], [0, 1, 0, 5.0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    ibm = np.linalg.inv(joint_world) @ A  # at rest, the joint's world times its inverse bind matrix is A
+    ibm_acc = g.accessor(ibm.T.astype(np.float32).reshape(1, 16), "MAT4")
+    mesh = g.mesh("HeadGeo", *prims)
+    joint = g.node(root=False, name="neck", translation=[0, 5.0, 0])
+    skinned = g.node(root=False, name="HeadGeo", mesh=mesh, skin=0)
+    g.node(name="Armature", rotation=[np.sin(-np.pi / 4), 0, 0, np.cos(-np.pi / 4)], scale=[0.01] * 3,  # -90 about X
+           children=[joint, skinned])
+    g.doc["skins"] = [{"joints": [joint], "inverseBindMatrices": ibm_acc}]
+    path = tmp_path / "skinned.glb"
+    path.write_bytes(g.bytes())
+    return path, V, (used_a, used_b), A
+
+
+def test_a_skinned_mesh_of_two_primitives_is_placed_where_its_skin_draws_it(tmp_path):
+    """Both primitives are drawn by the skin, not by their node (the second was once placed by the armature's
+    transform, as trimesh gives it, and so stayed behind when the first moved)."""
+    path, V, (used_a, used_b), A = _skinned_two_primitives(tmp_path)
+    m = read_mesh(path)
+    world = V @ A[:3, :3].T + A[:3, 3]  # where the skin draws it: metres, turned upright
+    assert np.allclose(m.V, np.vstack([world[used_a], world[used_b]]), atol=1e-6)
+    # an expression in world metres goes back into the primitives' own centimetres, both of them
+    D = np.tile([0.0, 0.0, 0.01], (m.n_vertices, 1))  # 1 cm forward, in the scene
+    out = m.template.glb(m.V, m.F, {"fwd": D})
+    local = D[0] @ np.linalg.inv(A[:3, :3]).T
+    for prim, count in ((0, len(used_a)), (1, len(used_b))):
+        assert np.allclose(_target(out, 0, prim, "fwd"), np.tile(local, (count, 1)), atol=1e-5)
+
+
+def test_a_mesh_drawn_by_two_nodes_keeps_its_file_and_gains_no_targets_where_it_does_not_move(tmp_path):
+    V, F = _sphere()
+    g = _Glb()
+    head = g.mesh("head", g.primitive((V * 0.1).astype(np.float32), F))
+    eye = g.mesh("eye", g.primitive((V * 0.01).astype(np.float32), F))
+    g.node(name="head", mesh=head)
+    g.node(name="eye_l", mesh=eye, translation=[0.03, 0.0, 0.1])
+    g.node(name="eye_r", mesh=eye, translation=[-0.03, 0.0, 0.1])
+    path = tmp_path / "instanced.glb"
+    path.write_bytes(g.bytes())
+    m = read_mesh(path)
+    assert m.template is not None and m.n_vertices == 3 * len(V)  # the eye twice, where each node puts it
+    blocks = {(mi, round(float(m.V[o:o + c, 0].mean()), 3)): slice(o, o + c) for o, c, mi, _, _ in m.template.parts}
+    assert sorted(blocks) == [(0, 0.0), (1, -0.03), (1, 0.03)]
+    head, left, right = blocks[(0, 0.0)], blocks[(1, 0.03)], blocks[(1, -0.03)]
+    D = np.zeros_like(m.V)
+    D[head, 1] = 0.005  # the head moves, the eyes keep their place
+    out = m.template.glb(m.V, m.F, {"up": D})
+    doc = read_glb_bytes(out)
+    assert [len(mesh["primitives"][0].get("targets", [])) for mesh in doc["meshes"]] == [1, 0]
+    assert [n.get("name") for n in doc["nodes"]] == ["head", "eye_l", "eye_r"]
+    # the two eyes moving differently cannot be one mesh's morph target: said, for the writer to write its own
+    D[left, 0] = 0.001
+    with pytest.raises(SharedMeshMoves, match=r"its mesh 'eye' is drawn by several nodes, which move differently in up"):
+        m.template.glb(m.V, m.F, {"up": D})
+    # moving alike (the same in each node's frame), one target serves both
+    D[right, 0] = 0.001
+    assert len(read_glb_bytes(m.template.glb(m.V, m.F, {"up": D}))["meshes"][1]["primitives"][0]["targets"]) == 1
+
+
+def read_glb_bytes(data: bytes) -> dict:
+    from facexfer.gltf import glb_document
+
+    return glb_document(data, "test")
+
+
+@pytest.mark.parametrize("extension, said", [
+    ("EXT_meshopt_compression", r"meshopt-compressed \(EXT_meshopt_compression\).*gltf-transform/cli copy"),
+    ("KHR_draco_mesh_compression", r"Draco-compressed \(KHR_draco_mesh_compression\).*pip install DracoPy"),
+])
+def test_a_compressed_glb_is_refused_with_how_to_decompress_it(tmp_path, extension, said):
+    if extension == "KHR_draco_mesh_compression":
+        try:
+            import DracoPy  # noqa: F401
+            pytest.skip("DracoPy is installed: trimesh decodes Draco")
+        except ImportError:
+            pass
+    V, F = _sphere()
+    g = _Glb()
+    g.node(mesh=g.mesh("head", g.primitive(V.astype(np.float32), F)))
+    g.doc["extensionsUsed"] = g.doc["extensionsRequired"] = [extension]
+    path = tmp_path / "compressed.glb"
+    path.write_bytes(g.bytes())
+    with pytest.raises(MeshFileError, match=said):
+        read_mesh(path)
+
+
+def test_a_vrm_file_is_read_as_the_glb_it_is(tmp_path):
+    V, F = _sphere()
+    g = _Glb()
+    g.node(mesh=g.mesh("face", g.primitive(V.astype(np.float32), F)))
+    (tmp_path / "avatar.vrm").write_bytes(g.bytes())
+    m = read_mesh(tmp_path / "avatar.vrm")
+    assert np.allclose(m.V, V, atol=1e-6) and m.template is not None
+    assert read_glb(tmp_path / "avatar.vrm")["positions"].shape == V.shape
