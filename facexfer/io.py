@@ -159,9 +159,13 @@ def _check_header(data: bytes, fmt: str, path: Path) -> None:
             raise MeshFileError(f"{path}: malformed OFF: no vertex and face counts after its header")
     if fmt == "stl" and len(data) >= 84 and not _ascii_stl(data):
         n = int.from_bytes(data[80:84], "little")  # binary STL: 80-byte header, count, 50 bytes a triangle
-        if len(data) != 84 + 50 * n:
-            raise MeshFileError(f"{path}: malformed binary STL: {n} triangles need {84 + 50 * n} bytes, the file "
+        need = 84 + 50 * n
+        if len(data) < need:
+            raise MeshFileError(f"{path}: malformed binary STL: {n} triangles need {need} bytes, the file "
                                 f"has {len(data)} (truncated?)")
+        if len(data) > need and (len(data) - 84) % 50 == 0:  # whole triangles beyond the count: which is right?
+            raise MeshFileError(f"{path}: malformed binary STL: its header counts {n} triangles, its bytes hold "
+                                f"{(len(data) - 84) // 50}")
 
 
 def _ascii_stl(data: bytes) -> bool:
@@ -182,7 +186,11 @@ def _meshio_read(data: bytes, fmt: str, path: Path, compressed: bool):
     _check_header(data, fmt, path)
     if fmt == "obj":
         return _read_obj_text(data.decode("utf-8", errors="replace"))
-    if not compressed and not bom:
+    trailing = fmt == "stl" and len(data) >= 84 and not _ascii_stl(data) and len(data) > 84 + 50 * int.from_bytes(
+        data[80:84], "little")
+    if trailing:  # bytes after the counted triangles (an exporter's padding or a footer): not part of the mesh
+        data = data[:84 + 50 * int.from_bytes(data[80:84], "little")]
+    if not compressed and not bom and not trailing:
         return meshio.read(path, file_format=fmt)
     # meshio's binary readers want a real file: unpack (or drop the mark) in a temp folder.
     with tempfile.TemporaryDirectory(prefix="facexfer-") as tmp:
@@ -449,6 +457,8 @@ def _ply_extras(m, data: bytes, V: np.ndarray, F: np.ndarray, path: Path, face_u
     header = data[:data.find(b"end_header")]
     found = _PLY_TEXTURE.search(header)
     materials, files = (), ()
+    if found and found.group(1).strip().lower() in (b"none", b"null", b"-"):  # a scanner's way of naming no image
+        found = None
     if found:
         name = found.group(1).decode("utf-8", errors="replace")
         image = (path.parent / name).resolve()
@@ -591,6 +601,9 @@ def _meshio_write(mesh: Mesh, tmp: Path, fmt: str, compressed: bool) -> None:
             point_data = _ply_normals(point_data, mesh.appearance)
     elif fmt == "ply" and mesh.appearance is not None:  # a head read from another format: what PLY can hold
         point_data = _appearance_point_data(mesh) or None
+    if point_data:  # a big-endian PLY's own properties: meshio's writer knows native types only
+        point_data = {k: v.astype(v.dtype.newbyteorder("="), copy=False) if isinstance(v, np.ndarray) else v
+                      for k, v in point_data.items()}
     m = meshio.Mesh(points=mesh.V, cells=[(_CELL_TYPE.get(P.shape[1], "polygon"), P) for P in blocks],
                     point_data=point_data)
     texture = _ply_texture(mesh) if fmt == "ply" else None

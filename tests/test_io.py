@@ -257,6 +257,19 @@ def test_truncated_binary_stl(grid, tmp_path):
         read_mesh(path)
 
 
+def test_a_binary_stl_with_bytes_after_its_triangles_is_read_and_a_wrong_count_refused(grid, tmp_path):
+    path = write_mesh(grid, tmp_path / "g.stl")
+    data = path.read_bytes()
+    path.write_bytes(data + b"exporter footer, not a triangle")  # peers read the counted triangles
+    m = read_mesh(path)
+    assert m.n_faces == grid.n_faces and np.allclose(m.V[m.F], grid.V[grid.F], atol=1e-6)
+    # whole triangles past the count: the count or the bytes are wrong, and nothing says which
+    path.write_bytes(data + data[-50:])
+    with pytest.raises(MeshFileError, match=rf"its header counts {grid.n_faces} triangles, its bytes hold "
+                                            rf"{grid.n_faces + 1}"):
+        read_mesh(path)
+
+
 @pytest.mark.parametrize("face", ["f 1 2", "f 3"])
 def test_a_face_of_fewer_than_three_corners_is_named(tmp_path, face):
     # a file cut off in its last face line, or an edge written as a face
@@ -463,6 +476,14 @@ def test_a_meshlab_textured_ply_keeps_a_texture_coordinate_per_face_corner(grid,
     import gzip
     assert b"\ncomment TextureFile skin.png\n" in gzip.decompress(out.read_bytes())[:300]
     assert [n.split(" (")[0] for n in not_carried(back, "ply")] == ["its texture coordinates are split at seams"]
+
+
+def test_a_ply_whose_texture_comment_names_no_image_has_no_texture(grid, tmp_path):
+    """Scanners write ``comment TextureFile none`` for no texture: it named an image 'none' that was missing."""
+    path = _ply(tmp_path / "scan.ply", grid.V, grid.F, [("quality", "f4")],
+                {"quality": np.ones(grid.n_faces, dtype=np.float32)}, comments=["TextureFile none"])
+    look = read_mesh(path).appearance
+    assert look is None or not look.materials
 
 
 def test_an_stl_neither_reader_takes_is_refused_with_meshios_words(tmp_path):
@@ -759,3 +780,29 @@ def test_a_gltfs_jpeg_is_kept_as_it_is_and_a_shared_image_embedded_once(tmp_path
     assert out["images"] == [jpeg] and out["json"]["images"][0]["mimeType"] == "image/jpeg"
     assert out["json"]["images"][0]["name"] == "skin"  # an embedded image named by its material (not Image_0)
     assert [mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] for mat in out["json"]["materials"]] == [0, 0]
+
+
+def test_a_big_endian_ply_with_scanner_properties_is_written_back_as_ply(grid, tmp_path):
+    """A scanner's big-endian binary PLY (normals, colour, quality): its properties are read big-endian, and
+    meshio's PLY writer, which knows native types only, had failed on them after the whole fit."""
+    import meshio
+
+    V, F = grid.V, grid.F
+    rng = np.random.default_rng(0)
+    quality = rng.random(len(V)).astype(">f4")
+    red = rng.integers(0, 256, len(V)).astype(np.uint8)
+    header = (f"ply\nformat binary_big_endian 1.0\nelement vertex {len(V)}\nproperty float x\nproperty float y\n"
+              f"property float z\nproperty uchar red\nproperty float quality\nelement face {len(F)}\n"
+              f"property list uchar int vertex_indices\nend_header\n").encode()
+    rows = np.zeros(len(V), dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("red", "u1"), ("quality", ">f4")])
+    rows["x"], rows["y"], rows["z"], rows["red"], rows["quality"] = V[:, 0], V[:, 1], V[:, 2], red, quality
+    faces = np.zeros(len(F), dtype=[("n", "u1"), ("v", ">i4", 3)])
+    faces["n"], faces["v"] = 3, F
+    (tmp_path / "scan.ply").write_bytes(header + rows.tobytes() + faces.tobytes())
+    head = read_mesh(tmp_path / "scan.ply")
+    assert np.allclose(head.V, V.astype(np.float32))
+    out = write_mesh(head.with_vertices(head.V + 1.0), tmp_path / "moved.ply")
+    back = meshio.read(out)
+    assert np.allclose(back.points, head.V + 1.0)
+    assert np.array_equal(back.point_data["quality"], quality.astype(np.float32))
+    assert np.array_equal(back.point_data["red"], red)
