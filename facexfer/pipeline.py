@@ -434,7 +434,7 @@ def naming_summary(manifest: dict) -> str:
     is not ARKit's."""
     from .names import ARKIT
 
-    made = len(ARKIT) - len(manifest["missing"])
+    made = len(manifest["names"]) - len(manifest["not_arkit"])  # the ARKit shapes written (those asked for)
     combined = [f"{k} = {' + '.join(v)}" for k, v in manifest["names"].items() if len(v) > 1]
     parts = [f"names: {manifest['scheme']}, {made} of ARKit's {len(ARKIT)} shapes"]
     if manifest["missing"]:

@@ -61,3 +61,16 @@ def test_missing_names_what_the_generic_lacks_not_what_was_left_out(ict_generic)
 def test_an_unknown_scheme_is_refused():
     with pytest.raises(FacexferError, match=r"unknown expression naming 'apple'; expected one of ict, arkit, livelink"):
         rename({}, "apple")
+
+
+def test_the_naming_summary_counts_the_arkit_shapes_written():
+    from facexfer.names import ARKIT
+    from facexfer.pipeline import naming_summary
+
+    D = {k: np.zeros((2, 3)) for k in ("jawOpen", "eyeBlink_L", "cheekPuff_L", "cheekPuff_R")}
+    every = [*D, "eyeBlink_R", "mouthClose"]  # the generic has more than was asked for
+    _, manifest = rename(D, "arkit", generic_names=every)
+    said = naming_summary(manifest)
+    # jawOpen, eyeBlinkLeft and cheekPuff (the halves summed): 3 written, not 52 less what the generic lacks
+    assert said.startswith(f"names: arkit, 3 of ARKit's {len(ARKIT)} shapes"), said
+    assert "summed from halves: cheekPuff = cheekPuff_L + cheekPuff_R" in said
