@@ -572,9 +572,11 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
         Print a line per stage with its time.
     landmarks : (k, 3) array_like, optional
         Known landmarks on the target (skips detection), in the generic's landmark order. Refused
-        (:class:`facexfer.landmarks.LandmarkError`) when they are not in the generic's arrangement (RMS
-        over :data:`GIVEN_ARRANGEMENT` w_eye after the best similarity: a wrong order) or one lies farther
-        than :data:`GIVEN_SNAP` w_eye from the target (another frame or unit).
+        (:class:`facexfer.landmarks.LandmarkError`) when some lie where others belong (a swap of the lips,
+        the alae, the eye corners: :data:`GIVEN_ORDER`, the swap named), when they are not in the generic's
+        arrangement (RMS over :data:`GIVEN_ARRANGEMENT` w_eye after the best similarity) or when one lies
+        farther than :data:`GIVEN_SNAP` w_eye from the target (another frame or unit). A fit they stretch
+        unevenly is flagged low confidence, as a detected one is.
     contacts : bool
         Close the gaps that the generic's expressions close across its openings (the lids in a blink, the
         lips where they press) to the same fraction on the individual (:func:`facexfer.transfer.contact_pairs`).
@@ -638,8 +640,9 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             released = release_landmarks(generic, skin, fitted.mesh)
             fitted = replace(released, steps=fitted.steps + released.steps)
     spread = uneven_stretch(generic, fitted.mesh, skin, fitted.w_eye)
-    if landmarks is None:  # the landmarks found on a face the benchmark shows is fitted less reliably are flagged
-        final = _judge_fit(spread, final)
+    # the landmarks found on a face the benchmark shows is fitted less reliably are flagged; given ones too, since
+    # landmarks misplaced or out of order stretch the fit as unevenly
+    final = _judge_fit(spread, final, given=landmarks is not None)
     if final.low_confidence:  # said when it is known, on a line of its own, not only in the command's summary
         prog.say(f"low confidence: {final.reason}")
     missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
@@ -705,16 +708,20 @@ def _on_given_faces(found, surface: Mesh, given: Mesh, index) -> tuple:
     return tuple(out)
 
 
-def _judge_fit(spread: float, found: Landmarks) -> Landmarks:
+def _judge_fit(spread: float, found: Landmarks, given: bool = False) -> Landmarks:
     """``found`` flagged low confidence, with the reason, where the fit stretched the generic's face more
     unevenly (``spread``, :func:`facexfer.deform.uneven_stretch`) than :data:`facexfer.deform.MAX_UNEVEN_STRETCH`
-    (a strong identity, a face out of the generic's kind, a fit that slid)."""
+    (a strong identity, a face out of the generic's kind, a fit that slid; with ``given`` landmarks, also
+    landmarks misplaced or given out of order)."""
     if spread <= MAX_UNEVEN_STRETCH:
         return found
-    reason = (f"the fit stretched the generic's face unevenly (the log area change of its face near the "
-              f"landmarks spreads by {spread:.3f}, over {MAX_UNEVEN_STRETCH}): on faces this far from the "
-              f"generic's shape the benchmark measures the landmarks and the fit less accurate; check the "
-              f"landmarks, or give them")
+    what = (f"the fit stretched the generic's face unevenly (the log area change of its face near the "
+            f"landmarks spreads by {spread:.3f}, over {MAX_UNEVEN_STRETCH})")
+    reason = (f"{what}: landmarks misplaced or in another order than the generic's do that, and on faces this far "
+              f"from the generic's shape the benchmark measures the fit less accurate; check the given landmarks"
+              if given else
+              f"{what}: on faces this far from the generic's shape the benchmark measures the landmarks and the fit "
+              f"less accurate; check the landmarks, or give them")
     return replace(found, low_confidence=True, reason="; ".join(filter(None, [found.reason, reason])))
 
 
@@ -747,10 +754,16 @@ def _name_list(expressions) -> list:
 
 #: Given landmarks must lie this close to the target (w_eye of their own eye corners) ...
 GIVEN_SNAP = 0.25
-#: ... and in the generic's arrangement: the RMS distance after the best similarity, in w_eye, at most this. The
-#: true landmarks of 43 benchmark and held-out individuals read 0.04-0.23 (sigma 2 the most); the generic's
-#: own in reverse order 1.24, left and right swapped 1.09, two of them swapped 0.18-0.63.
+#: ... and in the generic's arrangement: the RMS distance after the best similarity, in the eye width of the generic
+#: placed on them (a swap changes the given points' own), at most this. The true landmarks of the 48 benchmark
+#: individuals read 0.05-0.29 (sigma 2.5 the most; 0.05-0.44 in their own eye width); all of the generic's own in
+#: reverse order 2.26.
 GIVEN_ARRANGEMENT = 0.5
+#: ... and in the generic's order: the cheapest assignment of the given points to the generic's places (squared
+#: distances) must be their own, or cost at least this share of it. On the true landmarks of the 48 benchmark
+#: individuals it is their own order every time, and any two landmarks swapped cost at least 3.6 times as much; the
+#: swaps of the lips, the alae, the nose tip and subnasale, or the chin and lower lip cost 0.06 of it or less.
+GIVEN_ORDER = 0.5
 
 
 def _check_expression_names(names, known, owner: str = "the generic") -> None:
@@ -792,13 +805,34 @@ def _check_expression_names(names, known, owner: str = "the generic") -> None:
                         f"{len(known)}: {shown}{where}")
 
 
+def _check_order(names: list, cost: np.ndarray) -> None:
+    """Refuse given landmarks that lie where others belong: ``cost[i, j]`` the squared distance (w_eye) from
+    given landmark i to where the placed generic puts landmark j. Where the cheapest assignment of the given
+    points to the generic's places is not their own order and costs under :data:`GIVEN_ORDER` of it, they were
+    given out of order (a swap of the lips, the alae, the eye corners...)."""
+    from scipy.optimize import linear_sum_assignment
+
+    rows, cols = linear_sum_assignment(cost)
+    own = float(np.trace(cost))
+    if (cols == rows).all() or cost[rows, cols].sum() >= GIVEN_ORDER * own:
+        return
+    moved = [f"{names[i]} and {names[j]} are swapped" if cols[j] == i else f"{names[i]} lies where {names[j]} belongs"
+             for i, j in zip(rows, cols) if i != j and not (cols[j] == i and j < i)]
+    raise LandmarkError(f"the given landmarks look out of order: {'; '.join(moved)} (after the best similarity "
+                        f"onto the generic's); give them in the generic's order: {', '.join(names)}")
+
+
 def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:
     from .geometry import closest_points, fit_similarity
 
     P = generic.check_landmarks(positions)
-    w = generic.eye_width(P)
     S = fit_similarity(generic.landmark_positions(), P)
-    rms = float(np.sqrt(np.mean(np.sum((S.apply(generic.landmark_positions()) - P) ** 2, axis=1)))) / w
+    placed = S.apply(generic.landmark_positions())
+    # lengths in the eye width of the generic placed on them: two landmarks swapped change the given points' own
+    w = generic.eye_width(placed)
+    cost = np.sum((P[:, None, :] - placed[None, :, :]) ** 2, axis=2) / w ** 2  # given i -> where landmark j belongs
+    _check_order(generic.landmark_names, cost)
+    rms = float(np.sqrt(np.mean(np.diag(cost))))
     if rms > GIVEN_ARRANGEMENT:
         raise LandmarkError(f"the given landmarks are not in the generic's arrangement: {rms:.2f} w_eye apart (RMS) "
                             f"after the best similarity, at most {GIVEN_ARRANGEMENT} expected; check their order, "

@@ -282,17 +282,59 @@ def test_a_noisy_target_is_said_to_be_noisy_and_still_gets_its_expressions(ict_g
     assert "noisy" not in capsys.readouterr().err
 
 
+def _swapped(g, *pairs):
+    P = g.landmark_positions().copy()
+    for a, b in pairs:
+        i, j = g.landmark_names.index(a), g.landmark_names.index(b)
+        P[[i, j]] = P[[j, i]]
+    return P
+
+
 @pytest.mark.parametrize("landmarks, message", [
-    (lambda g: g.landmark_positions()[::-1], r"not in the generic's arrangement: 1\.2\d w_eye apart \(RMS\) after the "
+    # all of them reversed: no similarity puts the generic's near them, so none is where another belongs
+    (lambda g: g.landmark_positions()[::-1], r"not in the generic's arrangement: 2\.\d\d w_eye apart \(RMS\) after the "
                                              r"best similarity, at most 0\.5 expected; check their order"),
+    (lambda g: g.landmark_positions() + np.random.default_rng(1).normal(0, 0.6 * g.w_eye, (20, 3)),
+     r"not in the generic's arrangement: 0\.7\d w_eye apart \(RMS\)"),
     (lambda g: g.landmark_positions() + [0.0, 0.0, 3.0 * g.w_eye], r"the given landmark \w+ lies 3\.0\d w_eye from the "
                                                                  r"target's surface .*20 of 20 are that far"),
     (lambda g: "abc", r"landmarks must be \(20, 3\) numbers, one point per generic landmark; got str"),
-], ids=["reversed", "off the surface", "text"])
+], ids=["reversed", "scattered", "off the surface", "text"])
 def test_given_landmarks_that_cannot_be_right_are_refused(ict_generic, landmarks, message):
     g = ict_generic
     with pytest.raises(FacexferError, match=message):
         facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=landmarks(g))
+
+
+@pytest.mark.parametrize("pairs", [
+    [("upper_lip", "lower_lip")], [("chin", "lower_lip")], [("alar_l", "alar_r")], [("nose_tip", "subnasale")],
+    [("brow_outer_r", "eye_outer_r"), ("brow_inner_r", "eye_inner_r"), ("brow_inner_l", "eye_inner_l"),
+     ("brow_outer_l", "eye_outer_l")],
+    [("eye_outer_r", "eye_inner_r"), ("eye_outer_l", "eye_inner_l")],
+], ids=["lips", "chin and lower lip", "alae", "nose tip and subnasale", "brows and eye corners", "eye corners"])
+def test_given_landmarks_out_of_order_are_refused_naming_the_swap(ict_generic, pairs):
+    """Each of these had passed the arrangement check (a brows-for-eye-corners swap doubles the given eye width
+    it was measured in) and given wrong mouths or lids with no word."""
+    g = ict_generic
+    a, b = pairs[0]
+    with pytest.raises(FacexferError, match=rf"look out of order: .*({a} and {b}|{b} and {a}) are swapped"):
+        facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=_swapped(g, *pairs))
+
+
+def test_a_fit_from_misplaced_given_landmarks_is_flagged(ict_generic):
+    """Given landmarks were trusted: a fit they stretched unevenly was never judged (the detected ones' is)."""
+    from facexfer.geometry import closest_points
+
+    g = ict_generic
+    P = g.landmark_positions().copy()
+    for k in ("mouth_corner_r", "mouth_corner_l", "upper_lip", "lower_lip", "chin"):  # the mouth put on the chin
+        P[g.landmark_names.index(k), 1] -= 0.6 * g.w_eye
+    P = closest_points(P, g.neutral).points
+    r = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=P)
+    assert r.uneven_stretch > 0.12 and r.landmarks.low_confidence
+    assert "landmarks misplaced or in another order than the generic's" in r.landmarks.reason
+    right = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    assert not right.landmarks.low_confidence
 
 
 @pytest.mark.parametrize("expressions, message", [
