@@ -1056,6 +1056,58 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
     return missing
 
 
+#: :func:`bare_eyes`: the generic's lids, its vertices within this (w_eye, at rest) of an eye opening's loop ...
+LID_RING = 0.25
+#: ... are bare where they lie farther than this (w_eye) from the target ...
+BARE_DISTANCE = 0.05
+#: ... and an eye is bare when more than this share of its lids is. Measured on the lids of a synthetic head with
+#: its eyes cut out to a radius R (w_eye) about each eye's centre: R 0.3 0.02-0.03, 0.35 0.06, 0.4 0.16-0.22, 0.45
+#: 0.25 (its blinks 4 times as far off the truth as the whole head's), 0.6 0.43-0.50; on a NIOSH head at 0.35 and
+#: 0.6, 0.14-0.20 and 0.58-0.62; the benchmark's individuals with holes, crops, noise, decimation and a strong
+#: identity, and the NIOSH heads plain, in a bust, with glasses or as a phone scan, 0.06 at most.
+BARE_SHARE = 0.2
+
+
+def bare_eyes(generic: GenericModel, fitted, target: Mesh, w_eye: float) -> dict:
+    """The eyes around which the target has no surface: a hole where a scan's eyes did not reconstruct, wider
+    than the generic's eye opening, so its lids (and the eye corners) are fitted onto the hole's rim or across
+    it. {landmark name of the eye (its upper lid where the generic has one): the share of its lids that are
+    bare}, for the eyes over :data:`BARE_SHARE`.
+
+    An eye is the generic's opening loop (:func:`openings`) nearest the middle of its corners (``eye_outer_*``,
+    ``eye_inner_*``); its lids are the generic's vertices within :data:`LID_RING` of the loop, and a lid vertex is
+    bare where the fitted one lies farther than :data:`BARE_DISTANCE` from the target.
+    """
+    from scipy.spatial import cKDTree
+
+    from .geometry import closest_points
+
+    V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    mine = _generic_openings(generic)
+    if not len(mine):
+        return {}
+    names, P, rest = generic.landmark_names, generic.landmark_positions(), generic.neutral.V
+    centres = np.array([rest[mine.vertices[mine.loop == k]].mean(axis=0) for k in range(mine.loop.max() + 1)])
+    out = {}
+    for side in ("r", "l"):
+        corners = [f"eye_outer_{side}", f"eye_inner_{side}"]
+        if not all(c in names for c in corners):
+            continue
+        middle = P[[names.index(c) for c in corners]].mean(axis=0)
+        k = int(np.argmin(np.linalg.norm(centres - middle, axis=1)))
+        if np.linalg.norm(centres[k] - middle) > OPENING_REACH * generic.w_eye:
+            continue  # no opening at this eye (a generic closed there)
+        loop = mine.vertices[mine.loop == k]
+        near, _ = cKDTree(rest[loop]).query(rest)
+        lids = np.flatnonzero((near <= LID_RING * generic.w_eye) & (near > 0))
+        if not len(lids):
+            continue
+        share = float(np.mean(closest_points(V[lids], target).distance > BARE_DISTANCE * w_eye))
+        if share > BARE_SHARE:
+            out[f"upper_lid_{side}" if f"upper_lid_{side}" in names else corners[0]] = share
+    return out
+
+
 #: How far around the landmarks (w_eye on the generic) :func:`uneven_stretch` looks: the face the landmarks
 #: and the animator's checks are about, not the scalp or neck a fit may stretch freely.
 STRETCH_REACH = 1.0

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import as_path, atomic_folder
-from .deform import (MAX_UNEVEN_STRETCH, Correspondence, FitResult, correspond, fit, missing_openings,
+from .deform import (MAX_UNEVEN_STRETCH, Correspondence, FitResult, bare_eyes, correspond, fit, missing_openings,
                      release_landmarks, uneven_stretch)
 from ._checks import counted
 from .errors import FacexferError, MeshError
@@ -643,6 +643,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     # the landmarks found on a face the benchmark shows is fitted less reliably are flagged; given ones too, since
     # landmarks misplaced or out of order stretch the fit as unevenly
     final = _judge_fit(spread, final, given=landmarks is not None)
+    final = _judge_eyes(bare_eyes(generic, fitted.mesh, skin, fitted.w_eye), final)
     if final.low_confidence:  # said when it is known, on a line of its own, not only in the command's summary
         prog.say(f"low confidence: {final.reason}")
     missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
@@ -722,6 +723,20 @@ def _judge_fit(spread: float, found: Landmarks, given: bool = False) -> Landmark
               if given else
               f"{what}: on faces this far from the generic's shape the benchmark measures the landmarks and the fit "
               f"less accurate; check the landmarks, or give them")
+    return replace(found, low_confidence=True, reason="; ".join(filter(None, [found.reason, reason])))
+
+
+def _judge_eyes(bare: dict, found: Landmarks) -> Landmarks:
+    """``found`` flagged low confidence where the target has no surface around an eye (:func:`facexfer.deform.
+    bare_eyes`): the lids are fitted onto a hole's rim, and the eye corners, which the eye width every length is
+    measured in comes from, are guessed."""
+    if not bare:
+        return found
+    eyes = " and ".join(f"{'the left' if k.endswith('_l') else 'the right'} eye ({share:.0%} of the generic's lids "
+                        f"there lie off it)" for k, share in bare.items())
+    reason = (f"the target has no surface around {eyes}: a hole where a scan's eyes did not reconstruct? The lids "
+              f"are fitted onto its rim, so the blinks move the rim, and the eye corners (the eye width every length "
+              f"is measured in) are guessed; fill the hole, or give the landmarks")
     return replace(found, low_confidence=True, reason="; ".join(filter(None, [found.reason, reason])))
 
 

@@ -321,6 +321,28 @@ def test_given_landmarks_out_of_order_are_refused_naming_the_swap(ict_generic, p
         facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=_swapped(g, *pairs))
 
 
+def test_a_head_whose_eyes_did_not_scan_is_flagged_not_given_a_confident_blink(ict_generic):
+    """A photogrammetry scan whose eyes did not reconstruct: holes wider than the eye openings. Its lids were fitted
+    onto the holes' rims and its eye width read 8-21% off, and the result said nothing was wrong."""
+    from facexfer.deform import bare_eyes
+
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    names, P = g.landmark_names, g.landmark_positions()
+    keep = np.ones(len(F), dtype=bool)
+    for side in "lr":
+        middle = P[[names.index(f"eye_outer_{side}"), names.index(f"eye_inner_{side}")]].mean(axis=0)
+        keep &= np.linalg.norm(V[F].mean(axis=1) - middle, axis=1) > 0.6 * g.w_eye
+    holed = Mesh(V, F[keep])  # the vertices kept, unused ones too: the order is the correspondence
+    r = facexfer.transfer(g, holed, expressions=["eyeBlink_L"])
+    assert r.landmarks.low_confidence
+    assert re.search(r"the target has no surface around the right eye \(\d\d% of the generic's lids there lie off it\) "
+                     r"and the left eye", r.landmarks.reason), r.landmarks.reason
+    assert set(bare_eyes(g, r.fit.mesh, holed, r.fit.w_eye)) == {"upper_lid_r", "upper_lid_l"}
+    # the whole head: its lids on its surface
+    assert bare_eyes(g, g.neutral, g.neutral, g.w_eye) == {}
+
+
 def test_a_fit_from_misplaced_given_landmarks_is_flagged(ict_generic):
     """Given landmarks were trusted: a fit they stretched unevenly was never judged (the detected ones' is)."""
     from facexfer.geometry import closest_points
