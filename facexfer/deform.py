@@ -934,8 +934,10 @@ def release_landmarks(generic: GenericModel, target: Mesh, fitted, steps: int = 
     return fit(generic, target, generic.landmark_positions(V), schedule=tail, initial=V)
 
 
-#: Fold repair: rounds, and how many rings around a folded triangle lose their closest-point pairs.
-REPAIR_ROUNDS, REPAIR_RINGS = 6, 2
+#: Fold repair: rounds at most (each only while folds remain), and how many rings around a folded triangle lose
+#: their closest-point pairs a round. NIOSH large written as OBJ at 6 decimals (5e-7 mm off) kept 9 folds under its
+#: nostrils after 6 rounds of the refinement's fit (the file as STL: none) and needed 7 to 12.
+REPAIR_ROUNDS, REPAIR_RINGS = 12, 2
 #: Fold repair: stretch weight of the repaired region's own triangles (the default's last step has 0.01).
 REPAIR_STIFFNESS = 100.0
 

@@ -84,3 +84,18 @@ def test_the_lid_gap_is_to_the_other_lid_near_its_centre_on_the_skin(onto_itself
     assert assess(apart)["values"]["lid_gap_L"] == pytest.approx(np.linalg.norm(X[up] - X[low]) / w, rel=1e-9)
     monkeypatch.setattr(quality, "LID_REACH", 0.0)  # and without the reach, the two points' own distance
     assert assess(r)["values"]["lid_gap_L"] == pytest.approx(np.linalg.norm(X[up] - X[low]) / w, rel=1e-9)
+
+
+def test_a_real_scan_written_at_six_decimals_is_fitted_without_folds(ict_generic, scans_dir, tmp_path):
+    """The unfolded check read 9 folds under the nostrils for NIOSH large written as OBJ at 6 decimals (each vertex
+    at most 5e-7 mm off) and none for the same head as STL: the refinement's fold repair had stopped after 6
+    rounds with folds left."""
+    import facexfer
+
+    head = facexfer.read_mesh(scans_dir / "niosh" / "NIOSH_large_20k.stl")
+    path = tmp_path / "scan.obj"
+    path.write_text("".join(f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in head.V) +
+                    "".join(f"f {a} {b} {c}\n" for a, b, c in head.F + 1))
+    r = facexfer.transfer(ict_generic, path, expressions=["jawOpen"])
+    q = assess(r)
+    assert q["values"]["flipped"] == 0 and q["checks"]["unfolded"]
