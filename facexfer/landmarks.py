@@ -681,7 +681,8 @@ def detect_landmarks(generic: GenericModel, target: Mesh, fitted=None, *, radius
     low, reason = False, ""
     if residual > MAX_RESIDUAL:
         low, reason = True, (f"pre-alignment residual {residual:.3f} w_eye (over {MAX_RESIDUAL}): the target does "
-                             f"not look like the generic's face; check the landmarks")
+                             f"not look like the generic's face, or its pose was not found (a head turned at an odd "
+                             f"angle: stand it upright, or give the landmarks); check the landmarks")
     eyes = generic.eye_width(C) / w  # the eye corners found, against the eye width the face's alignment implies
     if not 1 / MAX_EYE_RATIO <= eyes <= MAX_EYE_RATIO:
         low, reason = True, "; ".join(filter(None, [reason, (
