@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import MeshError, MeshFileError
 
-__all__ = ["write_glb", "read_glb", "glb_bytes", "read_gltf_mesh", "GltfTemplate", "SPARSE_NORMAL"]
+__all__ = ["write_glb", "read_glb", "glb_bytes", "read_gltf_mesh", "GltfTemplate", "SharedMeshMoves", "SPARSE_NORMAL"]
 
 _FLOAT, _UINT, _USHORT, _UBYTE = 5126, 5125, 5123, 5121
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
@@ -766,8 +766,11 @@ def read_gltf_mesh(path):
     """A glTF (``.glb``, or ``.gltf`` with its buffers) as a :class:`~facexfer.Mesh` with its appearance.
 
     Read by trimesh (the ``gltf`` extra), a maintained reader: every triangle primitive of every mesh node
-    of the default scene, placed by its node's transform, in the file's order, its vertices in the file's
-    order (a glTF vertex split at a UV seam stays two vertices; the pipeline welds them for the fit).
+    of the default scene, placed by its node's transform (a skinned mesh where its skin draws it in the file's
+    default pose, every primitive of it alike), in the file's order, its vertices in the file's order (a glTF
+    vertex split at a UV seam stays two vertices; the pipeline welds them for the fit). Quantised positions
+    and texture coordinates (``KHR_mesh_quantization``'s normalised integers, which trimesh gives as they are)
+    are read as glTF means them. A ``.vrm`` is the ``.glb`` it is.
     Texture coordinates, the file's normals, vertex colours and each primitive's material (base colour and
     its texture image, embedded) are kept. A ``.glb`` with one binary buffer is kept whole as the mesh's
     ``template`` (:class:`GltfTemplate`), so its outputs are that file with the expressions added; for
@@ -776,7 +779,9 @@ def read_gltf_mesh(path):
     Raises
     ------
     MeshFileError
-        trimesh is missing, or the file is not a glTF it can read, or holds no triangles.
+        trimesh is missing, or the file is not a glTF it can read, or holds no triangles, or its meshes are
+        compressed in a way it cannot decode (meshopt; Draco without DracoPy): the message says how to
+        decompress them.
     """
     from .appearance import Appearance, Material
     from .mesh import Mesh, validate_mesh
