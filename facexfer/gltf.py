@@ -578,15 +578,32 @@ _INT_MAX = {5120: 127, 5121: 255, 5122: 32767, 5123: 65535}
 _COMPRESSIONS = {"KHR_draco_mesh_compression": "Draco", "EXT_meshopt_compression": "meshopt"}
 
 
+def _names(listed) -> set:
+    """The extension names a document lists (strings only: anything else in the list is no extension)."""
+    return {x for x in listed if isinstance(x, str)} if isinstance(listed, list) else set()
+
+
 def _compression_problem(doc: dict) -> str | None:
     """Why the glTF's compressed meshes cannot be read here (None if they can): meshopt, which trimesh does
-    not decode, or Draco without DracoPy."""
-    used = set(doc.get("extensionsUsed") or []) | set(doc.get("extensionsRequired") or [])
+    not decode, or Draco without DracoPy. A file that only uses an extension carries uncompressed data beside
+    it (each spec requires that fallback), which trimesh reads: refused only where the extension is required,
+    or a Draco primitive has no positions of its own."""
+    required = _names(doc.get("extensionsRequired"))
     how = ("decompress it first, e.g. with glTF Transform (npx @gltf-transform/cli copy IN.glb OUT.glb), or "
            "export it again without compression")
-    if "EXT_meshopt_compression" in used:
+    if "EXT_meshopt_compression" in required:
         return f"its buffers are meshopt-compressed (EXT_meshopt_compression), which facexfer's reader does not decode: {how}"
-    if "KHR_draco_mesh_compression" in used:
+    accessors = doc.get("accessors") if isinstance(doc.get("accessors"), list) else []
+
+    def no_fallback(p):
+        try:
+            return "bufferView" not in accessors[p["attributes"]["POSITION"]]
+        except (KeyError, IndexError, TypeError):
+            return True
+    draco = "KHR_draco_mesh_compression" in required or any(
+        isinstance(p, dict) and "KHR_draco_mesh_compression" in (p.get("extensions") or {}) and no_fallback(p)
+        for m in doc.get("meshes") or [] if isinstance(m, dict) for p in m.get("primitives") or [])
+    if draco:
         try:
             import DracoPy  # noqa: F401  (trimesh decodes Draco with it)
         except ImportError:
@@ -610,21 +627,39 @@ def _node_matrix(node: dict) -> np.ndarray:
 
 
 def _world_matrices(doc: dict) -> dict:
-    """Each node's transform to the scene (4x4), through its parents."""
+    """Each node's transform to the scene (4x4), through its parents (walked from the roots down, so a deep
+    hierarchy needs no recursion; a node in a cycle keeps its own transform)."""
     nodes = doc.get("nodes", [])
-    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", [])}
-    worlds = {}
-
-    def world(i, depth=0):
-        if i not in worlds:
-            p = parent.get(i)
-            local = _node_matrix(nodes[i])
-            worlds[i] = local if p is None or depth > len(nodes) else world(p, depth + 1) @ local
-        return worlds[i]
-
+    parent = {c: i for i, n in enumerate(nodes) for c in n.get("children", []) if isinstance(c, int)}
+    local = [_node_matrix(n) for n in nodes]
+    worlds = {i: local[i] for i in range(len(nodes)) if i not in parent}
+    todo = list(worlds)
+    while todo:
+        i = todo.pop()
+        for c in nodes[i].get("children", []):
+            if isinstance(c, int) and 0 <= c < len(nodes) and c not in worlds:
+                worlds[c] = worlds[i] @ local[c]
+                todo.append(c)
     for i in range(len(nodes)):
-        world(i)
+        worlds.setdefault(i, local[i])
     return worlds
+
+
+def _scene_nodes(doc: dict) -> set:
+    """The nodes the default scene draws (its roots and their descendants); every node where it names none."""
+    nodes = doc.get("nodes", [])
+    scenes = doc.get("scenes")
+    try:
+        roots = list(scenes[doc.get("scene", 0)]["nodes"])
+    except (TypeError, KeyError, IndexError):
+        return set(range(len(nodes)))
+    seen, todo = set(), [r for r in roots if isinstance(r, int) and 0 <= r < len(nodes)]
+    while todo:
+        i = todo.pop()
+        if i not in seen:
+            seen.add(i)
+            todo += [c for c in nodes[i].get("children", []) if isinstance(c, int) and 0 <= c < len(nodes)]
+    return seen
 
 
 def _buffers(doc: dict, binary: bytes | None, path: Path) -> list:
@@ -634,7 +669,7 @@ def _buffers(doc: dict, binary: bytes | None, path: Path) -> list:
 
     out = []
     for b in doc.get("buffers", []):
-        uri = b.get("uri")
+        uri = b.get("uri") if isinstance(b, dict) else None
         try:
             if uri is None:
                 out.append(binary)
@@ -642,56 +677,59 @@ def _buffers(doc: dict, binary: bytes | None, path: Path) -> list:
                 out.append(base64.b64decode(uri.split(",", 1)[1]))
             else:
                 out.append((path.parent / unquote(uri)).read_bytes())
-        except (OSError, ValueError, IndexError):
+        except (OSError, ValueError, IndexError, AttributeError):
             out.append(None)
     return out
 
 
-def _float_accessor(doc: dict, buffers: list, i: int) -> np.ndarray | None:
-    """A float accessor's values ((count, width) float64, its bufferView's stride honoured); None where the
-    accessor is not a float one with its bytes at hand."""
+#: Accessor component types as numpy reads them (little-endian, as glTF stores them).
+_COMPONENTS = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
+
+
+def _accessor_values(doc: dict, buffers: list, i: int) -> np.ndarray | None:
+    """An accessor's values ((count, width) float64, its bufferView's stride honoured, a ``normalized`` integer
+    one divided by its type's largest); None where its bytes are not at hand (sparse, no bufferView)."""
     try:
         acc = doc["accessors"][i]
-        if acc.get("componentType") != _FLOAT or "bufferView" not in acc or acc.get("sparse"):
+        if "bufferView" not in acc or acc.get("sparse"):
             return None
         width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}[acc["type"]]
+        dtype = np.dtype(_COMPONENTS[acc["componentType"]])
         view = doc["bufferViews"][acc["bufferView"]]
         data = buffers[view.get("buffer", 0)]
         start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
-        stride = view.get("byteStride") or 4 * width
+        row = dtype.itemsize * width
+        stride = view.get("byteStride") or row
         count = acc["count"]
         rows = np.lib.stride_tricks.as_strided(
-            np.frombuffer(data, dtype=np.uint8, count=stride * (count - 1) + 4 * width, offset=start),
-            shape=(count, 4 * width), strides=(stride, 1))
-        return np.ascontiguousarray(rows).view("<f4").reshape(count, width).astype(np.float64)
+            np.frombuffer(data, dtype=np.uint8, count=stride * (count - 1) + row, offset=start),
+            shape=(count, row), strides=(stride, 1))
+        values = np.ascontiguousarray(rows).view(dtype).reshape(count, width).astype(np.float64)
     except (KeyError, IndexError, TypeError, ValueError):
         return None
+    top = _INT_MAX.get(acc.get("componentType"))
+    return np.maximum(values / top, -1.0) if acc.get("normalized") and top else values
 
 
-def _skin_matrix(doc: dict, buffers: list, skin: int, worlds: dict) -> np.ndarray | None:
+def _skin_matrix(doc: dict, buffers: list, skin, worlds: dict) -> np.ndarray | None:
     """Where a skin draws its mesh in the file's default pose: each joint's world transform times its inverse
     bind matrix, the one matrix they all give (4x4); None where they differ (the rig is posed) or cannot be
     read. Usually the identity; a rig quantised by KHR_mesh_quantization has its scale there."""
     try:
         s = doc["skins"][skin]
-        joints = list(s["joints"])
-    except (KeyError, IndexError, TypeError):
-        return None
-    if "inverseBindMatrices" in s:
-        ibm = _float_accessor(doc, buffers, s["inverseBindMatrices"])
-        if ibm is None or len(ibm) < len(joints):
+        joints = [int(j) for j in s["joints"]]
+        ibm = (_accessor_values(doc, buffers, s["inverseBindMatrices"]) if "inverseBindMatrices" in s
+               else np.tile(np.eye(4).ravel(), (len(joints), 1)))
+        if ibm is None or ibm.shape[1] != 16 or len(ibm) < len(joints) or not joints:
             return None
         ibm = ibm[:len(joints)].reshape(-1, 4, 4).transpose(0, 2, 1)  # column-major
-    else:
-        ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
-    try:
-        Ms = np.array([worlds[j] @ b for j, b in zip(joints, ibm)])
-    except KeyError:
+        G = np.array([worlds[j] for j in joints])
+    except (KeyError, IndexError, TypeError, ValueError):
         return None
-    if not len(Ms):
-        return None
-    size = np.abs(Ms[0]).max()
-    return Ms[0] if np.abs(Ms - Ms[0]).max() <= 1e-5 * max(size, 1e-12) else None
+    Ms = G @ ibm
+    # float32 products: the tolerance relative to the size of what is multiplied
+    scale = max(np.abs(G).max(), 1e-12) * max(np.abs(ibm).max(), 1e-12)
+    return Ms[0] if np.abs(Ms - Ms[0]).max() <= 1e-5 * scale else None
 
 
 def _geometry_primitives(doc: dict, scene) -> dict:
@@ -744,22 +782,20 @@ def _dequantised(doc: dict, prim: dict, key: str, values: np.ndarray) -> np.ndar
     return np.maximum(values / top, -1.0)
 
 
-def _texcoords(doc: dict, prim: dict, uv: np.ndarray) -> np.ndarray:
-    """Texture coordinates as trimesh read them (v turned, 1 - v) as glTF means them: of a ``normalized`` integer
-    accessor, trimesh turned the integers in their own type (modulo its range), so they are turned back there,
-    divided by the type's largest, and turned again."""
+def _texcoords(doc: dict, buffers, prim: dict, uv: np.ndarray) -> np.ndarray:
+    """Texture coordinates as trimesh read them (v turned, 1 - v) as glTF means them: a ``normalized`` integer
+    accessor is read again from the file (trimesh turned its integers in their own type) and divided by its
+    type's largest. ``buffers``: a function giving the document's buffers (:func:`_buffers`)."""
     try:
         acc = doc["accessors"][prim["attributes"]["TEXCOORD_0"]]
     except (KeyError, IndexError, TypeError):
         return uv
-    comp = acc.get("componentType")
-    if not acc.get("normalized") or comp not in _INT_MAX:
+    if not acc.get("normalized") or acc.get("componentType") not in _INT_MAX:
         return uv
-    bits = {5120: 8, 5121: 8, 5122: 16, 5123: 16}[comp]
-    low = -(1 << (bits - 1)) if comp in (5120, 5122) else 0
-    raw_v = np.mod(1.0 - uv[:, 1] - low, float(1 << bits)) + low
-    return np.column_stack([_dequantised(doc, prim, "TEXCOORD_0", uv[:, 0]),
-                            1.0 - _dequantised(doc, prim, "TEXCOORD_0", raw_v)])
+    values = _accessor_values(doc, buffers(), prim["attributes"]["TEXCOORD_0"])
+    if values is None or values.shape != uv.shape:
+        return uv
+    return np.column_stack([values[:, 0], 1.0 - values[:, 1]])
 
 
 def read_gltf_mesh(path):
@@ -822,19 +858,25 @@ def read_gltf_mesh(path):
     has_normals = all("NORMAL" in p.get("attributes", {}) for m in doc.get("meshes", []) for p in m.get("primitives", []))
     pieces = []  # (vertex offset, count, the transform that placed it, its local vertices, (mesh, primitive))
     nodes, meshes = doc.get("nodes", []), doc.get("meshes", [])
-    drawers = {}  # mesh index -> the nodes that draw it
-    for nd in nodes:
-        if isinstance(nd, dict) and isinstance(nd.get("mesh"), int) and 0 <= nd["mesh"] < len(meshes):
+    drawers = {}  # mesh index -> the nodes of the default scene that draw it
+    in_scene = _scene_nodes(doc)
+    for i, nd in enumerate(nodes):
+        if i in in_scene and isinstance(nd, dict) and isinstance(nd.get("mesh"), int) and 0 <= nd["mesh"] < len(meshes):
             drawers.setdefault(nd["mesh"], []).append(nd)
     # a skinned mesh is drawn where its joints put it, and glTF ignores its node's transform (and its parents'):
     # in the file's default pose, by the joints' transforms and inverse bind matrices (where they agree; at rest
     # where its vertices are, unless quantised), else where its vertices are
-    buffers = _buffers(doc, binary, path)
+    read = []
+
+    def buffers():  # read once, where a skin or quantised texture coordinates need them
+        if not read:
+            read.append(_buffers(doc, binary, path))
+        return read[0]
     skinned = {}
     for mi, nds in drawers.items():
         if all("skin" in nd for nd in nds):
-            skins = {nd["skin"] for nd in nds}
-            M = _skin_matrix(doc, buffers, next(iter(skins)), worlds) if len(skins) == 1 else None
+            skins = {nd["skin"] for nd in nds if isinstance(nd["skin"], int)}
+            M = _skin_matrix(doc, buffers(), next(iter(skins)), worlds) if len(skins) == 1 else None
             skinned[mi] = np.eye(4) if M is None else M
     by_name = _geometry_primitives(doc, scene)
     taken = {}  # (mesh, primitive) -> times matched by bounds (at most as often as nodes draw the mesh)
@@ -863,10 +905,14 @@ def read_gltf_mesh(path):
         uv = getattr(visual, "uv", None)
         if uv is not None and len(uv) == n:
             uv = np.asarray(uv, dtype=np.float64)
-            uv = _texcoords(doc, prim, uv)
+            uv = _texcoords(doc, buffers, prim, uv)
         uvs.append(uv if uv is not None and len(uv) == n else np.full((n, 2), np.nan))
         R = np.asarray(T)[:3, :3]  # normals go by the inverse transpose: as rows, times the inverse
-        normals.append(np.asarray(g.vertex_normals) @ np.linalg.inv(R) if has_normals else np.full((n, 3), np.nan))
+        if has_normals:  # unit again: a node's scale (a centimetre rig's, a quantised file's) scales them
+            N = np.asarray(g.vertex_normals, dtype=np.float64) @ np.linalg.inv(R)
+            normals.append(N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300))
+        else:
+            normals.append(np.full((n, 3), np.nan))
         colours.append(np.asarray(visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
                        if getattr(visual, "kind", None) == "vertex" else np.full((n, 3), np.nan))
         face_mat.append(np.full(len(g.faces), len(materials)))
@@ -894,7 +940,7 @@ def read_gltf_mesh(path):
         notes += _not_carried(doc, path)
     if _texture_transforms(doc):
         notes.append(f"{path.name}: its textures are placed by a texture transform (KHR_texture_transform), which "
-                     + ("facexfer's glTF does not carry either" if template is None else "expressions.glb keeps")
+                     + ("facexfer's glTF does not carry either" if template is None else "the file written back keeps")
                      + ": the OBJ and PLY outputs and a baked texture place them by the raw texture coordinates")
     if notes:
         appearance = replace(appearance, notes=tuple(notes))
@@ -1087,9 +1133,9 @@ class GltfTemplate:
         normals_of = _normals_of(np.asarray(F), len(V))
         base = normals_of(np.asarray(V, dtype=np.float64))
         deltas = {k: (np.asarray(D, dtype=np.float64), normals_of(V + np.asarray(D)) - base) for k, D in targets.items()}
-        local = self._local_deltas(deltas)  # (mesh, primitive) -> {name: (D, N)} in its own frame
+        local = self._local_deltas(deltas, base)  # (mesh, primitive) -> {name: (D, N, moved)} in its own frame
         # a mesh none of whose vertices moves in any expression (an eyeball kept in place, a body) gains nothing
-        moving = {mi for (mi, _), by in local.items() if any(np.any(D) or np.any(N) for D, N in by.values())}
+        moving = {mi for (mi, _), by in local.items() if any(np.any(D) or np.any(N) for D, N, _ in by.values())}
         index = {}  # mesh index -> {name: its target's index}: a name the mesh has already is replaced, in place
         for mi in dict.fromkeys(p[2] for p in self.parts if p[2] in moving):
             mesh = doc["meshes"][mi]
@@ -1108,8 +1154,8 @@ class GltfTemplate:
             count = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
             with_normals = "NORMAL" in prim["attributes"]
             for key in names:
-                D, N = by[key]
-                t = _target_accessors(buf, D, N if with_normals else None, count, sparse)
+                D, N, moved = by[key]
+                t = _target_accessors(buf, D, N if with_normals else None, count, sparse, moved)
                 k = index[mi][key]
                 if k < len(own):
                     own[k] = t
@@ -1130,18 +1176,24 @@ class GltfTemplate:
         doc["buffers"][0]["byteLength"] = len(binary)
         return _pack_glb(doc, binary)
 
-    def _local_deltas(self, deltas: dict) -> dict:
-        """Each primitive's motion in its own frame, {(mesh, primitive): {name: (D, N)}}, from ``deltas`` ({name:
-        (displacement, normal change)} of the mesh's vertices); a primitive drawn by several nodes must move
-        alike under each (:class:`SharedMeshMoves` if not)."""
+    def _local_deltas(self, deltas: dict, base: np.ndarray) -> dict:
+        """Each primitive's motion in its own frame, {(mesh, primitive): {name: (D, N, moved)}}, from ``deltas``
+        ({name: (displacement, normal change)} of the mesh's vertices, ``base`` their unit normals): the normal
+        change between unit normals in that frame, ``moved`` the motion's lengths in the mesh's (for a sparse
+        file's threshold). A primitive drawn by several nodes must move alike under each (:class:`SharedMeshMoves`
+        if not)."""
         out = {}
         for offset, count, mi, pi, M in self.parts:
             inv = np.linalg.inv(M)
-            mine = {k: (D[offset:offset + count] @ inv.T, N[offset:offset + count] @ M) for k, (D, N) in deltas.items()}
+            rows = slice(offset, offset + count)
+            # a normal goes by the inverse transpose: as rows, times M; unit again in the primitive's frame
+            nb = _unit(base[rows] @ M)
+            mine = {k: (D[rows] @ inv.T, _unit((base[rows] + N[rows]) @ M) - nb, np.linalg.norm(D[rows], axis=1))
+                    for k, (D, N) in deltas.items()}
             if (mi, pi) not in out:
                 out[(mi, pi)] = mine
                 continue
-            for k, (D, _) in mine.items():
+            for k, (D, _, _) in mine.items():
                 first = out[(mi, pi)][k][0]
                 if np.abs(D - first).max(initial=0.0) > 1e-6 * max(np.abs(first).max(initial=0.0), np.abs(D).max(initial=0.0)) + 1e-12:
                     mesh = self.doc["meshes"][mi].get("name") or f"mesh {mi}"

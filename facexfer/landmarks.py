@@ -36,7 +36,7 @@ from .deform import RELEASE_STEPS, FitResult, Schedule, _target_index, fit, rele
 from .errors import FacexferError
 from .generic import EYE_CORNERS, GenericModel
 from .geometry import Similarity, barycentric, fit_similarity, onto_vertex_planes, rotation_matrix, sample_points
-from .mesh import Mesh, _LastMeshMemo
+from .mesh import Mesh, _LastMeshMemo, connected_parts, face_normals
 
 __all__ = ["Landmarks", "prealign", "mirror_residual", "detect_landmarks", "patches", "LandmarkError", "DEFAULT_RADIUS"]
 
@@ -417,16 +417,41 @@ def mirror_residual(generic: GenericModel, alignment: Similarity, target) -> flo
     return float(np.sqrt(np.mean(d ** 2)) / w)
 
 
+def _head_frames(target: Mesh) -> list:
+    """Where the head may be, as (centre, size: the box diagonal): the scene's main part (:meth:`Mesh.main_part`);
+    and where that is several parts, the part of the most vertices alone, if it is not the largest: a scan's head
+    is its densest part, and a wall, backdrop or second object behind it, larger, is fewer, bigger triangles (its
+    centre and size had pulled every hypothesis off the head)."""
+    mask = target.main_part()
+    main = target.V[mask]
+    frames = [(main.mean(axis=0), float(np.linalg.norm(np.ptp(main, axis=0))))]
+    count, label = connected_parts(target.edges()[0], target.n_vertices)
+    if count == 1:
+        return frames
+    used = np.zeros(target.n_vertices, dtype=bool)
+    used[target.F.ravel()] = True
+    kept = mask & used
+    if len(np.unique(label[kept])) < 2:
+        return frames
+    area = np.bincount(label[target.F[:, 0]], weights=np.linalg.norm(
+        face_normals(target.V, target.F, normalize=False), axis=1), minlength=count)
+    densest = int(np.argmax(np.bincount(label[kept], minlength=count)))
+    if densest != int(np.argmax(np.where(np.isin(np.arange(count), label[kept]), area, -1.0))):
+        part = target.V[label == densest]
+        frames.append((part.mean(axis=0), float(np.linalg.norm(np.ptp(part, axis=0)))))
+    return frames
+
+
 def _prealign(generic: GenericModel, target: Mesh, tgt: _Surface, gen: _Surface, scales,
               turns=(None,)) -> tuple[Similarity, float]:
     gV = generic.neutral.V
-    main = target.V[target.main_part()]
-    base = np.linalg.norm(np.ptp(main, axis=0)) / np.linalg.norm(np.ptp(gV, axis=0))
-    t_centre = main.mean(axis=0)
+    size = np.linalg.norm(np.ptp(gV, axis=0))
     g_centre = gV.mean(axis=0)
     face_centre = generic.landmark_positions().mean(axis=0)
-    # one group of hypotheses per turn (rotation, scale, the target's centre as the head's or the face's)
-    groups = [[Similarity(base * k, R, t_centre - base * k * (R @ anchor))
+    # one group of hypotheses per turn (rotation, scale, the target's centre as the head's or the face's), from
+    # each place the head may be
+    groups = [[Similarity(base / size * k, R, t_centre - base / size * k * (R @ anchor))
+               for t_centre, base in _head_frames(target)
                for R in _rotations(turn) for k in scales for anchor in (g_centre, face_centre)] for turn in turns]
     w = generic.w_eye
     # successive halving: every hypothesis briefly on small samples and small trees, the best few longer

@@ -215,7 +215,7 @@ class TransferResult:
 
     def _write_target(self, out: Path, fmt: str, shapes, extras: dict, unit_name, scale, sparse, notes):
         """The target-topology files in ``out``; returns the target's own glTF template, if it has one."""
-        from .gltf import GltfTemplate, SharedMeshMoves, _not_carried, write_glb
+        from .gltf import GltfTemplate, SharedMeshMoves, _not_carried, _texture_transforms, write_glb
 
         V = self.target.V
         if fmt != "glb":
@@ -229,8 +229,12 @@ class TransferResult:
             try:
                 data = own.glb(V, self.target.F, shapes, sparse=tolerance)
             except SharedMeshMoves as exc:  # its file cannot carry them: facexfer's own glTF, and why
-                notes += [f"expressions.glb is facexfer's own glTF of the mesh, not {own.name or 'its file'} with the "
-                          f"expressions added: {exc}"] + _not_carried(own.doc, Path(own.name))
+                name = own.name or "its file"
+                notes += [f"expressions.glb is facexfer's own glTF of the mesh, not {name} with the expressions "
+                          f"added: {exc}"] + _not_carried(own.doc, Path(name))
+                if _texture_transforms(own.doc):
+                    notes.append(f"{name}: its texture transforms (KHR_texture_transform) are not carried into "
+                                 f"facexfer's glTF either")
                 own = None
         if own is not None:
             for name in ("expressions.glb",) + (("expressions.vrm",) if own.is_vrm else ()):
@@ -643,7 +647,7 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
     # the landmarks found on a face the benchmark shows is fitted less reliably are flagged; given ones too, since
     # landmarks misplaced or out of order stretch the fit as unevenly
     final = _judge_fit(spread, final, given=landmarks is not None)
-    final = _judge_eyes(bare_eyes(generic, fitted.mesh, skin, fitted.w_eye), final)
+    final = _judge_eyes(bare_eyes(generic, fitted.mesh, skin, fitted.w_eye), final, given=landmarks is not None)
     if final.low_confidence:  # said when it is known, on a line of its own, not only in the command's summary
         prog.say(f"low confidence: {final.reason}")
     missing = missing_openings(generic, fitted.mesh, skin, fitted.w_eye)
@@ -726,17 +730,18 @@ def _judge_fit(spread: float, found: Landmarks, given: bool = False) -> Landmark
     return replace(found, low_confidence=True, reason="; ".join(filter(None, [found.reason, reason])))
 
 
-def _judge_eyes(bare: dict, found: Landmarks) -> Landmarks:
+def _judge_eyes(bare: dict, found: Landmarks, given: bool = False) -> Landmarks:
     """``found`` flagged low confidence where the target has no surface around an eye (:func:`facexfer.deform.
-    bare_eyes`): the lids are fitted onto a hole's rim, and the eye corners, which the eye width every length is
-    measured in comes from, are guessed."""
+    bare_eyes`): the lids are fitted onto a hole's rim, and (unless ``given``) the eye corners, which the eye
+    width every length is measured in comes from, are guessed."""
     if not bare:
         return found
     eyes = " and ".join(f"{'the left' if k.endswith('_l') else 'the right'} eye ({share:.0%} of the generic's lids "
                         f"there lie off it)" for k, share in bare.items())
+    guessed = ("" if given else ", and the eye corners (the eye width every length is measured in) are guessed")
     reason = (f"the target has no surface around {eyes}: a hole where a scan's eyes did not reconstruct? The lids "
-              f"are fitted onto its rim, so the blinks move the rim, and the eye corners (the eye width every length "
-              f"is measured in) are guessed; fill the hole, or give the landmarks")
+              f"are fitted onto its rim, so the blinks move the rim{guessed}; fill the hole"
+              + ("" if given else ", or give the landmarks"))
     return replace(found, low_confidence=True, reason="; ".join(filter(None, [found.reason, reason])))
 
 
@@ -767,18 +772,20 @@ def _name_list(expressions) -> list:
     return names
 
 
-#: Given landmarks must lie this close to the target (w_eye of their own eye corners) ...
+#: Given landmarks must lie this close to the target (w_eye of the generic placed on them) ...
 GIVEN_SNAP = 0.25
 #: ... and in the generic's arrangement: the RMS distance after the best similarity, in the eye width of the generic
 #: placed on them (a swap changes the given points' own), at most this. The true landmarks of the 48 benchmark
 #: individuals read 0.05-0.29 (sigma 2.5 the most; 0.05-0.44 in their own eye width); all of the generic's own in
 #: reverse order 2.26.
 GIVEN_ARRANGEMENT = 0.5
-#: ... and in the generic's order: the cheapest assignment of the given points to the generic's places (squared
-#: distances) must be their own, or cost at least this share of it. On the true landmarks of the 48 benchmark
-#: individuals it is their own order every time, and any two landmarks swapped cost at least 3.6 times as much; the
-#: swaps of the lips, the alae, the nose tip and subnasale, or the chin and lower lip cost 0.06 of it or less.
-GIVEN_ORDER = 0.5
+#: ... and in the generic's order: each cycle of the cheapest assignment of the given points to the generic's places
+#: (squared distances) must cost at least this share of those landmarks in their own order. On the true landmarks of
+#: the 48 benchmark individuals the cheapest assignment is their own order every time. On the generic's landmarks
+#: with random misplacement of 0.15 w_eye per axis (0.26 in all, the worst individuals' arrangement error), 0 of 200
+#: sets are refused and 20-30 of 30 with a swap of the lips, the alae, subnasale and upper lip or chin and lower lip
+#: are; at 0.2 per axis, 2 of 200 and 12-28 of 30.
+GIVEN_ORDER = 0.2
 
 
 def _check_expression_names(names, known, owner: str = "the generic") -> None:
@@ -822,19 +829,29 @@ def _check_expression_names(names, known, owner: str = "the generic") -> None:
 
 def _check_order(names: list, cost: np.ndarray) -> None:
     """Refuse given landmarks that lie where others belong: ``cost[i, j]`` the squared distance (w_eye) from
-    given landmark i to where the placed generic puts landmark j. Where the cheapest assignment of the given
-    points to the generic's places is not their own order and costs under :data:`GIVEN_ORDER` of it, they were
-    given out of order (a swap of the lips, the alae, the eye corners...)."""
+    given landmark i to where the placed generic puts landmark j. The cheapest assignment of the given points to
+    the generic's places is found; each of its cycles (landmarks that take each other's places) is judged on its
+    own landmarks, so that the others' misplacement does not hide it: one that costs under :data:`GIVEN_ORDER` of
+    those landmarks in their own order means they were given out of order (a swap of the lips, the alae...)."""
     from scipy.optimize import linear_sum_assignment
 
     rows, cols = linear_sum_assignment(cost)
-    own = float(np.trace(cost))
-    if (cols == rows).all() or cost[rows, cols].sum() >= GIVEN_ORDER * own:
-        return
-    moved = [f"{names[i]} and {names[j]} are swapped" if cols[j] == i else f"{names[i]} lies where {names[j]} belongs"
-             for i, j in zip(rows, cols) if i != j and not (cols[j] == i and j < i)]
-    raise LandmarkError(f"the given landmarks look out of order: {'; '.join(moved)} (after the best similarity "
-                        f"onto the generic's); give them in the generic's order: {', '.join(names)}")
+    to = dict(zip(rows.tolist(), cols.tolist()))
+    seen, said = set(), []
+    for i in to:
+        if to[i] == i or i in seen:
+            continue
+        cycle = [i]
+        while to[cycle[-1]] != i:
+            cycle.append(to[cycle[-1]])
+        seen.update(cycle)
+        if cost[cycle, [to[k] for k in cycle]].sum() >= GIVEN_ORDER * cost[cycle, cycle].sum():
+            continue
+        said.append(f"{names[cycle[0]]} and {names[cycle[1]]} are swapped" if len(cycle) == 2 else
+                    "; ".join(f"{names[k]} lies where {names[to[k]]} belongs" for k in cycle))
+    if said:
+        raise LandmarkError(f"the given landmarks look out of order: {'; '.join(said)} (after the best similarity "
+                            f"onto the generic's); give them in the generic's order: {', '.join(names)}")
 
 
 def _given_landmarks(generic: GenericModel, target: Mesh, positions) -> Landmarks:

@@ -102,8 +102,10 @@ def test_a_quantised_glb_is_read_at_its_true_positions_and_its_expressions_writt
     uv = np.column_stack([(V[:, 0] - V[:, 0].min()) / np.ptp(V[:, 0]), (V[:, 1] - V[:, 1].min()) / np.ptp(V[:, 1])])
     g = _Glb()
     q, centre, half = _quantised(V)
+    N = (V - V.mean(axis=0)) / np.linalg.norm(V - V.mean(axis=0), axis=1, keepdims=True)
     prim = g.primitive(q, F, normalized=True,
-                       TEXCOORD_0=g.accessor(np.round(uv * 65535).astype(np.uint16), "VEC2", normalized=True))
+                       TEXCOORD_0=g.accessor(np.round(uv * 65535).astype(np.uint16), "VEC2", normalized=True),
+                       NORMAL=g.accessor(np.round(N * 127).astype(np.int8), "VEC3", normalized=True))
     prim["material"] = 0
     g.doc["materials"] = [{"name": "skin", "pbrMetallicRoughness": {"baseColorFactor": [0.8, 0.6, 0.5, 1.0]}}]
     g.node(mesh=g.mesh("head", prim), translation=centre.tolist(), scale=[half] * 3)
@@ -122,6 +124,30 @@ def test_a_quantised_glb_is_read_at_its_true_positions_and_its_expressions_writt
     assert np.allclose(_target(out, 0, 0, "up") * half, D, atol=1e-7)
     # on the old reading (raw integers as metres) the target was 32767 / half times too large
     assert np.abs(_target(out, 0, 0, "up")).max() < 1.0
+    # the file's normals read as unit vectors, and the normals' change in the primitive's frame as in the scene's
+    # (a uniform scale keeps angles): it had been scaled by the node's scale, and the expressions lit as the neutral
+    assert np.allclose(np.linalg.norm(m.appearance.normals, axis=1), 1.0)
+    _same_normal_change(out, m, {"up": D}, [(0, 0, slice(None))])
+
+
+def _same_normal_change(out: bytes, m, targets: dict, prims):
+    """Each primitive's written normal change has the lengths of the scene's (its frame a rotation and a uniform
+    scale of the scene's)."""
+    from facexfer.gltf import _normals_of, _unpack_glb
+
+    normals = _normals_of(m.F, m.n_vertices)
+    doc, binary, _ = _unpack_glb(out)
+    for name, D in targets.items():
+        world = np.linalg.norm(normals(m.V + D) - normals(m.V), axis=1)
+        assert world.max() > 0.01  # the expression turns the normals
+        for mesh, prim, rows in prims:
+            meshd = doc["meshes"][mesh]
+            t = meshd["primitives"][prim]["targets"][meshd["extras"]["targetNames"].index(name)]
+            acc = doc["accessors"][t["NORMAL"]]
+            view = doc["bufferViews"][acc["bufferView"]]
+            local = np.frombuffer(binary, dtype=np.float32, count=acc["count"] * 3,
+                                  offset=view.get("byteOffset", 0) + acc.get("byteOffset", 0)).reshape(-1, 3)
+            assert np.allclose(np.linalg.norm(local, axis=1), world[rows], atol=1e-5)
 
 
 def _skinned_two_primitives(tmp_path):
@@ -137,6 +163,7 @@ def _skinned_two_primitives(tmp_path):
         remap = np.full(len(V), -1)
         remap[used] = np.arange(len(used))
         prims.append(g.primitive(V[used].astype(np.float32), remap[faces],
+                                 NORMAL=g.accessor((V[used] / 10.0).astype(np.float32), "VEC3"),
                                  JOINTS_0=g.accessor(np.zeros((len(used), 4), dtype=np.uint16), "VEC4"),
                                  WEIGHTS_0=g.accessor(np.tile(np.float32([1, 0, 0, 0]), (len(used), 1)), "VEC4")))
     A = np.diag([0.01, 0.01, 0.01, 1.0])
@@ -168,6 +195,12 @@ def test_a_skinned_mesh_of_two_primitives_is_placed_where_its_skin_draws_it(tmp_
     local = D[0] @ np.linalg.inv(A[:3, :3]).T
     for prim, count in ((0, len(used_a)), (1, len(used_b))):
         assert np.allclose(_target(out, 0, prim, "fwd"), np.tile(local, (count, 1)), atol=1e-5)
+    # a squash turns the normals: their change in the primitives' centimetres as in the scene's metres
+    squash = np.zeros_like(m.V)
+    squash[:, 1] = -0.3 * (m.V[:, 1] - m.V[:, 1].mean())
+    out = m.template.glb(m.V, m.F, {"squash": squash})
+    _same_normal_change(out, m, {"squash": squash}, [(0, 0, slice(0, len(used_a))), (0, 1, slice(len(used_a), None))])
+    assert np.allclose(np.linalg.norm(m.appearance.normals, axis=1), 1.0)  # read in the scene's frame, unit
 
 
 def test_a_mesh_drawn_by_two_nodes_keeps_its_file_and_gains_no_targets_where_it_does_not_move(tmp_path):
@@ -225,6 +258,52 @@ def test_a_compressed_glb_is_refused_with_how_to_decompress_it(tmp_path, extensi
     path.write_bytes(g.bytes())
     with pytest.raises(MeshFileError, match=said):
         read_mesh(path)
+
+
+def test_a_glb_that_only_uses_a_compression_with_its_fallback_data_is_read(tmp_path):
+    """An extension in extensionsUsed alone leaves uncompressed data beside it (the specs require it), which
+    the reader reads: it was refused."""
+    V, F = _sphere()
+    g = _Glb()
+    g.node(mesh=g.mesh("head", g.primitive(V.astype(np.float32), F)))
+    g.doc["extensionsUsed"] = ["KHR_draco_mesh_compression", "EXT_meshopt_compression", {"not": "a name"}]
+    path = tmp_path / "fallback.glb"
+    path.write_bytes(g.bytes())
+    assert np.allclose(read_mesh(path).V, V, atol=1e-6)
+
+
+def _odd(kind: str) -> bytes:
+    """A small skinned glb with one thing odd about it."""
+    V, F = _sphere()
+    g = _Glb()
+    mesh = g.mesh("head", g.primitive(V.astype(np.float32), F))
+    joint = g.node(root=False, name="joint")
+    g.node(name="root", children=[joint])
+    g.node(mesh=mesh, skin=0)
+    g.doc["skins"] = [{"joints": [joint], "inverseBindMatrices": g.accessor(np.eye(4, dtype=np.float32).reshape(1, 16),
+                                                                              "MAT4")}]
+    if kind == "skin as a list":
+        g.doc["nodes"][-1]["skin"] = [0]
+    elif kind == "bind matrices of another type":
+        g.doc["skins"][0]["inverseBindMatrices"] = g.accessor(np.zeros((1, 4), dtype=np.float32), "VEC4")
+    elif kind == "a deep hierarchy":
+        chain = [g.node(root=False, name=f"n{k}") for k in range(1100)]
+        for a, b in zip(chain[::-1], chain[-2::-1]):  # each listed after the node it is the parent of
+            g.doc["nodes"][a].setdefault("children", []).append(b)
+        g.doc["nodes"][chain[0]].setdefault("children", []).append(len(g.doc["nodes"]) - 1 - len(chain))
+    return g.bytes()
+
+
+@pytest.mark.parametrize("kind", ["skin as a list", "bind matrices of another type", "a deep hierarchy"])
+def test_an_odd_glb_is_read_or_refused_by_name_never_a_traceback(tmp_path, kind):
+    path = tmp_path / "odd.glb"
+    path.write_bytes(_odd(kind))
+    try:
+        m = read_mesh(path)
+    except MeshFileError as exc:
+        assert "odd.glb" in str(exc) and kind != "a deep hierarchy"  # read before the skins were looked at
+    else:
+        assert m.n_vertices == len(_sphere()[0])
 
 
 def test_a_vrm_file_is_read_as_the_glb_it_is(tmp_path):

@@ -311,6 +311,30 @@ def test_a_head_much_bigger_than_its_features_is_not_fitted_shrunken_to_one_side
     assert off(T) < 0.6 and residual > MAX_RESIDUAL  # still not the generic's face: flagged downstream
 
 
+def test_a_wall_larger_than_the_head_behind_it_does_not_hide_the_head(ict_generic):
+    """A scanner's backdrop: a wall of a few big triangles, 1.5 m across behind a head of 20 cm, a separate part.
+    The largest part set the hypotheses' centre and scale, and the landmarks landed 14-17 eye widths off."""
+    from facexfer.landmarks import _head_frames
+
+    g = ict_generic
+    V, F = g.neutral.V, g.neutral.F
+    lo, hi = V.min(axis=0), V.max(axis=0)
+    size = np.linalg.norm(hi - lo)
+    x0, x1, y0, y1, z = lo[0] - 3 * size, hi[0] + 3 * size, lo[1] - 3 * size, hi[1] + 2 * size, lo[2] - 0.3 * size
+    xs, ys = np.meshgrid(np.linspace(x0, x1, 9), np.linspace(y0, y1, 9))
+    wall = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, z)])
+    quads = [(i * 9 + j, i * 9 + j + 1, (i + 1) * 9 + j + 1, (i + 1) * 9 + j) for i in range(8) for j in range(8)]
+    tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
+    n = len(V)
+    scene = Mesh(np.vstack([V, wall]), np.vstack([F, tris + n]))
+    frames = _head_frames(scene)
+    assert len(frames) == 2 and np.allclose(frames[1][0], V.mean(axis=0)) and np.isclose(frames[1][1], size)
+    T, residual = prealign(g, scene)
+    lm = g.landmark_positions()
+    assert residual < 0.06 and np.linalg.norm(T.apply(lm) - lm, axis=1).max() < 0.02 * g.w_eye
+    assert len(_head_frames(g.neutral)) == 1  # one part: one place
+
+
 def test_a_stray_part_far_off_does_not_move_the_alignment(ict_generic):
     g = ict_generic
     V, F = g.neutral.V, g.neutral.F

@@ -321,6 +321,22 @@ def test_given_landmarks_out_of_order_are_refused_naming_the_swap(ict_generic, p
         facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=_swapped(g, *pairs))
 
 
+def test_a_swap_among_misplaced_landmarks_is_still_refused_and_misplacement_alone_is_not(ict_generic):
+    """Each landmark 0.15 w_eye off per axis at random (as far off as the worst individuals' arrangement): judged
+    on all landmarks, the others' misplacement hid a swap of the lips; judged on the swapped ones, it does not."""
+    from facexfer.pipeline import _given_landmarks
+
+    g = ict_generic
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        P = closest_points(g.landmark_positions() + rng.normal(0, 0.15 * g.w_eye, (20, 3)), g.neutral).points
+        _given_landmarks(g, g.neutral, P)  # accepted
+        i, j = g.landmark_names.index("upper_lip"), g.landmark_names.index("lower_lip")
+        P[[i, j]] = P[[j, i]]
+        with pytest.raises(FacexferError, match=r"upper_lip and lower_lip are swapped"):
+            _given_landmarks(g, g.neutral, P)
+
+
 def test_a_head_whose_eyes_did_not_scan_is_flagged_not_given_a_confident_blink(ict_generic):
     """A photogrammetry scan whose eyes did not reconstruct: holes wider than the eye openings. Its lids were fitted
     onto the holes' rims and its eye width read 8-21% off, and the result said nothing was wrong."""
