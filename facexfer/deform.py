@@ -1080,34 +1080,49 @@ def bare_eyes(generic: GenericModel, fitted, target: Mesh, w_eye: float) -> dict
     ``eye_inner_*``); its lids are the generic's vertices within :data:`LID_RING` of the loop, and a lid vertex is
     bare where the fitted one lies farther than :data:`BARE_DISTANCE` from the target.
     """
+    V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    eyes = _generic_lids(generic)
+    if not eyes:
+        return {}
+    rows = np.concatenate([lids for _, lids in eyes])
+    # the target's AABB tree, which the fit built already
+    sqd = _target_index(target).tree.squared_distance(target.V, target.F, np.ascontiguousarray(V[rows]))[0]
+    bare = np.sqrt(sqd) > BARE_DISTANCE * w_eye
+    out, at = {}, 0
+    for name, lids in eyes:
+        share = float(np.mean(bare[at:at + len(lids)]))
+        at += len(lids)
+        if share > BARE_SHARE:
+            out[name] = share
+    return out
+
+
+def _generic_lids(generic: GenericModel) -> list:
+    """[(the eye's landmark name, its lid vertices)] for :func:`bare_eyes`, found once per generic."""
+    memo = _OPERATORS.setdefault(generic, {})
+    if "deform/lids" in memo:
+        return memo["deform/lids"]
     from scipy.spatial import cKDTree
 
-    from .geometry import closest_points
-
-    V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
     mine = _generic_openings(generic)
-    if not len(mine):
-        return {}
     names, P, rest = generic.landmark_names, generic.landmark_positions(), generic.neutral.V
-    centres = np.array([rest[mine.vertices[mine.loop == k]].mean(axis=0) for k in range(mine.loop.max() + 1)])
-    out = {}
-    for side in ("r", "l"):
-        corners = [f"eye_outer_{side}", f"eye_inner_{side}"]
-        if not all(c in names for c in corners):
-            continue
-        middle = P[[names.index(c) for c in corners]].mean(axis=0)
-        k = int(np.argmin(np.linalg.norm(centres - middle, axis=1)))
-        if np.linalg.norm(centres[k] - middle) > OPENING_REACH * generic.w_eye:
-            continue  # no opening at this eye (a generic closed there)
-        loop = mine.vertices[mine.loop == k]
-        near, _ = cKDTree(rest[loop]).query(rest)
-        lids = np.flatnonzero((near <= LID_RING * generic.w_eye) & (near > 0))
-        if not len(lids):
-            continue
-        share = float(np.mean(closest_points(V[lids], target).distance > BARE_DISTANCE * w_eye))
-        if share > BARE_SHARE:
-            out[f"upper_lid_{side}" if f"upper_lid_{side}" in names else corners[0]] = share
-    return out
+    eyes = []
+    if len(mine):
+        centres = np.array([rest[mine.vertices[mine.loop == k]].mean(axis=0) for k in range(mine.loop.max() + 1)])
+        for side in ("r", "l"):
+            corners = [f"eye_outer_{side}", f"eye_inner_{side}"]
+            if not all(c in names for c in corners):
+                continue
+            middle = P[[names.index(c) for c in corners]].mean(axis=0)
+            k = int(np.argmin(np.linalg.norm(centres - middle, axis=1)))
+            if np.linalg.norm(centres[k] - middle) > OPENING_REACH * generic.w_eye:
+                continue  # no opening at this eye (a generic closed there)
+            near, _ = cKDTree(rest[mine.vertices[mine.loop == k]]).query(rest)
+            lids = np.flatnonzero((near <= LID_RING * generic.w_eye) & (near > 0))
+            if len(lids):
+                eyes.append((f"upper_lid_{side}" if f"upper_lid_{side}" in names else corners[0], lids))
+    memo["deform/lids"] = eyes
+    return eyes
 
 
 #: How far around the landmarks (w_eye on the generic) :func:`uneven_stretch` looks: the face the landmarks

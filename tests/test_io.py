@@ -141,7 +141,7 @@ def test_unreadable_file(tmp_path, monkeypatch):
 @pytest.mark.parametrize("name, got", [("m.xyz", "'.xyz'"), ("mesh", "no suffix"), ("m.gz", "no suffix")])
 def test_unknown_format(tmp_path, name, got):
     with pytest.raises(MeshFileError, match=rf"unknown mesh format \({got}\); expected one of \.obj, \.ply, "
-                                            r"\.stl, \.off \(each optionally \.gz\), \.glb, \.gltf$"):
+                                            r"\.stl, \.off \(each optionally \.gz\), \.glb, \.gltf, \.vrm$"):
         read_mesh(tmp_path / name)
 
 
