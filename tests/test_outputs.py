@@ -744,24 +744,38 @@ def test_a_head_whose_up_is_not_the_files_y_stands_upright_in_the_glb(ict_generi
 
 @pytest.mark.heavy
 def test_a_skinned_mesh_is_read_where_its_joints_draw_it_not_moved_by_its_nodes(rigged_head, tmp_path):
-    """glTF draws a skinned mesh by its joints and ignores the transform of its node and its parents: a rig
-    node moved 150 units (or scaled 0.01, as rigs from FBX are) does not move the head that is read."""
+    """glTF draws a skinned mesh by its joints and ignores the transform of its own node: that node moved 150 units
+    (or scaled 0.01, as rigs from FBX are) does not move the head that is read. Its armature, the joints' parent,
+    moves the joints and so the head, as three.js draws it: the head read moves with it."""
+    from facexfer.gltf import _world_matrices
+
     glb, _ = rigged_head
     base = facexfer.read_mesh(glb)
     doc = read_glb(glb)["json"]
     skinned = [i for i, n in enumerate(doc["nodes"]) if "skin" in n]
     parents = [i for i, n in enumerate(doc["nodes"]) if set(n.get("children", [])) & set(skinned)]
-    assert skinned, "the fixture's head is skinned"
+    joints = {j for n in skinned for j in doc["skins"][doc["nodes"][n]["skin"]]["joints"]}
+    assert skinned and parents, "the fixture's head is skinned, under its armature"
 
-    def moved(d):
-        for i in skinned + parents:
-            d["nodes"][i]["translation"] = [0.0, -150.0, 0.0]
-            d["nodes"][i]["scale"] = [0.01, 0.01, 0.01]
-            d["nodes"][i].pop("matrix", None)
+    def moving(nodes):
+        def edit(d):
+            for i in nodes:
+                d["nodes"][i]["translation"] = [0.0, -150.0, 0.0]
+                d["nodes"][i]["scale"] = [0.01, 0.01, 0.01]
+                d["nodes"][i].pop("matrix", None)
+        return edit
 
-    (tmp_path / "moved.glb").write_bytes(_with_json(glb, moved))
+    (tmp_path / "moved.glb").write_bytes(_with_json(glb, moving(skinned)))
     got = facexfer.read_mesh(tmp_path / "moved.glb")
     assert np.allclose(got.V, base.V) and np.array_equal(got.F, base.F)
+    # the armature moved: the joints with it (a joint's world transform changes by the armature's change)
+    (tmp_path / "rig.glb").write_bytes(_with_json(glb, moving(parents)))
+    after = read_glb(tmp_path / "rig.glb")["json"]
+    j = next(iter(joints))
+    change = _world_matrices(after)[j] @ np.linalg.inv(_world_matrices(doc)[j])
+    rig = facexfer.read_mesh(tmp_path / "rig.glb")
+    assert np.allclose(rig.V, base.V @ change[:3, :3].T + change[:3, 3], atol=1e-6 * np.abs(base.V).max())
+    moved = moving(skinned + parents)
     # a mesh node without a skin is still placed by its node (as glTF draws it)
     def unskinned(d):
         moved(d)
