@@ -417,11 +417,16 @@ def mirror_residual(generic: GenericModel, alignment: Similarity, target) -> flo
     return float(np.sqrt(np.mean(d ** 2)) / w)
 
 
+#: :func:`_head_frames`: a part of the scene is tried as the head on its own where it has at least this share of
+#: the scene's vertices or area, at most this many of them.
+HEAD_PART_SHARE, HEAD_PARTS = 0.05, 3
+
+
 def _head_frames(target: Mesh) -> list:
     """Where the head may be, as (centre, size: the box diagonal): the scene's main part (:meth:`Mesh.main_part`);
-    and where that is several parts, the part of the most vertices alone, if it is not the largest: a scan's head
-    is its densest part, and a wall, backdrop or second object behind it, larger, is fewer, bigger triangles (its
-    centre and size had pulled every hypothesis off the head)."""
+    and where that is several sizable parts (at least :data:`HEAD_PART_SHARE` of its vertices or of its area), each
+    of them, the most vertices first (at most :data:`HEAD_PARTS`), on its own: a wall, backdrop or second object
+    beside the head, larger than it, had set every hypothesis's centre and scale off the head."""
     mask = target.main_part()
     main = target.V[mask]
     frames = [(main.mean(axis=0), float(np.linalg.norm(np.ptp(main, axis=0))))]
@@ -430,14 +435,17 @@ def _head_frames(target: Mesh) -> list:
         return frames
     used = np.zeros(target.n_vertices, dtype=bool)
     used[target.F.ravel()] = True
-    kept = mask & used
-    if len(np.unique(label[kept])) < 2:
+    sizes = np.bincount(label[mask & used], minlength=count)
+    inside = mask[target.F[:, 0]]
+    area = np.bincount(label[target.F[inside, 0]], minlength=count,
+                       weights=np.linalg.norm(face_normals(target.V, target.F[inside], normalize=False), axis=1))
+    # sizable by its vertices (a dense scan) or by its area (a wall of a few big triangles)
+    sizable = (sizes >= HEAD_PART_SHARE * sizes.sum()) | (area >= HEAD_PART_SHARE * area.sum())
+    parts = [k for k in np.argsort(-sizes, kind="stable") if sizable[k]][:HEAD_PARTS]
+    if len(parts) < 2:
         return frames
-    area = np.bincount(label[target.F[:, 0]], weights=np.linalg.norm(
-        face_normals(target.V, target.F, normalize=False), axis=1), minlength=count)
-    densest = int(np.argmax(np.bincount(label[kept], minlength=count)))
-    if densest != int(np.argmax(np.where(np.isin(np.arange(count), label[kept]), area, -1.0))):
-        part = target.V[label == densest]
+    for k in parts:
+        part = target.V[(label == k) & used]
         frames.append((part.mean(axis=0), float(np.linalg.norm(np.ptp(part, axis=0)))))
     return frames
 

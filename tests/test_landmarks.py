@@ -312,8 +312,9 @@ def test_a_head_much_bigger_than_its_features_is_not_fitted_shrunken_to_one_side
 
 
 def test_a_wall_larger_than_the_head_behind_it_does_not_hide_the_head(ict_generic):
-    """A scanner's backdrop: a wall of a few big triangles, 1.5 m across behind a head of 20 cm, a separate part.
-    The largest part set the hypotheses' centre and scale, and the landmarks landed 14-17 eye widths off."""
+    """A scanner's backdrop: a wall 1.5 m across behind a head of 20 cm, a separate part, of a few big triangles
+    here (a dense one too, in a probe). The largest part set the hypotheses' centre and scale, and the landmarks
+    landed 14-17 eye widths off."""
     from facexfer.landmarks import _head_frames
 
     g = ict_generic
@@ -327,8 +328,8 @@ def test_a_wall_larger_than_the_head_behind_it_does_not_hide_the_head(ict_generi
     tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))])
     n = len(V)
     scene = Mesh(np.vstack([V, wall]), np.vstack([F, tris + n]))
-    frames = _head_frames(scene)
-    assert len(frames) == 2 and np.allclose(frames[1][0], V.mean(axis=0)) and np.isclose(frames[1][1], size)
+    frames = _head_frames(scene)  # the scene, then the head (the most vertices), then the wall (the most area)
+    assert len(frames) == 3 and np.allclose(frames[1][0], V.mean(axis=0)) and np.isclose(frames[1][1], size)
     T, residual = prealign(g, scene)
     lm = g.landmark_positions()
     assert residual < 0.06 and np.linalg.norm(T.apply(lm) - lm, axis=1).max() < 0.02 * g.w_eye
