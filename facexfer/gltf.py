@@ -707,6 +707,12 @@ def _accessor_values(doc: dict, buffers: list, i: int) -> np.ndarray | None:
         values = np.ascontiguousarray(rows).view(dtype).reshape(count, width).astype(np.float64)
     except (KeyError, IndexError, TypeError, ValueError):
         return None
+    return _normalised(acc, values)
+
+
+def _normalised(acc: dict, values: np.ndarray) -> np.ndarray:
+    """An accessor's values as glTF means them: a ``normalized`` integer one's divided by its type's largest
+    (signed ones at least -1); others unchanged."""
     top = _INT_MAX.get(acc.get("componentType"))
     return np.maximum(values / top, -1.0) if acc.get("normalized") and top else values
 
@@ -771,15 +777,12 @@ def _bounds_match(doc: dict, local: np.ndarray, exclude=()) -> tuple | None:
 
 def _dequantised(doc: dict, prim: dict, key: str, values: np.ndarray) -> np.ndarray:
     """An attribute as trimesh read it (the file's integers, as floats) as glTF means it: a ``normalized``
-    integer accessor's values divided by its type's largest (signed ones at least -1); others unchanged."""
+    integer accessor's values divided by its type's largest (:func:`_normalised`)."""
     try:
         acc = doc["accessors"][prim["attributes"][key]]
     except (KeyError, IndexError, TypeError):
         return values
-    top = _INT_MAX.get(acc.get("componentType"))
-    if not acc.get("normalized") or top is None:
-        return values
-    return np.maximum(values / top, -1.0)
+    return _normalised(acc, values)
 
 
 def _texcoords(doc: dict, buffers, prim: dict, uv: np.ndarray) -> np.ndarray:
