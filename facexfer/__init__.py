@@ -6,6 +6,8 @@ generic face onto the individual, deformation transfer of every expression,
 and interpolation onto the individual's own mesh.
 """
 
+import sys
+
 from .errors import (DownloadError, FacexferError, MeshError, MeshFileError, ModelDataError, ModelFileError,
                      NotPositiveDefiniteError, OutputError, SolverError)
 from .generic import GenericModel, build_generic
@@ -14,7 +16,8 @@ from .mesh import Mesh, validate_mesh
 from .solver import CholeskySolver, solve_spd
 from .landmarks import Landmarks, detect_landmarks
 from .deform import fit
-from .pipeline import TransferResult, transfer
+from .pipeline import TransferResult
+from .pipeline import transfer as _pipeline_transfer
 from .capture import Capture, read_capture
 from .animation import Animation, animate
 
@@ -27,9 +30,46 @@ __all__ = [
     "NotPositiveDefiniteError", "DownloadError", "OutputError",
 ]
 
+
+class _CallableModule(type(sys)):
+    """``facexfer.transfer``: stage 3's module, which is also called as the pipeline function.
+
+    The package's front door is ``facexfer.transfer(generic, target)``, and its stage-3 module has the
+    same name; a plain function there would hide the module (``import facexfer.transfer as t`` would give
+    the function), so the module itself is made callable.
+    """
+
+    def __call__(self, *args, **kwargs):
+        return _pipeline_transfer(*args, **kwargs)
+
+    def __reduce__(self):  # pickled by name, as a function is (a process pool, Dask)
+        return _import_module, (self.__name__,)
+
+
+def _import_module(name):
+    import importlib
+
+    return importlib.import_module(name)
+
+
+def _callable_transfer_module():
+    import inspect
+
+    module = sys.modules[__name__ + ".transfer"]
+    if not isinstance(module, _CallableModule):
+        module.__class__ = _CallableModule
+        module.__signature__ = inspect.signature(_pipeline_transfer)  # help(), Jupyter's tooltip
+        module.__doc__ = ("Call it as ``facexfer.transfer(generic, target, ...)``: the whole pipeline, "
+                          "facexfer.pipeline.transfer (its parameters: ``help(facexfer.pipeline.transfer)``).\n\n"
+                          + module.__doc__)
+    return module
+
+
+#: ``facexfer.transfer(generic, target)`` runs the pipeline; ``facexfer.transfer.DeformationTransfer`` is stage 3.
+transfer = _callable_transfer_module()
+
 #: Modules loaded on first use (``facexfer.synth.make_individual`` after ``import facexfer``), so that the
-#: package itself imports only what the pipeline needs. ``facexfer.transfer`` is the pipeline function; its
-#: stage-3 module is ``from facexfer.transfer import DeformationTransfer``.
+#: package itself imports only what the pipeline needs.
 #: Every public module of the package is one (``facexfer.batch.run_batch``, ``facexfer.quality.assess``, ...).
 
 

@@ -464,3 +464,29 @@ def test_the_result_does_not_depend_on_the_order_of_the_vertices(source):
     assert abs(a.fit.w_eye - b.fit.w_eye) < 1e-4 * a.fit.w_eye
     for name in names:
         assert np.abs(a.expressions[name][p] - b.expressions[name]).max() < 1e-4 * a.fit.w_eye, name
+
+
+def test_transfer_is_the_pipeline_and_stage_3s_module(ict_generic, tmp_path):
+    """``facexfer.transfer`` runs the pipeline and is the module ``import facexfer.transfer`` gives."""
+    import importlib
+    import inspect
+    import pickle
+    import subprocess
+    import sys
+
+    from facexfer import pipeline
+
+    module = importlib.import_module("facexfer.transfer")
+    assert facexfer.transfer is module and module.DeformationTransfer.__module__ == "facexfer.transfer"
+    assert inspect.signature(facexfer.transfer) == inspect.signature(pipeline.transfer)
+    assert "pipeline" in facexfer.transfer.__doc__.splitlines()[0]
+    g = ict_generic
+    called = facexfer.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    direct = pipeline.transfer(g, g.neutral, expressions=["jawOpen"], landmarks=g.landmark_positions())
+    np.testing.assert_array_equal(called.expressions["jawOpen"], direct.expressions["jawOpen"])
+    assert pickle.loads(pickle.dumps(facexfer.transfer)) is facexfer.transfer
+    # in a fresh process, importing the submodule first (before anything else of the package)
+    code = ("import facexfer.transfer as t, facexfer; "
+            "print(callable(t), t is facexfer.transfer, t.contact_pairs.__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True", "True", "contact_pairs"]
