@@ -39,6 +39,8 @@ ROTATIONS = {"head": ("HeadYaw", "HeadPitch", "HeadRoll"), "left_eye": ("LeftEye
 MAX_FPS = 1000.0
 #: The frame rates a Live Link Face timecode may count in, smallest first.
 LIVELINK_RATES = (24, 25, 30, 48, 50, 60, 120)
+#: A weight above this is no overshoot of [0, 1] (those are clamped where used) but another scale.
+MAX_WEIGHT = 2.0
 _TIMECODE = re.compile(r"^(\d+):(\d\d):(\d\d)[:;](\d+)(?:\.(\d+))?$")
 
 
@@ -215,6 +217,21 @@ def read_capture(path, fps: float | None = None) -> Capture:
                            f"(CSV or JSON)") from None
     if not text.strip():
         raise CaptureError(f"{path}: is empty; expected a Live Link Face CSV or MediaPipe blendshapes")
+    return _in_scale(path, _read_text(path, text, fps))
+
+
+def _in_scale(path, cap: Capture) -> Capture:
+    """The capture, unless its weights are not on ARKit's 0-1 scale (clamping them would play every shape fully)."""
+    if cap.weights.size and cap.weights.max() > MAX_WEIGHT:
+        frame, shape = np.unravel_index(int(np.argmax(cap.weights)), cap.weights.shape)
+        over = float(np.mean(cap.weights > 1))
+        raise CaptureError(f"{path}: weights reach {cap.weights.max():g} ({cap.names[shape]!r} at {cap.times[frame]:.3f} "
+                           f"s; {over:.0%} of them above 1); expected weights from 0 to 1 (small overshoots are "
+                           f"clamped): a capture on a 0-100 scale? divide its values by 100")
+    return cap
+
+
+def _read_text(path, text, fps) -> Capture:
     if text.lstrip()[:1] in "[{":
         return _timed(_mediapipe_json(path, text), fps)
     # blank lines are skipped; every row keeps its line number for the messages (the header's is 1 or more)
@@ -228,7 +245,12 @@ def read_capture(path, fps: float | None = None) -> Capture:
         return _livelink(path, header, rows, fps)
     if header[:1] == ["timestamp_ms"]:
         return _timed(_mediapipe_csv(path, header, rows), fps)
-    raise CaptureError(f"{path}: header starts {','.join(header[:3])!r}; expected a Live Link Face CSV "
+    for sep, called in ((";", "semicolons"), ("\t", "tabs")):
+        if len(header) == 1 and header[0].count(sep) >= 2:
+            raise CaptureError(f"{path}: its cells are separated by {called}, not commas (header {header[0][:40]!r}...); "
+                               f"expected a comma-separated Live Link Face CSV or MediaPipe blendshapes: save it as "
+                               f"CSV with commas")
+    raise CaptureError(f"{path}: header starts {','.join(header[:3])[:80]!r}; expected a Live Link Face CSV "
                        f"('Timecode,BlendShapeCount,EyeBlinkLeft,...') or MediaPipe blendshapes ('timestamp_ms,"
                        f"_neutral,browDownLeft,...', or JSON)")
 
@@ -365,6 +387,15 @@ def _livelink(path, header, rows, fps) -> Capture:
         notes.append(f"{len(repeated)} frames repeat the timecode before them and were skipped (first at line "
                      f"{rows.line[repeated[0]]})")
     t = t[keep]
+    # the frames may come faster than the timecode counts (a 60 fps take on a 30 fps timecode: its subframes
+    # .000 and .500); the recording's rate is its frames' spacing, the usual rate nearest it
+    spacing = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    if spacing > 0 and 1.0 / spacing > 1.5 * rate:
+        faster = min(LIVELINK_RATES, key=lambda r: abs(r * spacing - 1))
+        frames_rate = float(faster) if abs(faster * spacing - 1) < 0.02 else 1.0 / spacing
+        notes.append(f"frames every {spacing * 1000:.2f} ms: {frames_rate:g} fps, on a timecode counting at "
+                     f"{rate:g} (its subframes)")
+        rate = frames_rate
     dropped = int(np.sum(np.maximum(np.round(np.diff(t) * rate) - 1, 0)))
     weights = table[keep][:, [at[c] for c in shapes.values()]]
     rotations = {part: table[keep][:, [at[c] for c in cols]] for part, cols in rot_cols.items()}
@@ -441,7 +472,7 @@ def _mediapipe_json(path, text) -> Capture:
     shapes = [n for n in names if _arkit(n)]
     unknown = [n for n in names if not _arkit(n) and n != "_neutral"]
     W = np.array([[v[n] for n in shapes] for v in values])
-    notes = [f"{empty} frames without a face skipped"] if empty else []
+    notes = [f"{empty} frames without a face skipped (bridged, as dropped frames are)"] if empty else []
     return _mediapipe(path, np.array(times), [_arkit(n) for n in shapes], W, unknown, notes,
                       where=lambda r: f"frame {frame_of[r]}, timestamp_ms")
 
@@ -480,6 +511,10 @@ def _mediapipe(path, t_ms, names, W, unknown, notes, where) -> Capture:
         notes = notes + [f"{int((~keep).sum())} frames repeat the timestamp before them and were skipped"]
     t, W = t[keep], W[keep]
     step = np.median(np.diff(t)) if len(t) > 1 else 0.0
+    if step > 0:  # whole-millisecond stamps of a 30 fps video step 32 to 34 ms: the mean of the regular steps
+        d = np.diff(t)
+        regular = np.abs(d - step) <= 0.0025  # each stamp within 1 ms, a step within 2
+        step = float(d[regular].mean())
     fps = 1.0 / step if step > 0 else 0.0
     if len(t) == 1:
         notes = notes + ["one frame: no frame rate"]

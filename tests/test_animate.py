@@ -359,6 +359,11 @@ BAD = {
     "no_frames.json": ("{\"foo\": 1}", "got an object without 'frames' \\(its keys: 'foo'\\)"),
     "number_frames.json": ("{\"frames\": 5}", "got 'frames' holding a number \\(5\\)"),
     "empty_frames.json": ("{\"frames\": []}", "got 'frames' holding an empty list"),
+    # a capture on a 0-100 scale (clamped, every shape would play fully); frame 1 at 1/24 s (the rate guessed)
+    "percent.csv": ("Timecode,BlendShapeCount,JawOpen,EyeBlinkLeft\n00:00:00:00.000,61,0,40\n00:00:00:01.000,61,95,"
+                    "100\n", "weights reach 100 \\('eyeBlinkLeft' at 0.042 s; 75% of them above 1\\).*divide its values by 100"),
+    "semicolons.csv": ("Timecode;BlendShapeCount;JawOpen\n00:00:00:00.000;61;0.1\n", "separated by semicolons"),
+    "tabs.csv": ("Timecode\tBlendShapeCount\tJawOpen\n00:00:00:00.000\t61\t0.1\n", "separated by tabs"),
 }
 
 
@@ -532,3 +537,26 @@ def test_a_damaged_result_its_own_file_as_output_and_a_bad_rate_are_refused(save
     for bad in ("60", 0, -60, float("nan"), True):
         with pytest.raises(CaptureError, match=r"fps \(the capture's frame rate\) must be a positive number"):
             animate(saved["ict"], take, tmp_path / "rate.glb", capture_fps=bad)
+
+
+def test_frames_faster_than_the_timecode_and_whole_millisecond_stamps(tmp_path):
+    # a 60 fps take on a 30 fps timecode: frame numbers 0..29, each twice (.000 and .500)
+    W = _weights(120, seed=9)
+    rows = ["Timecode,BlendShapeCount," + ",".join(a[:1].upper() + a[1:] for a in ARKIT)]
+    rows += [f"00:00:{i // 60:02d}:{(i // 2) % 30:02d}.{500 * (i % 2):03d},52," + ",".join(f"{x:.6f}" for x in W[i])
+             for i in range(120)]
+    (tmp_path / "take.csv").write_text("\n".join(rows) + "\n")
+    cap = read_capture(tmp_path / "take.csv")
+    assert cap.fps == 60 and cap.dropped == 0 and np.allclose(np.diff(cap.times), 1 / 60)
+    assert any("60 fps, on a timecode counting at 30" in n for n in cap.notes)
+    # a 30 fps video's stamps rounded to whole milliseconds (0, 33, 67, 100, ...): 30 fps, not 1000/33
+    names = ["_neutral", "jawOpen"]
+    rows = ["timestamp_ms," + ",".join(names)] + [f"{round(i * 1000 / 30)},0.5,{i / 90:.4f}" for i in range(90)]
+    (tmp_path / "mp.csv").write_text("\n".join(rows) + "\n")
+    cap = read_capture(tmp_path / "mp.csv")
+    assert cap.fps == pytest.approx(30, abs=0.01) and cap.dropped == 0
+    # a frame missing from it is still one dropped frame, the rate unchanged
+    del rows[41]
+    (tmp_path / "gap.csv").write_text("\n".join(rows) + "\n")
+    cap = read_capture(tmp_path / "gap.csv")
+    assert cap.fps == pytest.approx(30, abs=0.01) and cap.dropped == 1
