@@ -59,9 +59,9 @@ def _callable_transfer_module():
     if not isinstance(module, _CallableModule):
         module.__class__ = _CallableModule
         module.__signature__ = inspect.signature(_pipeline_transfer)  # help(), Jupyter's tooltip
-        module.__doc__ = ("Call it as ``facexfer.transfer(generic, target, ...)``: the whole pipeline, "
-                          "facexfer.pipeline.transfer (its parameters: ``help(facexfer.pipeline.transfer)``).\n\n"
-                          + module.__doc__)
+        module.__doc__ = ("facexfer.transfer(generic, target, ...): the whole pipeline (facexfer.pipeline.transfer), "
+                          "and stage 3's module (below its parameters).\n\n" + inspect.getdoc(_pipeline_transfer)
+                          + "\n\n" + "-" * 70 + "\n\nThe module facexfer.transfer\n\n" + module.__doc__)
     return module
 
 

@@ -54,7 +54,7 @@ from .errors import MeshError
 from .generic import GenericModel, landmark_at_vertex
 from .geometry import (Similarity, barycentric, closest_on_segments, closest_on_triangles,
                        closest_points, fit_similarity, interpolate, onto_vertex_planes, sample_points)
-from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, face_normals, vertex_normals
+from .mesh import Mesh, _LastMeshMemo, _unit, boundary_vertices, face_normals, validate_mesh, vertex_normals
 from .solver import CholeskySolver, supernodal_pays
 
 __all__ = ["Schedule", "FitResult", "Correspondence", "fit", "release_landmarks", "DeformableModel", "correspond",
@@ -314,7 +314,11 @@ def openings(V, F, w_eye: float, max_perimeter: float = OPENING_PERIMETER) -> Op
     """
     import igl
 
-    F = np.ascontiguousarray(F, dtype=np.int64)
+    if not is_positive(w_eye):
+        raise ValueError(f"w_eye must be a finite number above 0 (the mesh's eye width); got {w_eye!r}")
+    if not is_positive(max_perimeter):
+        raise ValueError(f"max_perimeter must be a finite number above 0 (w_eye); got {max_perimeter!r}")
+    V, F = validate_mesh(V, F, source="openings(V, F)", defects="allow")
     keep, prev, nxt = [], [], []
     for loop in igl.boundary_loop_all(F) if len(F) else []:
         loop = np.asarray(loop, dtype=np.int64)
@@ -1021,6 +1025,12 @@ def _turn(r, a, b):
 OPENING_REACH = 0.5
 
 
+def _fitted_vertices(fitted):
+    """The positions of a fitted generic given as a FitResult, a Mesh or an (n, 3) array."""
+    fitted = getattr(fitted, "mesh", fitted)
+    return getattr(fitted, "V", fitted)
+
+
 def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) -> list:
     """The generic's openings (eye and mouth loops, see :func:`openings`) that the target does not have:
     it is closed there (a scanned eye, lips that meet), so an expression that opens it stretches the
@@ -1029,7 +1039,7 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
     Parameters
     ----------
     generic : GenericModel
-    fitted : (n, 3) array or Mesh
+    fitted : (n, 3) array, Mesh or FitResult
         The fitted generic (generic vertex order, target frame).
     target : Mesh
     w_eye : float
@@ -1040,7 +1050,14 @@ def missing_openings(generic: GenericModel, fitted, target: Mesh, w_eye: float) 
     list of str
         Each missing opening named by the generic landmark nearest its loop's centre, in loop order.
     """
-    V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    if not isinstance(target, Mesh):
+        raise TypeError(f"missing_openings: target must be a facexfer.Mesh; got {type(target).__name__}")
+    V = np.asarray(_fitted_vertices(fitted), dtype=np.float64)
+    if V.shape != generic.neutral.V.shape:
+        raise ValueError(f"missing_openings: fitted must be the fitted generic, {generic.neutral.V.shape}; got "
+                         f"shape {V.shape}")
+    if not is_positive(w_eye):
+        raise ValueError(f"w_eye must be a finite number above 0 (the target's eye width); got {w_eye!r}")
     mine = _generic_openings(generic)
     # a closed target (a scan) has no loop to look for: 0.5 s of boundary_loop_all on a million faces
     theirs = openings(target.V, target.F, w_eye) if target.boundary_mask().any() else _NO_OPENINGS
@@ -1080,7 +1097,7 @@ def bare_eyes(generic: GenericModel, fitted, target: Mesh, w_eye: float) -> dict
     ``eye_inner_*``); its lids are the generic's vertices within :data:`LID_RING` of the loop, and a lid vertex is
     bare where the fitted one lies farther than :data:`BARE_DISTANCE` from the target.
     """
-    V = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    V = np.asarray(_fitted_vertices(fitted), dtype=np.float64)
     eyes = _generic_lids(generic)
     if not eyes:
         return {}
@@ -1167,7 +1184,7 @@ def uneven_stretch(generic: GenericModel, fitted, target: Mesh | None = None, w_
     Parameters
     ----------
     generic : GenericModel
-    fitted : (n, 3) array or Mesh
+    fitted : (n, 3) array, Mesh or FitResult
         The fitted generic (generic vertex order, any frame).
     target, w_eye : Mesh and float, optional
         The target it was fitted to and its eye width: fitted vertices farther than :data:`STRETCH_ON` w_eye
@@ -1178,7 +1195,7 @@ def uneven_stretch(generic: GenericModel, fitted, target: Mesh | None = None, w_
     float
     """
     V0, F0 = generic.neutral.V, generic.neutral.F
-    X = np.asarray(getattr(fitted, "V", fitted), dtype=np.float64)
+    X = np.asarray(_fitted_vertices(fitted), dtype=np.float64)
     if X.shape != V0.shape or not np.isfinite(X).all():
         raise ValueError(f"uneven_stretch: fitted must be the generic's {len(V0)} vertices, (n, 3) and finite; got "
                          f"shape {X.shape}{'' if X.shape != V0.shape else ' with non-finite values'}")
@@ -1249,7 +1266,7 @@ def correspond(fitted: Mesh, target: Mesh, w_eye: float, max_distance: float = 0
     for name, value in (("w_eye", w_eye), ("max_distance", max_distance)):
         if not is_positive(value):
             raise ValueError(f"{name} must be a finite number above 0; got {value!r}")
-    if normal_weight is not None and not (np.isfinite(normal_weight) and normal_weight >= 0):
+    if normal_weight is not None and not (normal_weight == 0 or is_positive(normal_weight)):
         raise ValueError(f"normal_weight must be a finite number of at least 0; got {normal_weight!r}")
     beta = NORMAL_WEIGHT if normal_weight is None else normal_weight
     sqd, faces, C = igl.point_mesh_squared_distance(target.V, fitted.V, fitted.F)

@@ -145,6 +145,13 @@ class GenericModel:
     uv: tuple | None = field(default=None, repr=False)
     interior: object = field(default=None, repr=False)
 
+    def __setstate__(self, state):
+        # pickle and deepcopy give writeable arrays: the model's own are frozen again, as construction leaves them
+        from .mesh import frozen
+
+        self.__dict__.update(state)
+        frozen(self.expressions, self.landmark_faces, self.landmark_bary)
+
     def __post_init__(self):
         if not isinstance(self.neutral, Mesh):
             raise ModelDataError(f"neutral must be a facexfer.Mesh; got {type(self.neutral).__name__}")
@@ -221,6 +228,9 @@ class GenericModel:
     def landmark_positions(self, V=None) -> np.ndarray:
         """Landmark positions (k, 3) on the neutral, or on ``V`` (n, 3) of the same topology."""
         V = self.neutral.V if V is None else np.asarray(V, dtype=np.float64)
+        if V.shape != self.neutral.V.shape:
+            raise ValueError(f"landmark_positions: V must be the neutral's {self.neutral.n_vertices} vertices moved, "
+                             f"shape {self.neutral.V.shape}; got {V.shape}")
         return _on_surface(V, self.neutral.F, self.landmark_faces, self.landmark_bary)
 
     def landmark_index(self, name: str) -> int:
@@ -566,9 +576,11 @@ def _place_landmarks(landmarks, neutral: Mesh) -> tuple[list, np.ndarray, np.nda
                                  f"or [x, y, z])") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ModelDataError(f"{source}: not readable as JSON ({exc})") from None
-    if not isinstance(landmarks, dict) or not landmarks:
+    if not isinstance(landmarks, dict) or not len(landmarks):
         raise ModelDataError(f"{source}: expected an object of landmark name -> vertex index or [x, y, z]; got "
-                             f"{type(landmarks).__name__}" + ("" if landmarks else " (empty)"))
+                             f"{type(landmarks).__name__}" + ("" if len(landmarks) else " (empty)")
+                             + (" (landmark positions need their names: {name: [x, y, z], ...})"
+                                if isinstance(landmarks, (list, tuple, np.ndarray)) and len(landmarks) else ""))
     missing = [nm for pair in EYE_CORNERS for nm in pair if nm not in landmarks]
     if missing:
         raise ModelDataError(f"{source}: missing the eye corners {', '.join(missing)} (the four eye corners "

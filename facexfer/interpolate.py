@@ -61,6 +61,9 @@ def interpolate_displacements(displacements: dict, F, correspondence: Correspond
     w = np.ones(len(c.faces)) if weights is None else np.asarray(weights, dtype=np.float64)
     if w.shape != (len(c.faces),):
         raise ValueError(f"weights must have one value per target vertex, shape ({len(c.faces)},); got {w.shape}")
+    if not np.isfinite(w).all():
+        raise ValueError(f"weights must be finite numbers (a factor per target vertex); got "
+                         f"{int((~np.isfinite(w)).sum())} NaN or inf, first at vertex {int(np.argmin(np.isfinite(w)))}")
     if not displacements:
         return {}
     names = list(displacements)

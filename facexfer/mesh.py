@@ -209,7 +209,10 @@ def surface_noise(V, F) -> float:
     float
         The roughness in median edge lengths; 0 when no vertex is two rings from the boundary.
     """
-    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    return _surface_noise(*validate_mesh(V, F, source="surface_noise(V, F)", defects="allow"))
+
+
+def _surface_noise(V, F) -> float:
     n = len(V)
     A = _adjacency(F, n)
     rows = np.repeat(np.arange(n), np.diff(A.indptr))
@@ -243,9 +246,9 @@ def surface_problem(V, F) -> str | None:
     str or None
         The problem, said for a user (what is wrong and how to mend it).
     """
-    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    V, F = validate_mesh(V, F, source="surface_problem(V, F)", defects="allow")
     E, counts = edge_counts(F)
-    return _surface_problem(V, F, counts, main_part(V, F, E))
+    return _surface_problem(V, F, counts, _main_part(V, F, E))
 
 
 def connected_parts(E: np.ndarray, n: int) -> tuple[int, np.ndarray]:
@@ -273,7 +276,17 @@ def main_part(V, F, edges=None) -> np.ndarray:
     -------
     (n,) ndarray of bool
     """
-    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    V, F = validate_mesh(V, F, source="main_part(V, F)", defects="allow")
+    if edges is not None:
+        edges = np.asarray(edges)
+        if edges.ndim != 2 or edges.shape[1] != 2 or not np.issubdtype(edges.dtype, np.integer) or \
+                (len(edges) and (edges.min() < 0 or edges.max() >= len(V))):
+            raise MeshError(f"main_part: edges must be (e, 2) integer vertex indices in 0..{len(V) - 1} "
+                            f"(edge_counts(F)[0]); got {edges.dtype} of shape {edges.shape}")
+    return _main_part(V, F, edges)
+
+
+def _main_part(V, F, edges=None) -> np.ndarray:
     E = edge_counts(F)[0] if edges is None else edges
     used = np.zeros(len(V), dtype=bool)
     used[F.ravel()] = True
@@ -418,6 +431,17 @@ def validate_mesh(V, F, source: str | None = None, defects: str = "refuse", _hin
     return V, F
 
 
+def frozen(*values):
+    """Make every array in ``values`` (or in their dicts, lists and tuples) read-only; returns nothing."""
+    for value in values:
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+        elif isinstance(value, dict):
+            frozen(*value.values())
+        elif isinstance(value, (list, tuple)):
+            frozen(*value)
+
+
 @dataclass(frozen=True, eq=False)
 class Mesh:
     """A validated triangle mesh.
@@ -481,6 +505,12 @@ class Mesh:
     def __repr__(self) -> str:
         return f"Mesh(n_vertices={self.n_vertices}, n_faces={self.n_faces})"
 
+    def __setstate__(self, state):
+        # pickle and deepcopy give writeable arrays: frozen again, as construction leaves them (its cache holds
+        # what was derived from them, so they must not change)
+        self.__dict__.update(state)
+        frozen(self.V, self.F, self._cache)
+
     @property
     def n_vertices(self) -> int:
         """How many vertices (rows of ``V``)."""
@@ -532,7 +562,7 @@ class Mesh:
     def surface_noise(self) -> float:
         """:func:`surface_noise` of this mesh (cached)."""
         if "surface_noise" not in self._cache:
-            self._cache["surface_noise"] = surface_noise(self.V, self.F)
+            self._cache["surface_noise"] = _surface_noise(self.V, self.F)
         return self._cache["surface_noise"]
 
     def surface_problem(self) -> str | None:
@@ -552,7 +582,7 @@ class Mesh:
     def main_part(self) -> np.ndarray:
         """:func:`main_part` of this mesh, (n,) bool (cached)."""
         if "main_part" not in self._cache:
-            mask = main_part(self.V, self.F, self.edges()[0])
+            mask = _main_part(self.V, self.F, self.edges()[0])
             mask.flags.writeable = False
             self._cache["main_part"] = mask
         return self._cache["main_part"]
@@ -651,6 +681,9 @@ def fitting_surface(mesh: "Mesh") -> tuple["Mesh", np.ndarray | None, list]:
     """
     import igl
 
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"fitting_surface: mesh must be a facexfer.Mesh; got {type(mesh).__name__} (for arrays V, F: "
+                        f"facexfer.Mesh(V, F, tolerant=True))")
     welded, index = weld(mesh)
     tolerated = []
     if index is not None:

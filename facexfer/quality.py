@@ -27,6 +27,8 @@ opens (``missing_openings``, a scan's closed lids) is measured as it is: its lid
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from .metrics import FUNCTIONAL_CHECKS, NARROW_FACE_VERTICES, meets
@@ -67,7 +69,12 @@ def assess(result) -> dict:
     """
     from . import metrics
     from .geometry import closest_points, interpolate
+    from .pipeline import TransferResult
 
+    if not isinstance(result, TransferResult):
+        raise TypeError(f"assess: result must be a facexfer.TransferResult (what facexfer.transfer returns); got "
+                        f"{type(result).__name__}" + (" (a saved result folder: its report.json has these checks, "
+                                                      "facexfer report)" if isinstance(result, (str, os.PathLike)) else ""))
     g, fit, target = result.generic, result.fit, result.target
     w = fit.w_eye
     index = _ict_index(g) if g is not None else None

@@ -303,7 +303,9 @@ class DeformationTransfer:
 
     def __init__(self, generic_V, F, fitted_V, anchors=None, backend: str = "auto", w_eye: float | None = None):
         self.generic_V, self.F, fitted_V, anchors = _checked_inputs(generic_V, F, fitted_V, anchors)
-        self.w_eye = w_eye
+        if w_eye is not None and not is_positive(w_eye):
+            raise ValueError(f"w_eye must be None or a finite number above 0 (the generic's eye width); got {w_eye!r}")
+        self.w_eye = None if w_eye is None else float(w_eye)
         n, m = len(self.generic_V), len(self.F)
         self.frame = fit_similarity(self.generic_V, fitted_V)
         self.rest = self.frame.inverse().apply(fitted_V)  # the fitted neutral in the generic's frame
@@ -408,11 +410,16 @@ class DeformationTransfer:
         exactly, as in the main system: the local system is the factored one's rows and columns of the
         free vertices within reach (every triangle a fourth vertex couples to them touches them).
         """
-        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        given = np.asarray(pairs)
+        if given.size and not np.issubdtype(given.dtype, np.integer):
+            raise ValueError(f"contact pairs must be integer vertex indices (as contact_pairs gives); got {given.dtype}")
+        pairs = given.astype(np.int64).reshape(-1, 2)
         ratios = np.asarray(ratios, dtype=np.float64)
         n = len(self.generic_V)
         if len(pairs) == 0:
             return x
+        if not np.isfinite(ratios).all() or (ratios < 0).any():
+            raise ValueError("contact ratios must be finite numbers of at least 0 (each pair's gap over its rest gap)")
         if pairs.min() < 0 or pairs.max() >= n or len(ratios) != len(pairs):
             raise ValueError(f"contact pairs must index the generic's {n} vertices, one ratio each; got "
                              f"{len(pairs)} pairs in [{pairs.min()}, {pairs.max()}] and {len(ratios)} ratios")

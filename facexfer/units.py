@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+from ._checks import is_positive
+
 __all__ = ["UNITS", "EYE_WIDTH_M", "resolve_unit", "check_unit"]
 
 #: Metres per unit of each unit a head is commonly modelled or scanned in.
@@ -38,6 +40,9 @@ def resolve_unit(unit: str, w_eye: float) -> tuple[str | None, float, str]:
         The fitted eye width, in the mesh's units.
     """
     check_unit(unit)
+    if not is_positive(w_eye):
+        raise ValueError(f"w_eye must be a finite number above 0 (the fitted eye width, in the mesh's units); got "
+                         f"{w_eye!r}")
     if unit != "auto":
         return unit, UNITS[unit], f"{unit}, as given"
     best = min(UNITS, key=lambda u: abs(math.log(w_eye * UNITS[u] / EYE_WIDTH_M)))

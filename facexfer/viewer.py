@@ -57,6 +57,11 @@ class ResultView:
     complete_part: np.ndarray | None = None  # each interior vertex's part, by name in complete_part_names
     complete_part_names: list = field(default_factory=list)
 
+    def __repr__(self) -> str:  # a notebook shows it: what it is, not its arrays
+        complete = f", complete head of {len(self.complete_V)} vertices" if self.complete_V is not None else ""
+        return (f"ResultView(target: {len(self.target_V)} vertices, {len(self.target_F)} faces; generic: "
+                f"{len(self.generic_V)} vertices; {len(self.names)} expressions; {len(self.steps_V)} fit steps{complete})")
+
     def mix(self, weights) -> tuple[np.ndarray, np.ndarray]:
         """(individual, generic) vertex positions for expression weights (E,)."""
         w = np.asarray(weights, dtype=np.float64)

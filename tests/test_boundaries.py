@@ -114,6 +114,8 @@ def test_interpolation_checks_its_inputs():
          r"needed, no negative index\); got 1 triangle$"),
         (lambda: interpolate_displacements({"up": np.full_like(V, np.nan)}, F, c), ValueError,
          r"displacements must be finite; 'up' has NaN or inf entries"),
+        (lambda: interpolate_displacements(D, F, c, weights=np.array([1.0, np.nan])), ValueError,
+         r"weights must be finite numbers \(a factor per target vertex\); got 1 NaN or inf, first at vertex 1"),
     ]:
         with pytest.raises(error, match=message):
             call()
@@ -163,3 +165,101 @@ def test_a_path_of_the_wrong_kind_is_named(tmp_path):
                        (lambda: load(3.0), "the result folder")]:
         with pytest.raises(TypeError, match=f"{what} must be a str or a path-like object; got"):
             call()
+
+
+def test_mesh_helpers_and_their_arguments():
+    """The (V, F) helpers of facexfer.mesh check their arrays as Mesh does; the w_eye of the fit's helpers is
+    checked where it is given (a negative one found no openings, silently)."""
+    from facexfer.deform import correspond, openings
+    from facexfer.mesh import fitting_surface, main_part, surface_noise, surface_problem
+    from facexfer.units import resolve_unit
+
+    V, F = grid_mesh(6, 5)
+    assert surface_noise(V.tolist(), F.astype(np.int32)) == surface_noise(V, F)  # what validate_mesh takes
+    assert main_part(V, F).all() and surface_problem(V, F) is None
+    for call, error, message in [
+        (lambda: surface_noise(V, F + 1), MeshError, r"surface_noise\(V, F\): F refers to vertex 30 but the mesh has only 30 vertices"),
+        (lambda: surface_noise(V.T, F), MeshError, r"surface_noise\(V, F\): V must have shape \(n, 3\)"),
+        (lambda: surface_noise(V, F.astype(float)), MeshError,
+         r"surface_noise\(V, F\): F must be an integer array of shape \(m, 3\); got dtype float64"),
+        (lambda: surface_problem(V, F + 1), MeshError, r"surface_problem\(V, F\): F refers to vertex 30 but the mesh has only 30 vertices"),
+        (lambda: main_part(V, F + 1), MeshError, r"main_part\(V, F\): F refers to vertex 30 but the mesh has only 30 vertices"),
+        (lambda: main_part(V, F, edges=F), MeshError, r"main_part: edges must be \(e, 2\) integer vertex indices"),
+        (lambda: fitting_surface((V, F)), TypeError, r"fitting_surface: mesh must be a facexfer.Mesh; got tuple"),
+        (lambda: openings(V, F, -1.0), ValueError, r"w_eye must be a finite number above 0 \(the mesh's eye width\); "
+         r"got -1.0"),
+        (lambda: openings(V, F, "x"), ValueError, r"w_eye must be a finite number above 0"),
+        (lambda: openings(V, F + 1, 1.0), MeshError, r"openings\(V, F\): F refers to vertex 30 but the mesh has only 30 vertices"),
+        (lambda: correspond(Mesh(V, F), Mesh(V, F), 1.0, normal_weight="a"), ValueError,
+         r"normal_weight must be a finite number of at least 0; got 'a'"),
+        (lambda: correspond(Mesh(V, F), Mesh(V, F), 1.0, normal_weight=True), ValueError, r"got True"),
+        (lambda: resolve_unit("auto", -1.0), ValueError, r"w_eye must be a finite number above 0 \(the fitted eye "
+         r"width, in the mesh's units\); got -1.0"),
+    ]:
+        with pytest.raises(error, match=message):
+            call()
+    # a list of vertices is a mesh like any other: the grid's one loop (about 4 units round) is an opening when
+    # shorter than max_perimeter w_eye
+    assert len(openings(V.tolist(), F, 0.1)) == 0 and len(openings(V.tolist(), F, 0.1, max_perimeter=50.0)) == 18
+
+
+def test_fit_helpers_take_a_fit_result_and_check_their_arguments(ict_generic):
+    from types import SimpleNamespace
+
+    from facexfer.deform import missing_openings, uneven_stretch
+
+    g = ict_generic
+    moved = Mesh(g.neutral.V * [1.05, 1.0, 0.97], g.neutral.F)
+    # a FitResult (its .mesh), a Mesh and the bare positions are one fitted generic
+    assert uneven_stretch(g, SimpleNamespace(mesh=moved)) == uneven_stretch(g, moved) == uneven_stretch(g, moved.V)
+    assert missing_openings(g, SimpleNamespace(mesh=g.neutral), g.neutral, g.w_eye) == []
+    for call, error, message in [
+        (lambda: missing_openings(g, g.neutral.V[:50], g.neutral, g.w_eye), ValueError,
+         r"missing_openings: fitted must be the fitted generic, \(11248, 3\); got shape \(50, 3\)"),
+        (lambda: missing_openings(g, g.neutral, (g.neutral.V, g.neutral.F), g.w_eye), TypeError,
+         r"missing_openings: target must be a facexfer.Mesh; got tuple"),
+        (lambda: missing_openings(g, g.neutral, g.neutral, -1.0), ValueError, r"w_eye must be a finite number above 0"),
+        (lambda: g.landmark_positions(g.neutral.V[:100]), ValueError,
+         r"landmark_positions: V must be the neutral's 11248 vertices moved, shape \(11248, 3\); got \(100, 3\)"),
+    ]:
+        with pytest.raises(error, match=message):
+            call()
+
+
+def test_deformation_transfer_checks_its_eye_width_and_contacts():
+    from facexfer.transfer import DeformationTransfer
+
+    V, F = grid_mesh(6, 5)
+    for bad in (-1.0, 0.0, float("nan"), "x", True):
+        with pytest.raises(ValueError, match=r"w_eye must be None or a finite number above 0 \(the generic's eye "
+                                             r"width\); got "):
+            DeformationTransfer(V, F, V, w_eye=bad)
+    dt = DeformationTransfer(V, F, V, w_eye=0.2)
+    pairs, ratios = np.array([[0, 29]]), np.array([0.5])
+    x = dt.rest.copy()
+    assert np.linalg.norm(dt.keep_contacts(x, pairs, ratios)[0] - dt.keep_contacts(x, pairs, ratios)[29]) == \
+        pytest.approx(0.5 * np.linalg.norm(V[0] - V[29]))
+    with pytest.raises(ValueError, match=r"contact pairs must be integer vertex indices \(as contact_pairs gives\); "
+                                         r"got float64"):
+        dt.keep_contacts(x, pairs + 0.7, ratios)  # truncated to the same pairs, before
+    with pytest.raises(ValueError, match=r"contact ratios must be finite numbers of at least 0"):
+        dt.keep_contacts(x, pairs, np.array([np.nan]))
+
+
+def test_frozen_arrays_stay_frozen_through_pickle_and_deepcopy(ict_generic):
+    """A Mesh caches what it derives from its arrays, so they must not change: pickle and deepcopy gave writeable
+    ones (a process pool's, a saved notebook's), whose cached normals then went stale."""
+    import copy
+    import pickle
+
+    V, F = grid_mesh(6, 5)
+    m = Mesh(V, F)
+    m.vertex_normals(), m.edges()
+    for again in (pickle.loads(pickle.dumps(m)), copy.deepcopy(m)):
+        assert np.array_equal(again.V, m.V) and np.array_equal(again.vertex_normals(), m.vertex_normals())
+        for array in (again.V, again.F, again.vertex_normals(), *again.edges()):
+            with pytest.raises(ValueError, match="read-only"):
+                array[0] = 0
+    g = copy.deepcopy(ict_generic)
+    for array in (g.neutral.V, g.expressions["jawOpen"], g.landmark_faces, g.landmark_bary):
+        assert not array.flags.writeable

@@ -30,6 +30,9 @@ def test_load_round_trips_the_result(saved):
     assert rv.names == ["jawOpen", "eyeBlink_L", "mouthSmile_L"]
     assert np.array_equal(rv.target_V, r.target.V) and np.array_equal(rv.deformed_V, r.deformed.V)
     assert len(rv.steps_V) == len(r.fit.steps) and len(rv.patches) == 20
+    # a notebook shows what it is, not its arrays
+    assert repr(rv) == (f"ResultView(target: {r.target.n_vertices} vertices, {r.target.n_faces} faces; generic: "
+                        f"{r.generic.neutral.n_vertices} vertices; 3 expressions; {len(r.fit.steps)} fit steps)")
     # the displacements are stored as float32: within a millionth of the largest
     tol = 1e-6 * max(np.abs(X - r.target.V).max() for X in r.expressions.values())
     ind, gen = rv.mix([1.0, 0.0, 0.0])
