@@ -1083,8 +1083,9 @@ def tables(results) -> list[tuple[str, list[str], list[list[str]]]]:
                     f"correspondence from detected landmarks at most {BAR['correspondence_mean']:.0%} mean and "
                     f"{BAR['correspondence_p95']:.0%} p95; expression error at most {BAR['error_over_row_median']} "
                     f"times the row's median): the result's low-confidence flag (the pre-alignment residual, the eye "
-                    f"corners' spacing, and the fit's uneven stretch over {MAX_UNEVEN_STRETCH}, a bound chosen on "
-                    f"other seeds)",
+                    f"corners' spacing, the fit's uneven stretch over {MAX_UNEVEN_STRETCH}, a bound chosen on other "
+                    f"seeds, and that stretch with the refinement pass's landmark moves, a bound chosen on these "
+                    f"individuals: docs/method.md)",
                     ["row", "individuals", "miss the bar", "flagged", "misses flagged", "flagged, meeting the bar",
                      "uneven stretch (range)", "misses not flagged (what they miss)"], confidence))
 

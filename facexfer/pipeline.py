@@ -644,9 +644,12 @@ def transfer(generic, target, expressions=None, refine_landmarks: bool = True, p
             released = release_landmarks(generic, skin, fitted.mesh)
             fitted = replace(released, steps=fitted.steps + released.steps)
     spread = uneven_stretch(generic, fitted.mesh, skin, fitted.w_eye)
+    # how far the refinement pass moved the landmarks: a fit the surface does not hold moves them on
+    moved = (float(np.median(np.linalg.norm(final.positions - first.positions, axis=1))) / fitted.w_eye
+             if final is not first else None)
     # the landmarks found on a face the benchmark shows is fitted less reliably are flagged; given ones too, since
     # landmarks misplaced or out of order stretch the fit as unevenly
-    final = _judge_fit(spread, final, given=landmarks is not None)
+    final = _judge_fit(spread, final, given=landmarks is not None, moved=moved)
     final = _judge_eyes(bare_eyes(generic, fitted.mesh, skin, fitted.w_eye), final, given=landmarks is not None)
     if final.low_confidence:  # said when it is known, on a line of its own, not only in the command's summary
         prog.say(f"low confidence: {final.reason}")
@@ -713,15 +716,27 @@ def _on_given_faces(found, surface: Mesh, given: Mesh, index) -> tuple:
     return tuple(out)
 
 
-def _judge_fit(spread: float, found: Landmarks, given: bool = False) -> Landmarks:
+#: A fit is unsteady, and its landmarks flagged, where its uneven stretch over MAX_UNEVEN_STRETCH plus the refinement
+#: pass's median landmark move (w_eye) over LANDMARKS_MOVED is above UNSTEADY: each alone is below its bound on
+#: the benchmark's hard misses that the stretch does not flag (a bound chosen on the benchmark's 48 individuals and
+#: checked on 30 others, docs/method.md).
+LANDMARKS_MOVED, UNSTEADY = 0.015, 1.55
+
+
+def _judge_fit(spread: float, found: Landmarks, given: bool = False, moved: float | None = None) -> Landmarks:
     """``found`` flagged low confidence, with the reason, where the fit stretched the generic's face more
     unevenly (``spread``, :func:`facexfer.deform.uneven_stretch`) than :data:`facexfer.deform.MAX_UNEVEN_STRETCH`
     (a strong identity, a face out of the generic's kind, a fit that slid; with ``given`` landmarks, also
-    landmarks misplaced or given out of order)."""
-    if spread <= MAX_UNEVEN_STRETCH:
+    landmarks misplaced or given out of order), or where that stretch and how far the refinement pass moved the
+    landmarks (``moved``: their median move, w_eye) are both near their bounds (:data:`UNSTEADY`)."""
+    unsteady = moved is not None and spread / MAX_UNEVEN_STRETCH + moved / LANDMARKS_MOVED > UNSTEADY
+    if spread <= MAX_UNEVEN_STRETCH and not unsteady:
         return found
     what = (f"the fit stretched the generic's face unevenly (the log area change of its face near the "
-            f"landmarks spreads by {spread:.3f}, over {MAX_UNEVEN_STRETCH})")
+            f"landmarks spreads by {spread:.3f}, over {MAX_UNEVEN_STRETCH})" if spread > MAX_UNEVEN_STRETCH else
+            f"the fit stretched the generic's face unevenly (by {spread:.3f}) and the refinement pass moved the "
+            f"landmarks by a median {moved:.3f} w_eye: together over {UNSTEADY} of their bounds ({MAX_UNEVEN_STRETCH} "
+            f"and {LANDMARKS_MOVED}), the fit is not held by the surface")
     reason = (f"{what}: landmarks misplaced or in another order than the generic's do that, and on faces this far "
               f"from the generic's shape the benchmark measures the fit less accurate; check the given landmarks"
               if given else

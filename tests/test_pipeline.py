@@ -445,6 +445,28 @@ def test_a_fit_stretched_unevenly_is_flagged_low_confidence_and_an_ordinary_one_
     assert quality.assess(r)["values"]["uneven_stretch"] < 0.5 * MAX_UNEVEN_STRETCH
 
 
+def test_an_unsteady_fit_is_flagged_where_stretch_and_landmark_moves_are_both_near_their_bounds(source):
+    """stronger-own-0 misses issue #22's bar on every count, yet its stretch alone (0.116) is under the bound: with
+    the refinement pass's landmark moves, it is flagged; a hand case each side of the bound."""
+    from dataclasses import replace as with_
+    from facexfer.bench import suite
+    from facexfer.deform import MAX_UNEVEN_STRETCH
+    from facexfer.pipeline import LANDMARKS_MOVED, UNSTEADY, _judge_fit
+
+    specs = {s.name: s for s in suite()}
+    hard = synth.make_individual(specs["stronger-own-0"], source)
+    r = facexfer.transfer(source.generic, hard.target, expressions=["jawOpen"])
+    assert r.uneven_stretch <= MAX_UNEVEN_STRETCH
+    assert r.landmarks.low_confidence and "the fit is not held by the surface" in r.landmarks.reason
+    found = with_(r.landmarks, low_confidence=False, reason="")
+    spread = 0.8 * MAX_UNEVEN_STRETCH
+    below, above = ((UNSTEADY - 0.8 + d) * LANDMARKS_MOVED for d in (-0.01, 0.01))
+    assert not _judge_fit(spread, found, moved=below).low_confidence
+    assert _judge_fit(spread, found, moved=above).low_confidence
+    assert not _judge_fit(spread, found, moved=None).low_confidence  # given landmarks: no refinement pass
+    assert "spreads by" in _judge_fit(1.01 * MAX_UNEVEN_STRETCH, found, moved=0.0).reason  # the stretch alone
+
+
 def test_the_result_does_not_depend_on_the_order_of_the_vertices(source):
     """Vertex order is the correspondence, not information about the face: the same head listed in another order
     (an STL export reorders it) gives the same landmarks and expressions (the samples of the landmark stage, and
