@@ -1175,6 +1175,8 @@ class GltfTemplate:
                     prim["targets"].append({"POSITION": len(doc["accessors"]) - 1})
                 prim.setdefault("extras", {})["targetNames"] = list(mesh["extras"]["targetNames"])
         _vrm_expressions(doc, index, names)
+        _widen_weights(doc, buf, self.binary, {mi: (len(self.doc["meshes"][mi]["primitives"][0].get("targets", [])),
+                                                    len(doc["meshes"][mi]["extras"]["targetNames"])) for mi in index})
         binary = _pad(self.binary) + b"".join(buf.blobs)
         doc["buffers"][0]["byteLength"] = len(binary)
         return _pack_glb(doc, binary)
@@ -1206,8 +1208,42 @@ class GltfTemplate:
 
 
 class SharedMeshMoves(MeshError):
-    """A mesh that several nodes of a glTF draw would need a different motion under each: its own file cannot
-    carry the expressions (the pipeline writes its own glTF then, and says why)."""
+    """The target's own glTF cannot carry the expressions: a mesh that several nodes draw would need a different
+    motion under each, or an animation of a mesh's morph weights cannot be read to be widened (the pipeline writes
+    its own glTF then, and says why)."""
+
+
+def _widen_weights(doc: dict, buf: "_Buffer", binary: bytes, counts: dict) -> None:
+    """The morph weights of the file's nodes and animations for meshes that gained targets (``counts``: mesh ->
+    (targets it had, targets it has)): a node's own ``weights`` and each keyframe of an animation of them get a 0
+    for every new target, so the file's own animation plays its own shapes and no other (a weights sampler's
+    output holds one value per target and keyframe: left as it was, it would drive the new shapes and fail the
+    validator)."""
+    nodes = {i: counts[n["mesh"]] for i, n in enumerate(doc.get("nodes", [])) if n.get("mesh") in counts}
+    for i, (had, total) in nodes.items():
+        node = doc["nodes"][i]
+        if "weights" in node:
+            node["weights"] = (list(node["weights"]) + [0.0] * had)[:had] + [0.0] * (total - had)
+    widened = {}  # (output accessor, had, total) -> its widened accessor: samplers may share one
+    for a, animation in enumerate(doc.get("animations", [])):
+        for channel in animation.get("channels", []):
+            target = channel.get("target", {})
+            if target.get("path") != "weights" or target.get("node") not in nodes:
+                continue
+            had, total = nodes[target["node"]]
+            sampler = animation["samplers"][channel["sampler"]]
+            key = (sampler["output"], had, total)
+            if key not in widened:
+                values = _accessor_values(doc, [binary], sampler["output"])
+                if values is None or had == 0 or values.size % had:
+                    raise SharedMeshMoves(f"its animation {animation.get('name') or a!r} drives the morph weights of "
+                                          f"node {doc['nodes'][target['node']].get('name') or target['node']!r} from "
+                                          f"an accessor that cannot be widened for the new targets")
+                rows = values.reshape(-1, had)
+                out = np.zeros((len(rows), total), dtype=np.float32)
+                out[:, :had] = rows
+                widened[key] = buf.accessor(out.reshape(-1), "SCALAR")
+            sampler["output"] = widened[key]
 
 
 def _vrm_expressions(doc: dict, index: dict, names: list) -> None:

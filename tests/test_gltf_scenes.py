@@ -46,7 +46,7 @@ class _Glb:
         if normalized:
             acc["normalized"] = True
         if bounds:
-            acc["min"], acc["max"] = arr.min(axis=0).tolist(), arr.max(axis=0).tolist()
+            acc["min"], acc["max"] = np.atleast_1d(arr.min(axis=0)).tolist(), np.atleast_1d(arr.max(axis=0)).tolist()
         self.doc["accessors"].append(acc)
         return len(self.doc["accessors"]) - 1
 
@@ -231,6 +231,43 @@ def test_a_mesh_drawn_by_two_nodes_keeps_its_file_and_gains_no_targets_where_it_
     # moving alike (the same in each node's frame), one target serves both
     D[right, 0] = 0.001
     assert len(read_glb_bytes(m.template.glb(m.V, m.F, {"up": D}))["meshes"][1]["primitives"][0]["targets"]) == 1
+
+
+def test_a_files_own_animation_of_its_morph_weights_drives_its_own_shapes_and_no_new_one(tmp_path):
+    """A head with two morph targets of its own (one named as an expression) and an animation of their weights:
+    the expressions replace the same-named target and add one; each keyframe gains a 0 for the new target, the
+    node's own weights too (left as they were, the old values drove the new shape and the validator refused it)."""
+    from facexfer.gltf import _accessor_values, _unpack_glb
+    from tools import assert_valid_glb
+
+    V, F = _sphere()
+    V = (V * 0.1).astype(np.float32)
+    g = _Glb()
+    prim = g.primitive(V, F)
+    own = {"smirk": np.tile([0.0, 0.001, 0.0], (len(V), 1)), "jawOpen": np.tile([0.0, -0.002, 0.0], (len(V), 1))}
+    prim["targets"] = [{"POSITION": g.accessor(D.astype(np.float32), "VEC3", bounds=True)} for D in own.values()]
+    mesh = g.mesh("head", prim)
+    g.doc["meshes"][mesh]["extras"] = {"targetNames": list(own)}
+    node = g.node(name="head", mesh=mesh, weights=[0.25, 0.5])
+    keys = np.array([[0.0, 0.0], [1.0, 0.5], [0.2, 1.0]], dtype=np.float32)  # 3 keyframes of the 2 targets
+    g.doc["animations"] = [{"name": "talk", "channels": [{"sampler": 0, "target": {"node": node, "path": "weights"}}],
+                            "samplers": [{"input": g.accessor(np.array([0.0, 1.0, 2.0], dtype=np.float32), "SCALAR",
+                                                              bounds=True),
+                                          "output": g.accessor(keys.ravel(), "SCALAR")}]}]
+    path = tmp_path / "animated.glb"
+    path.write_bytes(g.bytes())
+    assert_valid_glb(path)
+    m = read_mesh(path)
+    D = np.zeros_like(m.V)
+    D[:, 1] = -0.01
+    out = tmp_path / "out.glb"
+    out.write_bytes(m.template.glb(m.V, m.F, {"jawOpen": D, "eyeBlink_L": 0.5 * D}))
+    assert_valid_glb(out)
+    doc, binary, _ = _unpack_glb(out.read_bytes())
+    assert doc["meshes"][0]["extras"]["targetNames"] == ["smirk", "jawOpen", "eyeBlink_L"]
+    assert doc["nodes"][0]["weights"] == [0.25, 0.5, 0.0]
+    played = _accessor_values(doc, [binary], doc["animations"][0]["samplers"][0]["output"]).reshape(-1, 3)
+    assert np.array_equal(played, np.column_stack([keys, np.zeros(3)]))
 
 
 def read_glb_bytes(data: bytes) -> dict:
