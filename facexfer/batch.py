@@ -26,6 +26,7 @@ import io
 import json
 import os
 import sys
+import textwrap
 import time
 import traceback
 import warnings
@@ -69,6 +70,7 @@ class Head:
     path: Path
     expressions: list | None = None
     landmarks: list | None = None
+    named: bool = False  # the name a manifest gave: kept as it is
 
 
 @dataclass
@@ -202,32 +204,61 @@ def _unique(heads: list) -> list:
     return heads
 
 
+#: What a manifest's row (or JSON entry) may hold.
+MANIFEST_KEYS = ("path", "name", "expressions", "landmarks")
+
+
 def _manifest(path: Path) -> list[Head]:
+    """The heads a manifest lists; every row's problems are said at once (a missing file, an unknown column, a
+    landmarks file that cannot be read, a name given twice), so that a long manifest is mended in one go."""
     base = path.parent
+    csv_file = path.suffix.lower() != ".json"
     try:
         text = path.read_text(encoding="utf-8-sig")
-        if path.suffix.lower() == ".json":
+        if not csv_file:
             entries = json.loads(text)
             if isinstance(entries, dict):
                 entries = entries.get("heads")
+            lines = None
         else:
-            entries = list(csv.DictReader(io.StringIO(text)))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            reader = csv.DictReader(io.StringIO(text))
+            entries, lines = [], []
+            for row in reader:
+                entries.append(row)
+                lines.append(reader.line_num)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, csv.Error) as exc:
         raise FacexferError(f"{path}: cannot be read as a manifest ({exc})") from None
     if not isinstance(entries, list) or not entries:
         raise FacexferError(f"{path}: a manifest lists heads: a CSV with a 'path' column, or JSON: a list of "
                             f"{{\"path\": ...}} (or {{\"heads\": [...]}}); found none")
-    if path.suffix.lower() == ".csv" and "path" not in entries[0]:
-        raise FacexferError(f"{path}: a CSV manifest has a 'path' column; its columns are "
-                            f"{', '.join(repr(c) for c in entries[0])}")
-    heads, names = [], {}
+    if csv_file:
+        columns = [c for c in entries[0] if c is not None]
+        if "path" not in columns:
+            raise FacexferError(f"{path}: a CSV manifest has a 'path' column; its columns are "
+                                f"{', '.join(repr(c) for c in columns)}")
+        unknown = [c for c in columns if c not in MANIFEST_KEYS]
+        if unknown:  # an option in a misspelt column would be lost without a word
+            raise FacexferError(f"{path}: unknown column{'s' if len(unknown) > 1 else ''} "
+                                f"{', '.join(repr(c) for c in unknown)}; a manifest's columns are "
+                                f"{', '.join(MANIFEST_KEYS)}")
+    heads, names, problems = [], {}, []
     for i, e in enumerate(entries):
-        where = f"{path}: {'row' if path.suffix.lower() == '.csv' else 'entry'} {i + 1}"
+        where = f"line {lines[i]}" if csv_file else f"entry {i + 1}"
+        if csv_file and None in e:
+            problems.append(f"{where}: has {len(e[None])} more cell{'s' if len(e[None]) > 1 else ''} than the header")
+            continue
         if not isinstance(e, dict) or not e.get("path"):
-            raise FacexferError(f"{where}: has no path")
+            problems.append(f"{where}: has no path")
+            continue
+        unknown = [k for k in e if k not in MANIFEST_KEYS]
+        if unknown:
+            problems.append(f"{where}: unknown key{'s' if len(unknown) > 1 else ''} "
+                            f"{', '.join(repr(k) for k in unknown)} (a head's are {', '.join(MANIFEST_KEYS)})")
+            continue
         p = Path(e["path"]) if Path(e["path"]).is_absolute() else base / e["path"]
         if not p.is_file():
-            raise FacexferError(f"{where}: {p} is not a file")
+            problems.append(f"{where}: {p} is not a file")
+            continue
         expressions = e.get("expressions") or None
         if isinstance(expressions, str):
             expressions = [n.strip() for n in expressions.split(",") if n.strip()]
@@ -237,17 +268,24 @@ def _manifest(path: Path) -> list[Head]:
             try:
                 landmarks = json.loads(lp.read_text())
             except (OSError, json.JSONDecodeError) as exc:
-                raise FacexferError(f"{where}: landmarks {lp} cannot be read ({exc})") from None
+                problems.append(f"{where}: landmarks {lp} cannot be read ({exc})")
+                continue
         if isinstance(landmarks, dict):
             landmarks = {"names": list(landmarks), "positions": list(landmarks.values())}
         name = e.get("name") or _stem(p)
         if not isinstance(name, str) or name in (".", "..") or any(c in name for c in "/\\\0"):
-            raise FacexferError(f"{where}: name {name!r} is not a folder name: a head's name is its folder in the "
-                                f"batch's output, one name without '/' or '\\' (and not '.' or '..')")
+            problems.append(f"{where}: name {name!r} is not a folder name: a head's name is its folder in the "
+                            f"batch's output, one name without '/' or '\\' (and not '.' or '..')")
+            continue
         if name in names and e.get("name"):
-            raise FacexferError(f"{where}: name {name!r} is also row {names[name] + 1}'s; give each head its own name")
-        names[name] = i
-        heads.append(Head(name, p, expressions, landmarks))
+            problems.append(f"{where}: name {name!r} is also {names[name]}'s; give each head its own name")
+            continue
+        names[name] = where
+        heads.append(Head(name, p, expressions, landmarks, named=bool(e.get("name"))))
+    if problems:
+        shown = problems[:20]
+        raise FacexferError(f"{path}: {counted(len(problems), 'row')} to mend before the batch runs:\n  "
+                            + "\n  ".join(shown) + (f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""))
     return heads
 
 
@@ -290,8 +328,12 @@ def _landmark_positions(generic, landmarks):
         if missing:
             raise FacexferError(f"known landmarks lack {', '.join(missing)}; the generic has "
                                 f"{', '.join(generic.landmark_names)}")
-        return np.array([by[n] for n in generic.landmark_names], dtype=float)
-    return np.asarray(landmarks, dtype=float)
+        landmarks = [by[n] for n in generic.landmark_names]
+    try:
+        return np.array(landmarks, dtype=float)
+    except (TypeError, ValueError):
+        raise FacexferError(f"known landmarks must be [x, y, z] numbers, one point per landmark; got "
+                            f"{str(landmarks)[:80]}") from None
 
 
 def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) -> dict:
@@ -308,7 +350,7 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
     claim = state / "running" / f"{head.name}.json"
     claim.parent.mkdir(parents=True, exist_ok=True)
     claim.write_text(json.dumps({"pid": os.getpid(), "host": os.uname().nodename, "started": time.time()}))
-    rec = {"name": head.name, "input": str(head.path), "key": key, "worker": f"{os.uname().nodename}:{os.getpid()}",
+    rec = {"name": head.name, "input": str(Path(head.path).resolve()), "key": key, "worker": f"{os.uname().nodename}:{os.getpid()}",
            "started": time.time()}
     start = time.perf_counter()
     try:
@@ -732,25 +774,28 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
 
         _check_expression_names(_name_list(expressions), model.expression_names)
     del model  # the workers load their own (in this process too, with workers=0)
-    heads = collect(inputs, skip=out)
+    heads = _as_before(collect(inputs, skip=out), out)
     for h in heads:
         if out == h.path.resolve() or out in h.path.resolve().parents:
             raise FacexferError(f"-o {out}: holds the input {h.path}; give a folder apart from the inputs")
     settings = {"format": format, "names": names, "unit": unit, "sparse": bool(sparse), "expressions": expressions,
                 "min_quality": min_quality, "topology": topology}
+    # the gate decides where a result goes, not what it is: a head done before is gated again, not redone
+    decides = {k: v for k, v in settings.items() if k != "min_quality"}
     from ._files import file_sha256
 
     generic_sha = file_sha256(generic_path)
     created = not out.exists()  # removed again if the run fails before any head has a record
     (out / STATE / "heads").mkdir(parents=True, exist_ok=True)
+    lock = _lock(out)  # before anything in OUT is touched: another run's heads in flight are not cleaned away
     _clean_in_flight(out, [h.name for h in heads])  # what an earlier, stopped run left
     records, tasks = {}, []
     for h in heads:
-        key = _key(h, settings, generic_sha)
+        key = _key(h, decides, generic_sha)
         old = _read_record(out, h.name)
         if not force and old and old.get("key") == key and old.get("status") in ("done", "rejected", "refused") \
-                and (old["status"] == "refused" or (out / old.get("output", h.name)).is_dir()):
-            records[h.name] = {**old, "skipped": True}
+                and (old["status"] == "refused" or _complete(out / old.get("output", h.name))):
+            records[h.name] = {**_gated(out, old, min_quality), "skipped": True}
             continue
         tasks.append((h, generic_path, str(out), settings, key))
     bar = _Progress(len(tasks), enabled=bool(progress))
@@ -794,9 +839,10 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
         # stopped: every head the run did not finish is in the report too, as not run, so that a script reading it
         # sees the batch was cut short (and a second run does them)
         report.records = [records[h.name] if h.name in records else
-                          {"name": h.name, "input": str(h.path), "status": "not run", "skipped": False,
+                          {"name": h.name, "input": str(h.path.resolve()), "status": "not run", "skipped": False,
                            "message": "the batch was stopped before this head finished"}
                           for h in heads if h.name in records or report.interrupted]
+        lock.unlink(missing_ok=True)
         if not ran and created and not report.records:  # failed before any head (a scheduler not there): no trace
             import shutil
 
@@ -806,6 +852,113 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     if report.interrupted:
         raise stopped
     return report
+
+
+def _lock(out: Path) -> Path:
+    """``OUT``'s lock, taken for this run: two batches writing one ``OUT`` at once would each do every head and
+    replace each other's folders. A lock whose process is gone (killed) is taken over."""
+    lock = out / STATE / "lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                held = json.loads(lock.read_text())
+                pid, host = int(held["pid"]), held["host"]
+            except (OSError, ValueError, KeyError, TypeError):
+                pid, host = None, None
+            if host == os.uname().nodename and pid not in (None, os.getpid()) and _alive(pid):
+                raise FacexferError(f"-o {out}: another facexfer batch (pid {pid}) is writing there; wait for it to "
+                                    f"end, or give another folder") from None
+            if host not in (None, os.uname().nodename):
+                raise FacexferError(f"-o {out}: a facexfer batch on {host} (pid {pid}) is writing there; wait for "
+                                    f"it to end (or, if it was stopped, remove {lock})") from None
+            lock.unlink(missing_ok=True)  # its run is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump({"pid": os.getpid(), "host": os.uname().nodename, "started": time.time()}, f)
+        return lock
+    raise FacexferError(f"-o {out}: its lock {lock} could not be taken")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _as_before(heads: list, out: Path) -> list:
+    """Names as an earlier run over ``out`` gave them: a file keeps the name its record has (a data set grown
+    folder by folder, where a stem shared later would rename it, and redo it), and a file does not take the
+    name of another file's earlier result (it would replace it): it gets its folder's name before its own."""
+    earlier = {}
+    for rec_path in (out / STATE / "heads").glob("*.json") if (out / STATE / "heads").is_dir() else ():
+        try:
+            rec = json.loads(rec_path.read_text())
+            earlier[rec["name"]] = str(Path(rec["input"]).resolve())
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    if not earlier:
+        return heads
+    by_input = {v: k for k, v in earlier.items()}
+    taken = {h.name for h in heads}
+    for h in heads:
+        before = by_input.get(str(h.path.resolve()))
+        if not h.named and before and before != h.name and before not in taken:
+            taken.discard(h.name)
+            h.name = before
+            taken.add(before)
+    for h in heads:
+        mine = str(h.path.resolve())
+        if h.named or earlier.get(h.name, mine) == mine:
+            continue
+        options = [f"{h.path.resolve().parent.name}__{h.name}"] + [f"{h.name}_{k}" for k in range(2, 1000)]
+        new = next(n for n in options if n not in taken and earlier.get(n, mine) == mine)
+        taken.discard(h.name)
+        h.name = new
+        taken.add(new)
+    return heads
+
+
+def _complete(folder: Path) -> bool:
+    """Whether ``folder`` holds every file facexfer wrote there (a head whose outputs were deleted is redone)."""
+    from ._files import _manifest as written
+
+    names = written(folder) if folder.is_dir() else None
+    return names is not None and all((folder / n).exists() for n in names)
+
+
+def _gated(out: Path, rec: dict, min_quality: float | None) -> dict:
+    """A head done before, gated by this run's ``min_quality``: moved between ``OUT/<name>`` and
+    ``OUT/rejected/<name>`` where the verdict changes (its result is not made again), its record written."""
+    if rec.get("status") not in ("done", "rejected") or rec.get("quality") is None:
+        return rec
+    rejected = min_quality is not None and rec["quality"] < min_quality
+    if rejected == (rec["status"] == "rejected"):
+        return rec
+    import shutil
+
+    from ._files import check_output_folder
+    from .errors import OutputError
+
+    folder = out / "rejected" / rec["name"] if rejected else out / rec["name"]
+    if folder.exists():  # an older result there: replaced, if facexfer's alone
+        try:
+            check_output_folder(folder, probe=False)
+        except OutputError:
+            return rec
+        shutil.rmtree(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(out / rec["output"]), str(folder))
+    rec = {**rec, "status": "rejected" if rejected else "done", "output": str(folder.relative_to(out)),
+           "message": (f"quality {rec['quality']:.2f} below {min_quality:g}: failed "
+                       f"{', '.join(rec.get('failed_checks') or [])}") if rejected else ""}
+    _write_record(out / STATE, rec)
+    return rec
 
 
 def _one_place(out: Path, rec: dict) -> None:
@@ -848,16 +1001,32 @@ def _row(rec: dict) -> dict:
     return row
 
 
+def _stage_column(stage: str) -> str:
+    """report.csv's column of a stage's seconds: "landmarks (first pass)" -> "seconds_landmarks_first_pass"."""
+    import re
+
+    return "seconds_" + re.sub(r"[^a-z0-9]+", "_", stage.lower()).strip("_")
+
+
 def _write_reports(out: Path, records: list) -> None:
     from ._files import atomic_path
 
     with atomic_path(out / "report.json") as tmp:
         tmp.write_text(json.dumps(records, indent=1, default=_plain))
+    # each stage's seconds a column of its own, after the whole head's (the stages the heads had, in order)
+    stages = list(dict.fromkeys(k for rec in records for k in (rec.get("timings") or {})))
+    columns = {k: _stage_column(k) for k in stages}
+    fields = list(REPORT_FIELDS)
+    at = fields.index("seconds") + 1
+    fields[at:at] = list(columns.values())
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(REPORT_FIELDS), lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     w.writeheader()
     for rec in records:
-        w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in _row(rec).items()})
+        row = _row(rec)
+        timings = rec.get("timings") or {}
+        row.update({col: timings.get(k, "") for k, col in columns.items()})
+        w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
     with atomic_path(out / "report.csv") as tmp:
         tmp.write_text(buf.getvalue())
 
@@ -912,6 +1081,16 @@ def sheet_path(out, path=None) -> Path:
     return path
 
 
+def _caption_font():
+    """DejaVu Sans where the system has it (every accented name drawn), else Pillow's own font (which has not)."""
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.truetype("DejaVuSans.ttf", 12)
+    except OSError:
+        return ImageFont.load_default()
+
+
 def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl", limit: int | None = None) -> Path:
     """One PNG for looking over a batch: a row per head, its neutral, ``jawOpen`` and ``eyeBlink_L`` from
     the front, captioned with its name and status (a head without a result: its cells grey, its message).
@@ -937,6 +1116,7 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
     caption = 34
     sheet = Image.new("RGB", (size * len(SHEET_EXPRESSIONS), (size + caption) * len(records)), "white")
     draw = ImageDraw.Draw(sheet)
+    font = _caption_font()
     ps = init_headless(backend)
     try:
         for row, rec in enumerate(records):
@@ -952,16 +1132,21 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
                     mesh.update_vertex_positions(rv.mix(w)[0])
                     sheet.paste(_front_picture(ps, rv, size), (col * size, y))
                     draw.text((col * size + 4, y + 4), name if name in rv.names or name == "neutral" else
-                              f"{name}: none", fill="black")
+                              f"{name}: none", fill="black", font=font)
                 text = f"{rec['name']}: {status}" + (f", quality {rec['quality']:.2f}" if rec.get("quality") is not None
                                                        else "")
             else:
                 draw.rectangle([0, y, size * len(SHEET_EXPRESSIONS) - 1, y + size - 1], fill=(200, 200, 200))
                 text = f"{rec['name']}: {status}"
-                draw.text((6, y + size // 2), (rec.get("message") or "")[:70], fill="black")
-            draw.text((6, y + size + 4), text[:80], fill="black")
+                why = rec.get("message") or (f"its result is not in {rec['output']}" if rec.get("output") else "")
+                # the message in whole words, over a few lines of the grey cell
+                for k, line in enumerate(textwrap.wrap(why, width=12 * len(SHEET_EXPRESSIONS), max_lines=6,
+                                                       placeholder=" ...")):
+                    draw.text((6, y + size // 4 + 16 * k), line, fill="black", font=font)
+            draw.text((6, y + size + 4), textwrap.shorten(text, 80, placeholder=" ..."), fill="black", font=font)
             if rec.get("failed_checks"):
-                draw.text((6, y + size + 18), ("failed: " + ", ".join(rec["failed_checks"]))[:80], fill=(160, 0, 0))
+                draw.text((6, y + size + 18), textwrap.shorten("failed: " + ", ".join(rec["failed_checks"]), 80,
+                                                               placeholder=" ..."), fill=(160, 0, 0), font=font)
     finally:
         ps.remove_all_structures()
     with atomic_path(path) as tmp:

@@ -79,15 +79,17 @@ FAR_FROM_ORIGIN = 100.0
 
 
 def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, sparse: float | None,
-                      moved: np.ndarray | None = None) -> dict:
+                      moved: np.ndarray | None = None, T: np.ndarray | None = None) -> dict:
     """A morph target's accessors: positions ``D`` and normal changes ``N`` ((count, 3) each, ``N`` None
-    where the primitive has no normals), dense, or with ``sparse`` the rows that move by more than it
-    (``moved``: the lengths to compare, default ``D``'s) or whose normal turns by more than
-    :data:`SPARSE_NORMAL`, the two sharing one index list."""
+    where the primitive has no normals; ``T`` the tangents' changes where it has tangents), dense, or with
+    ``sparse`` the rows that move by more than it (``moved``: the lengths to compare, default ``D``'s) or whose
+    normal turns by more than :data:`SPARSE_NORMAL`, all sharing one index list."""
     if sparse is None:
         t = {"POSITION": buf.accessor(D.astype(np.float32, copy=False), "VEC3", _ARRAY_BUFFER, True)}
         if N is not None:
             t["NORMAL"] = buf.accessor(N.astype(np.float32, copy=False), "VEC3", _ARRAY_BUFFER)
+        if T is not None:
+            t["TANGENT"] = buf.accessor(T.astype(np.float32, copy=False), "VEC3", _ARRAY_BUFFER)
         return t
     keep = np.linalg.norm(D, axis=1) if moved is None else moved
     keep = keep > sparse
@@ -98,7 +100,21 @@ def _target_accessors(buf, D: np.ndarray, N: np.ndarray | None, count: int, spar
     t = {"POSITION": buf.sparse_accessor(shared, D[rows].astype(np.float32), count, True)}
     if N is not None:
         t["NORMAL"] = buf.sparse_accessor(shared, N[rows].astype(np.float32), count)
+    if T is not None:
+        t["TANGENT"] = buf.sparse_accessor(shared, T[rows].astype(np.float32), count)
     return t
+
+
+def _turned_tangents(tangents: np.ndarray, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """The change of ``tangents`` (k, 3) turned as their unit normals turn from ``before`` to ``after`` (k, 3), each
+    by the least rotation that does it (so a tangent stays at right angles to its normal, and a vertex whose
+    normal does not turn keeps its tangent exactly)."""
+    axis = np.cross(before, after)
+    c = np.einsum("ij,ij->i", before, after)[:, None]
+    # Rodrigues with sin folded into the cross product: t c + (v x t) + v (v . t) / (1 + c)
+    turned = (tangents * c + np.cross(axis, tangents)
+              + axis * np.einsum("ij,ij->i", axis, tangents)[:, None] / np.maximum(1.0 + c, 1e-12))
+    return turned - tangents
 
 
 def _threads() -> int:
@@ -1126,7 +1142,7 @@ class GltfTemplate:
 
     def glb(self, V, F, targets: dict, sparse: float | None = None) -> bytes:
         """The file with ``targets`` ({name: (n, 3) displacement of the mesh's vertices ``V``, triangles
-        ``F``}) appended as morph targets of the primitives the vertices came from (positions, and normals
+        ``F``}) appended as morph targets of the primitives the vertices came from (positions, normals and tangents
         where the primitive has them, in each primitive's own frame), named in each mesh's and primitive's
         extras, weights 0; a VRM's expressions (0.x blend shape groups, 1.0 custom expressions) gain one
         per target. ``sparse``: as :func:`glb_bytes`."""
@@ -1136,9 +1152,9 @@ class GltfTemplate:
         normals_of = _normals_of(np.asarray(F), len(V))
         base = normals_of(np.asarray(V, dtype=np.float64))
         deltas = {k: (np.asarray(D, dtype=np.float64), normals_of(V + np.asarray(D)) - base) for k, D in targets.items()}
-        local = self._local_deltas(deltas, base)  # (mesh, primitive) -> {name: (D, N, moved)} in its own frame
+        local = self._local_deltas(deltas, base)  # (mesh, primitive) -> {name: (D, N, moved, rest)}, own frame
         # a mesh none of whose vertices moves in any expression (an eyeball kept in place, a body) gains nothing
-        moving = {mi for (mi, _), by in local.items() if any(np.any(D) or np.any(N) for D, N, _ in by.values())}
+        moving = {mi for (mi, _), by in local.items() if any(np.any(D) or np.any(N) for D, N, _, _ in by.values())}
         index = {}  # mesh index -> {name: its target's index}: a name the mesh has already is replaced, in place
         for mi in dict.fromkeys(p[2] for p in self.parts if p[2] in moving):
             mesh = doc["meshes"][mi]
@@ -1156,9 +1172,22 @@ class GltfTemplate:
             own = prim.setdefault("targets", [])
             count = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
             with_normals = "NORMAL" in prim["attributes"]
+            # a normal-mapped primitive's tangents turn with its normals (else shading breaks where the face moves)
+            tangents = (_accessor_values(self.doc, [self.binary], prim["attributes"]["TANGENT"])
+                        if "TANGENT" in prim["attributes"] else None)
+            if tangents is not None and tangents.shape != (count, 4):
+                tangents = None
+            # normals that face against the triangles' winding (a mirroring node reverses it, some exporters
+            # write them so): the changes are taken for the file's own normals
+            own_normals = (_accessor_values(self.doc, [self.binary], prim["attributes"]["NORMAL"])
+                           if with_normals else None)
             for key in names:
-                D, N, moved = by[key]
-                t = _target_accessors(buf, D, N if with_normals else None, count, sparse, moved)
+                D, N, moved, rest = by[key]
+                if own_normals is not None and own_normals.shape == rest.shape and \
+                        np.einsum("ij,ij->", own_normals, rest) < 0:
+                    N, rest = -N, -rest
+                T = None if tangents is None else _turned_tangents(tangents[:, :3], rest, rest + N)
+                t = _target_accessors(buf, D, N if with_normals else None, count, sparse, moved, T)
                 k = index[mi][key]
                 if k < len(own):
                     own[k] = t
@@ -1182,10 +1211,10 @@ class GltfTemplate:
         return _pack_glb(doc, binary)
 
     def _local_deltas(self, deltas: dict, base: np.ndarray) -> dict:
-        """Each primitive's motion in its own frame, {(mesh, primitive): {name: (D, N, moved)}}, from ``deltas``
+        """Each primitive's motion in its own frame, {(mesh, primitive): {name: (D, N, moved, rest)}}, from ``deltas``
         ({name: (displacement, normal change)} of the mesh's vertices, ``base`` their unit normals): the normal
-        change between unit normals in that frame, ``moved`` the motion's lengths in the mesh's (for a sparse
-        file's threshold). A primitive drawn by several nodes must move alike under each (:class:`SharedMeshMoves`
+        change between unit normals in that frame (``rest`` the unit normals there), ``moved`` the motion's
+        lengths in the mesh's (for a sparse file's threshold). A primitive drawn by several nodes must move alike under each (:class:`SharedMeshMoves`
         if not)."""
         out = {}
         for offset, count, mi, pi, M in self.parts:
@@ -1193,12 +1222,12 @@ class GltfTemplate:
             rows = slice(offset, offset + count)
             # a normal goes by the inverse transpose: as rows, times M; unit again in the primitive's frame
             nb = _unit(base[rows] @ M)
-            mine = {k: (D[rows] @ inv.T, _unit((base[rows] + N[rows]) @ M) - nb, np.linalg.norm(D[rows], axis=1))
+            mine = {k: (D[rows] @ inv.T, _unit((base[rows] + N[rows]) @ M) - nb, np.linalg.norm(D[rows], axis=1), nb)
                     for k, (D, N) in deltas.items()}
             if (mi, pi) not in out:
                 out[(mi, pi)] = mine
                 continue
-            for k, (D, _, _) in mine.items():
+            for k, (D, _, _, _) in mine.items():
                 first = out[(mi, pi)][k][0]
                 if np.abs(D - first).max(initial=0.0) > 1e-6 * max(np.abs(first).max(initial=0.0), np.abs(D).max(initial=0.0)) + 1e-12:
                     mesh = self.doc["meshes"][mi].get("name") or f"mesh {mi}"

@@ -474,7 +474,8 @@ def _upright(R, axes=np.eye(3)) -> tuple:
     the middle column of its ``axes``, there) is along one of its file's axes other than +Y, glTF's up:
     Blender's STL and PLY are Z-up, and a .glb in the file's axes lies on its back in every glTF viewer. Where
     the face's forward is along an axis too, the rotation taking (its left, up, forward) to glTF's (+X, +Y, +Z)
-    stands it upright as a parent node; else it is only said."""
+    stands it upright as a parent node; else it is only said. An upright head looking along an axis other than
+    +Z, glTF's front (a scan facing +X or -Z), is turned to face +Z the same way."""
     R = np.asarray(R, dtype=np.float64) @ np.asarray(axes, dtype=np.float64)  # the face's left, up, forward
 
     def snapped(v):
@@ -482,10 +483,20 @@ def _upright(R, axes=np.eye(3)) -> tuple:
         return (np.eye(3)[k] * np.sign(v[k]), k) if abs(v[k]) >= 0.8 else (None, k)
 
     up, k = snapped(R @ [0.0, 1.0, 0.0])
-    if up is None or up[1] > 0:
+    view, j = snapped(R @ [0.0, 0.0, 1.0])
+    if up is not None and up[1] > 0:
+        if view is None or view[2] > 0:
+            return None, None
+        from .animation import head_axes
+
+        # upright, but looking along another axis: glTF's front is +Z, and an engine or Blender shows its back
+        facing = f"{'+' if view[j] > 0 else '-'}{'XYZ'[j]}"
+        return head_axes(view, up).T, (f"the face looks along the file's {facing} and glTF's front is +Z: "
+                                       f"expressions.glb turns it to face +Z with a parent node (its vertices and "
+                                       f"morph targets in the file's axes, as the other outputs)")
+    if up is None:
         return None, None
     axis = f"{'+' if up[k] > 0 else '-'}{'XYZ'[k]}"
-    view, _ = snapped(R @ [0.0, 0.0, 1.0])
     if view is None or abs(view @ up) > 0:
         return None, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's axes, "
                       f"so glTF viewers and importers show the head {'upside down' if k == 1 else 'lying down'}; "

@@ -93,11 +93,19 @@ def test_collect_folders_files_and_manifests(heads, tmp_path):
 
 
 @pytest.mark.parametrize("case, message", [
-    ("missing", "no such file or folder"), ("empty_folder", "no heads found"), ("no_path", "row 1: has no path"),
-    ("not_a_file", "is not a file"), ("twice", "name 'h' is also row 1's"), ("text", "not a mesh file"),
+    ("missing", "no such file or folder"), ("empty_folder", "no heads found"), ("no_path", "line 2: has no path"),
+    ("not_a_file", "is not a file"), ("twice", "name 'h' is also line 2's"), ("text", "not a mesh file"),
     ("no_path_column", "a CSV manifest has a 'path' column; its columns are 'file', 'name'"),
-    ("up", "row 1: name 'x/../../escaped' is not a folder name"), ("parent", r"row 1: name '\.\.' is not a folder name"),
+    ("up", "line 2: name 'x/../../escaped' is not a folder name"), ("parent", r"line 2: name '\.\.' is not a folder name"),
     ("absolute", "entry 1: name '/evil' is not a folder name"), ("number", "entry 1: name 3 is not a folder name"),
+    # an option under a name facexfer does not know would be lost without a word
+    ("unknown_column", "unknown columns 'Name', 'expression'; a manifest's columns are path, name, expressions, "
+                       "landmarks"),
+    ("extra_cell", "line 2: has 1 more cell than the header"),
+    ("unknown_key", "entry 1: unknown key 'expresions' \\(a head's are path, name, expressions, landmarks\\)"),
+    # every row's problem at once, by its line in the file
+    ("several", r"m.csv: 2 rows to mend before the batch runs:\n  line 3: .*nope.ply is not a file\n  line 6: "
+                r"has no path"),
 ])
 def test_collect_errors(tmp_path, heads, case, message):
     (tmp_path / "empty").mkdir()
@@ -110,7 +118,13 @@ def test_collect_errors(tmp_path, heads, case, message):
             "up": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},x/../../escaped\n"),
             "parent": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},..\n"),
             "absolute": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"), "name": "/evil"}])),
-            "number": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"), "name": 3}]))}
+            "number": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"), "name": 3}])),
+            "unknown_column": lambda: _write(tmp_path / "m.csv", f"path,Name,expression\n{heads / 'a.ply'},Z1,jawOpen\n"),
+            "extra_cell": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},h,x\n"),
+            "unknown_key": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"),
+                                                                             "expresions": ["jawOpen"]}])),
+            "several": lambda: _write(tmp_path / "m.csv", f"path\n{heads / 'a.ply'}\nnope.ply\n{heads / 'c.ply'}\n"
+                                                          f"\n\"\"\n")}
     with pytest.raises(facexfer.FacexferError, match=message):
         collect([make[case]()])
 
@@ -235,6 +249,12 @@ def test_quality_gate_keeps_rejected_heads_apart(generic_file, held_out, tmp_pat
     accepted = run_batch(generic_file, [held_out], out, workers=0, expressions=EXPRESSIONS + ["eyeBlink_R"])
     assert accepted.records[0]["status"] == "done" and (out / "held").is_dir()
     assert not (out / "rejected" / "held").exists()  # one place for a head
+    # the gate decides where a result goes, not what it is: gated again, not made again
+    assert accepted.records[0]["skipped"] and accepted.records[0]["finished"] == rec["finished"]
+    again = run_batch(generic_file, [held_out], out, workers=0, expressions=EXPRESSIONS + ["eyeBlink_R"],
+                      min_quality=1.0)
+    assert again.records[0]["skipped"] and again.records[0]["status"] == "rejected"
+    assert (out / "rejected" / "held" / "expressions.glb").is_file() and not (out / "held").exists()
 
 
 def test_report_table_and_contact_sheet(generic_file, heads, tmp_path):
@@ -500,3 +520,57 @@ def test_a_head_stopped_mid_write_leaves_nothing_behind(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == [".facexfer-batch", ".other.abc123.tmp"]
     assert sorted(p.name for p in (state / "heads").iterdir()) == [".other.json.x1y2.tmp.json", "h1.json"]
     assert [p.name for p in (state / "running").iterdir()] == ["other.json"]
+
+
+def test_a_growing_data_set_keeps_its_names_redoes_what_was_deleted_and_one_run_at_a_time(generic_file, heads,
+                                                                                           tmp_path):
+    """A data set grown folder by folder: a head keeps the name its first run gave it (a stem shared later renamed
+    it, and redid it), a head whose outputs were deleted is redone (it was reported done), the report's input is
+    a path that opens from anywhere, each stage's seconds are columns of report.csv, and a second batch into the
+    same OUT while one runs is refused (both did every head)."""
+    import csv
+    import shutil
+
+    for folder in ("x", "y"):
+        (tmp_path / folder).mkdir()
+        shutil.copy(heads / "a.ply", tmp_path / folder / "scan.ply")
+    out = tmp_path / "out"
+    first = run_batch(generic_file, [tmp_path / "x"], out, workers=0, expressions=EXPRESSIONS)
+    assert _names(first, "done") == ["scan"] and first.records[0]["input"] == str((tmp_path / "x" / "scan.ply"))
+    grown = run_batch(generic_file, [tmp_path / "x", tmp_path / "y"], out, workers=0, expressions=EXPRESSIONS)
+    rec = {r["name"]: r for r in grown.records}
+    assert sorted(rec) == ["scan", "y__scan"] and rec["scan"]["skipped"] and not rec["y__scan"]["skipped"]
+    assert rec["y__scan"]["input"] == str(tmp_path / "y" / "scan.ply")
+    # y alone again: it keeps its name, and does not take x's result's
+    alone = run_batch(generic_file, [tmp_path / "y"], out, workers=0, expressions=EXPRESSIONS)
+    assert [(r["name"], r["skipped"]) for r in alone.records] == [("y__scan", True)]
+    # outputs deleted by hand: redone, not reported done
+    (out / "scan" / "expressions.glb").unlink()
+    redo = run_batch(generic_file, [tmp_path / "x"], out, workers=0, expressions=EXPRESSIONS)
+    assert not redo.records[0]["skipped"] and (out / "scan" / "expressions.glb").is_file()
+    with open(out / "report.csv", newline="") as f:
+        row = next(csv.DictReader(f))
+    assert float(row["seconds_fit"]) > 0 and float(row["seconds_writing"]) > 0
+    assert float(row["seconds_landmarks_first_pass"]) < float(row["seconds"])
+    # another batch writing OUT (a live process holds its lock): refused before OUT is touched
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock = out / batch.STATE / "lock"
+        lock.write_text(json.dumps({"pid": sleeper.pid, "host": os.uname().nodename, "started": time.time()}))
+        with pytest.raises(facexfer.FacexferError, match=rf"another facexfer batch \(pid {sleeper.pid}\) is writing"):
+            run_batch(generic_file, [tmp_path / "x"], out, workers=0, expressions=EXPRESSIONS, force=True)
+        assert lock.exists()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    # its process gone (killed), the lock is taken over, and let go at the end
+    assert run_batch(generic_file, [tmp_path / "x"], out, workers=0, expressions=EXPRESSIONS).records[0]["skipped"]
+    assert not (out / batch.STATE / "lock").exists()
+
+
+def test_known_landmarks_that_are_not_numbers_are_refused_by_name(generic_file, heads, tmp_path):
+    manifest = tmp_path / "m.json"
+    manifest.write_text(json.dumps([{"path": str(heads / "a.ply"), "landmarks": [["a", "b", "c"]] * 20}]))
+    report = run_batch(generic_file, [manifest], tmp_path / "out", workers=0, expressions=EXPRESSIONS)
+    rec = report.records[0]
+    assert rec["status"] == "refused" and "known landmarks must be [x, y, z] numbers" in rec["message"], rec

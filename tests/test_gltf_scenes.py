@@ -270,6 +270,45 @@ def test_a_files_own_animation_of_its_morph_weights_drives_its_own_shapes_and_no
     assert np.array_equal(played, np.column_stack([keys, np.zeros(3)]))
 
 
+def test_a_normal_mapped_primitive_gets_tangent_changes_that_keep_its_tangents_at_right_angles(tmp_path):
+    """A primitive with TANGENT (a normal map's frame): each expression's target turns the tangents as the normals
+    turn (glTF morph targets may carry TANGENT); without them the tangents leaned 0.3 into the turned normals. The
+    sphere's triangles wind inwards, its normals face out (as a mirroring node leaves them): the changes are the
+    file's normals' (they were taken for normals facing the winding, and turned them the wrong way)."""
+    from facexfer.gltf import _accessor_values, _unpack_glb
+    from tools import assert_valid_glb
+
+    V, F = _sphere(16)
+    N = V / np.linalg.norm(V, axis=1, keepdims=True)
+    T = np.cross([0.0, 1.0, 0.0], N)
+    T /= np.linalg.norm(T, axis=1, keepdims=True)
+    g = _Glb()
+    prim = g.primitive((0.1 * V).astype(np.float32), F, NORMAL=g.accessor(N.astype(np.float32), "VEC3"),
+                       TANGENT=g.accessor(np.column_stack([T, np.ones(len(T))]).astype(np.float32), "VEC4"))
+    g.node(name="head", mesh=g.mesh("head", prim))
+    path = tmp_path / "mapped.glb"
+    path.write_bytes(g.bytes())
+    m = read_mesh(path)
+    top = m.V[:, 1] > 0.03  # the upper part turns 25 degrees about z, the rest stays
+    a = np.radians(25)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    D = np.zeros_like(m.V)
+    D[top] = m.V[top] @ R.T - m.V[top]
+    out = tmp_path / "out.glb"
+    out.write_bytes(m.template.glb(m.V, m.F, {"tilt": D}))
+    assert_valid_glb(out)
+    doc, binary, _ = _unpack_glb(out.read_bytes())
+    p = doc["meshes"][0]["primitives"][0]
+    dN, dT = (_accessor_values(doc, [binary], p["targets"][0][k]) for k in ("NORMAL", "TANGENT"))
+    n2, t2 = N + dN, T + dT
+    n2 /= np.linalg.norm(n2, axis=1, keepdims=True)
+    inner = top & (m.V[:, 1] > 0.05)  # away from the seam, where the faces bend
+    assert np.abs(np.einsum("ij,ij->i", n2, T)[inner]).max() > 0.2  # the old tangents lean into the turned normals
+    assert np.abs(np.einsum("ij,ij->i", n2, t2)).max() < 0.05 and np.allclose(np.linalg.norm(t2, axis=1), 1, atol=1e-5)
+    still = m.V[:, 1] < -0.03  # where nothing turns, the tangents are kept (to rounding)
+    assert np.abs(dT[still]).max() < 1e-7
+
+
 def read_glb_bytes(data: bytes) -> dict:
     from facexfer.gltf import glb_document
 

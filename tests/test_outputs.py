@@ -688,8 +688,8 @@ def test_a_vrm_1_avatar_gains_custom_expressions_bound_to_its_mesh_node(tmp_path
 
 def test_a_head_whose_up_is_not_the_files_y_stands_upright_in_the_glb(ict_generic, tmp_path):
     """glTF is Y-up with the face towards +Z: a Z-up head (Blender's STL and PLY) gets a parent node that stands
-    it so, its vertices and morph targets as in the file; a Y-up one, and one tilted off every axis, none; one
-    whose forward is off every axis is said to lie down. A capture's head turn goes inside that node."""
+    it so, its vertices and morph targets as in the file; a Y-up one facing +X or -Z is turned to face +Z; one
+    facing +Z, and one tilted off every axis, none; one whose forward is off every axis is said to lie down. A capture's head turn goes inside that node."""
     import warnings
 
     from facexfer.animation import read_animation
@@ -705,6 +705,13 @@ def test_a_head_whose_up_is_not_the_files_y_stands_upright_in_the_glb(ict_generi
     assert _upright(np.array([[1.0, 0, 0], [0, c, -s_], [0, s_, c]])) == (None, None)  # tilted: the user's pose
     M, said = _upright(turn @ np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]]))  # Z-up, looking off every axis
     assert M is None and "lying down" in said
+    # upright, looking along +X or -Z (a scan so made): turned to face +Z, glTF's front; a quarter turn is said
+    for yaw, facing in ((90, "+X"), (180, "-Z"), (-90, "-X")):
+        a = np.radians(yaw)
+        Ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        M, said = _upright(Ry)
+        assert np.allclose(M @ Ry, np.eye(3), atol=1e-12) and f"looks along the file's {facing}" in said
+    assert _upright(np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])) == (None, None)  # turned 45 degrees: its pose
     g = ict_generic
     zup = facexfer.Mesh(g.neutral.V @ turn.T, g.neutral.F)
     r = facexfer.transfer(g, zup, expressions=["jawOpen"], landmarks=g.landmark_positions() @ turn.T)
