@@ -1140,7 +1140,7 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
                 text = f"{rec['name']}: {status}"
                 why = rec.get("message") or (f"its result is not in {rec['output']}" if rec.get("output") else "")
                 # the message in whole words, over a few lines of the grey cell
-                for k, line in enumerate(textwrap.wrap(why, width=12 * len(SHEET_EXPRESSIONS), max_lines=6,
+                for k, line in enumerate(textwrap.wrap(why, width=max(30, size * len(SHEET_EXPRESSIONS) // 8), max_lines=6,
                                                        placeholder=" ...")):
                     draw.text((6, y + size // 4 + 16 * k), line, fill="black", font=font)
             draw.text((6, y + size + 4), textwrap.shorten(text, 80, placeholder=" ..."), fill="black", font=font)
