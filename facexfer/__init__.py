@@ -60,8 +60,8 @@ def _callable_transfer_module():
         module.__class__ = _CallableModule
         module.__signature__ = inspect.signature(_pipeline_transfer)  # help(), Jupyter's tooltip
         module.__doc__ = ("facexfer.transfer(generic, target, ...): the whole pipeline (facexfer.pipeline.transfer), "
-                          "and stage 3's module (below its parameters).\n\n" + inspect.getdoc(_pipeline_transfer)
-                          + "\n\n" + "-" * 70 + "\n\nThe module facexfer.transfer\n\n" + module.__doc__)
+                          "and stage 3's module (below its parameters).\n\n" + (inspect.getdoc(_pipeline_transfer) or "")
+                          + "\n\n" + "-" * 70 + "\n\nThe module facexfer.transfer\n\n" + (module.__doc__ or ""))
     return module
 
 

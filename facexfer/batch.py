@@ -232,7 +232,9 @@ def _manifest(path: Path) -> list[Head]:
         raise FacexferError(f"{path}: a manifest lists heads: a CSV with a 'path' column, or JSON: a list of "
                             f"{{\"path\": ...}} (or {{\"heads\": [...]}}); found none")
     if csv_file:
-        columns = [c for c in entries[0] if c is not None]
+        # a column without a name (pandas' index, a trailing comma) holds nothing a head needs
+        columns = [c for c in entries[0] if c]
+        entries = [{k: v for k, v in e.items() if k or k is None} for e in entries]
         if "path" not in columns:
             raise FacexferError(f"{path}: a CSV manifest has a 'path' column; its columns are "
                                 f"{', '.join(repr(c) for c in columns)}")
@@ -608,7 +610,7 @@ def _local(tasks, workers: int, generic_path: str, on_record) -> None:
 
 def _died(head: Head, task, attempts: int, exitcode) -> dict:
     how = f"signal {-exitcode}" if exitcode is not None and exitcode < 0 else f"exit code {exitcode}"
-    return {"name": head.name, "input": str(head.path), "key": task[4], "status": "failed", "attempts": attempts,
+    return {"name": head.name, "input": str(Path(head.path).resolve()), "key": task[4], "status": "failed", "attempts": attempts,
             "message": f"its worker died twice ({how}): killed, or out of memory"}
 
 
@@ -655,7 +657,7 @@ def _dask(tasks, scheduler: str, workers: int, on_record) -> None:
                 rec = _died(task[0], task, 2, None)
                 rec["message"] = "its worker died twice: killed, or out of memory"
             except Exception as exc:  # the task could not run there (a worker without facexfer, say)
-                rec = {"name": task[0].name, "input": str(task[0].path), "key": task[4], "status": "failed",
+                rec = {"name": task[0].name, "input": str(Path(task[0].path).resolve()), "key": task[4], "status": "failed",
                        "attempts": 1, "message": f"the cluster could not run it: {type(exc).__name__}: {exc}"}
             on_record(rec)
     finally:
@@ -788,16 +790,20 @@ def run_batch(generic, inputs, out, workers: int | None = None, scheduler: str |
     created = not out.exists()  # removed again if the run fails before any head has a record
     (out / STATE / "heads").mkdir(parents=True, exist_ok=True)
     lock = _lock(out)  # before anything in OUT is touched: another run's heads in flight are not cleaned away
-    _clean_in_flight(out, [h.name for h in heads])  # what an earlier, stopped run left
     records, tasks = {}, []
-    for h in heads:
-        key = _key(h, decides, generic_sha)
-        old = _read_record(out, h.name)
-        if not force and old and old.get("key") == key and old.get("status") in ("done", "rejected", "refused") \
-                and (old["status"] == "refused" or _complete(out / old.get("output", h.name))):
-            records[h.name] = {**_gated(out, old, min_quality), "skipped": True}
-            continue
-        tasks.append((h, generic_path, str(out), settings, key))
+    try:  # let go if this fails (an input that cannot be read, Ctrl-C while hashing): the run below lets go itself
+        _clean_in_flight(out, [h.name for h in heads])  # what an earlier, stopped run left
+        for h in heads:
+            key = _key(h, decides, generic_sha)
+            old = _read_record(out, h.name)
+            if not force and old and old.get("key") == key and old.get("status") in ("done", "rejected", "refused") \
+                    and (old["status"] == "refused" or _complete(out / old.get("output", h.name))):
+                records[h.name] = {**_gated(out, old, min_quality), "skipped": True}
+                continue
+            tasks.append((h, generic_path, str(out), settings, key))
+    except BaseException:
+        lock.unlink(missing_ok=True)
+        raise
     bar = _Progress(len(tasks), enabled=bool(progress))
     report = BatchReport(out)
 
@@ -869,10 +875,11 @@ def _lock(out: Path) -> Path:
                 pid, host = None, None
             if host == os.uname().nodename and pid not in (None, os.getpid()) and _alive(pid):
                 raise FacexferError(f"-o {out}: another facexfer batch (pid {pid}) is writing there; wait for it to "
-                                    f"end, or give another folder") from None
-            if host not in (None, os.uname().nodename):
+                                    f"end, or give another folder (if no batch runs there, remove {lock})") from None
+            if host not in (None, os.uname().nodename):  # its process cannot be seen from here
                 raise FacexferError(f"-o {out}: a facexfer batch on {host} (pid {pid}) is writing there; wait for "
-                                    f"it to end (or, if it was stopped, remove {lock})") from None
+                                    f"it to end (if it was stopped, or ran in a container now gone, remove "
+                                    f"{lock})") from None
             lock.unlink(missing_ok=True)  # its run is gone
             continue
         with os.fdopen(fd, "w") as f:
@@ -899,7 +906,10 @@ def _as_before(heads: list, out: Path) -> list:
     for rec_path in (out / STATE / "heads").glob("*.json") if (out / STATE / "heads").is_dir() else ():
         try:
             rec = json.loads(rec_path.read_text())
-            earlier[rec["name"]] = str(Path(rec["input"]).resolve())
+            given = Path(rec["input"])
+            if not given.is_absolute() and not given.exists():  # an older record's path, from where it ran: unknown
+                continue
+            earlier[rec["name"]] = str(given.resolve())
         except (OSError, ValueError, KeyError, TypeError):
             continue
     if not earlier:
@@ -950,7 +960,9 @@ def _gated(out: Path, rec: dict, min_quality: float | None) -> dict:
         try:
             check_output_folder(folder, probe=False)
         except OutputError:
-            return rec
+            return {**rec, "message": f"this run's --min-quality would {'reject' if rejected else 'accept'} it, but "
+                                      f"{folder.relative_to(out)} holds files facexfer did not write: kept in "
+                                      f"{rec['output']}"}
         shutil.rmtree(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
     shutil.move(str(out / rec["output"]), str(folder))
@@ -1081,6 +1093,14 @@ def sheet_path(out, path=None) -> Path:
     return path
 
 
+def _clipped(text: str, width: int = 80) -> str:
+    """A caption within ``width`` characters: whole words where they fit, else the start of a long name."""
+    if len(text) <= width:
+        return text
+    short = textwrap.shorten(text, width, placeholder=" ...")
+    return short if len(short) > width // 2 else text[:width - 3] + "..."
+
+
 def _caption_font():
     """DejaVu Sans where the system has it (every accented name drawn), else Pillow's own font (which has not)."""
     from PIL import ImageFont
@@ -1143,10 +1163,10 @@ def contact_sheet(out, path=None, size: int = 200, backend: str = "openGL3_egl",
                 for k, line in enumerate(textwrap.wrap(why, width=max(30, size * len(SHEET_EXPRESSIONS) // 8), max_lines=6,
                                                        placeholder=" ...")):
                     draw.text((6, y + size // 4 + 16 * k), line, fill="black", font=font)
-            draw.text((6, y + size + 4), textwrap.shorten(text, 80, placeholder=" ..."), fill="black", font=font)
+            draw.text((6, y + size + 4), _clipped(text), fill="black", font=font)
             if rec.get("failed_checks"):
-                draw.text((6, y + size + 18), textwrap.shorten("failed: " + ", ".join(rec["failed_checks"]), 80,
-                                                               placeholder=" ..."), fill=(160, 0, 0), font=font)
+                draw.text((6, y + size + 18), _clipped("failed: " + ", ".join(rec["failed_checks"])), fill=(160, 0, 0),
+                          font=font)
     finally:
         ps.remove_all_structures()
     with atomic_path(path) as tmp:

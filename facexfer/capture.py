@@ -388,13 +388,14 @@ def _livelink(path, header, rows, fps) -> Capture:
                      f"{rows.line[repeated[0]]})")
     t = t[keep]
     # the frames may come faster than the timecode counts (a 60 fps take on a 30 fps timecode: its subframes
-    # .000 and .500); the recording's rate is its frames' spacing, the usual rate nearest it
+    # .000 and .500); the recording's rate is its frames' spacing
     spacing = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
     if spacing > 0 and 1.0 / spacing > 1.5 * rate:
-        faster = min(LIVELINK_RATES, key=lambda r: abs(r * spacing - 1))
-        frames_rate = float(faster) if abs(faster * spacing - 1) < 0.02 else 1.0 / spacing
-        notes.append(f"frames every {spacing * 1000:.2f} ms: {frames_rate:g} fps, on a timecode counting at "
-                     f"{rate:g} (its subframes)")
+        # frames a whole number of times the timecode's rate (59.94 on a 29.97 drop-frame one), else as spaced
+        k = round(1.0 / (spacing * rate))
+        frames_rate = k * rate if abs(k * rate * spacing - 1) < 0.02 else 1.0 / spacing
+        notes.append(f"frames every {spacing * 1000:.2f} ms: {frames_rate:.6g} fps, on a timecode counting at "
+                     f"{rate:.6g} (its subframes)")
         rate = frames_rate
     dropped = int(np.sum(np.maximum(np.round(np.diff(t) * rate) - 1, 0)))
     weights = table[keep][:, [at[c] for c in shapes.values()]]
@@ -513,8 +514,9 @@ def _mediapipe(path, t_ms, names, W, unknown, notes, where) -> Capture:
     step = np.median(np.diff(t)) if len(t) > 1 else 0.0
     if step > 0:  # whole-millisecond stamps of a 30 fps video step 32 to 34 ms: the mean of the regular steps
         d = np.diff(t)
-        regular = np.abs(d - step) <= 0.0025  # each stamp within 1 ms, a step within 2
-        step = float(d[regular].mean())
+        regular = np.abs(d - step) <= 0.0025  # each stamp within 1 ms, a step within 2 (and float rounding)
+        if regular.any():  # else (an even count of steps, the middle two far apart) the median stands
+            step = float(d[regular].mean())
     fps = 1.0 / step if step > 0 else 0.0
     if len(t) == 1:
         notes = notes + ["one frame: no frame rate"]

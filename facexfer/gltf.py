@@ -1255,10 +1255,12 @@ def _widen_weights(doc: dict, buf: "_Buffer", binary: bytes, counts: dict) -> No
             node["weights"] = (list(node["weights"]) + [0.0] * had)[:had] + [0.0] * (total - had)
     widened = {}  # (output accessor, had, total) -> its widened accessor: samplers may share one
     for a, animation in enumerate(doc.get("animations", [])):
+        done = set()  # the samplers widened already (one may drive the weights of several nodes of the mesh)
         for channel in animation.get("channels", []):
             target = channel.get("target", {})
-            if target.get("path") != "weights" or target.get("node") not in nodes:
+            if target.get("path") != "weights" or target.get("node") not in nodes or channel["sampler"] in done:
                 continue
+            done.add(channel["sampler"])
             had, total = nodes[target["node"]]
             sampler = animation["samplers"][channel["sampler"]]
             key = (sampler["output"], had, total)

@@ -555,6 +555,9 @@ def test_frames_faster_than_the_timecode_and_whole_millisecond_stamps(tmp_path):
     (tmp_path / "mp.csv").write_text("\n".join(rows) + "\n")
     cap = read_capture(tmp_path / "mp.csv")
     assert cap.fps == pytest.approx(30, abs=0.01) and cap.dropped == 0
+    # steps with no regular middle (an even count, the middle two far apart): the median stands, not 0 fps
+    (tmp_path / "odd.csv").write_text("timestamp_ms,jawOpen\n" + "".join(f"{t},0.5\n" for t in (0, 10, 20, 70, 120)))
+    assert read_capture(tmp_path / "odd.csv").fps == pytest.approx(1000 / 30)
     # a frame missing from it is still one dropped frame, the rate unchanged
     del rows[41]
     (tmp_path / "gap.csv").write_text("\n".join(rows) + "\n")

@@ -103,7 +103,9 @@ def test_collect_folders_files_and_manifests(heads, tmp_path):
                        "landmarks"),
     ("extra_cell", "line 2: has 1 more cell than the header"),
     ("unknown_key", "entry 1: unknown key 'expresions' \\(a head's are path, name, expressions, landmarks\\)"),
-    # every row's problem at once, by its line in the file
+    # pandas' unnamed index column is no column; a misspelt one beside it still is
+    ("pandas", r"unknown column 'expresions'; a manifest's columns"),
+    # every row's problem at once, by its line in the file (a blank line counted)
     ("several", r"m.csv: 2 rows to mend before the batch runs:\n  line 3: .*nope.ply is not a file\n  line 6: "
                 r"has no path"),
 ])
@@ -123,6 +125,7 @@ def test_collect_errors(tmp_path, heads, case, message):
             "extra_cell": lambda: _write(tmp_path / "m.csv", f"path,name\n{heads / 'a.ply'},h,x\n"),
             "unknown_key": lambda: _write(tmp_path / "m.json", json.dumps([{"path": str(heads / "a.ply"),
                                                                              "expresions": ["jawOpen"]}])),
+            "pandas": lambda: _write(tmp_path / "m.csv", f",path,expresions\n0,{heads / 'a.ply'},jawOpen\n"),
             "several": lambda: _write(tmp_path / "m.csv", f"path\n{heads / 'a.ply'}\nnope.ply\n{heads / 'c.ply'}\n"
                                                           f"\n\"\"\n")}
     with pytest.raises(facexfer.FacexferError, match=message):
@@ -566,6 +569,24 @@ def test_a_growing_data_set_keeps_its_names_redoes_what_was_deleted_and_one_run_
     # its process gone (killed), the lock is taken over, and let go at the end
     assert run_batch(generic_file, [tmp_path / "x"], out, workers=0, expressions=EXPRESSIONS).records[0]["skipped"]
     assert not (out / batch.STATE / "lock").exists()
+
+
+def test_an_older_records_relative_input_is_not_taken_for_another_file(heads, tmp_path, monkeypatch):
+    """Records before inputs were absolute hold the path as typed, from wherever the run was: unknown from here,
+    so the head keeps its name (it was renamed scans__a and redone, its old folder left behind)."""
+    out = tmp_path / "out"
+    (out / batch.STATE / "heads").mkdir(parents=True)
+    (out / batch.STATE / "heads" / "a.json").write_text(json.dumps({"name": "a", "input": "scans/a.ply"}))
+    monkeypatch.chdir(tmp_path)
+    assert [h.name for h in batch._as_before(collect(heads / "a.ply"), out)] == ["a"]
+    # an absolute one of another file is: the head does not take its name
+    (out / batch.STATE / "heads" / "a.json").write_text(json.dumps({"name": "a", "input": str(heads / "c.ply")}))
+    assert [h.name for h in batch._as_before(collect(heads / "a.ply"), out)] == [f"{heads.name}__a"]
+
+
+def test_a_manifest_written_by_pandas_is_read(heads, tmp_path):
+    (tmp_path / "m.csv").write_text(f",path,name\n0,{heads / 'a.ply'},first\n1,{heads / 'c.ply'},\n")
+    assert [(h.name, h.path.name) for h in collect(tmp_path / "m.csv")] == [("first", "a.ply"), ("c", "c.ply")]
 
 
 def test_known_landmarks_that_are_not_numbers_are_refused_by_name(generic_file, heads, tmp_path):

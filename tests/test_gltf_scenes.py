@@ -268,6 +268,13 @@ def test_a_files_own_animation_of_its_morph_weights_drives_its_own_shapes_and_no
     assert doc["nodes"][0]["weights"] == [0.25, 0.5, 0.0]
     played = _accessor_values(doc, [binary], doc["animations"][0]["samplers"][0]["output"]).reshape(-1, 3)
     assert np.array_equal(played, np.column_stack([keys, np.zeros(3)]))
+    # one sampler driving two nodes that draw the mesh: widened once, both channels play it
+    g.node(name="twin", mesh=mesh, translation=[0.5, 0.0, 0.0])
+    g.doc["animations"][0]["channels"].append({"sampler": 0, "target": {"node": 1, "path": "weights"}})
+    path.write_bytes(g.bytes())
+    m = read_mesh(path)
+    out.write_bytes(m.template.glb(m.V, m.F, {"jawOpen": np.zeros_like(m.V) + [0.0, -0.01, 0.0]}))
+    assert_valid_glb(out)
 
 
 def test_a_normal_mapped_primitive_gets_tangent_changes_that_keep_its_tangents_at_right_angles(tmp_path):

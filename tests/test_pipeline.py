@@ -512,3 +512,6 @@ def test_transfer_is_the_pipeline_and_stage_3s_module(ict_generic, tmp_path):
             "print(callable(t), t is facexfer.transfer, t.contact_pairs.__name__)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["True", "True", "contact_pairs"]
+    # with docstrings stripped (python -OO, a frozen build) the package still imports
+    out = subprocess.run([sys.executable, "-OO", "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["True", "True", "contact_pairs"]
