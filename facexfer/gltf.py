@@ -6,7 +6,9 @@ names in ``mesh.extras.targetNames`` (where Blender and three.js read them for t
 and in each primitive's extras (where other importers look), default weights 0. Where the mesh has an
 :class:`~facexfer.appearance.Appearance`, the file carries its texture coordinates (``TEXCOORD_0``), normals,
 vertex colours (``COLOR_0``) and materials with their base-colour textures, embedded; a vertex the file
-gave two texture coordinates (a UV seam) becomes two glTF vertices with the same motion. Positions are
+gave two texture coordinates (a UV seam) becomes two glTF vertices with the same motion: its first copy at the
+mesh's place and the others after the mesh's vertices, so the file's vertex i is the mesh's vertex i wherever
+every vertex is in a face. Positions are
 scaled to glTF's unit, metres, by ``scale``. ``sparse`` writes each target's moving vertices only
 (sparse accessors). No dependency beyond numpy (Pillow only to convert a texture that is not PNG or JPEG).
 
@@ -258,7 +260,15 @@ def _corners(F: np.ndarray, appearance):
     cols = [F.ravel(), (cu if cu is not None else np.full(F.shape, -1)).ravel() + 1,
             (cn if cn is not None else np.full(F.shape, -1)).ravel() + 1]
     keys, inverse = np.unique(np.column_stack(cols), axis=0, return_inverse=True)
-    return keys[:, 0], keys[:, 1] - 1, keys[:, 2] - 1, inverse.reshape(F.shape)
+    # each mesh vertex's first copy first, in the mesh's order, then the other copies (a UV seam's): the glTF's
+    # vertex i is the mesh's vertex i wherever every vertex is in a face, so per-vertex data made for the mesh
+    # lines up with the file
+    first = np.r_[True, keys[1:, 0] != keys[:-1, 0]]
+    order = np.r_[np.flatnonzero(first), np.flatnonzero(~first)]
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    keys = keys[order]
+    return keys[:, 0], keys[:, 1] - 1, keys[:, 2] - 1, rank[inverse.reshape(F.shape)]
 
 
 def _image(material):

@@ -113,6 +113,10 @@ def test_the_glb_carries_texture_coordinates_normals_and_the_texture(saved, text
     tri = g["indices"].reshape(-1)
     assert np.allclose(g["positions"][tri], corner_pos, atol=1e-7)
     assert np.allclose(g["texcoords"][tri], corner_uv, atol=1e-6)
+    # the seams' copies after every vertex of the head: the file's vertex i is the head's i (data made per vertex
+    # of the OBJ lines up with the glb)
+    n = r.target.n_vertices
+    assert np.allclose(g["positions"][:n], r.target.V * 0.001, atol=1e-7)
     assert np.allclose(np.linalg.norm(g["normals"], axis=1), 1, atol=1e-6)
     assert np.allclose(g["normals"][tri], (a.normals[a.corner_normal].reshape(-1, 3)
                                             / np.linalg.norm(a.normals[a.corner_normal].reshape(-1, 3), axis=1)[:, None]),
