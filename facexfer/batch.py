@@ -376,8 +376,7 @@ def run_head(head: Head, generic_path: str, out: str, settings: dict, key: str) 
         if result.missing_openings:
             tolerated.append(f"closed near {', '.join(result.missing_openings)}")
         rec.update(status="rejected" if rejected else "done",
-                   message=(f"quality {q['score']:.2f} below {settings['min_quality']:g}: failed "
-                            f"{', '.join(q['failed'])}") if rejected else "",
+                   message=_rejection(q["score"], settings["min_quality"], q["failed"]) if rejected else "",
                    quality=q["score"], failed_checks=q["failed"], checks=q["checks"], values=q["values"],
                    timings=timings, landmarks_low_confidence=bool(lm.low_confidence), landmarks_reason=lm.reason or "",
                    tolerated=tolerated, output_notes=output_notes, output=str(folder.relative_to(out)))
@@ -952,42 +951,46 @@ def _gated(out: Path, rec: dict, min_quality: float | None) -> dict:
         return rec
     import shutil
 
-    from ._files import check_output_folder
-    from .errors import OutputError
-
     folder = out / "rejected" / rec["name"] if rejected else out / rec["name"]
-    if folder.exists():  # an older result there: replaced, if facexfer's alone
-        try:
-            check_output_folder(folder, probe=False)
-        except OutputError:
-            return {**rec, "message": f"this run's --min-quality would {'reject' if rejected else 'accept'} it, but "
-                                      f"{folder.relative_to(out)} holds files facexfer did not write: kept in "
-                                      f"{rec['output']}"}
-        shutil.rmtree(folder)
+    if folder.exists() and not _removed(folder):  # an older result there: replaced, if facexfer's alone
+        return {**rec, "message": f"this run's --min-quality would {'reject' if rejected else 'accept'} it, but "
+                                  f"{folder.relative_to(out)} holds files facexfer did not write: kept in "
+                                  f"{rec['output']}"}
     folder.parent.mkdir(parents=True, exist_ok=True)
     shutil.move(str(out / rec["output"]), str(folder))
     rec = {**rec, "status": "rejected" if rejected else "done", "output": str(folder.relative_to(out)),
-           "message": (f"quality {rec['quality']:.2f} below {min_quality:g}: failed "
-                       f"{', '.join(rec.get('failed_checks') or [])}") if rejected else ""}
+           "message": _rejection(rec["quality"], min_quality, rec.get("failed_checks") or []) if rejected else ""}
     _write_record(out / STATE, rec)
     return rec
 
 
-def _one_place(out: Path, rec: dict) -> None:
-    """A head redone as rejected (or accepted) leaves no earlier output in the other place, nor one of a
-    head now refused or failed (only folders facexfer wrote are removed)."""
+def _rejection(quality: float, min_quality: float, failed) -> str:
+    """A rejected head's message."""
+    return f"quality {quality:.2f} below {min_quality:g}: failed {', '.join(failed)}"
+
+
+def _removed(folder: Path) -> bool:
+    """Remove ``folder`` if facexfer wrote everything in it; whether it did (a folder with a user's files in it is
+    left as it is)."""
     import shutil
 
     from ._files import check_output_folder
     from .errors import OutputError
 
+    try:
+        check_output_folder(folder, probe=False)
+    except OutputError:
+        return False
+    shutil.rmtree(folder)
+    return True
+
+
+def _one_place(out: Path, rec: dict) -> None:
+    """A head redone as rejected (or accepted) leaves no earlier output in the other place, nor one of a
+    head now refused or failed (only folders facexfer wrote are removed)."""
     for folder in (out / rec["name"], out / "rejected" / rec["name"]):
         if folder.is_dir() and str(folder.relative_to(out)) != rec.get("output"):
-            try:
-                check_output_folder(folder, probe=False)
-            except OutputError:
-                continue  # not facexfer's alone: left as it is
-            shutil.rmtree(folder)
+            _removed(folder)
 
 
 def _read_record(out: Path, name: str) -> dict | None:

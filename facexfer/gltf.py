@@ -1166,6 +1166,7 @@ class GltfTemplate:
         # a mesh none of whose vertices moves in any expression (an eyeball kept in place, a body) gains nothing
         moving = {mi for (mi, _), by in local.items() if any(np.any(D) or np.any(N) for D, N, _, _ in by.values())}
         index = {}  # mesh index -> {name: its target's index}: a name the mesh has already is replaced, in place
+        counts = {}  # mesh index -> (targets it had, targets it has): its weights are widened to match
         for mi in dict.fromkeys(p[2] for p in self.parts if p[2] in moving):
             mesh = doc["meshes"][mi]
             had = len(mesh["primitives"][0].get("targets", []))
@@ -1173,6 +1174,7 @@ class GltfTemplate:
             old += [f"target{i}" for i in range(len(old), had)]
             final = old + [n for n in names if n not in old]
             index[mi] = {n: final.index(n) for n in names}
+            counts[mi] = (had, len(final))
             mesh.setdefault("extras", {})["targetNames"] = final
             mesh["weights"] = (list(mesh.get("weights") or []) + [0.0] * had)[:had] + [0.0] * (len(final) - had)
         for (mi, pi), by in local.items():
@@ -1188,14 +1190,17 @@ class GltfTemplate:
             if tangents is not None and tangents.shape != (count, 4):
                 tangents = None
             # normals that face against the triangles' winding (a mirroring node reverses it, some exporters
-            # write them so): the changes are taken for the file's own normals
+            # write them so): the changes are taken for the file's own normals (the rest normals are every
+            # expression's: decided once)
             own_normals = (_accessor_values(self.doc, [self.binary], prim["attributes"]["NORMAL"])
                            if with_normals else None)
+            rest = by[names[0]][3]
+            sign = -1.0 if (own_normals is not None and own_normals.shape == rest.shape
+                            and np.einsum("ij,ij->", own_normals, rest) < 0) else 1.0
+            rest = sign * rest
             for key in names:
-                D, N, moved, rest = by[key]
-                if own_normals is not None and own_normals.shape == rest.shape and \
-                        np.einsum("ij,ij->", own_normals, rest) < 0:
-                    N, rest = -N, -rest
+                D, N, moved, _ = by[key]
+                N = sign * N
                 T = None if tangents is None else _turned_tangents(tangents[:, :3], rest, rest + N)
                 t = _target_accessors(buf, D, N if with_normals else None, count, sparse, moved, T)
                 k = index[mi][key]
@@ -1214,8 +1219,7 @@ class GltfTemplate:
                     prim["targets"].append({"POSITION": len(doc["accessors"]) - 1})
                 prim.setdefault("extras", {})["targetNames"] = list(mesh["extras"]["targetNames"])
         _vrm_expressions(doc, index, names)
-        _widen_weights(doc, buf, self.binary, {mi: (len(self.doc["meshes"][mi]["primitives"][0].get("targets", [])),
-                                                    len(doc["meshes"][mi]["extras"]["targetNames"])) for mi in index})
+        _widen_weights(doc, buf, self.binary, counts)
         binary = _pad(self.binary) + b"".join(buf.blobs)
         doc["buffers"][0]["byteLength"] = len(binary)
         return _pack_glb(doc, binary)

@@ -484,28 +484,23 @@ def _upright(R, axes=np.eye(3)) -> tuple:
 
     up, k = snapped(R @ [0.0, 1.0, 0.0])
     view, j = snapped(R @ [0.0, 0.0, 1.0])
-    if up is not None and up[1] > 0:
-        if view is None or view[2] > 0:
-            return None, None
-        from .animation import head_axes
-
-        # upright, but looking along another axis: glTF's front is +Z, and an engine or Blender shows its back
-        facing = f"{'+' if view[j] > 0 else '-'}{'XYZ'[j]}"
-        return head_axes(view, up).T, (f"the face looks along the file's {facing} and glTF's front is +Z: "
-                                       f"expressions.glb turns it to face +Z with a parent node (its vertices and "
-                                       f"morph targets in the file's axes, as the other outputs)")
-    if up is None:
+    if up is None or (up[1] > 0 and (view is None or view[2] > 0)):
         return None, None
-    axis = f"{'+' if up[k] > 0 else '-'}{'XYZ'[k]}"
-    if view is None or abs(view @ up) > 0:
-        return None, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's axes, "
-                      f"so glTF viewers and importers show the head {'upside down' if k == 1 else 'lying down'}; "
-                      f"export the head Y-up (Blender: Up +Y) for an upright .glb")
+    if up[1] > 0:  # upright, but looking along another axis: glTF's front is +Z, an engine or Blender shows its back
+        said = (f"the face looks along the file's {'+' if view[j] > 0 else '-'}{'XYZ'[j]} and glTF's front is +Z: "
+                f"expressions.glb turns it to face +Z")
+    else:
+        axis = f"{'+' if up[k] > 0 else '-'}{'XYZ'[k]}"
+        if view is None or abs(view @ up) > 0:
+            return None, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb keeps the file's "
+                          f"axes, so glTF viewers and importers show the head "
+                          f"{'upside down' if k == 1 else 'lying down'}; export the head Y-up (Blender: Up +Y) for an "
+                          f"upright .glb")
+        said = f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb stands it upright"
     from .animation import head_axes
 
     M = head_axes(view, up).T  # rows: the face's left, up and forward in the file's axes, as animate's head frame
-    return M, (f"the face's up is the file's {axis} and glTF's is +Y: expressions.glb stands it upright with a "
-               f"parent node (its vertices and morph targets in the file's axes, as the other outputs)")
+    return M, f"{said} with a parent node (its vertices and morph targets in the file's axes, as the other outputs)"
 
 
 def _object_name(mesh: Mesh) -> str:
